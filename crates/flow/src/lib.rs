@@ -1,0 +1,18 @@
+//! The paper's Sections 3–4 as code: the contraction schedule and log time, conditional training
+//! paths returning `(x_t, u_t)`, the FM and MSFM sampling fields on tensors, the loss
+//! decomposition, and fixed-step solvers in `t` and `τ`.
+
+mod error;
+mod field;
+mod loss;
+mod path;
+mod schedule;
+mod solver;
+pub mod tensor;
+
+pub use error::FlowError;
+pub use field::{FlowMatchingField, ManifoldStableField, Network, VelocityField, apply_projector, msfm_velocity};
+pub use loss::{flow_matching_loss, normal_residual, parallel_loss};
+pub use path::{PathSample, TrainingPath, affine_proxy_path, linear_path, so3_tubular_path};
+pub use schedule::{ContractionSchedule, log_time, time_from_log};
+pub use solver::{Method, Solver, TimeGrid};

@@ -1,0 +1,545 @@
+//! Local affine proxies for an unknown manifold (the paper's Section 4.2 and Algorithm 1).
+//!
+//! Each training point `x_i*` becomes an anchor with an orthonormal tangent basis `T_i` from the
+//! SVD of its k nearest-neighbour differences; `P_i = T_iT_iᵀ`, `Q_i = I − P_i` and the proxy
+//! `M̂_i = x_i* + range(T_i)`. Points may carry a condition vector `c_i` (an observation); then
+//! neighbours and the joint selector use `‖c − c_i‖² + w‖x − x_i*‖²`.
+
+use nalgebra::{DMatrix, DVector, SymmetricEigen};
+use rayon::prelude::*;
+
+use crate::error::GeometryError;
+use crate::frames::{Frames, Geometry};
+
+/// How many tangent directions each proxy keeps.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum RankRule {
+    /// Always this many leading singular directions.
+    Fixed(usize),
+    /// The fewest leading directions whose squared singular values reach this share of the total.
+    Energy(f64),
+}
+
+/// Which proxy is active at a state.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Selector {
+    /// The anchor nearest to the state in action space.
+    NearestAnchor,
+    /// The proxy with the smallest normal residual `½‖Q_i(x − x_i*)‖²` (Theorem 3's selector).
+    MinResidual,
+    /// The anchor minimizing `‖c − c_i‖² + w‖x − x_i*‖²` with the observed condition `c`.
+    Joint,
+}
+
+/// Parameters of Algorithm 1.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AtlasConfig {
+    /// Neighbours per anchor (the anchor itself excluded).
+    pub neighbours: usize,
+    /// Tangent dimension rule.
+    pub rank: RankRule,
+    /// Weight `w` of the action term in the joint distance; 1 when there are no conditions.
+    pub action_weight: f64,
+}
+
+/// Summary statistics of the retained tangent dimensions.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RankStatistics {
+    /// Smallest retained dimension.
+    pub min: usize,
+    /// Median retained dimension (lower median).
+    pub median: usize,
+    /// Largest retained dimension.
+    pub max: usize,
+    /// Mean retained dimension.
+    pub mean: f64,
+    /// `histogram[d]` anchors kept `d` directions.
+    pub histogram: Vec<usize>,
+}
+
+/// The atlas of affine proxies built from training data.
+#[derive(Clone, Debug)]
+pub struct AffineProxyAtlas {
+    dim: usize,
+    cond_dim: usize,
+    action_weight: f64,
+    anchors: Vec<f64>,
+    conditions: Vec<f64>,
+    ranks: Vec<usize>,
+    /// Row `j` of anchor `i`'s block is the `j`-th tangent direction (`T_iᵀ`).
+    bases: Vec<f64>,
+    basis_offsets: Vec<usize>,
+    projectors: Vec<f64>,
+}
+
+/// Query rows handled per distance block; bounds memory at `CHUNK × N` doubles.
+const CHUNK: usize = 256;
+
+impl AffineProxyAtlas {
+    /// Builds the atlas (Algorithm 1) from `n`-dimensional anchors and optional conditions.
+    ///
+    /// `anchors` holds `N` rows of `dim` values; `conditions` (if any) `N` rows of `cond_dim`.
+    pub fn build(
+        anchors: Vec<f64>,
+        dim: usize,
+        conditions: Option<(Vec<f64>, usize)>,
+        config: &AtlasConfig,
+    ) -> Result<Self, GeometryError> {
+        if dim == 0 || anchors.len() % dim != 0 {
+            return Err(GeometryError::Shape { what: "anchors", expected: dim, got: anchors.len() });
+        }
+        let count = anchors.len() / dim;
+        let (conditions, cond_dim) = conditions.unwrap_or((Vec::new(), 0));
+        if conditions.len() != count * cond_dim {
+            return Err(GeometryError::Shape {
+                what: "conditions",
+                expected: count * cond_dim,
+                got: conditions.len(),
+            });
+        }
+        if config.neighbours == 0 || config.neighbours >= count {
+            return Err(GeometryError::Neighbours { neighbours: config.neighbours, points: count });
+        }
+        match config.rank {
+            RankRule::Fixed(d) if d == 0 || d > dim => {
+                return Err(GeometryError::Rank { rank: d, dim });
+            }
+            RankRule::Energy(e) if !(e > 0.0 && e <= 1.0) => {
+                return Err(GeometryError::Energy { energy: e });
+            }
+            _ => {}
+        }
+        if !(config.action_weight > 0.0 && config.action_weight.is_finite()) {
+            return Err(GeometryError::Weight { weight: config.action_weight });
+        }
+        if anchors.iter().chain(&conditions).any(|v| !v.is_finite()) {
+            return Err(GeometryError::NonFinite { what: "atlas anchors or conditions" });
+        }
+        let mut atlas = Self {
+            dim,
+            cond_dim,
+            action_weight: config.action_weight,
+            anchors,
+            conditions,
+            ranks: Vec::new(),
+            bases: Vec::new(),
+            basis_offsets: Vec::new(),
+            projectors: Vec::new(),
+        };
+        let keys = atlas.anchor_keys(true);
+        let neighbours = nearest_neighbours(&keys, count, config.neighbours);
+        let local: Vec<(usize, Vec<f64>)> = (0..count)
+            .into_par_iter()
+            .map(|i| atlas.local_basis(i, &neighbours[i], config.rank))
+            .collect();
+        let mut offset = 0;
+        for (rank, basis) in local {
+            atlas.basis_offsets.push(offset);
+            offset += basis.len();
+            atlas.ranks.push(rank);
+            atlas.bases.extend(basis);
+        }
+        atlas.basis_offsets.push(offset);
+        atlas.projectors = (0..count).flat_map(|i| atlas.projector(i)).collect();
+        Ok(atlas)
+    }
+
+    /// Action dimension `n`.
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    /// Condition dimension (0 without conditions).
+    pub fn cond_dim(&self) -> usize {
+        self.cond_dim
+    }
+
+    /// Number of anchors `N`.
+    pub fn len(&self) -> usize {
+        self.ranks.len()
+    }
+
+    /// Whether the atlas has no anchors (never true for a built atlas).
+    pub fn is_empty(&self) -> bool {
+        self.ranks.is_empty()
+    }
+
+    /// Anchor `i`, `x_i*`.
+    pub fn anchor(&self, i: usize) -> &[f64] {
+        &self.anchors[i * self.dim..(i + 1) * self.dim]
+    }
+
+    /// The retained tangent dimension of every anchor.
+    pub fn ranks(&self) -> &[usize] {
+        &self.ranks
+    }
+
+    /// `P_i` as a row-major `n × n` matrix.
+    pub fn tangent_projector(&self, i: usize) -> &[f64] {
+        let n2 = self.dim * self.dim;
+        &self.projectors[i * n2..(i + 1) * n2]
+    }
+
+    /// Statistics of the retained dimensions.
+    pub fn rank_statistics(&self) -> RankStatistics {
+        let mut sorted = self.ranks.clone();
+        sorted.sort_unstable();
+        let mut histogram = vec![0; self.dim + 1];
+        for &r in &self.ranks {
+            histogram[r] += 1;
+        }
+        RankStatistics {
+            min: sorted[0],
+            median: sorted[(sorted.len() - 1) / 2],
+            max: sorted[sorted.len() - 1],
+            mean: sorted.iter().sum::<usize>() as f64 / sorted.len() as f64,
+            histogram,
+        }
+    }
+
+    /// Normal residual `r_i(x) = Q_i(x − x_i*)`.
+    pub fn residual(&self, i: usize, x: &[f64]) -> Vec<f64> {
+        let diff: Vec<f64> = x.iter().zip(self.anchor(i)).map(|(a, b)| a - b).collect();
+        let mut out = diff.clone();
+        for direction in self.basis(i).chunks(self.dim) {
+            let coeff: f64 = direction.iter().zip(&diff).map(|(a, b)| a * b).sum();
+            for (o, d) in out.iter_mut().zip(direction) {
+                *o -= coeff * d;
+            }
+        }
+        out
+    }
+
+    /// Active proxy for each query row (batched; distances as one matrix product per block).
+    ///
+    /// `points` holds `B` rows of `n`; `conditions` `B` rows of the condition width, required by
+    /// [`Selector::Joint`] and ignored otherwise.
+    pub fn select(
+        &self,
+        points: &[f64],
+        conditions: Option<&[f64]>,
+        selector: Selector,
+    ) -> Result<Vec<usize>, GeometryError> {
+        if points.len() % self.dim != 0 {
+            return Err(GeometryError::Shape { what: "query points", expected: self.dim, got: points.len() });
+        }
+        let batch = points.len() / self.dim;
+        match selector {
+            Selector::NearestAnchor => {
+                let keys = self.anchor_keys(false);
+                Ok(argmin_distance(&keys, self.dim, points))
+            }
+            Selector::Joint => {
+                let conditions = match conditions {
+                    Some(c) if c.len() == batch * self.cond_dim => c,
+                    other => {
+                        return Err(GeometryError::Shape {
+                            what: "query conditions",
+                            expected: batch * self.cond_dim,
+                            got: other.map_or(0, <[f64]>::len),
+                        });
+                    }
+                };
+                let keys = self.anchor_keys(true);
+                let queries = joint_keys(points, self.dim, conditions, self.cond_dim, self.action_weight);
+                Ok(argmin_distance(&keys, self.dim + self.cond_dim, &queries))
+            }
+            Selector::MinResidual => Ok(self.argmin_residual(points)),
+        }
+    }
+
+    /// `‖Q_i(x − x_i*)‖² = ‖x − x_i*‖² − ‖T_iᵀx − T_iᵀx_i*‖²`, minimized over `i` with two matrix
+    /// products per block of queries.
+    fn argmin_residual(&self, points: &[f64]) -> Vec<usize> {
+        let n = self.dim;
+        let count = self.len();
+        let anchors = DMatrix::from_row_slice(count, n, &self.anchors);
+        let total_rank = self.bases.len() / n;
+        let stacked = DMatrix::from_row_slice(total_rank, n, &self.bases);
+        let projected_anchors: Vec<f64> = (0..count)
+            .flat_map(|i| {
+                let a = self.anchor(i);
+                self.basis(i).chunks(n).map(move |t| t.iter().zip(a).map(|(x, y)| x * y).sum())
+            })
+            .collect();
+        let anchor_norms: Vec<f64> = (0..count).map(|i| self.anchor(i).iter().map(|v| v * v).sum()).collect();
+        points
+            .par_chunks(CHUNK * n)
+            .flat_map_iter(|block| {
+                let rows = block.len() / n;
+                let q = DMatrix::from_row_slice(rows, n, block);
+                let cross = &q * anchors.transpose();
+                let along = &q * stacked.transpose();
+                (0..rows)
+                    .map(|b| {
+                        let qn: f64 = q.row(b).iter().map(|v| v * v).sum();
+                        let mut best = (f64::INFINITY, 0);
+                        for i in 0..count {
+                            let mut res = qn - 2.0 * cross[(b, i)] + anchor_norms[i];
+                            for j in self.basis_offsets[i] / n..self.basis_offsets[i + 1] / n {
+                                let c = along[(b, j)] - projected_anchors[j];
+                                res -= c * c;
+                            }
+                            if res < best.0 {
+                                best = (res, i);
+                            }
+                        }
+                        best.1
+                    })
+                    .collect::<Vec<_>>()
+            })
+            .collect()
+    }
+
+    fn basis(&self, i: usize) -> &[f64] {
+        &self.bases[self.basis_offsets[i]..self.basis_offsets[i + 1]]
+    }
+
+    fn projector(&self, i: usize) -> Vec<f64> {
+        let n = self.dim;
+        let mut p = vec![0.0; n * n];
+        for t in self.basis(i).chunks(n) {
+            for r in 0..n {
+                for c in 0..n {
+                    p[r * n + c] += t[r] * t[c];
+                }
+            }
+        }
+        p
+    }
+
+    /// Rows `[c_i, √w x_i*]` (joint) or `[x_i*]` (action only).
+    fn anchor_keys(&self, joint: bool) -> Vec<f64> {
+        if joint && self.cond_dim > 0 {
+            joint_keys(&self.anchors, self.dim, &self.conditions, self.cond_dim, self.action_weight)
+        } else {
+            self.anchors.clone()
+        }
+    }
+
+    /// Leading left singular vectors of `Y_i = [x_j − x_i]_j` via the eigenvectors of `Y_iY_iᵀ`.
+    fn local_basis(&self, i: usize, neighbours: &[usize], rank: RankRule) -> (usize, Vec<f64>) {
+        let n = self.dim;
+        let anchor = self.anchor(i);
+        let diffs = DMatrix::from_fn(n, neighbours.len(), |r, c| self.anchor(neighbours[c])[r] - anchor[r]);
+        let gram = &diffs * diffs.transpose();
+        let eigen = SymmetricEigen::new(gram);
+        let mut order: Vec<usize> = (0..n).collect();
+        order.sort_by(|&a, &b| eigen.eigenvalues[b].total_cmp(&eigen.eigenvalues[a]));
+        let energies: Vec<f64> = order.iter().map(|&k| eigen.eigenvalues[k].max(0.0)).collect();
+        let kept = match rank {
+            RankRule::Fixed(d) => d,
+            RankRule::Energy(share) => {
+                let total: f64 = energies.iter().sum();
+                let mut acc = 0.0;
+                let mut d = 0;
+                // The tolerance lets a share of 1.0 stop at the numerical rank.
+                while total > 0.0 && d < n && acc < share * total * (1.0 - 1e-12) {
+                    acc += energies[d];
+                    d += 1;
+                }
+                d
+            }
+        };
+        let basis = order[..kept]
+            .iter()
+            .flat_map(|&k| {
+                let v: DVector<f64> = eigen.eigenvectors.column(k).into_owned();
+                v.iter().copied().collect::<Vec<_>>()
+            })
+            .collect();
+        (kept, basis)
+    }
+}
+
+fn joint_keys(actions: &[f64], dim: usize, conditions: &[f64], cond_dim: usize, weight: f64) -> Vec<f64> {
+    let scale = weight.sqrt();
+    actions
+        .chunks(dim)
+        .zip(conditions.chunks(cond_dim))
+        .flat_map(|(a, c)| c.iter().copied().chain(a.iter().map(move |v| v * scale)))
+        .collect()
+}
+
+/// Squared distances `‖q‖² − 2q·k + ‖k‖²` for a block of queries against all keys.
+fn distance_block(keys: &DMatrix<f64>, key_norms: &[f64], block: &[f64], width: usize) -> DMatrix<f64> {
+    let rows = block.len() / width;
+    let q = DMatrix::from_row_slice(rows, width, block);
+    let mut d = &q * keys.transpose() * -2.0;
+    for b in 0..rows {
+        let qn: f64 = q.row(b).iter().map(|v| v * v).sum();
+        for (i, kn) in key_norms.iter().enumerate() {
+            d[(b, i)] += qn + kn;
+        }
+    }
+    d
+}
+
+fn key_matrix(keys: &[f64], width: usize) -> (DMatrix<f64>, Vec<f64>) {
+    let count = keys.len() / width;
+    let norms = keys.chunks(width).map(|k| k.iter().map(|v| v * v).sum()).collect();
+    (DMatrix::from_row_slice(count, width, keys), norms)
+}
+
+fn argmin_distance(keys: &[f64], width: usize, queries: &[f64]) -> Vec<usize> {
+    let (matrix, norms) = key_matrix(keys, width);
+    queries
+        .par_chunks(CHUNK * width)
+        .flat_map_iter(|block| {
+            let d = distance_block(&matrix, &norms, block, width);
+            (0..d.nrows())
+                .map(|b| {
+                    let row = d.row(b);
+                    (0..row.len()).min_by(|&x, &y| row[x].total_cmp(&row[y])).unwrap_or(0)
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+/// Brute-force k nearest neighbours of every key among all keys, itself excluded; ties broken by
+/// index so the atlas is deterministic.
+fn nearest_neighbours(keys: &[f64], count: usize, k: usize) -> Vec<Vec<usize>> {
+    let width = keys.len() / count;
+    let (matrix, norms) = key_matrix(keys, width);
+    keys.par_chunks(CHUNK * width)
+        .enumerate()
+        .flat_map_iter(|(chunk, block)| {
+            let d = distance_block(&matrix, &norms, block, width);
+            (0..d.nrows())
+                .map(|b| {
+                    let me = chunk * CHUNK + b;
+                    let mut order: Vec<usize> = (0..count).filter(|&i| i != me).collect();
+                    let cmp = |x: &usize, y: &usize| d[(b, *x)].total_cmp(&d[(b, *y)]).then(x.cmp(y));
+                    order.select_nth_unstable_by(k - 1, cmp);
+                    order.truncate(k);
+                    order.sort_by(cmp);
+                    order
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+/// An atlas with the selector that picks the active proxy: the unknown-manifold geometry.
+#[derive(Clone, Debug)]
+pub struct ProxyGeometry {
+    /// The proxies.
+    pub atlas: std::sync::Arc<AffineProxyAtlas>,
+    /// How the active proxy is chosen.
+    pub selector: Selector,
+}
+
+impl Geometry for ProxyGeometry {
+    fn dim(&self) -> usize {
+        self.atlas.dim()
+    }
+
+    fn frames(&self, points: &[f64], conditions: Option<&[f64]>) -> Result<Frames, GeometryError> {
+        let indices = self.atlas.select(points, conditions, self.selector)?;
+        let n = self.atlas.dim();
+        let mut frames = Frames::with_capacity(n, indices.len());
+        for (row, &i) in points.chunks(n).zip(&indices) {
+            frames.push(self.atlas.tangent_projector(i), &self.atlas.residual(i, row), i);
+        }
+        Ok(frames)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{RngExt, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// Points on a random 2-plane in R^5 through a random offset, plus tiny noise.
+    fn planar_points(count: usize, seed: u64) -> (Vec<f64>, [f64; 5], [[f64; 5]; 2]) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let offset: [f64; 5] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+        let e1 = [1.0, 1.0, 0.0, 0.0, 0.0].map(|v: f64| v / 2f64.sqrt());
+        let e2 = [0.0, 0.0, 1.0, 0.0, 0.0];
+        let mut pts = Vec::new();
+        for _ in 0..count {
+            let (a, b): (f64, f64) = (rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+            for k in 0..5 {
+                pts.push(offset[k] + a * e1[k] + b * e2[k]);
+            }
+        }
+        (pts, offset, [e1, e2])
+    }
+
+    fn config(rank: RankRule) -> AtlasConfig {
+        AtlasConfig { neighbours: 12, rank, action_weight: 1.0 }
+    }
+
+    #[test]
+    fn energy_rule_recovers_plane_dimension() {
+        let (pts, _, _) = planar_points(200, 1);
+        let atlas = AffineProxyAtlas::build(pts, 5, None, &config(RankRule::Energy(0.95))).unwrap();
+        assert_eq!(atlas.rank_statistics().median, 2);
+        assert_eq!(atlas.rank_statistics().max, 2);
+    }
+
+    #[test]
+    fn projectors_are_orthogonal_and_span_the_plane() {
+        let (pts, offset, [e1, e2]) = planar_points(100, 2);
+        let atlas = AffineProxyAtlas::build(pts, 5, None, &config(RankRule::Fixed(2))).unwrap();
+        let n = 5;
+        for i in [0, 17, 99] {
+            let p = atlas.tangent_projector(i);
+            for r in 0..n {
+                for c in 0..n {
+                    let p2: f64 = (0..n).map(|k| p[r * n + k] * p[k * n + c]).sum();
+                    assert!((p2 - p[r * n + c]).abs() < 1e-10, "P² = P");
+                    assert!((p[r * n + c] - p[c * n + r]).abs() < 1e-12, "P symmetric");
+                }
+            }
+            for e in [e1, e2] {
+                let pe: Vec<f64> = (0..n).map(|r| (0..n).map(|c| p[r * n + c] * e[c]).sum()).collect();
+                assert!(pe.iter().zip(&e).all(|(a, b)| (a - b).abs() < 1e-9));
+            }
+            // A point off the plane has residual equal to its normal offset.
+            let x: Vec<f64> = offset.iter().enumerate().map(|(k, o)| o + if k == 4 { 0.3 } else { 0.0 }).collect();
+            let r = atlas.residual(i, &x);
+            assert!((r[4] - 0.3).abs() < 1e-9 && r[..4].iter().all(|v| v.abs() < 1e-9));
+        }
+    }
+
+    #[test]
+    fn batched_selectors_match_brute_force() {
+        let (pts, _, _) = planar_points(300, 3);
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let conditions: Vec<f64> = (0..300 * 3).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let cfg = AtlasConfig { neighbours: 10, rank: RankRule::Fixed(1), action_weight: 0.1 };
+        let atlas = AffineProxyAtlas::build(pts, 5, Some((conditions.clone(), 3)), &cfg).unwrap();
+        let queries: Vec<f64> = (0..600 * 5).map(|_| rng.random_range(-1.5..1.5)).collect();
+        let qc: Vec<f64> = (0..600 * 3).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let norm2 = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>();
+        let sub = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x - y).collect::<Vec<f64>>();
+        let brute = |f: &dyn Fn(usize, usize) -> f64| -> Vec<usize> {
+            (0..600).map(|q| (0..300).min_by(|&a, &b| f(q, a).total_cmp(&f(q, b))).unwrap()).collect()
+        };
+        let q = |b: usize| &queries[b * 5..b * 5 + 5];
+        let c = |b: usize| &qc[b * 3..b * 3 + 3];
+        let nearest = brute(&|b, i| norm2(&sub(q(b), atlas.anchor(i))));
+        let joint = brute(&|b, i| norm2(&sub(c(b), &conditions[i * 3..i * 3 + 3])) + 0.1 * norm2(&sub(q(b), atlas.anchor(i))));
+        let residual = brute(&|b, i| norm2(&atlas.residual(i, q(b))));
+        assert_eq!(atlas.select(&queries, None, Selector::NearestAnchor).unwrap(), nearest);
+        assert_eq!(atlas.select(&queries, Some(&qc), Selector::Joint).unwrap(), joint);
+        assert_eq!(atlas.select(&queries, None, Selector::MinResidual).unwrap(), residual);
+    }
+
+    #[test]
+    fn bad_parameters_are_rejected() {
+        let (pts, _, _) = planar_points(20, 4);
+        let bad = [
+            AtlasConfig { neighbours: 20, ..config(RankRule::Fixed(1)) },
+            config(RankRule::Fixed(0)),
+            config(RankRule::Fixed(6)),
+            config(RankRule::Energy(1.5)),
+        ];
+        for cfg in bad {
+            assert!(AffineProxyAtlas::build(pts.clone(), 5, None, &cfg).is_err(), "{cfg:?}");
+        }
+    }
+}
