@@ -1,1 +1,237 @@
-fn main() {}
+//! `msfm`: train, sample, report on and benchmark flow-matching policies.
+//!
+//! Every error ends the process with exit code 2 and one message naming the file, key or value
+//! at fault; nothing here panics on user input.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use burn::tensor::Device;
+use clap::{Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use msfm_train::{ExperimentConfig, Policy, TrainObserver, Which, train, write_atomic};
+
+mod bench;
+mod report;
+
+#[derive(Parser)]
+#[command(name = "msfm", version, about = "Manifold-stable flow matching: train, sample, report, bench")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+enum DeviceKind {
+    /// Burn's pure-Rust CPU backend (default).
+    Flex,
+    /// The deprecated ndarray CPU backend.
+    Ndarray,
+    /// NVIDIA GPU (build with `--features cuda`).
+    Cuda,
+    /// wgpu (build with `--features wgpu`).
+    Wgpu,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+enum CheckpointKind {
+    Best,
+    Last,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Train a policy from a config (or resume a run) and evaluate the selected checkpoint.
+    Train {
+        /// The experiment config (TOML).
+        #[arg(long, required_unless_present = "resume", conflicts_with = "resume")]
+        config: Option<PathBuf>,
+        /// Override a config value: `--set train.steps=200` (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE", conflicts_with = "resume")]
+        overrides: Vec<String>,
+        /// Continue the run in this directory from its last checkpoint.
+        #[arg(long, value_name = "RUN_DIR")]
+        resume: Option<PathBuf>,
+        /// Where outputs go (default `runs/<experiment.name>`).
+        #[arg(long, conflicts_with = "resume")]
+        run_dir: Option<PathBuf>,
+        /// Compute device (default: `$MSFM_DEVICE`, else flex).
+        #[arg(long, value_enum)]
+        device: Option<DeviceKind>,
+        /// Pause after this many updates, leaving a checkpoint to `--resume` from.
+        #[arg(long)]
+        until_step: Option<usize>,
+    },
+    /// Sample from a trained run and print its geometric metrics.
+    Sample {
+        /// The run directory.
+        #[arg(long)]
+        run: PathBuf,
+        /// Which checkpoint.
+        #[arg(long, value_enum, default_value = "best")]
+        checkpoint: CheckpointKind,
+        /// Number of samples (default: the config's `sample.count`).
+        #[arg(long)]
+        n: Option<usize>,
+        /// Seed of the source draws (default: the config's `sample.seed`).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Compute device.
+        #[arg(long, value_enum)]
+        device: Option<DeviceKind>,
+    },
+    /// Draw the run's figures (losses, trajectories, terminal-error histogram) as PNG.
+    Report {
+        /// The run directory.
+        #[arg(long)]
+        run: PathBuf,
+    },
+    /// Measure training and sampling throughput on the CPU backends.
+    Bench {
+        /// Training steps per measurement.
+        #[arg(long, default_value_t = 200)]
+        steps: usize,
+        /// Samples per sampling measurement.
+        #[arg(long, default_value_t = 700)]
+        samples: usize,
+        /// The config to measure.
+        #[arg(long, default_value = "configs/ellipse_msfm.toml")]
+        config: PathBuf,
+    },
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+/// The device for `kind`, falling back to `$MSFM_DEVICE` and then flex.
+pub(crate) fn device(kind: Option<DeviceKind>) -> Result<Device> {
+    let kind = match kind {
+        Some(k) => k,
+        None => match std::env::var("MSFM_DEVICE") {
+            Ok(v) => DeviceKind::from_str(&v, true)
+                .map_err(|_| anyhow::anyhow!("MSFM_DEVICE = {v:?}: expected flex, ndarray, cuda or wgpu"))?,
+            Err(_) => DeviceKind::Flex,
+        },
+    };
+    #[allow(deprecated)]
+    match kind {
+        DeviceKind::Flex => Ok(Device::flex()),
+        DeviceKind::Ndarray => Ok(Device::ndarray()),
+        #[cfg(feature = "cuda")]
+        DeviceKind::Cuda => Ok(Device::cuda(0)),
+        #[cfg(feature = "wgpu")]
+        DeviceKind::Wgpu => Ok(Device::wgpu(Default::default())),
+        #[allow(unreachable_patterns)]
+        other => bail!("--device {other:?}: this msfm was built without that backend (rebuild with --features {})", format!("{other:?}").to_lowercase()),
+    }
+}
+
+struct Bar(ProgressBar);
+
+impl TrainObserver for Bar {
+    fn step(&mut self, step: usize, total: usize, summary: &str) {
+        self.0.set_length(total as u64);
+        self.0.set_position(step as u64);
+        self.0.set_message(summary.to_string());
+    }
+}
+
+fn progress_bar() -> Bar {
+    let bar = ProgressBar::new(0);
+    let style = ProgressStyle::with_template("{bar:30} {pos}/{len} steps  {msg}  [{elapsed} < {eta}]")
+        .unwrap_or_else(|_| ProgressStyle::default_bar());
+    bar.set_style(style);
+    Bar(bar)
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Train { config, overrides, resume, run_dir, device: kind, until_step } => {
+            let device = device(kind)?;
+            let (config, run_dir, resuming) = match resume {
+                Some(dir) => {
+                    let path = dir.join("config.toml");
+                    if !path.exists() {
+                        bail!("--resume {}: no config.toml there, so it is not a run directory", dir.display());
+                    }
+                    (ExperimentConfig::load(&path, &[])?, dir, true)
+                }
+                None => {
+                    let path = config.context("--config is required")?;
+                    let config = ExperimentConfig::load(&path, &overrides)?;
+                    let dir = run_dir.unwrap_or_else(|| Path::new("runs").join(&config.experiment.name));
+                    (config, dir, false)
+                }
+            };
+            let mut bar = progress_bar();
+            let outcome = train(&config, &run_dir, &device, resuming, until_step, &mut bar)?;
+            bar.0.finish_and_clear();
+            eprintln!(
+                "trained {} steps{}; selected step {} ({} = {:.6})",
+                outcome.steps,
+                if outcome.stopped_early { " (stopped early)" } else { "" },
+                outcome.best_step,
+                outcome.select_metric,
+                outcome.best_metric
+            );
+            if !outcome.finished {
+                eprintln!("paused; continue with: msfm train --resume {}", run_dir.display());
+                return Ok(());
+            }
+            let evaluation = sample_and_write(&run_dir, Which::Best, None, None, &device, true)?;
+            println!("{evaluation}");
+            Ok(())
+        }
+        Command::Sample { run, checkpoint, n, seed, device: kind } => {
+            let which = match checkpoint {
+                CheckpointKind::Best => Which::Best,
+                CheckpointKind::Last => Which::Last,
+            };
+            let evaluation = sample_and_write(&run, which, n, seed, &device(kind)?, false)?;
+            println!("{evaluation}");
+            Ok(())
+        }
+        Command::Report { run } => report::write(&run),
+        Command::Bench { steps, samples, config } => bench::run(&config, steps, samples),
+    }
+}
+
+/// Samples a checkpoint, writes `samples-<which>.json` (and `metrics.json` for the final
+/// evaluation) atomically, and returns the evaluation as pretty JSON.
+fn sample_and_write(
+    run_dir: &Path,
+    which: Which,
+    n: Option<usize>,
+    seed: Option<u64>,
+    device: &Device,
+    final_evaluation: bool,
+) -> Result<String> {
+    let policy = Policy::load(run_dir, which, device)?;
+    let s = policy.experiment.config.sample.clone();
+    let solver = policy.solver(s.steps, s.method, s.delta)?;
+    let start = Instant::now();
+    let samples = policy.sample(n.unwrap_or(s.count), seed.unwrap_or(s.seed), &solver, s.trajectories)?;
+    let seconds = start.elapsed().as_secs_f64();
+    let evaluation = policy.evaluate(&samples, &solver);
+    let mut value = serde_json::to_value(&evaluation)?;
+    value["sampling_seconds"] = seconds.into();
+    let text = serde_json::to_string_pretty(&value)?;
+    let name = match which {
+        Which::Best => "best",
+        Which::Last => "last",
+    };
+    write_atomic(&run_dir.join(format!("samples-{name}.json")), serde_json::to_string(&samples)?.as_bytes())?;
+    if final_evaluation {
+        write_atomic(&run_dir.join("metrics.json"), text.as_bytes())?;
+    }
+    Ok(text)
+}

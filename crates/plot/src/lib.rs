@@ -1,1 +1,167 @@
-//! placeholder
+//! PNG figures with no system dependencies: text is drawn with an embedded Noto Sans.
+
+use std::path::{Path, PathBuf};
+use std::sync::Once;
+
+use plotters::prelude::*;
+use plotters::style::FontStyle;
+
+/// What can go wrong drawing a figure.
+#[derive(Debug, thiserror::Error)]
+#[error("plot {}: {message}", path.display())]
+pub struct PlotError {
+    /// The figure file.
+    pub path: PathBuf,
+    /// What went wrong.
+    pub message: String,
+}
+
+fn fail(path: &Path) -> impl Fn(&dyn std::fmt::Debug) -> PlotError + '_ {
+    move |e| PlotError { path: path.to_path_buf(), message: format!("{e:?}") }
+}
+
+fn register_font() {
+    static ONCE: Once = Once::new();
+    ONCE.call_once(|| {
+        // Only fails on malformed font bytes, which the embedded font is not.
+        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, ttf_noto_sans::REGULAR);
+    });
+}
+
+const PALETTE: [RGBColor; 6] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+    RGBColor(255, 127, 14),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+];
+
+fn padded(lo: f64, hi: f64) -> (f64, f64) {
+    if hi > lo { (lo - 0.05 * (hi - lo), hi + 0.05 * (hi - lo)) } else { (lo - 1.0, hi + 1.0) }
+}
+
+/// Line chart of named series on a log-scaled y axis (losses span decades).
+pub fn log_lines(path: &Path, title: &str, x_label: &str, series: &[(String, Vec<(f64, f64)>)]) -> Result<(), PlotError> {
+    register_font();
+    let err = fail(path);
+    let points = series.iter().flat_map(|(_, s)| s.iter()).filter(|(_, y)| *y > 0.0 && y.is_finite());
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+    for (x, y) in points {
+        (x0, x1, y0, y1) = (x0.min(*x), x1.max(*x), y0.min(*y), y1.max(*y));
+    }
+    if !x0.is_finite() {
+        return Err(PlotError { path: path.to_path_buf(), message: "no positive values to plot".into() });
+    }
+    let root = BitMapBackend::new(path, (900, 560)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let (x0, x1) = padded(x0, x1);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(70)
+        .build_cartesian_2d(x0..x1, (y0 * 0.8..y1 * 1.25).log_scale())
+        .map_err(|e| err(&e))?;
+    chart.configure_mesh().x_desc(x_label).y_desc("value (log scale)").draw().map_err(|e| err(&e))?;
+    for (k, (name, s)) in series.iter().enumerate() {
+        let color = PALETTE[k % PALETTE.len()];
+        chart
+            .draw_series(LineSeries::new(s.iter().copied().filter(|(_, y)| *y > 0.0), color.stroke_width(2)))
+            .map_err(|e| err(&e))?
+            .label(name.as_str())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(|e| err(&e))?;
+    root.present().map_err(|e| err(&e))
+}
+
+/// Trajectories in the plane over the data points, with the terminal states marked.
+pub fn trajectories_2d(
+    path: &Path,
+    title: &str,
+    data: &[(f64, f64)],
+    trajectories: &[Vec<(f64, f64)>],
+    terminal: &[(f64, f64)],
+) -> Result<(), PlotError> {
+    register_font();
+    let err = fail(path);
+    let all = data.iter().chain(trajectories.iter().flatten()).chain(terminal);
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+    for (x, y) in all {
+        (x0, x1, y0, y1) = (x0.min(*x), x1.max(*x), y0.min(*y), y1.max(*y));
+    }
+    let ((x0, x1), (y0, y1)) = (padded(x0, x1), padded(y0, y1));
+    let root = BitMapBackend::new(path, (800, 640)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .build_cartesian_2d(x0..x1, y0..y1)
+        .map_err(|e| err(&e))?;
+    chart.configure_mesh().x_desc("z1").y_desc("z2").draw().map_err(|e| err(&e))?;
+    let faint = RGBColor(120, 120, 200).mix(0.45);
+    for traj in trajectories {
+        chart.draw_series(LineSeries::new(traj.iter().copied(), faint)).map_err(|e| err(&e))?;
+    }
+    chart
+        .draw_series(data.iter().map(|p| Circle::new(*p, 2, BLACK.filled())))
+        .map_err(|e| err(&e))?
+        .label("data")
+        .legend(|(x, y)| Circle::new((x + 10, y), 3, BLACK.filled()));
+    chart
+        .draw_series(terminal.iter().map(|p| Circle::new(*p, 3, PALETTE[1].filled())))
+        .map_err(|e| err(&e))?
+        .label("samples at the end")
+        .legend(|(x, y)| Circle::new((x + 10, y), 3, PALETTE[1].filled()));
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(|e| err(&e))?;
+    root.present().map_err(|e| err(&e))
+}
+
+/// Histogram of `log10(values)` (terminal errors span decades); zeros are counted at the floor.
+pub fn log10_histogram(path: &Path, title: &str, x_label: &str, values: &[f64], bins: usize) -> Result<(), PlotError> {
+    register_font();
+    let err = fail(path);
+    let logs: Vec<f64> = values.iter().map(|v| v.max(1e-300).log10().max(-18.0)).collect();
+    let lo = logs.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = logs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if !lo.is_finite() || bins == 0 {
+        return Err(PlotError { path: path.to_path_buf(), message: "no values to plot".into() });
+    }
+    let (lo, hi) = if hi > lo { (lo, hi) } else { (lo - 0.5, hi + 0.5) };
+    let width = (hi - lo) / bins as f64;
+    let mut counts = vec![0usize; bins];
+    for v in &logs {
+        counts[(((v - lo) / width) as usize).min(bins - 1)] += 1;
+    }
+    let top = *counts.iter().max().unwrap_or(&1) as f64;
+    let root = BitMapBackend::new(path, (800, 520)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .build_cartesian_2d(lo..hi, 0.0..top * 1.1)
+        .map_err(|e| err(&e))?;
+    chart.configure_mesh().x_desc(x_label).y_desc("count").draw().map_err(|e| err(&e))?;
+    chart
+        .draw_series(counts.iter().enumerate().map(|(k, c)| {
+            let x = lo + k as f64 * width;
+            Rectangle::new([(x, 0.0), (x + width, *c as f64)], PALETTE[0].mix(0.8).filled())
+        }))
+        .map_err(|e| err(&e))?;
+    root.present().map_err(|e| err(&e))
+}

@@ -1,1 +1,23 @@
-//! placeholder
+//! Training and sampling flow-matching policies: the experiment config, the custom Burn loop
+//! (AdamW, warmup + cosine, global-norm clipping, EMA, validation-based selection, early
+//! stopping, atomic checkpoints, exact resume) and a `Policy` that samples from a checkpoint.
+
+mod checkpoint;
+mod config;
+mod error;
+mod experiment;
+mod metrics;
+mod network;
+mod optim;
+mod policy;
+mod trainer;
+
+pub use checkpoint::{TrainerState, Which, checkpoint_dir};
+pub use config::*;
+pub use error::TrainError;
+pub use experiment::{Experiment, Prior};
+pub use metrics::{MetricsLog, write_atomic};
+pub use network::VelocityNet;
+pub use optim::{clip_global_norm, learning_rate, update_ema};
+pub use policy::{Evaluation, Policy, Samples, Summary};
+pub use trainer::{Quiet, TrainObserver, TrainOutcome, selection_metric, train};

@@ -1,0 +1,159 @@
+//! Checkpoints: `checkpoints/{best,last}/` each holding the model, the EMA, the optimizer state,
+//! the trainer state (step, RNG position, selection and stopping bookkeeping) and the resolved
+//! config. A checkpoint directory is written whole under a temporary name and swapped in by
+//! renames, so a crash leaves either the old or the new checkpoint, never a mix.
+
+use std::path::{Path, PathBuf};
+
+use burn::module::Module;
+use burn::optim::ModuleOptimizer;
+use serde::{Deserialize, Serialize};
+
+use crate::error::TrainError;
+use crate::network::VelocityNet;
+
+/// Which checkpoint.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Which {
+    /// Best by the validation selection metric.
+    Best,
+    /// The most recent.
+    Last,
+}
+
+impl Which {
+    fn name(self) -> &'static str {
+        match self {
+            Self::Best => "best",
+            Self::Last => "last",
+        }
+    }
+}
+
+/// The loop's own state, saved beside the weights.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct TrainerState {
+    /// Optimizer updates done.
+    pub step: usize,
+    /// Position of the host RNG stream (ChaCha8 word position), as a decimal string.
+    pub rng_word_pos: String,
+    /// Best validation selection metric so far.
+    pub best_metric: Option<f64>,
+    /// Step at which it was reached.
+    pub best_step: usize,
+    /// Whether early stopping ended the run.
+    pub stopped_early: bool,
+    /// Name of the selection metric.
+    pub select_metric: String,
+}
+
+/// Path of a run's checkpoint directory.
+pub fn checkpoint_dir(run_dir: &Path, which: Which) -> PathBuf {
+    run_dir.join("checkpoints").join(which.name())
+}
+
+fn backup_dir(run_dir: &Path, which: Which) -> PathBuf {
+    run_dir.join("checkpoints").join(format!(".{}.old", which.name()))
+}
+
+/// Writes a checkpoint atomically. `ema` is saved as `ema.bpk` when present; the optimizer only
+/// when given (the best checkpoint is for evaluation and omits it).
+pub fn save(
+    run_dir: &Path,
+    which: Which,
+    model: &VelocityNet,
+    ema: Option<&VelocityNet>,
+    optimizer: Option<&ModuleOptimizer>,
+    state: &TrainerState,
+    config_toml: &str,
+) -> Result<(), TrainError> {
+    let root = run_dir.join("checkpoints");
+    std::fs::create_dir_all(&root).map_err(|e| TrainError::io(&root, e))?;
+    let tmp = root.join(format!(".{}.tmp", which.name()));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
+    let record_err = |path: &Path, e: &dyn std::fmt::Debug| TrainError::Checkpoint {
+        path: path.to_path_buf(),
+        message: format!("{e:?}"),
+    };
+    let model_path = tmp.join("model.bpk");
+    model.clone().save_file(&model_path).map_err(|e| record_err(&model_path, &e))?;
+    if let Some(ema) = ema {
+        let path = tmp.join("ema.bpk");
+        ema.clone().save_file(&path).map_err(|e| record_err(&path, &e))?;
+    }
+    if let Some(optimizer) = optimizer {
+        let path = tmp.join("optimizer.bpk");
+        optimizer.save(&path).map_err(|e| record_err(&path, &e))?;
+    }
+    let state_json = serde_json::to_string_pretty(state).unwrap_or_default();
+    std::fs::write(tmp.join("state.json"), state_json).map_err(|e| TrainError::io(tmp.join("state.json"), e))?;
+    std::fs::write(tmp.join("config.toml"), config_toml).map_err(|e| TrainError::io(tmp.join("config.toml"), e))?;
+    let dir = checkpoint_dir(run_dir, which);
+    let backup = backup_dir(run_dir, which);
+    if dir.exists() {
+        if backup.exists() {
+            std::fs::remove_dir_all(&backup).map_err(|e| TrainError::io(&backup, e))?;
+        }
+        std::fs::rename(&dir, &backup).map_err(|e| TrainError::io(&dir, e))?;
+    }
+    std::fs::rename(&tmp, &dir).map_err(|e| TrainError::io(&dir, e))?;
+    if backup.exists() {
+        std::fs::remove_dir_all(&backup).map_err(|e| TrainError::io(&backup, e))?;
+    }
+    Ok(())
+}
+
+/// A checkpoint read back from disk.
+pub struct Loaded {
+    /// Live weights.
+    pub model: VelocityNet,
+    /// EMA weights, if the run keeps them.
+    pub ema: Option<VelocityNet>,
+    /// Optimizer state, if saved.
+    pub optimizer: Option<ModuleOptimizer>,
+    /// Trainer state.
+    pub state: TrainerState,
+}
+
+/// Loads a checkpoint into freshly initialised modules (`template` gives the architecture, on
+/// the device the weights should live on). Falls back to the backup left by an interrupted swap.
+pub fn load(
+    run_dir: &Path,
+    which: Which,
+    template: VelocityNet,
+    optimizer: Option<ModuleOptimizer>,
+) -> Result<Loaded, TrainError> {
+    let mut dir = checkpoint_dir(run_dir, which);
+    if !dir.exists() && backup_dir(run_dir, which).exists() {
+        dir = backup_dir(run_dir, which);
+    }
+    if !dir.join("state.json").exists() {
+        return Err(TrainError::Checkpoint {
+            path: dir,
+            message: "no checkpoint here (was the run started with this run directory?)".into(),
+        });
+    }
+    let bad = |path: PathBuf, e: &dyn std::fmt::Debug| TrainError::Checkpoint { path, message: format!("{e:?}") };
+    let state_path = dir.join("state.json");
+    let text = std::fs::read_to_string(&state_path).map_err(|e| TrainError::io(&state_path, e))?;
+    let state: TrainerState = serde_json::from_str(&text).map_err(|e| bad(state_path.clone(), &e))?;
+    let model_path = dir.join("model.bpk");
+    let model = template.clone().try_load_file(&model_path).map_err(|e| bad(model_path.clone(), &e))?;
+    let ema_path = dir.join("ema.bpk");
+    let ema = if ema_path.exists() {
+        Some(template.valid().try_load_file(&ema_path).map_err(|e| bad(ema_path.clone(), &e))?)
+    } else {
+        None
+    };
+    let optimizer = match optimizer {
+        Some(optimizer) if dir.join("optimizer.bpk").exists() => {
+            let path = dir.join("optimizer.bpk");
+            Some(optimizer.load(&path).map_err(|e| bad(path.clone(), &e))?)
+        }
+        _ => None,
+    };
+    Ok(Loaded { model, ema, optimizer, state })
+}

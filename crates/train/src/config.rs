@@ -1,0 +1,564 @@
+//! Experiment configuration: TOML with every key known, every value validated, and `--set`
+//! overrides applied before validation. The resolved config is saved into the run directory.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::TrainError;
+
+/// FM or MSFM.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    /// Plain flow matching: regress `w_θ` on `u_t`, integrate `w_θ` in `t`.
+    Fm,
+    /// Manifold-stable flow matching: regress `P(w_θ − u_t)`, integrate `Pw_θ − αr` in log time.
+    Msfm,
+}
+
+/// `[experiment]`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ExperimentSection {
+    /// Run name (the default run directory is `runs/<name>`).
+    pub name: String,
+    /// Seed of every random draw (parameter init and the host RNG).
+    #[serde(default)]
+    pub seed: u64,
+    /// `fm` or `msfm`.
+    pub method: Method,
+}
+
+/// Which dataset.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum DataKind {
+    /// The synthetic ellipse arc of Appendix E.
+    Ellipse,
+}
+
+/// `[data]`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DataSection {
+    /// Dataset kind.
+    pub kind: DataKind,
+    /// Ellipse: number of points.
+    #[serde(default = "default_count")]
+    pub count: usize,
+    /// Ellipse: first angle (included).
+    #[serde(default = "default_phi_start")]
+    pub phi_start: f64,
+    /// Ellipse: last angle (excluded).
+    #[serde(default = "default_phi_end")]
+    pub phi_end: f64,
+}
+
+fn default_count() -> usize {
+    800
+}
+fn default_phi_start() -> f64 {
+    -0.75 * std::f64::consts::PI
+}
+fn default_phi_end() -> f64 {
+    0.5 * std::f64::consts::PI
+}
+
+/// Source distribution kind.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum PriorKind {
+    /// Uniform on the box `[low, high]`.
+    Uniform,
+    /// `N(0, std² I)`.
+    Gaussian,
+}
+
+/// `[prior]`: the source distribution `p₀`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PriorSection {
+    /// Kind.
+    pub kind: PriorKind,
+    /// Uniform: lower corner.
+    #[serde(default)]
+    pub low: Vec<f64>,
+    /// Uniform: upper corner.
+    #[serde(default)]
+    pub high: Vec<f64>,
+    /// Gaussian: standard deviation.
+    #[serde(default = "one")]
+    pub std: f64,
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+/// Proxy selector.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum SelectorKind {
+    /// Nearest anchor.
+    NearestAnchor,
+    /// Minimum normal residual.
+    MinResidual,
+    /// Joint condition/action distance.
+    Joint,
+}
+
+/// `[geometry]`: the local affine proxy atlas (Algorithm 1).
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct GeometrySection {
+    /// Neighbours per anchor.
+    pub neighbours: usize,
+    /// Fixed tangent dimension (set this or `energy`).
+    #[serde(default)]
+    pub rank: Option<usize>,
+    /// Share of squared singular-value energy to keep (set this or `rank`).
+    #[serde(default)]
+    pub energy: Option<f64>,
+    /// Active-proxy selector.
+    pub selector: SelectorKind,
+    /// Weight of the action term in the joint distance.
+    #[serde(default = "one")]
+    pub action_weight: f64,
+}
+
+/// `[schedule]`: `α(t) = α₀ + β/(1 − t)`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ScheduleSection {
+    /// `α₀`.
+    #[serde(default)]
+    pub alpha0: f64,
+    /// `β`.
+    #[serde(default = "one")]
+    pub beta: f64,
+}
+
+/// Training path kind.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum PathKind {
+    /// `x_t = (1 − t)x₀ + t x₁`.
+    Linear,
+    /// The affine-compatible path of the target's own proxy.
+    AffineProxy,
+}
+
+/// `[path]`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PathSection {
+    /// Kind.
+    pub kind: PathKind,
+}
+
+/// Network kind.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum ModelKind {
+    /// A multilayer perceptron on `[x, t]`.
+    Mlp,
+}
+
+/// Hidden activation.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum ActivationKind {
+    /// tanh.
+    Tanh,
+    /// SiLU.
+    Silu,
+    /// Mish.
+    Mish,
+    /// ELU.
+    Elu,
+}
+
+/// `[model]`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ModelSection {
+    /// Kind.
+    pub kind: ModelKind,
+    /// Hidden widths.
+    pub hidden: Vec<usize>,
+    /// Hidden activation.
+    pub activation: ActivationKind,
+}
+
+/// `[optimizer]`: AdamW with explicit PyTorch-style hyper-parameters (weight decay 0 is Adam).
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct OptimizerSection {
+    /// Peak learning rate.
+    pub lr: f64,
+    /// `β₁`.
+    #[serde(default = "beta1")]
+    pub beta1: f64,
+    /// `β₂`.
+    #[serde(default = "beta2")]
+    pub beta2: f64,
+    /// `ε` (added after the square root, as in PyTorch).
+    #[serde(default = "eps")]
+    pub eps: f64,
+    /// Decoupled weight decay.
+    #[serde(default)]
+    pub weight_decay: f64,
+}
+
+fn beta1() -> f64 {
+    0.9
+}
+fn beta2() -> f64 {
+    0.999
+}
+fn eps() -> f64 {
+    1e-8
+}
+
+/// Learning-rate decay after warmup.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum LrDecay {
+    /// Constant at the peak.
+    Constant,
+    /// Cosine from the peak to `min_lr` at the last step.
+    Cosine,
+}
+
+/// `[train]`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct TrainSection {
+    /// Optimizer updates.
+    pub steps: usize,
+    /// Batch size.
+    pub batch_size: usize,
+    /// Linear warmup steps.
+    #[serde(default)]
+    pub warmup_steps: usize,
+    /// Decay after warmup.
+    #[serde(default = "constant")]
+    pub lr_decay: LrDecay,
+    /// Final learning rate of the cosine decay.
+    #[serde(default)]
+    pub min_lr: f64,
+    /// Global gradient-norm clip (0 = none).
+    #[serde(default)]
+    pub grad_clip: f64,
+    /// EMA decay of the weights (0 = no EMA; the live weights are evaluated).
+    #[serde(default)]
+    pub ema_decay: f64,
+    /// Validate (and checkpoint) every this many steps.
+    pub val_every: usize,
+    /// Fixed validation tuples `(x₀, x₁, t)`.
+    pub val_size: usize,
+    /// Stop after this many steps without a better validation metric (0 = never).
+    #[serde(default)]
+    pub patience_steps: usize,
+    /// Flow times are drawn from `U[0, 1 − t_gap]`.
+    #[serde(default = "t_gap")]
+    pub t_gap: f64,
+    /// Training metrics are averaged and logged every this many steps.
+    #[serde(default = "log_every")]
+    pub log_every: usize,
+}
+
+fn constant() -> LrDecay {
+    LrDecay::Constant
+}
+fn t_gap() -> f64 {
+    1e-6
+}
+fn log_every() -> usize {
+    10
+}
+
+/// ODE step rule.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum SolverMethod {
+    /// Euler.
+    Euler,
+    /// Midpoint.
+    Midpoint,
+    /// RK4.
+    Rk4,
+}
+
+/// `[sample]`: the final evaluation and `msfm sample`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SampleSection {
+    /// Source draws.
+    pub count: usize,
+    /// Solver steps.
+    pub steps: usize,
+    /// Step rule.
+    pub method: SolverMethod,
+    /// Terminal gap: MSFM integrates in log time to `1 − δ`, FM in `t` to `1 − δ` (0 allowed).
+    pub delta: f64,
+    /// Seed of the source draws (independent of training).
+    #[serde(default)]
+    pub seed: u64,
+    /// Trajectories kept for figures.
+    #[serde(default = "trajectories")]
+    pub trajectories: usize,
+}
+
+fn trajectories() -> usize {
+    64
+}
+
+/// A whole experiment.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ExperimentConfig {
+    /// `[experiment]`.
+    pub experiment: ExperimentSection,
+    /// `[data]`.
+    pub data: DataSection,
+    /// `[prior]`.
+    pub prior: PriorSection,
+    /// `[geometry]`.
+    pub geometry: GeometrySection,
+    /// `[schedule]`.
+    #[serde(default = "default_schedule")]
+    pub schedule: ScheduleSection,
+    /// `[path]`.
+    pub path: PathSection,
+    /// `[model]`.
+    pub model: ModelSection,
+    /// `[optimizer]`.
+    pub optimizer: OptimizerSection,
+    /// `[train]`.
+    pub train: TrainSection,
+    /// `[sample]`.
+    pub sample: SampleSection,
+}
+
+fn default_schedule() -> ScheduleSection {
+    ScheduleSection { alpha0: 0.0, beta: 1.0 }
+}
+
+fn invalid(key: &str, value: impl ToString, reason: &str) -> TrainError {
+    TrainError::Config { key: key.to_string(), value: value.to_string(), reason: reason.to_string() }
+}
+
+impl ExperimentConfig {
+    /// Reads `path`, applies `overrides` (`key.path=value`, the value in TOML syntax or a bare
+    /// string) and validates the result.
+    pub fn load(path: &Path, overrides: &[String]) -> Result<Self, TrainError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| TrainError::Io { path: path.to_path_buf(), message: e.to_string() })?;
+        let mut table: toml::Table = toml::from_str(&text)
+            .map_err(|e| TrainError::Parse { path: path.to_path_buf(), message: e.to_string() })?;
+        for item in overrides {
+            apply_override(&mut table, item)?;
+        }
+        let config: Self = table
+            .try_into()
+            .map_err(|e: toml::de::Error| TrainError::Parse { path: path.to_path_buf(), message: e.to_string() })?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// The config as TOML.
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).unwrap_or_default()
+    }
+
+    /// Checks every value; the error names the key, the value and the rule.
+    pub fn validate(&self) -> Result<(), TrainError> {
+        let positive = |key: &str, v: f64| {
+            if v > 0.0 && v.is_finite() { Ok(()) } else { Err(invalid(key, v, "must be positive and finite")) }
+        };
+        let nonneg = |key: &str, v: f64| {
+            if v >= 0.0 && v.is_finite() { Ok(()) } else { Err(invalid(key, v, "must be >= 0 and finite")) }
+        };
+        let nonzero = |key: &str, v: usize| if v > 0 { Ok(()) } else { Err(invalid(key, v, "must be at least 1")) };
+        if self.experiment.name.is_empty()
+            || !self.experiment.name.chars().all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c))
+        {
+            return Err(invalid("experiment.name", &self.experiment.name, "use letters, digits, '_', '-' or '.'"));
+        }
+        let dim = 2;
+        match self.prior.kind {
+            PriorKind::Uniform => {
+                if self.prior.low.len() != dim {
+                    return Err(invalid("prior.low", format!("{:?}", self.prior.low), "needs one value per state dimension (2)"));
+                }
+                if self.prior.high.len() != dim {
+                    return Err(invalid("prior.high", format!("{:?}", self.prior.high), "needs one value per state dimension (2)"));
+                }
+                for (l, h) in self.prior.low.iter().zip(&self.prior.high) {
+                    if !(h > l) || !l.is_finite() || !h.is_finite() {
+                        return Err(invalid("prior.high", format!("{:?}", self.prior.high), "must exceed prior.low in every coordinate"));
+                    }
+                }
+            }
+            PriorKind::Gaussian => positive("prior.std", self.prior.std)?,
+        }
+        nonzero("geometry.neighbours", self.geometry.neighbours)?;
+        if self.geometry.neighbours >= self.data.count {
+            return Err(invalid("geometry.neighbours", self.geometry.neighbours, "must be smaller than the number of data points"));
+        }
+        match (self.geometry.rank, self.geometry.energy) {
+            (Some(r), None) => {
+                if r == 0 || r > dim {
+                    return Err(invalid("geometry.rank", r, "must be between 1 and the state dimension"));
+                }
+            }
+            (None, Some(e)) => {
+                if !(e > 0.0 && e <= 1.0) {
+                    return Err(invalid("geometry.energy", e, "must be in (0, 1]"));
+                }
+            }
+            _ => return Err(invalid("geometry.rank", format!("{:?}", self.geometry.rank), "set exactly one of geometry.rank and geometry.energy")),
+        }
+        positive("geometry.action_weight", self.geometry.action_weight)?;
+        if self.geometry.selector == SelectorKind::Joint {
+            return Err(invalid("geometry.selector", "joint", "needs a conditioned dataset; the ellipse has no condition"));
+        }
+        nonneg("schedule.alpha0", self.schedule.alpha0)?;
+        positive("schedule.beta", self.schedule.beta)?;
+        if self.model.hidden.is_empty() || self.model.hidden.contains(&0) {
+            return Err(invalid("model.hidden", format!("{:?}", self.model.hidden), "needs at least one layer, all widths >= 1"));
+        }
+        positive("optimizer.lr", self.optimizer.lr)?;
+        for (key, v) in [("optimizer.beta1", self.optimizer.beta1), ("optimizer.beta2", self.optimizer.beta2)] {
+            if !(0.0..1.0).contains(&v) {
+                return Err(invalid(key, v, "must be in [0, 1)"));
+            }
+        }
+        positive("optimizer.eps", self.optimizer.eps)?;
+        nonneg("optimizer.weight_decay", self.optimizer.weight_decay)?;
+        let t = &self.train;
+        nonzero("train.steps", t.steps)?;
+        nonzero("train.batch_size", t.batch_size)?;
+        if t.warmup_steps >= t.steps && t.warmup_steps > 0 {
+            return Err(invalid("train.warmup_steps", t.warmup_steps, "must be smaller than train.steps"));
+        }
+        nonneg("train.min_lr", t.min_lr)?;
+        if t.min_lr > self.optimizer.lr {
+            return Err(invalid("train.min_lr", t.min_lr, "must not exceed optimizer.lr"));
+        }
+        nonneg("train.grad_clip", t.grad_clip)?;
+        if !(0.0..1.0).contains(&t.ema_decay) {
+            return Err(invalid("train.ema_decay", t.ema_decay, "must be in [0, 1)"));
+        }
+        nonzero("train.val_every", t.val_every)?;
+        nonzero("train.val_size", t.val_size)?;
+        nonzero("train.log_every", t.log_every)?;
+        if !(t.t_gap > 0.0 && t.t_gap < 1.0) {
+            return Err(invalid("train.t_gap", t.t_gap, "must be in (0, 1)"));
+        }
+        let s = &self.sample;
+        nonzero("sample.count", s.count)?;
+        nonzero("sample.steps", s.steps)?;
+        let delta_ok = match self.experiment.method {
+            Method::Msfm => s.delta > 0.0 && s.delta < 1.0,
+            Method::Fm => (0.0..1.0).contains(&s.delta),
+        };
+        if !delta_ok {
+            return Err(invalid("sample.delta", s.delta, "must be in (0, 1) for msfm and [0, 1) for fm"));
+        }
+        Ok(())
+    }
+}
+
+/// Sets `a.b.c = value` in a TOML table, creating tables on the way.
+fn apply_override(table: &mut toml::Table, item: &str) -> Result<(), TrainError> {
+    let (key, raw) = item
+        .split_once('=')
+        .ok_or_else(|| invalid("--set", item, "expected key.path=value"))?;
+    let key = key.trim();
+    let value: toml::Value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
+        Ok(mut t) => t.remove("v").unwrap_or(toml::Value::String(raw.to_string())),
+        Err(_) => toml::Value::String(raw.trim().to_string()),
+    };
+    let parts: Vec<&str> = key.split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        return Err(invalid("--set", item, "empty key segment"));
+    }
+    let mut node = table;
+    for part in &parts[..parts.len() - 1] {
+        let entry = node.entry(part.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        node = entry
+            .as_table_mut()
+            .ok_or_else(|| invalid(key, raw, "a parent of this key is not a table"))?;
+    }
+    node.insert(parts[parts.len() - 1].to_string(), value);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write(text: &str) -> (tempfile::TempDir, std::path::PathBuf) {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.toml");
+        std::fs::write(&path, text).unwrap();
+        (dir, path)
+    }
+
+    const MINIMAL: &str = r#"
+[experiment]
+name = "t"
+method = "msfm"
+[data]
+kind = "ellipse"
+[prior]
+kind = "uniform"
+low = [-3.0, -2.0]
+high = [3.0, 2.0]
+[geometry]
+neighbours = 31
+rank = 1
+selector = "nearest_anchor"
+[path]
+kind = "linear"
+[model]
+kind = "mlp"
+hidden = [64, 64]
+activation = "tanh"
+[optimizer]
+lr = 0.003
+[train]
+steps = 10
+batch_size = 8
+val_every = 5
+val_size = 4
+[sample]
+count = 4
+steps = 5
+method = "rk4"
+delta = 1e-6
+"#;
+
+    #[test]
+    fn overrides_apply_and_unknown_keys_are_rejected() {
+        let (_d, path) = write(MINIMAL);
+        let c = ExperimentConfig::load(&path, &["train.steps=20".into(), "experiment.method=fm".into()]).unwrap();
+        assert_eq!(c.train.steps, 20);
+        assert_eq!(c.experiment.method, Method::Fm);
+        let err = ExperimentConfig::load(&path, &["train.bogus=1".into()]).unwrap_err().to_string();
+        assert!(err.contains("bogus"), "{err}");
+        let err = ExperimentConfig::load(&path, &["optimizer.lr=-1".into()]).unwrap_err().to_string();
+        assert!(err.contains("optimizer.lr") && err.contains("-1"), "{err}");
+    }
+
+    #[test]
+    fn resolved_config_round_trips() {
+        let (_d, path) = write(MINIMAL);
+        let c = ExperimentConfig::load(&path, &[]).unwrap();
+        let (_d2, again) = write(&c.to_toml());
+        assert_eq!(ExperimentConfig::load(&again, &[]).unwrap(), c);
+    }
+}

@@ -1,0 +1,34 @@
+//! The velocity network of a run, whichever architecture the config names.
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor};
+use msfm_flow::FlowError;
+use msfm_flow::tensor::{matrix, to_host};
+use msfm_nn::Mlp;
+
+/// `w_θ(x, t, c)`.
+#[derive(Module, Debug)]
+pub enum VelocityNet {
+    /// A multilayer perceptron on `[x, t, c]`.
+    Mlp(Mlp),
+}
+
+impl VelocityNet {
+    /// `w_θ(x, t, c)`.
+    ///
+    /// # Shapes
+    /// - `x`: `[batch, n]`, `t`: `[batch, 1]`, `cond`: `[batch, c]` (if any)
+    /// - output: `[batch, n]`
+    pub fn forward(&self, x: Tensor<2>, t: Tensor<2>, cond: Option<Tensor<2>>) -> Tensor<2> {
+        match self {
+            Self::Mlp(m) => m.forward(x, t, cond),
+        }
+    }
+
+    /// `w_θ` on host rows at one flow time, as the solvers call it.
+    pub fn evaluate(&self, x: &[f64], t: f64, dim: usize, device: &Device) -> Result<Vec<f64>, FlowError> {
+        let rows = x.len() / dim;
+        let time = Tensor::<2>::full([rows, 1], t, device);
+        to_host(self.forward(matrix(x, rows, dim, device), time, None))
+    }
+}

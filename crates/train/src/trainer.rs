@@ -1,0 +1,269 @@
+//! The custom training loop: host-seeded batches, the parallel loss with the normal residual
+//! reported beside it, AdamW with warmup + cosine, global-norm clipping, EMA, validation on fixed
+//! tuples, selection of the best checkpoint, early stopping, and exact resume.
+
+use std::path::Path;
+
+use burn::module::Module;
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Tensor};
+use msfm_flow::tensor::{matrix, projectors};
+use msfm_flow::{flow_matching_loss, normal_residual, parallel_loss};
+use msfm_geometry::Geometry;
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::checkpoint::{self, TrainerState, Which};
+use crate::config::{ExperimentConfig, Method};
+use crate::error::TrainError;
+use crate::experiment::Experiment;
+use crate::metrics::{MetricsLog, write_atomic};
+use crate::network::VelocityNet;
+use crate::optim::{clip_global_norm, learning_rate, update_ema};
+
+/// The validation stream is seeded apart from training so the set never depends on the run.
+const VALIDATION_SEED_SALT: u64 = 0x7a11_da7e_5eed_0001;
+
+/// Hears about progress (the CLI draws a progress bar from it).
+pub trait TrainObserver {
+    /// Called after every step with the latest logged metrics.
+    fn step(&mut self, step: usize, total: usize, summary: &str);
+}
+
+/// A silent observer.
+pub struct Quiet;
+
+impl TrainObserver for Quiet {
+    fn step(&mut self, _step: usize, _total: usize, _summary: &str) {}
+}
+
+/// How a training call ended.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainOutcome {
+    /// Updates done in total.
+    pub steps: usize,
+    /// Step of the selected (best) checkpoint.
+    pub best_step: usize,
+    /// Its validation selection metric.
+    pub best_metric: f64,
+    /// Name of that metric.
+    pub select_metric: String,
+    /// Whether early stopping ended the run.
+    pub stopped_early: bool,
+    /// Whether the run reached its end (not paused by `until_step`).
+    pub finished: bool,
+}
+
+/// One batch of regression data, host side.
+struct Batch {
+    rows: usize,
+    xt: Vec<f64>,
+    t: Vec<f64>,
+    ut: Vec<f64>,
+    projectors: Vec<f64>,
+    normal: f64,
+}
+
+fn draw_batch(exp: &Experiment, rng: &mut ChaCha8Rng, rows: usize) -> Result<Batch, TrainError> {
+    let n = exp.dim();
+    let x0 = exp.prior.sample(rng, rows);
+    let index: Vec<usize> = (0..rows).map(|_| rng.random_range(0..exp.targets.len())).collect();
+    let t_max = 1.0 - exp.config.train.t_gap;
+    let t: Vec<f64> = (0..rows).map(|_| rng.random_range(0.0..t_max)).collect();
+    let x1: Vec<f64> = index.iter().flat_map(|&i| exp.targets.target(i).to_vec()).collect();
+    let target_projectors: Vec<f64> =
+        index.iter().flat_map(|&i| exp.geometry.atlas.tangent_projector(i).to_vec()).collect();
+    let path = exp.path.sample(&x0, &x1, &t, n, &exp.schedule, Some(&target_projectors))?;
+    let (projectors, normal) = match exp.config.experiment.method {
+        Method::Msfm => {
+            // Algorithm 2: the geometry is evaluated at x_t with the sampling selector.
+            let frames = exp.geometry.frames(&path.xt, None)?;
+            let alpha: Vec<f64> = t.iter().map(|&ti| exp.schedule.alpha(ti)).collect();
+            let normal = normal_residual(&frames, &path.ut, &alpha).iter().sum::<f64>() / rows as f64;
+            (frames.projectors, normal)
+        }
+        Method::Fm => (Vec::new(), 0.0),
+    };
+    Ok(Batch { rows, xt: path.xt, t, ut: path.ut, projectors, normal })
+}
+
+/// The loss on one batch: MSFM's parallel loss or FM's full loss, `[1]`.
+fn batch_loss(exp: &Experiment, net: &VelocityNet, batch: &Batch, device: &Device) -> Tensor<1> {
+    let n = exp.dim();
+    let xt = matrix(&batch.xt, batch.rows, n, device);
+    let t = matrix(&batch.t, batch.rows, 1, device);
+    let u = matrix(&batch.ut, batch.rows, n, device);
+    let w = net.forward(xt, t, None);
+    let weights = Tensor::<1>::full([batch.rows], 1.0 / batch.rows as f64, device);
+    match exp.config.experiment.method {
+        Method::Msfm => parallel_loss(projectors(&batch.projectors, batch.rows, n, device), w, u, weights),
+        Method::Fm => flow_matching_loss(w, u, weights),
+    }
+}
+
+fn optimizer(config: &ExperimentConfig) -> ModuleOptimizer {
+    let o = &config.optimizer;
+    AdamWConfig::new()
+        .with_beta_1(o.beta1 as f32)
+        .with_beta_2(o.beta2 as f32)
+        .with_epsilon(o.eps as f32)
+        .with_weight_decay(o.weight_decay as f32)
+        .init()
+}
+
+/// Name of the validation metric that selects checkpoints.
+pub fn selection_metric(method: Method) -> &'static str {
+    match method {
+        Method::Msfm => "val_parallel",
+        Method::Fm => "val_loss",
+    }
+}
+
+/// Trains `config` in `run_dir` on `device` (a plain device; autodiff is added here).
+///
+/// A fresh run refuses a directory that already holds checkpoints; `resume` continues from
+/// `checkpoints/last` exactly (weights, EMA, optimizer moments, step, RNG position, selection
+/// state). `until_step` pauses the run after that many updates, leaving a resumable checkpoint.
+pub fn train(
+    config: &ExperimentConfig,
+    run_dir: &Path,
+    device: &Device,
+    resume: bool,
+    until_step: Option<usize>,
+    observer: &mut dyn TrainObserver,
+) -> Result<TrainOutcome, TrainError> {
+    let exp = Experiment::build(config)?;
+    let ad = device.clone().autodiff();
+    let train_cfg = &config.train;
+    let method = config.experiment.method;
+    let select_metric = selection_metric(method);
+    let config_toml = config.to_toml();
+    std::fs::create_dir_all(run_dir).map_err(|e| TrainError::io(run_dir, e))?;
+    if !resume && run_dir.join("checkpoints").exists() {
+        return Err(TrainError::Checkpoint {
+            path: run_dir.to_path_buf(),
+            message: "already holds a run; resume it with --resume or choose another --run-dir".into(),
+        });
+    }
+    write_atomic(&run_dir.join("config.toml"), config_toml.as_bytes())?;
+
+    // Seed, init, then materialise at once (parameters are lazy).
+    ad.seed(config.experiment.seed);
+    let mut model = exp.init_network(&ad);
+    let mut ema = (train_cfg.ema_decay > 0.0).then(|| model.valid());
+    let mut optim = optimizer(config);
+    let mut rng = ChaCha8Rng::seed_from_u64(config.experiment.seed);
+    let mut state = TrainerState {
+        step: 0,
+        rng_word_pos: "0".into(),
+        best_metric: None,
+        best_step: 0,
+        stopped_early: false,
+        select_metric: select_metric.into(),
+    };
+    if resume {
+        let loaded = checkpoint::load(run_dir, Which::Last, model.clone(), Some(optim.clone()))?;
+        model = loaded.model;
+        ema = loaded.ema.or(ema);
+        optim = loaded.optimizer.ok_or_else(|| TrainError::Checkpoint {
+            path: checkpoint::checkpoint_dir(run_dir, Which::Last),
+            message: "optimizer.bpk missing".into(),
+        })?;
+        state = loaded.state;
+        let pos: u128 = state.rng_word_pos.parse().map_err(|_| TrainError::Checkpoint {
+            path: checkpoint::checkpoint_dir(run_dir, Which::Last),
+            message: format!("state.json rng_word_pos = {:?} is not an integer", state.rng_word_pos),
+        })?;
+        rng.set_word_pos(pos);
+    }
+    let log = MetricsLog::open(&run_dir.join("metrics.jsonl"), resume.then_some(state.step))?;
+
+    let mut val_rng = ChaCha8Rng::seed_from_u64(config.experiment.seed ^ VALIDATION_SEED_SALT);
+    let validation = draw_batch(&exp, &mut val_rng, train_cfg.val_size)?;
+
+    let stop_at = until_step.unwrap_or(train_cfg.steps).min(train_cfg.steps);
+    let mut window: Option<Tensor<1>> = None;
+    let (mut window_normal, mut window_grad, mut window_len) = (0.0, 0.0, 0usize);
+    let mut summary = String::new();
+    let mut saved_at = state.step;
+    while state.step < stop_at && !state.stopped_early {
+        let batch = draw_batch(&exp, &mut rng, train_cfg.batch_size)?;
+        let loss = batch_loss(&exp, &model, &batch, &ad);
+        let detached = loss.clone().detach().inner();
+        window = Some(match window.take() {
+            Some(w) => w + detached,
+            None => detached,
+        });
+        let mut grads = GradientsParams::from_grads(loss.backward(), &model);
+        if train_cfg.grad_clip > 0.0 {
+            window_grad += clip_global_norm(&model, &mut grads, train_cfg.grad_clip);
+        }
+        let lr = learning_rate(train_cfg, config.optimizer.lr, state.step);
+        model = optim.step(lr, model, grads);
+        if let Some(e) = ema.take() {
+            ema = Some(update_ema(e, &model, train_cfg.ema_decay, state.step));
+        }
+        state.step += 1;
+        window_normal += batch.normal;
+        window_len += 1;
+
+        let validate_now = state.step % train_cfg.val_every == 0 || state.step == train_cfg.steps;
+        if state.step % train_cfg.log_every == 0 || validate_now {
+            let mean = window.take().map_or(0.0, |w| w.into_scalar::<f64>()) / window_len as f64;
+            if !mean.is_finite() {
+                return Err(TrainError::Diverged { step: state.step, metric: "train loss", value: mean });
+            }
+            let normal = window_normal / window_len as f64;
+            let mut fields = vec![("lr", lr)];
+            match method {
+                Method::Msfm => fields.extend([("parallel", mean), ("normal", normal), ("total", mean + normal)]),
+                Method::Fm => fields.push(("loss", mean)),
+            }
+            if train_cfg.grad_clip > 0.0 {
+                fields.push(("grad_norm", window_grad / window_len as f64));
+            }
+            log.record(state.step, "train", &fields)?;
+            summary = fields.iter().skip(1).map(|(k, v)| format!("{k} {v:.4}")).collect::<Vec<_>>().join(" ");
+            (window_normal, window_grad, window_len) = (0.0, 0.0, 0);
+        }
+        if validate_now {
+            let eval_net = ema.clone().unwrap_or_else(|| model.valid());
+            let value = batch_loss(&exp, &eval_net, &validation, device).into_scalar::<f64>();
+            let fields: Vec<(&str, f64)> = match method {
+                Method::Msfm => vec![
+                    ("val_parallel", value),
+                    ("val_normal", validation.normal),
+                    ("val_total", value + validation.normal),
+                ],
+                Method::Fm => vec![("val_loss", value)],
+            };
+            log.record(state.step, "val", &fields)?;
+            if state.best_metric.is_none_or(|best| value < best) {
+                state.best_metric = Some(value);
+                state.best_step = state.step;
+                state.rng_word_pos = rng.get_word_pos().to_string();
+                checkpoint::save(run_dir, Which::Best, &eval_net, None, None, &state, &config_toml)?;
+            }
+            if train_cfg.patience_steps > 0 && state.step - state.best_step >= train_cfg.patience_steps {
+                state.stopped_early = true;
+            }
+            state.rng_word_pos = rng.get_word_pos().to_string();
+            checkpoint::save(run_dir, Which::Last, &model, ema.as_ref(), Some(&optim), &state, &config_toml)?;
+            saved_at = state.step;
+        }
+        observer.step(state.step, train_cfg.steps, &summary);
+    }
+    if saved_at != state.step {
+        // Paused between validations: leave a checkpoint to resume from.
+        state.rng_word_pos = rng.get_word_pos().to_string();
+        checkpoint::save(run_dir, Which::Last, &model, ema.as_ref(), Some(&optim), &state, &config_toml)?;
+    }
+    Ok(TrainOutcome {
+        steps: state.step,
+        best_step: state.best_step,
+        best_metric: state.best_metric.unwrap_or(f64::NAN),
+        select_metric: select_metric.into(),
+        stopped_early: state.stopped_early,
+        finished: state.step >= train_cfg.steps || state.stopped_early,
+    })
+}
