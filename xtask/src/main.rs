@@ -1,1 +1,42 @@
-fn main() {}
+//! Repository automation: `cargo xtask ci` (exactly what CI runs) and `cargo xtask ellipse`
+//! (the ellipse experiment end to end: MSFM, the FM baseline, and their figures).
+
+use std::process::{Command, ExitCode};
+
+fn run(program: &str, args: &[&str]) -> Result<(), String> {
+    eprintln!("+ {program} {}", args.join(" "));
+    let status = Command::new(program).args(args).status().map_err(|e| format!("{program}: {e}"))?;
+    if status.success() { Ok(()) } else { Err(format!("{program} {} failed with {status}", args.join(" "))) }
+}
+
+fn msfm(args: &[&str]) -> Result<(), String> {
+    let mut full = vec!["run", "--release", "--quiet", "-p", "msfm", "--"];
+    full.extend(args);
+    run("cargo", &full)
+}
+
+fn ellipse() -> Result<(), String> {
+    for method in ["msfm", "fm"] {
+        let config = format!("configs/ellipse_{method}.toml");
+        let run_dir = format!("runs/ellipse_{method}");
+        msfm(&["train", "--config", &config, "--run-dir", &run_dir])?;
+        msfm(&["report", "--run", &run_dir])?;
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let task = std::env::args().nth(1).unwrap_or_default();
+    let result = match task.as_str() {
+        "ci" => run("bash", &[".ci/run"]),
+        "ellipse" => ellipse(),
+        _ => Err(format!("unknown task {task:?}; tasks: ci, ellipse")),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("xtask: {e}");
+            ExitCode::from(2)
+        }
+    }
+}

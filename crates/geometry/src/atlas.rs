@@ -70,6 +70,54 @@ pub struct AffineProxyAtlas {
     bases: Vec<f64>,
     basis_offsets: Vec<usize>,
     projectors: Vec<f64>,
+    /// Distance indexes for the selectors, built once so selection is matrix products only.
+    action_index: KeyIndex,
+    joint_index: KeyIndex,
+}
+
+/// Keys stored transposed (`width × N`) with their squared norms, for `‖q‖² − 2q·k + ‖k‖²`.
+#[derive(Clone, Debug, Default)]
+struct KeyIndex {
+    width: usize,
+    keys_t: DMatrix<f64>,
+    norms: Vec<f64>,
+}
+
+impl KeyIndex {
+    fn new(keys: &[f64], width: usize) -> Self {
+        let count = keys.len() / width;
+        let norms = keys.chunks(width).map(|k| k.iter().map(|v| v * v).sum()).collect();
+        Self { width, keys_t: DMatrix::from_column_slice(width, count, keys), norms }
+    }
+
+    /// Squared distances of a block of query rows to every key.
+    fn distances(&self, block: &[f64]) -> DMatrix<f64> {
+        let rows = block.len() / self.width;
+        let q = DMatrix::from_row_slice(rows, self.width, block);
+        let mut d = &q * &self.keys_t * -2.0;
+        for b in 0..rows {
+            let qn: f64 = q.row(b).iter().map(|v| v * v).sum();
+            for (i, kn) in self.norms.iter().enumerate() {
+                d[(b, i)] += qn + kn;
+            }
+        }
+        d
+    }
+
+    fn argmin(&self, queries: &[f64]) -> Vec<usize> {
+        queries
+            .par_chunks(CHUNK * self.width)
+            .flat_map_iter(|block| {
+                let d = self.distances(block);
+                (0..d.nrows())
+                    .map(|b| {
+                        let row = d.row(b);
+                        (0..row.len()).min_by(|&x, &y| row[x].total_cmp(&row[y])).unwrap_or(0)
+                    })
+                    .collect::<Vec<_>>()
+            })
+            .collect()
+    }
 }
 
 /// Query rows handled per distance block; bounds memory at `CHUNK × N` doubles.
@@ -125,9 +173,17 @@ impl AffineProxyAtlas {
             bases: Vec::new(),
             basis_offsets: Vec::new(),
             projectors: Vec::new(),
+            action_index: KeyIndex::default(),
+            joint_index: KeyIndex::default(),
         };
-        let keys = atlas.anchor_keys(true);
-        let neighbours = nearest_neighbours(&keys, count, config.neighbours);
+        atlas.action_index = KeyIndex::new(&atlas.anchors, dim);
+        atlas.joint_index = if cond_dim > 0 {
+            let keys = joint_keys(&atlas.anchors, dim, &atlas.conditions, cond_dim, config.action_weight);
+            KeyIndex::new(&keys, dim + cond_dim)
+        } else {
+            atlas.action_index.clone()
+        };
+        let neighbours = nearest_neighbours(&atlas.joint_index, config.neighbours);
         let local: Vec<(usize, Vec<f64>)> = (0..count)
             .into_par_iter()
             .map(|i| atlas.local_basis(i, &neighbours[i], config.rank))
@@ -225,10 +281,7 @@ impl AffineProxyAtlas {
         }
         let batch = points.len() / self.dim;
         match selector {
-            Selector::NearestAnchor => {
-                let keys = self.anchor_keys(false);
-                Ok(argmin_distance(&keys, self.dim, points))
-            }
+            Selector::NearestAnchor => Ok(self.action_index.argmin(points)),
             Selector::Joint => {
                 let conditions = match conditions {
                     Some(c) if c.len() == batch * self.cond_dim => c,
@@ -240,9 +293,8 @@ impl AffineProxyAtlas {
                         });
                     }
                 };
-                let keys = self.anchor_keys(true);
                 let queries = joint_keys(points, self.dim, conditions, self.cond_dim, self.action_weight);
-                Ok(argmin_distance(&keys, self.dim + self.cond_dim, &queries))
+                Ok(self.joint_index.argmin(&queries))
             }
             Selector::MinResidual => Ok(self.argmin_residual(points)),
         }
@@ -308,15 +360,6 @@ impl AffineProxyAtlas {
         p
     }
 
-    /// Rows `[c_i, √w x_i*]` (joint) or `[x_i*]` (action only).
-    fn anchor_keys(&self, joint: bool) -> Vec<f64> {
-        if joint && self.cond_dim > 0 {
-            joint_keys(&self.anchors, self.dim, &self.conditions, self.cond_dim, self.action_weight)
-        } else {
-            self.anchors.clone()
-        }
-    }
-
     /// Leading left singular vectors of `Y_i = [x_j − x_i]_j` via the eigenvectors of `Y_iY_iᵀ`.
     fn local_basis(&self, i: usize, neighbours: &[usize], rank: RankRule) -> (usize, Vec<f64>) {
         let n = self.dim;
@@ -361,51 +404,16 @@ fn joint_keys(actions: &[f64], dim: usize, conditions: &[f64], cond_dim: usize, 
         .collect()
 }
 
-/// Squared distances `‖q‖² − 2q·k + ‖k‖²` for a block of queries against all keys.
-fn distance_block(keys: &DMatrix<f64>, key_norms: &[f64], block: &[f64], width: usize) -> DMatrix<f64> {
-    let rows = block.len() / width;
-    let q = DMatrix::from_row_slice(rows, width, block);
-    let mut d = &q * keys.transpose() * -2.0;
-    for b in 0..rows {
-        let qn: f64 = q.row(b).iter().map(|v| v * v).sum();
-        for (i, kn) in key_norms.iter().enumerate() {
-            d[(b, i)] += qn + kn;
-        }
-    }
-    d
-}
-
-fn key_matrix(keys: &[f64], width: usize) -> (DMatrix<f64>, Vec<f64>) {
-    let count = keys.len() / width;
-    let norms = keys.chunks(width).map(|k| k.iter().map(|v| v * v).sum()).collect();
-    (DMatrix::from_row_slice(count, width, keys), norms)
-}
-
-fn argmin_distance(keys: &[f64], width: usize, queries: &[f64]) -> Vec<usize> {
-    let (matrix, norms) = key_matrix(keys, width);
-    queries
-        .par_chunks(CHUNK * width)
-        .flat_map_iter(|block| {
-            let d = distance_block(&matrix, &norms, block, width);
-            (0..d.nrows())
-                .map(|b| {
-                    let row = d.row(b);
-                    (0..row.len()).min_by(|&x, &y| row[x].total_cmp(&row[y])).unwrap_or(0)
-                })
-                .collect::<Vec<_>>()
-        })
-        .collect()
-}
-
 /// Brute-force k nearest neighbours of every key among all keys, itself excluded; ties broken by
 /// index so the atlas is deterministic.
-fn nearest_neighbours(keys: &[f64], count: usize, k: usize) -> Vec<Vec<usize>> {
-    let width = keys.len() / count;
-    let (matrix, norms) = key_matrix(keys, width);
+fn nearest_neighbours(index: &KeyIndex, k: usize) -> Vec<Vec<usize>> {
+    let width = index.width;
+    let count = index.norms.len();
+    let keys: Vec<f64> = index.keys_t.as_slice().to_vec();
     keys.par_chunks(CHUNK * width)
         .enumerate()
         .flat_map_iter(|(chunk, block)| {
-            let d = distance_block(&matrix, &norms, block, width);
+            let d = index.distances(block);
             (0..d.nrows())
                 .map(|b| {
                     let me = chunk * CHUNK + b;

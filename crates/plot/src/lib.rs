@@ -37,8 +37,21 @@ const PALETTE: [RGBColor; 6] = [
     RGBColor(140, 86, 75),
 ];
 
+/// `(x_min, x_max, y_min, y_max)` of the points (infinite when there are none).
+fn bounds<'a>(points: impl Iterator<Item = &'a (f64, f64)>) -> (f64, f64, f64, f64) {
+    points.fold((f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY), |(x0, x1, y0, y1), (x, y)| {
+        (x0.min(*x), x1.max(*x), y0.min(*y), y1.max(*y))
+    })
+}
+
 fn padded(lo: f64, hi: f64) -> (f64, f64) {
     if hi > lo { (lo - 0.05 * (hi - lo), hi + 0.05 * (hi - lo)) } else { (lo - 1.0, hi + 1.0) }
+}
+
+fn draw_legend<'a, DB: DrawingBackend + 'a, CT: plotters::coord::CoordTranslate>(
+    chart: &mut ChartContext<'a, DB, CT>,
+) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw()
 }
 
 /// Line chart of named series on a log-scaled y axis (losses span decades).
@@ -46,10 +59,7 @@ pub fn log_lines(path: &Path, title: &str, x_label: &str, series: &[(String, Vec
     register_font();
     let err = fail(path);
     let points = series.iter().flat_map(|(_, s)| s.iter()).filter(|(_, y)| *y > 0.0 && y.is_finite());
-    let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
-    for (x, y) in points {
-        (x0, x1, y0, y1) = (x0.min(*x), x1.max(*x), y0.min(*y), y1.max(*y));
-    }
+    let (x0, x1, y0, y1) = bounds(points);
     if !x0.is_finite() {
         return Err(PlotError { path: path.to_path_buf(), message: "no positive values to plot".into() });
     }
@@ -72,12 +82,7 @@ pub fn log_lines(path: &Path, title: &str, x_label: &str, series: &[(String, Vec
             .label(name.as_str())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .map_err(|e| err(&e))?;
+    draw_legend(&mut chart).map_err(|e| err(&e))?;
     root.present().map_err(|e| err(&e))
 }
 
@@ -91,19 +96,15 @@ pub fn trajectories_2d(
 ) -> Result<(), PlotError> {
     register_font();
     let err = fail(path);
-    let all = data.iter().chain(trajectories.iter().flatten()).chain(terminal);
-    let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
-    for (x, y) in all {
-        (x0, x1, y0, y1) = (x0.min(*x), x1.max(*x), y0.min(*y), y1.max(*y));
-    }
+    let (x0, x1, y0, y1) = bounds(data.iter().chain(trajectories.iter().flatten()).chain(terminal));
     let ((x0, x1), (y0, y1)) = (padded(x0, x1), padded(y0, y1));
     let root = BitMapBackend::new(path, (800, 640)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let mut chart = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 22))
         .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(50)
+        .set_label_area_size(LabelAreaPosition::Bottom, 40)
+        .set_label_area_size(LabelAreaPosition::Left, 50)
         .build_cartesian_2d(x0..x1, y0..y1)
         .map_err(|e| err(&e))?;
     chart.configure_mesh().x_desc("z1").y_desc("z2").draw().map_err(|e| err(&e))?;
@@ -121,12 +122,7 @@ pub fn trajectories_2d(
         .map_err(|e| err(&e))?
         .label("samples at the end")
         .legend(|(x, y)| Circle::new((x + 10, y), 3, PALETTE[1].filled()));
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .map_err(|e| err(&e))?;
+    draw_legend(&mut chart).map_err(|e| err(&e))?;
     root.present().map_err(|e| err(&e))
 }
 

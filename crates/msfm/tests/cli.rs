@@ -1,0 +1,170 @@
+//! Runs the real `msfm` binary and checks what it leaves on disk.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use serde_json::Value;
+
+fn msfm(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_msfm"))
+        .args(args)
+        .current_dir(workspace())
+        .output()
+        .expect("the msfm binary runs")
+}
+
+fn workspace() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn config(name: &str) -> String {
+    workspace().join("configs").join(name).display().to_string()
+}
+
+fn json(path: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn stderr(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+/// A short run: the tiny overrides keep it to a couple of seconds.
+const SHORT: [&str; 6] = ["--set", "train.steps=60", "--set", "train.val_every=20", "--set", "sample.count=50"];
+
+fn short_run(dir: &Path, method: &str) -> Output {
+    let dir = dir.display().to_string();
+    let cfg = config(&format!("ellipse_{method}.toml"));
+    let mut args = vec!["train", "--config", &cfg, "--run-dir", &dir];
+    args.extend(SHORT);
+    msfm(&args)
+}
+
+#[test]
+fn ellipse_msfm_reaches_the_off_proxy_bound() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("ellipse_msfm");
+    let run_s = run.display().to_string();
+    let out = msfm(&["train", "--config", &config("ellipse_msfm.toml"), "--run-dir", &run_s]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let metrics = json(&run.join("metrics.json"));
+    let mean = metrics["off_proxy"]["mean"].as_f64().unwrap();
+    let max = metrics["off_proxy"]["max"].as_f64().unwrap();
+    assert!(mean <= 2e-6, "mean off-proxy {mean}");
+    assert!(max <= 5e-6, "max off-proxy {max}");
+    assert_eq!(metrics["samples"], 700);
+
+    let fm_run = dir.path().join("ellipse_fm").display().to_string();
+    let out = msfm(&["train", "--config", &config("ellipse_fm.toml"), "--run-dir", &fm_run]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let fm = json(&dir.path().join("ellipse_fm/metrics.json"));
+    let fm_mean = fm["off_proxy"]["mean"].as_f64().unwrap();
+    assert!(fm_mean > 1e3 * mean, "FM {fm_mean} vs MSFM {mean}");
+
+    let out = msfm(&["report", "--run", &run_s]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    for figure in ["losses.png", "trajectories.png", "terminal_errors.png"] {
+        let bytes = std::fs::read(run.join("figures").join(figure)).unwrap();
+        assert!(bytes.starts_with(b"\x89PNG") && bytes.len() > 10_000, "{figure}");
+    }
+}
+
+#[test]
+fn training_writes_metrics_and_checkpoints() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let out = short_run(&run, "msfm");
+    assert!(out.status.success(), "{}", stderr(&out));
+    let lines: Vec<Value> = std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let train = lines.iter().find(|r| r["split"] == "train").unwrap();
+    for key in ["parallel", "normal", "total", "lr"] {
+        assert!(train[key].is_number(), "train record lacks {key}: {train}");
+    }
+    let val = lines.iter().find(|r| r["split"] == "val").unwrap();
+    for key in ["val_parallel", "val_normal", "val_total"] {
+        assert!(val[key].is_number(), "val record lacks {key}: {val}");
+    }
+    // The normal residual of the fixed validation set is model-independent.
+    let normals: Vec<f64> = lines.iter().filter_map(|r| r["val_normal"].as_f64()).collect();
+    assert!(normals.len() == 3 && normals.iter().all(|v| *v == normals[0]));
+    for file in ["model.bpk", "state.json", "config.toml"] {
+        assert!(run.join("checkpoints/best").join(file).exists(), "best/{file}");
+    }
+    assert!(run.join("checkpoints/last/optimizer.bpk").exists());
+    assert!(run.join("config.toml").exists());
+    let metrics = json(&run.join("metrics.json"));
+    assert_eq!(metrics["method"], "msfm");
+    assert!(metrics["checkpoint_step"].as_u64().unwrap() % 20 == 0);
+
+    let out = msfm(&["sample", "--run", &run.display().to_string(), "--checkpoint", "last", "--n", "7"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let printed: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(printed["samples"], 7);
+    assert_eq!(json(&run.join("samples-last.json"))["points"].as_array().unwrap().len(), 7);
+
+    // A finished run is never overwritten by accident.
+    let again = short_run(&run, "msfm");
+    assert_eq!(again.status.code(), Some(2));
+    assert!(stderr(&again).contains("--resume"), "{}", stderr(&again));
+}
+
+#[test]
+fn resume_continues_exactly_where_it_stopped() {
+    let dir = tempfile::tempdir().unwrap();
+    let whole = dir.path().join("whole");
+    assert!(short_run(&whole, "msfm").status.success());
+
+    let split = dir.path().join("split");
+    let split_s = split.display().to_string();
+    let cfg = config("ellipse_msfm.toml");
+    let mut args = vec!["train", "--config", &cfg, "--run-dir", &split_s, "--until-step", "25"];
+    args.extend(SHORT);
+    let out = msfm(&args);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(!split.join("metrics.json").exists(), "a paused run is not evaluated");
+    let state = json(&split.join("checkpoints/last/state.json"));
+    assert_eq!(state["step"], 25);
+    let out = msfm(&["train", "--resume", &split_s]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_eq!(json(&split.join("checkpoints/last/state.json"))["step"], 60);
+
+    let val = |run: &Path| -> Vec<String> {
+        std::fs::read_to_string(run.join("metrics.jsonl")).unwrap().lines().filter(|l| l.contains("\"val\"")).map(String::from).collect()
+    };
+    assert_eq!(val(&whole), val(&split));
+    let strip = |mut v: Value| {
+        v.as_object_mut().unwrap().remove("sampling_seconds");
+        v
+    };
+    assert_eq!(strip(json(&whole.join("metrics.json"))), strip(json(&split.join("metrics.json"))));
+}
+
+#[test]
+fn bad_input_exits_2_and_names_the_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config("ellipse_msfm.toml");
+    let run = dir.path().join("r").display().to_string();
+    for (set, needle) in [
+        ("optimizer.lr=-0.1", "optimizer.lr"),
+        ("train.bogus=3", "bogus"),
+        ("geometry.rank=7", "geometry.rank"),
+        ("sample.delta=0", "sample.delta"),
+        ("prior.low=[1.0]", "prior.low"),
+    ] {
+        let out = msfm(&["train", "--config", &cfg, "--run-dir", &run, "--set", set]);
+        assert_eq!(out.status.code(), Some(2), "{set}");
+        assert!(stderr(&out).contains(needle), "{set}: {}", stderr(&out));
+        assert!(!dir.path().join("r").exists(), "{set}: nothing is written for a bad config");
+    }
+    let broken = dir.path().join("broken.toml");
+    std::fs::write(&broken, "[experiment\nname = 1").unwrap();
+    let out = msfm(&["train", "--config", &broken.display().to_string()]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("broken.toml"), "{}", stderr(&out));
+    let out = msfm(&["sample", "--run", &dir.path().join("missing").display().to_string()]);
+    assert_eq!(out.status.code(), Some(2));
+}
