@@ -127,6 +127,61 @@ mod tests {
         }
     }
 
+    use burn::tensor::Device;
+    use msfm_nn::MlpConfig;
+
+    fn net(device: &Device) -> msfm_nn::Mlp {
+        MlpConfig::new(2).with_hidden(vec![8]).init(device)
+    }
+
+    fn flat(model: &msfm_nn::Mlp) -> Vec<f64> {
+        let mut c = Collect { values: HashMap::new() };
+        model.visit(&mut c);
+        let mut ids: Vec<_> = c.values.keys().copied().collect();
+        ids.sort_by_key(|id| id.to_string());
+        ids.iter().flat_map(|id| c.values[id].clone().try_into_vec_as::<f64>().unwrap()).collect()
+    }
+
+    #[test]
+    fn global_norm_clipping_rescales_all_gradients_together() {
+        let device = Device::flex().autodiff();
+        let model = net(&device);
+        let x = Tensor::<2>::ones([4, 2], &device).mul_scalar(3.0);
+        let loss = model.forward(x, Tensor::ones([4, 1], &device), None).powi_scalar(2).sum();
+        let mut grads = GradientsParams::from_grads(loss.backward(), &model);
+        let before = clip_global_norm(&model, &mut grads, 0.0);
+        assert!(before > 0.0);
+        let max = before / 4.0;
+        assert!((clip_global_norm(&model, &mut grads, max) - before).abs() < 1e-4 * before);
+        let after = clip_global_norm(&model, &mut grads, 0.0);
+        assert!((after - max).abs() < 1e-4 * max, "{after} vs {max}");
+    }
+
+    struct AddOne;
+
+    impl ModuleMapper for AddOne {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            param.map(|t| t.add_scalar(1.0))
+        }
+    }
+
+    #[test]
+    fn ema_blends_towards_the_live_weights_with_warmup() {
+        let device = Device::flex();
+        let ema = net(&device).valid();
+        let start = flat(&ema);
+        // Same parameter ids, every weight one larger.
+        let live = ema.clone().map(&mut AddOne);
+        let check = |blended: &msfm_nn::Mlp, shift: f64| {
+            for (x, y) in flat(blended).iter().zip(&start) {
+                assert!((x - y - shift).abs() < 1e-6, "{x} vs {y} + {shift}");
+            }
+        };
+        check(&update_ema(ema.clone(), &live, 0.5, 1_000), 0.5);
+        // At update 0 the warm-up caps the decay at 1/10.
+        check(&update_ema(ema, &live, 0.999, 0), 0.9);
+    }
+
     #[test]
     fn warmup_then_cosine_hits_its_end_points() {
         let t = train(10, LrDecay::Cosine);
