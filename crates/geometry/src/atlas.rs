@@ -75,11 +75,11 @@ pub struct AffineProxyAtlas {
     joint_index: KeyIndex,
 }
 
-/// Keys stored transposed (`width × N`) with their squared norms, for `‖q‖² − 2q·k + ‖k‖²`.
+/// Keys (`N × width`, one key per row) with their squared norms, for `‖q‖² − 2q·k + ‖k‖²`.
 #[derive(Clone, Debug, Default)]
 struct KeyIndex {
     width: usize,
-    keys_t: DMatrix<f64>,
+    keys: DMatrix<f64>,
     norms: Vec<f64>,
 }
 
@@ -87,18 +87,19 @@ impl KeyIndex {
     fn new(keys: &[f64], width: usize) -> Self {
         let count = keys.len() / width;
         let norms = keys.chunks(width).map(|k| k.iter().map(|v| v * v).sum()).collect();
-        Self { width, keys_t: DMatrix::from_column_slice(width, count, keys), norms }
+        Self { width, keys: DMatrix::from_row_slice(count, width, keys), norms }
     }
 
-    /// Squared distances of a block of query rows to every key.
+    /// `‖k‖² − 2q·k` for a block of query rows, one column per query so each query's distances
+    /// are contiguous (nalgebra is column-major). `‖q‖²` is left out: it does not change an
+    /// argmin or a neighbour order.
     fn distances(&self, block: &[f64]) -> DMatrix<f64> {
         let rows = block.len() / self.width;
-        let q = DMatrix::from_row_slice(rows, self.width, block);
-        let mut d = &q * &self.keys_t * -2.0;
-        for b in 0..rows {
-            let qn: f64 = q.row(b).iter().map(|v| v * v).sum();
-            for (i, kn) in self.norms.iter().enumerate() {
-                d[(b, i)] += qn + kn;
+        let q_t = DMatrix::from_column_slice(self.width, rows, block);
+        let mut d = &self.keys * q_t * -2.0;
+        for mut column in d.column_iter_mut() {
+            for (v, kn) in column.iter_mut().zip(&self.norms) {
+                *v += kn;
             }
         }
         d
@@ -109,10 +110,15 @@ impl KeyIndex {
             .par_chunks(CHUNK * self.width)
             .flat_map_iter(|block| {
                 let d = self.distances(block);
-                (0..d.nrows())
-                    .map(|b| {
-                        let row = d.row(b);
-                        (0..row.len()).min_by(|&x, &y| row[x].total_cmp(&row[y])).unwrap_or(0)
+                d.column_iter()
+                    .map(|column| {
+                        let mut best = (f64::INFINITY, 0);
+                        for (i, v) in column.iter().enumerate() {
+                            if *v < best.0 {
+                                best = (*v, i);
+                            }
+                        }
+                        best.1
                     })
                     .collect::<Vec<_>>()
             })
@@ -177,13 +183,13 @@ impl AffineProxyAtlas {
             joint_index: KeyIndex::default(),
         };
         atlas.action_index = KeyIndex::new(&atlas.anchors, dim);
-        atlas.joint_index = if cond_dim > 0 {
-            let keys = joint_keys(&atlas.anchors, dim, &atlas.conditions, cond_dim, config.action_weight);
-            KeyIndex::new(&keys, dim + cond_dim)
+        let joint = if cond_dim > 0 {
+            joint_keys(&atlas.anchors, dim, &atlas.conditions, cond_dim, config.action_weight)
         } else {
-            atlas.action_index.clone()
+            atlas.anchors.clone()
         };
-        let neighbours = nearest_neighbours(&atlas.joint_index, config.neighbours);
+        atlas.joint_index = KeyIndex::new(&joint, dim + cond_dim);
+        let neighbours = nearest_neighbours(&atlas.joint_index, &joint, config.neighbours);
         let local: Vec<(usize, Vec<f64>)> = (0..count)
             .into_par_iter()
             .map(|i| atlas.local_basis(i, &neighbours[i], config.rank))
@@ -406,19 +412,20 @@ fn joint_keys(actions: &[f64], dim: usize, conditions: &[f64], cond_dim: usize, 
 
 /// Brute-force k nearest neighbours of every key among all keys, itself excluded; ties broken by
 /// index so the atlas is deterministic.
-fn nearest_neighbours(index: &KeyIndex, k: usize) -> Vec<Vec<usize>> {
+fn nearest_neighbours(index: &KeyIndex, anchors_as_keys: &[f64], k: usize) -> Vec<Vec<usize>> {
     let width = index.width;
     let count = index.norms.len();
-    let keys: Vec<f64> = index.keys_t.as_slice().to_vec();
-    keys.par_chunks(CHUNK * width)
+    anchors_as_keys
+        .par_chunks(CHUNK * width)
         .enumerate()
         .flat_map_iter(|(chunk, block)| {
             let d = index.distances(block);
-            (0..d.nrows())
+            (0..d.ncols())
                 .map(|b| {
                     let me = chunk * CHUNK + b;
+                    let column = d.column(b);
                     let mut order: Vec<usize> = (0..count).filter(|&i| i != me).collect();
-                    let cmp = |x: &usize, y: &usize| d[(b, *x)].total_cmp(&d[(b, *y)]).then(x.cmp(y));
+                    let cmp = |x: &usize, y: &usize| column[*x].total_cmp(&column[*y]).then(x.cmp(y));
                     order.select_nth_unstable_by(k - 1, cmp);
                     order.truncate(k);
                     order.sort_by(cmp);
