@@ -8,7 +8,7 @@ use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor};
 use msfm_flow::tensor::{matrix, projectors};
-use msfm_flow::{flow_matching_loss, normal_residual, parallel_loss};
+use msfm_flow::{TrainingPath, flow_matching_loss, normal_residual, parallel_loss};
 use msfm_geometry::Geometry;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -71,9 +71,10 @@ fn draw_batch(exp: &Experiment, rng: &mut ChaCha8Rng, rows: usize) -> Result<Bat
     let t_max = 1.0 - exp.config.train.t_gap;
     let t: Vec<f64> = (0..rows).map(|_| rng.random_range(0.0..t_max)).collect();
     let x1: Vec<f64> = index.iter().flat_map(|&i| exp.targets.target(i).to_vec()).collect();
-    let target_projectors: Vec<f64> =
-        index.iter().flat_map(|&i| exp.geometry.atlas.tangent_projector(i).to_vec()).collect();
-    let path = exp.path.sample(&x0, &x1, &t, n, &exp.schedule, Some(&target_projectors))?;
+    // Only the affine-compatible path needs the targets' own proxies.
+    let target_projectors: Option<Vec<f64>> = matches!(exp.path, TrainingPath::AffineProxy)
+        .then(|| index.iter().flat_map(|&i| exp.geometry.atlas.tangent_projector(i).to_vec()).collect());
+    let path = exp.path.sample(&x0, &x1, &t, n, &exp.schedule, target_projectors.as_deref())?;
     let (projectors, normal) = match exp.config.experiment.method {
         Method::Msfm => {
             // Algorithm 2: the geometry is evaluated at x_t with the sampling selector.
