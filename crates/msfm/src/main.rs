@@ -11,9 +11,10 @@ use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
-use msfm_train::{ExperimentConfig, Policy, TrainObserver, Which, train, write_atomic};
+use msfm_train::{ExperimentConfig, Policy, TrainObserver, Which, export_run, train, write_atomic};
 
 mod bench;
+mod bench_unet;
 mod report;
 
 #[derive(Parser)]
@@ -39,6 +40,20 @@ enum DeviceKind {
 enum CheckpointKind {
     Best,
     Last,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+enum WeightFormat {
+    /// safetensors, one file for the model and one for the EMA.
+    Safetensors,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+enum BenchTarget {
+    /// Train and sample the ellipse config; the proxy atlas at Push-T scale.
+    Ellipse,
+    /// One training step and one action plan of the Push-T and Square U-Nets.
+    Unet,
 }
 
 #[derive(Subcommand)]
@@ -88,8 +103,32 @@ enum Command {
         #[arg(long)]
         run: PathBuf,
     },
-    /// Measure training and sampling throughput on the CPU backends.
+    /// Write a checkpoint's weights in a portable format (PyTorch names and layouts).
+    Export {
+        /// The run directory.
+        #[arg(long)]
+        run: PathBuf,
+        /// Which checkpoint.
+        #[arg(long, value_enum, default_value = "best")]
+        checkpoint: CheckpointKind,
+        /// Weight format.
+        #[arg(long, value_enum, default_value = "safetensors")]
+        format: WeightFormat,
+        /// Output directory (default `<run>/export/<checkpoint>`).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Measure throughput on the CPU backends: the ellipse experiment, or the U-Net presets.
     Bench {
+        /// What to measure.
+        #[arg(value_enum, default_value = "ellipse")]
+        target: BenchTarget,
+        /// U-Net: timed repetitions per figure (the median is reported).
+        #[arg(long, default_value_t = 10)]
+        reps: usize,
+        /// U-Net: measure only this backend (default: flex and ndarray, with ratios).
+        #[arg(long, value_enum)]
+        device: Option<DeviceKind>,
         /// Training steps per measurement.
         #[arg(long, default_value_t = 200)]
         steps: usize,
@@ -201,7 +240,24 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Report { run } => report::write(&run),
-        Command::Bench { steps, samples, config } => bench::run(&config, steps, samples),
+        Command::Export { run, checkpoint, format: WeightFormat::Safetensors, out } => {
+            let which = match checkpoint {
+                CheckpointKind::Best => Which::Best,
+                CheckpointKind::Last => Which::Last,
+            };
+            let out = out.unwrap_or_else(|| run.join("export").join(format!("{checkpoint:?}").to_lowercase()));
+            let exported = export_run(&run, which, &out, &device(None)?)?;
+            println!("{}", serde_json::to_string_pretty(&exported)?);
+            Ok(())
+        }
+        Command::Bench { target: BenchTarget::Ellipse, steps, samples, config, .. } => bench::run(&config, steps, samples),
+        Command::Bench { target: BenchTarget::Unet, reps, device: kind, .. } => {
+            if reps == 0 {
+                bail!("--reps 0: need at least one timed repetition");
+            }
+            let only = kind.map(|k| device(Some(k)).map(|d| (format!("{k:?}").to_lowercase(), d))).transpose()?;
+            bench_unet::run(reps, only)
+        }
     }
 }
 

@@ -5,6 +5,8 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use msfm_nn::{Activation, NnError, TemporalUnetConfig};
+
 use crate::error::TrainError;
 
 /// FM or MSFM.
@@ -163,6 +165,8 @@ pub struct PathSection {
 pub enum ModelKind {
     /// A multilayer perceptron on `[x, t]`.
     Mlp,
+    /// The temporal conditional U-Net (shared docs/unet.md).
+    Unet,
 }
 
 /// Hidden activation.
@@ -179,16 +183,131 @@ pub enum ActivationKind {
     Elu,
 }
 
-/// `[model]`.
+impl ActivationKind {
+    /// The network crate's activation.
+    pub fn activation(self) -> Activation {
+        match self {
+            Self::Tanh => Activation::Tanh,
+            Self::Silu => Activation::Silu,
+            Self::Mish => Activation::Mish,
+            Self::Elu => Activation::Elu,
+        }
+    }
+}
+
+/// The paper's U-Net presets.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum UnetPreset {
+    /// 2 × 8, widths 16/32/64, k5, 8 groups, ELU, d = 32, raw 6-dim condition.
+    Pusht,
+    /// 13 × 64, widths 32/60/124, k3, 4 groups, SiLU, d = 78, 118 → 74 condition encoder.
+    Square,
+}
+
+/// `[model]`. The MLP reads `hidden` and `activation`; the U-Net starts from `preset` (or from
+/// nothing, then every field is required) and any field given here overrides it.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct ModelSection {
     /// Kind.
     pub kind: ModelKind,
-    /// Hidden widths.
+    /// MLP: hidden widths.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub hidden: Vec<usize>,
-    /// Hidden activation.
-    pub activation: ActivationKind,
+    /// Activation (MLP: required; U-Net: overrides the preset).
+    pub activation: Option<ActivationKind>,
+    /// U-Net: the preset to start from.
+    pub preset: Option<UnetPreset>,
+    /// U-Net: channels per sequence step (the state is `horizon × channels`).
+    pub channels: Option<usize>,
+    /// U-Net: sequence length.
+    pub horizon: Option<usize>,
+    /// U-Net: channel width per level.
+    pub widths: Option<Vec<usize>>,
+    /// U-Net: kernel size.
+    pub kernel: Option<usize>,
+    /// U-Net: GroupNorm groups.
+    pub groups: Option<usize>,
+    /// U-Net: residual blocks per level.
+    pub blocks_per_level: Option<usize>,
+    /// U-Net: bottleneck residual blocks.
+    pub mid_blocks: Option<usize>,
+    /// U-Net: time-embedding width `d`.
+    pub time_dim: Option<usize>,
+    /// U-Net: time-MLP hidden width.
+    pub time_hidden: Option<usize>,
+    /// U-Net: the embedding sees `time_scale · t`.
+    pub time_scale: Option<f64>,
+    /// U-Net: condition-encoder output width (0 = raw condition into FiLM).
+    pub cond_embed: Option<usize>,
+    /// U-Net: zero-fed extra FiLM inputs (5 reproduces the paper's counts).
+    pub film_extra_dims: Option<usize>,
+}
+
+impl ModelSection {
+    /// The U-Net this section describes for a `state_dim`-dimensional state and a
+    /// `cond_dim`-dimensional raw condition; errors name the `model.*` key.
+    pub fn unet_config(&self, state_dim: usize, cond_dim: usize) -> Result<TemporalUnetConfig, TrainError> {
+        let missing = |key: &str| invalid(&format!("model.{key}"), "(absent)", "required without model.preset");
+        let mut config = match self.preset {
+            Some(UnetPreset::Pusht) => TemporalUnetConfig::pusht(),
+            Some(UnetPreset::Square) => TemporalUnetConfig::square(),
+            None => {
+                let channels = self.channels.ok_or_else(|| missing("channels"))?;
+                TemporalUnetConfig::new(
+                    channels,
+                    channels,
+                    self.horizon.ok_or_else(|| missing("horizon"))?,
+                    self.widths.clone().ok_or_else(|| missing("widths"))?,
+                    self.kernel.ok_or_else(|| missing("kernel"))?,
+                    self.groups.ok_or_else(|| missing("groups"))?,
+                    self.activation.ok_or_else(|| missing("activation"))?.activation(),
+                    self.blocks_per_level.ok_or_else(|| missing("blocks_per_level"))?,
+                    self.mid_blocks.ok_or_else(|| missing("mid_blocks"))?,
+                    self.time_dim.ok_or_else(|| missing("time_dim"))?,
+                    self.time_hidden.ok_or_else(|| missing("time_hidden"))?,
+                    cond_dim,
+                )
+            }
+        };
+        if let Some(c) = self.channels {
+            config.input_channels = c;
+            config.output_channels = c;
+        }
+        macro_rules! set {
+            ($($field:ident),*) => { $(if let Some(v) = self.$field.clone() { config.$field = v; })* };
+        }
+        set!(horizon, widths, kernel, groups, blocks_per_level, mid_blocks, time_dim, time_hidden, time_scale, film_extra_dims);
+        if let Some(a) = self.activation {
+            config.activation = a.activation();
+        }
+        if let Some(e) = self.cond_embed {
+            config.cond_embed = (e > 0).then_some(e);
+        }
+        config.cond_dim = cond_dim;
+        if config.cond_dim == 0 {
+            config.cond_embed = None;
+        }
+        if config.input_channels * config.horizon != state_dim {
+            return Err(invalid(
+                "model.horizon",
+                config.horizon,
+                &format!("horizon × channels = {} × {} must equal the state dimension {state_dim}", config.horizon, config.input_channels),
+            ));
+        }
+        config.validate().map_err(|e| match e {
+            NnError::Invalid { field, value, reason } => {
+                let key = match field {
+                    "input_channels" | "output_channels" => "channels",
+                    other => other,
+                };
+                TrainError::Config { key: format!("model.{key}"), value, reason }
+            }
+            other => TrainError::Config { key: "model".into(), value: String::new(), reason: other.to_string() },
+        })?;
+        Ok(config)
+    }
 }
 
 /// `[optimizer]`: AdamW with explicit PyTorch-style hyper-parameters (weight decay 0 is Adam).
@@ -427,8 +546,18 @@ impl ExperimentConfig {
         }
         nonneg("schedule.alpha0", self.schedule.alpha0)?;
         positive("schedule.beta", self.schedule.beta)?;
-        if self.model.hidden.is_empty() || self.model.hidden.contains(&0) {
-            return Err(invalid("model.hidden", format!("{:?}", self.model.hidden), "needs at least one layer, all widths >= 1"));
+        match self.model.kind {
+            ModelKind::Mlp => {
+                if self.model.hidden.is_empty() || self.model.hidden.contains(&0) {
+                    return Err(invalid("model.hidden", format!("{:?}", self.model.hidden), "needs at least one layer, all widths >= 1"));
+                }
+                if self.model.activation.is_none() {
+                    return Err(invalid("model.activation", "(absent)", "the MLP needs an activation"));
+                }
+            }
+            ModelKind::Unet => {
+                self.model.unet_config(dim, 0)?;
+            }
         }
         positive("optimizer.lr", self.optimizer.lr)?;
         for (key, v) in [("optimizer.beta1", self.optimizer.beta1), ("optimizer.beta2", self.optimizer.beta2)] {

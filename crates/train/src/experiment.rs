@@ -7,7 +7,7 @@ use burn::tensor::Device;
 use msfm_data::{EllipseConfig, TargetSet};
 use msfm_flow::{ContractionSchedule, TrainingPath};
 use msfm_geometry::{AffineProxyAtlas, AtlasConfig, ProxyGeometry, RankRule, Selector};
-use msfm_nn::{Activation, MlpConfig};
+use msfm_nn::{MlpConfig, init_seeded};
 use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -120,23 +120,29 @@ impl Experiment {
         self.targets.dim
     }
 
-    /// A freshly initialised network on `device` (seed it first).
-    pub fn init_network(&self, device: &Device) -> VelocityNet {
+    /// The network the config describes, initialised from `seed` on `device` with every
+    /// parameter drawn at once (see [`init_seeded`]).
+    pub fn init_network(&self, device: &Device, seed: u64) -> Result<VelocityNet, TrainError> {
         let m = &self.config.model;
-        let activation = match m.activation {
-            ActivationKind::Tanh => Activation::Tanh,
-            ActivationKind::Silu => Activation::Silu,
-            ActivationKind::Mish => Activation::Mish,
-            ActivationKind::Elu => Activation::Elu,
-        };
         match m.kind {
-            ModelKind::Mlp => VelocityNet::Mlp(
-                MlpConfig::new(self.dim())
+            ModelKind::Mlp => {
+                let activation = m.activation.unwrap_or(ActivationKind::Tanh).activation();
+                let config = MlpConfig::new(self.dim())
                     .with_cond_dim(self.targets.cond_dim)
                     .with_hidden(m.hidden.clone())
-                    .with_activation(activation)
-                    .init(device),
-            ),
+                    .with_activation(activation);
+                let net = init_seeded(device, seed, |d| Ok::<_, TrainError>(config.init(d)))?;
+                Ok(VelocityNet::Mlp(net))
+            }
+            ModelKind::Unet => {
+                let config = m.unet_config(self.dim(), self.targets.cond_dim)?;
+                let net = init_seeded(device, seed, |d| config.init(d)).map_err(|e| TrainError::Config {
+                    key: "model".into(),
+                    value: String::new(),
+                    reason: e.to_string(),
+                })?;
+                Ok(VelocityNet::Unet(net))
+            }
         }
     }
 }

@@ -94,7 +94,7 @@ impl Policy {
         let config_path = checkpoint::checkpoint_dir(run_dir, which).join("config.toml");
         let config = ExperimentConfig::load(&config_path, &[])?;
         let experiment = Experiment::build(&config)?;
-        let template = experiment.init_network(device);
+        let template = experiment.init_network(device, config.experiment.seed)?;
         let loaded = checkpoint::load(run_dir, which, template, None)?;
         // The best checkpoint stores the evaluation weights as its model; `last` keeps the EMA
         // beside the live weights.
@@ -122,7 +122,7 @@ impl Policy {
         let n = exp.dim();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let x0 = exp.prior.sample(&mut rng, count);
-        let network = |x: &[f64], t: f64| self.network.evaluate(x, t, n, &self.device);
+        let network = |x: &[f64], t: f64| self.network.evaluate(x, t, n, None, &self.device);
         let field: Box<dyn VelocityField + '_> = match exp.config.experiment.method {
             Method::Msfm => Box::new(ManifoldStableField::new(network, &exp.geometry, exp.schedule, None)),
             Method::Fm => Box::new(FlowMatchingField::new(network)),

@@ -148,9 +148,7 @@ pub fn train(
     }
     write_atomic(&run_dir.join("config.toml"), config_toml.as_bytes())?;
 
-    // Seed, init, then materialise at once (parameters are lazy).
-    ad.seed(config.experiment.seed);
-    let mut model = exp.init_network(&ad);
+    let mut model = exp.init_network(&ad, config.experiment.seed)?;
     let mut ema = (train_cfg.ema_decay > 0.0).then(|| model.valid());
     let mut optim = optimizer(config);
     let mut rng = ChaCha8Rng::seed_from_u64(config.experiment.seed);

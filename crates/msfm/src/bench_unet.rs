@@ -1,0 +1,137 @@
+//! `msfm bench unet`: the paper's two U-Net presets on flex and ndarray — one training step
+//! (forward, backward, AdamW) at batch 256 and one action plan (20 RK4 steps, 80 network
+//! evaluations, through the sampler the policies use) at batch 1 and 50. Medians of repeated
+//! runs after a warm-up; ndarray is reported as a ratio to flex measured in the same process.
+
+use std::time::Instant;
+
+use anyhow::Result;
+use burn::module::Module;
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::tensor::{Device, Tensor, TensorData};
+use msfm_flow::{FlowError, FlowMatchingField, Method, Solver, TimeGrid};
+use msfm_nn::{TemporalUnetConfig, init_seeded};
+use msfm_train::VelocityNet;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+
+const TRAIN_BATCH: usize = 256;
+const PLAN_BATCHES: [usize; 2] = [1, 50];
+const PLAN_STEPS: usize = 20;
+
+fn gaussian(rng: &mut ChaCha8Rng, count: usize) -> Vec<f32> {
+    (0..count).map(|_| StandardNormal.sample(rng)).collect()
+}
+
+fn tensor(values: Vec<f32>, shape: [usize; 2], device: &Device) -> Tensor<2> {
+    Tensor::from_data(TensorData::new(values, shape), device)
+}
+
+fn median_ms(mut samples: Vec<f64>) -> f64 {
+    samples.sort_by(f64::total_cmp);
+    let mid = samples.len() / 2;
+    if samples.len() % 2 == 1 { samples[mid] } else { 0.5 * (samples[mid - 1] + samples[mid]) }
+}
+
+/// Times `run` `reps` times after one warm-up call; returns the median in milliseconds.
+fn time_ms(reps: usize, mut run: impl FnMut() -> Result<()>) -> Result<f64> {
+    run()?;
+    let mut samples = Vec::with_capacity(reps);
+    for _ in 0..reps {
+        let start = Instant::now();
+        run()?;
+        samples.push(start.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok(median_ms(samples))
+}
+
+struct Figures {
+    train_step_ms: f64,
+    plan_ms: Vec<f64>,
+}
+
+fn measure(config: &TemporalUnetConfig, device: &Device, reps: usize) -> Result<Figures> {
+    let n = config.input_channels * config.horizon;
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+
+    // Training: flow-matching regression on host-drawn batches, as the trainer feeds them.
+    let ad = device.clone().autodiff();
+    let mut model = VelocityNet::Unet(init_seeded(&ad, 0, |d| config.init(d))?);
+    let mut optim = AdamWConfig::new().with_epsilon(1e-8).with_weight_decay(1e-5).init();
+    let train_step_ms = time_ms(reps, || {
+        let xt = tensor(gaussian(&mut rng, TRAIN_BATCH * n), [TRAIN_BATCH, n], &ad);
+        let u = tensor(gaussian(&mut rng, TRAIN_BATCH * n), [TRAIN_BATCH, n], &ad);
+        let t = tensor(gaussian(&mut rng, TRAIN_BATCH).iter().map(|z| z.abs().min(1.0)).collect(), [TRAIN_BATCH, 1], &ad);
+        let cond = tensor(gaussian(&mut rng, TRAIN_BATCH * config.cond_dim), [TRAIN_BATCH, config.cond_dim], &ad);
+        let cond = model.encode_condition(cond);
+        let loss = (model.forward(xt, t, Some(cond)) - u).powi_scalar(2).mean();
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        model = optim.step(1e-4, model.clone(), grads);
+        Ok(())
+    })?;
+
+    // Planning: the policy sampler (host f64 state, RK4 in t), condition encoded once per plan.
+    let net = model.valid();
+    let solver = Solver::new(Method::Rk4, PLAN_STEPS, TimeGrid::Flow { end: 1.0 })?;
+    let mut plan_ms = Vec::new();
+    for batch in PLAN_BATCHES {
+        let cond_values = gaussian(&mut rng, batch * config.cond_dim);
+        let x0: Vec<f64> = gaussian(&mut rng, batch * n).into_iter().map(f64::from).collect();
+        plan_ms.push(time_ms(reps, || {
+            let cond = net.encode_condition(tensor(cond_values.clone(), [batch, config.cond_dim], device));
+            let network = |x: &[f64], t: f64| -> Result<Vec<f64>, FlowError> { net.evaluate(x, t, n, Some(&cond), device) };
+            solver.integrate(&FlowMatchingField::new(network), x0.clone(), |_, _, _| {})?;
+            Ok(())
+        })?);
+    }
+    Ok(Figures { train_step_ms, plan_ms })
+}
+
+fn figures_json(f: &Figures) -> serde_json::Value {
+    let plans: serde_json::Map<_, _> =
+        PLAN_BATCHES.iter().zip(&f.plan_ms).map(|(b, ms)| (format!("batch_{b}"), serde_json::Value::from(*ms))).collect();
+    serde_json::json!({"train_step_ms": f.train_step_ms, "plan_ms": plans})
+}
+
+/// Runs the benchmark on `only` (a named device) or on flex and ndarray, and prints JSON.
+pub fn run(reps: usize, only: Option<(String, Device)>) -> Result<()> {
+    let mut presets = serde_json::Map::new();
+    for (name, config) in [("pusht", TemporalUnetConfig::pusht()), ("square", TemporalUnetConfig::square())] {
+        let counts = config.init(&Device::flex())?.parameter_counts();
+        let mut entry = serde_json::json!({
+            "parameters": counts.unet,
+            "cond_encoder_parameters": counts.cond_encoder,
+        });
+        match &only {
+            Some((device_name, device)) => {
+                entry[device_name.as_str()] = figures_json(&measure(&config, device, reps)?);
+            }
+            None => {
+                let flex = measure(&config, &Device::flex(), reps)?;
+                #[allow(deprecated)]
+                let ndarray = measure(&config, &Device::ndarray(), reps)?;
+                let plan_ratios: serde_json::Map<_, _> = PLAN_BATCHES
+                    .iter()
+                    .zip(flex.plan_ms.iter().zip(&ndarray.plan_ms))
+                    .map(|(b, (f, nd))| (format!("batch_{b}"), serde_json::Value::from(nd / f)))
+                    .collect();
+                entry["flex"] = figures_json(&flex);
+                entry["ndarray"] = figures_json(&ndarray);
+                entry["ndarray_over_flex_time"] =
+                    serde_json::json!({"train_step": ndarray.train_step_ms / flex.train_step_ms, "plan": plan_ratios});
+            }
+        }
+        presets.insert(name.into(), entry);
+    }
+    let report = serde_json::json!({
+        "train_batch": TRAIN_BATCH,
+        "plan": {"solver": "rk4", "steps": PLAN_STEPS, "network_evaluations": PLAN_STEPS * 4},
+        "repetitions": reps,
+        "statistic": "median milliseconds after one warm-up run",
+        "threads": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+        "presets": presets,
+    });
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
