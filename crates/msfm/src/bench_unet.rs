@@ -9,7 +9,7 @@ use anyhow::Result;
 use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
-use msfm_flow::{FlowError, FlowMatchingField, Method, Solver, TimeGrid};
+use msfm_flow::{FlowMatchingField, Method, Solver, TimeGrid};
 use msfm_nn::{TemporalUnetConfig, init_seeded};
 use msfm_train::VelocityNet;
 use rand::SeedableRng;
@@ -79,9 +79,9 @@ fn measure(config: &TemporalUnetConfig, device: &Device, reps: usize) -> Result<
         let cond_values = gaussian(&mut rng, batch * config.cond_dim);
         let x0: Vec<f64> = gaussian(&mut rng, batch * n).into_iter().map(f64::from).collect();
         plan_ms.push(time_ms(reps, || {
-            let cond = net.encode_condition(tensor(cond_values.clone(), [batch, config.cond_dim], device));
-            let network = |x: &[f64], t: f64| -> Result<Vec<f64>, FlowError> { net.evaluate(x, t, n, Some(&cond), device) };
-            solver.integrate(&FlowMatchingField::new(network), x0.clone(), |_, _, _| {})?;
+            let cond = tensor(cond_values.clone(), [batch, config.cond_dim], device);
+            let planner = net.planner(n, Some(cond), device);
+            solver.integrate(&FlowMatchingField::new(planner), x0.clone(), |_, _, _| {})?;
             Ok(())
         })?);
     }

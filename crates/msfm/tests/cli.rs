@@ -168,3 +168,48 @@ fn bad_input_exits_2_and_names_the_key() {
     let out = msfm(&["sample", "--run", &dir.path().join("missing").display().to_string()]);
     assert_eq!(out.status.code(), Some(2));
 }
+
+/// The ellipse with a one-level U-Net (2 channels × 1 step) in place of the MLP.
+const UNET_MODEL: [&str; 16] = [
+    "--set", "model={kind = \"unet\", channels = 2, horizon = 1, widths = [8], kernel = 1, groups = 4, activation = \"silu\", blocks_per_level = 1, mid_blocks = 1, time_dim = 8, time_hidden = 16}",
+    "--set", "train.steps=40", "--set", "train.val_every=20", "--set", "sample.count=50",
+    "--set", "train.ema_decay=0.9", "--set", "experiment.name=unet", "--set", "sample.trajectories=4",
+    "--set", "train.log_every=10",
+];
+
+#[test]
+fn export_writes_pytorch_named_safetensors_for_model_and_ema() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("unet");
+    let run_s = run.display().to_string();
+    let cfg = config("ellipse_msfm.toml");
+    let mut args = vec!["train", "--config", &cfg, "--run-dir", &run_s];
+    args.extend(UNET_MODEL);
+    let out = msfm(&args);
+    assert!(out.status.success(), "{}", stderr(&out));
+
+    // `best` keeps the selected evaluation weights (here the EMA) as its model; `last` keeps
+    // the live weights and the EMA.
+    for (checkpoint, files) in [("best", vec!["model"]), ("last", vec!["model", "ema"])] {
+        let out = msfm(&["export", "--run", &run_s, "--format", "safetensors", "--checkpoint", checkpoint]);
+        assert!(out.status.success(), "{}", stderr(&out));
+        let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(report["ema"].is_null(), files.len() == 1);
+        for file in files {
+            let path = run.join("export").join(checkpoint).join(format!("{file}.safetensors"));
+            assert_eq!(report[file].as_str().unwrap(), path.display().to_string());
+            let bytes = std::fs::read(&path).unwrap();
+            let header_len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+            let header: Value = serde_json::from_slice(&bytes[8..8 + header_len]).unwrap();
+            assert_eq!(header["time_mlp.0.weight"]["shape"], serde_json::json!([16, 8]));
+            assert_eq!(header["down.0.0.block1.conv.weight"]["shape"], serde_json::json!([8, 2, 1]));
+            assert_eq!(header["head.1.bias"]["shape"], serde_json::json!([2]));
+            assert_eq!(header.as_object().unwrap().len() - 1, report["tensors"].as_u64().unwrap() as usize);
+        }
+    }
+    assert!(!run.join("export/best/model.safetensors.tmp").exists());
+
+    let out = msfm(&["export", "--run", &dir.path().join("nothing").display().to_string()]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("nothing"), "{}", stderr(&out));
+}

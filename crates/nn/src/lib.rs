@@ -4,10 +4,20 @@ mod activation;
 mod error;
 mod init;
 mod mlp;
+mod sequence;
 mod unet;
 
 pub use activation::Activation;
 pub use error::NnError;
 pub use init::init_seeded;
 pub use mlp::{Mlp, MlpConfig};
+pub use sequence::InferenceKernels;
 pub use unet::{ParameterCounts, TemporalUnet, TemporalUnetConfig};
+
+/// The backend under test: `MSFM_DEVICE=ndarray` selects ndarray, anything else flex (CI runs
+/// the suite on both).
+#[cfg(test)]
+pub(crate) fn test_device() -> burn::tensor::Device {
+    #[allow(deprecated)]
+    if std::env::var("MSFM_DEVICE").as_deref() == Ok("ndarray") { burn::tensor::Device::ndarray() } else { burn::tensor::Device::flex() }
+}

@@ -14,6 +14,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::activation::Activation;
 use crate::error::{NnError, invalid};
+use crate::sequence::{InferenceKernels, Kernels, conv_same, conv_stride2, conv_transpose_double, group_norm};
 
 /// Configuration of [`TemporalUnet`]. [`TemporalUnetConfig::pusht`] and
 /// [`TemporalUnetConfig::square`] are the paper's presets.
@@ -207,9 +208,9 @@ impl ConvNormAct {
     }
 
     /// # Shapes
-    /// - `x`: `[batch, c_in, length]` → `[batch, c_out, length]`
-    fn forward(&self, x: Tensor<3>, activation: Activation) -> Tensor<3> {
-        activation.forward(self.norm.forward(self.conv.forward(x)))
+    /// - `x`: `[batch, length, c_in]` → `[batch, length, c_out]`
+    fn forward(&self, x: Tensor<3>, activation: Activation, kernels: Kernels) -> Tensor<3> {
+        activation.forward(group_norm(&self.norm, conv_same(&self.conv, x, kernels)))
     }
 }
 
@@ -237,13 +238,13 @@ impl ResidualBlock {
     /// scale, no `1 +`), then `block2(h) + skip(x)`.
     ///
     /// # Shapes
-    /// - `x`: `[batch, c_in, length]`, `film_input` (already activated): `[batch, g]`
-    /// - output: `[batch, c_out, length]`
-    fn forward(&self, x: Tensor<3>, film_input: Tensor<2>, activation: Activation) -> Tensor<3> {
-        let h = self.block1.forward(x.clone(), activation);
-        let h = self.block2.forward(film_modulate(h, self.film.forward(film_input)), activation);
+    /// - `x`: `[batch, length, c_in]`, `film_input` (already activated): `[batch, g]`
+    /// - output: `[batch, length, c_out]`
+    fn forward(&self, x: Tensor<3>, film_input: Tensor<2>, activation: Activation, kernels: Kernels) -> Tensor<3> {
+        let h = self.block1.forward(x.clone(), activation, kernels);
+        let h = self.block2.forward(film_modulate(h, self.film.forward(film_input)), activation, kernels);
         let residual = match &self.skip {
-            Some(conv) => conv.forward(x),
+            Some(conv) => conv_same(conv, x, kernels),
             None => x,
         };
         h + residual
@@ -254,12 +255,12 @@ impl ResidualBlock {
 /// `reshape(B, 2, C, 1)` order).
 ///
 /// # Shapes
-/// - `h`: `[batch, C, length]`, `e`: `[batch, 2C]` → `[batch, C, length]`
+/// - `h`: `[batch, length, C]`, `e`: `[batch, 2C]` → `[batch, length, C]`
 fn film_modulate(h: Tensor<3>, e: Tensor<2>) -> Tensor<3> {
-    let [batch, channels, _] = h.dims();
-    let e = e.reshape([batch, 2 * channels, 1]);
-    let scale = e.clone().narrow(1, 0, channels);
-    let shift = e.narrow(1, channels, channels);
+    let [batch, _, channels] = h.dims();
+    let e = e.reshape([batch, 1, 2 * channels]);
+    let scale = e.clone().narrow(2, 0, channels);
+    let shift = e.narrow(2, channels, channels);
     h * scale + shift
 }
 
@@ -268,6 +269,11 @@ fn film_modulate(h: Tensor<3>, e: Tensor<2>) -> Tensor<3> {
 struct Head {
     block: ConvNormAct,
     out: Conv1d,
+}
+
+fn channels_first(x: &Tensor<3>) -> [usize; 3] {
+    let [batch, length, channels] = x.dims();
+    [batch, channels, length]
 }
 
 /// Trainable parameters, with the condition encoder counted apart as the paper does.
@@ -339,9 +345,46 @@ impl TemporalUnet {
     /// - output: `[batch, horizon · output_channels]`
     pub fn forward_rows(&self, x: Tensor<2>, t: Tensor<2>, cond: Option<Tensor<2>>) -> Tensor<2> {
         let batch = x.dims()[0];
-        let sequence = x.reshape([batch, self.horizon, self.input_channels]).swap_dims(1, 2);
-        let out = self.forward_encoded(sequence, t, cond);
-        out.swap_dims(1, 2).reshape([batch, self.horizon * self.output_channels])
+        // Row-major `[horizon, channels]` rows are already the channels-last layout.
+        let sequence = x.reshape([batch, self.horizon, self.input_channels]);
+        let out = self.forward_channels_last(sequence, t, cond, Kernels::Live, &mut |_, _, _| {});
+        out.reshape([batch, self.horizon * self.output_channels])
+    }
+
+    /// The kernels of this network rearranged once for [`TemporalUnet::forward_rows_prepared`].
+    pub fn inference_kernels(&self) -> InferenceKernels {
+        let mut kernels = InferenceKernels::default();
+        let blocks = self.down.iter().flatten().chain(&self.mid).chain(self.up.iter().flatten());
+        for block in blocks {
+            kernels.add_conv(&block.block1.conv);
+            kernels.add_conv(&block.block2.conv);
+            if let Some(skip) = &block.skip {
+                kernels.add_conv(skip);
+            }
+        }
+        self.downsample.iter().for_each(|c| kernels.add_conv(c));
+        self.upsample.iter().for_each(|c| kernels.add_transposed(c));
+        kernels.add_conv(&self.head.block.conv);
+        kernels.add_conv(&self.head.out);
+        kernels
+    }
+
+    /// [`TemporalUnet::forward_rows`] with kernels prepared by
+    /// [`TemporalUnet::inference_kernels`] from these same weights (no autodiff through them).
+    ///
+    /// # Shapes
+    /// - as [`TemporalUnet::forward_rows`]
+    pub fn forward_rows_prepared(
+        &self,
+        x: Tensor<2>,
+        t: Tensor<2>,
+        cond: Option<Tensor<2>>,
+        kernels: &InferenceKernels,
+    ) -> Tensor<2> {
+        let batch = x.dims()[0];
+        let sequence = x.reshape([batch, self.horizon, self.input_channels]);
+        let out = self.forward_channels_last(sequence, t, cond, Kernels::Prepared(kernels), &mut |_, _, _| {});
+        out.reshape([batch, self.horizon * self.output_channels])
     }
 
     /// `emb(t) = [sin(s·t·f), cos(s·t·f)]`, `f_i = exp(−ln(10⁴)·i/(d/2 − 1))`.
@@ -361,16 +404,18 @@ impl TemporalUnet {
     /// - `x`: `[batch, input_channels, horizon]`, `t`: `[batch, 1]`, `cond`: `[batch, c]`
     /// - output: `[batch, output_channels, horizon]`
     pub fn forward_encoded(&self, x: Tensor<3>, t: Tensor<2>, cond: Option<Tensor<2>>) -> Tensor<3> {
-        self.forward_traced(x, t, cond, &mut |_, _, _| {})
+        self.forward_channels_last(x.swap_dims(1, 2), t, cond, Kernels::Live, &mut |_, _, _| {}).swap_dims(1, 2)
     }
 
-    /// The forward pass, reporting `(stage, index, output dims)` after every residual block,
-    /// resampling layer and the head, so tests can check each stage against unet.md.
-    fn forward_traced(
+    /// The forward pass on `[batch, horizon, channels]` (see `sequence.rs` for why), reporting
+    /// `(stage, index, [batch, channels, length])` after every residual block, resampling layer
+    /// and the head, so tests can check each stage against unet.md.
+    fn forward_channels_last(
         &self,
         x: Tensor<3>,
         t: Tensor<2>,
         cond: Option<Tensor<2>>,
+        kernels: Kernels,
         trace: &mut dyn FnMut(&'static str, usize, [usize; 3]),
     ) -> Tensor<3> {
         let act = self.activation;
@@ -387,33 +432,33 @@ impl TemporalUnet {
         let mut skips = Vec::with_capacity(self.down.len());
         for (level, blocks) in self.down.iter().enumerate() {
             for block in blocks {
-                x = block.forward(x, film_input.clone(), act);
-                trace("down", level, x.dims());
+                x = block.forward(x, film_input.clone(), act, kernels);
+                trace("down", level, channels_first(&x));
             }
             skips.push(x.clone());
             if let Some(downsample) = self.downsample.get(level) {
-                x = downsample.forward(x);
-                trace("downsample", level, x.dims());
+                x = conv_stride2(downsample, x, kernels);
+                trace("downsample", level, channels_first(&x));
             }
         }
         for (i, block) in self.mid.iter().enumerate() {
-            x = block.forward(x, film_input.clone(), act);
-            trace("mid", i, x.dims());
+            x = block.forward(x, film_input.clone(), act, kernels);
+            trace("mid", i, channels_first(&x));
         }
         // Decoder level i concatenates encoder level i's output; level 0's is never used (as
         // in the reference), so the stack keeps one more entry than the decoder pops.
         let decoder = self.up.iter().zip(&self.upsample).zip(skips.into_iter().rev());
         for (level, ((blocks, upsample), skip)) in decoder.enumerate() {
-            x = Tensor::cat(vec![x, skip], 1);
+            x = Tensor::cat(vec![x, skip], 2);
             for block in blocks {
-                x = block.forward(x, film_input.clone(), act);
-                trace("up", level, x.dims());
+                x = block.forward(x, film_input.clone(), act, kernels);
+                trace("up", level, channels_first(&x));
             }
-            x = upsample.forward(x);
-            trace("upsample", level, x.dims());
+            x = conv_transpose_double(upsample, x, kernels);
+            trace("upsample", level, channels_first(&x));
         }
-        let out = self.head.out.forward(self.head.block.forward(x, act));
-        trace("head", 0, out.dims());
+        let out = conv_same(&self.head.out, self.head.block.forward(x, act, kernels), kernels);
+        trace("head", 0, channels_first(&out));
         out
     }
 }
@@ -433,7 +478,7 @@ mod tests {
 
     #[test]
     fn presets_reproduce_the_papers_parameter_counts() {
-        let device = Device::flex();
+        let device = crate::test_device();
         let count = |config: TemporalUnetConfig| config.init(&device).unwrap().parameter_counts();
         let paper = |config: TemporalUnetConfig| config.with_film_extra_dims(5);
         assert_eq!(count(paper(TemporalUnetConfig::pusht())), ParameterCounts { unet: 156_338, cond_encoder: 0 });
@@ -443,14 +488,15 @@ mod tests {
     }
 
     fn stages(config: TemporalUnetConfig) -> Vec<(&'static str, usize, [usize; 2])> {
-        let device = Device::flex();
+        let device = crate::test_device();
         let net = config.init(&device).unwrap();
         let batch = 3;
         let x = host_tensor([batch, config.input_channels, config.horizon], 0.1, &device);
         let cond = host_tensor([batch, config.cond_dim], 0.2, &device);
         let mut seen = Vec::new();
         let encoded = net.encode_condition(cond);
-        net.forward_traced(x, Tensor::full([batch, 1], 0.3, &device), Some(encoded), &mut |stage, i, [b, c, h]| {
+        let x = x.swap_dims(1, 2);
+        net.forward_channels_last(x, Tensor::full([batch, 1], 0.3, &device), Some(encoded), Kernels::Live, &mut |stage, i, [b, c, h]| {
             assert_eq!(b, batch);
             seen.push((stage, i, [c, h]));
         });
@@ -500,12 +546,31 @@ mod tests {
     }
 
     #[test]
+    fn prepared_kernels_cover_every_convolution_and_change_nothing() {
+        let device = crate::test_device();
+        for (config, convolutions) in [(TemporalUnetConfig::pusht(), 23), (TemporalUnetConfig::square(), 35)] {
+            let net = config.init(&device).unwrap();
+            let kernels = net.inference_kernels();
+            assert_eq!(kernels.len(), convolutions);
+            let n = config.input_channels * config.horizon;
+            let x = host_tensor([2, n, 1], 0.4, &device).reshape([2, n]);
+            let t = Tensor::full([2, 1], 0.25, &device);
+            let cond = net.encode_condition(host_tensor([2, config.cond_dim, 1], 0.8, &device).reshape([2, config.cond_dim]));
+            let live = net.forward_rows(x.clone(), t.clone(), Some(cond.clone()));
+            let prepared = net.forward_rows_prepared(x, t, Some(cond), &kernels);
+            let diff = (live - prepared).abs().max().into_scalar::<f32>();
+            assert_eq!(diff, 0.0);
+        }
+    }
+
+    #[test]
     fn film_scale_is_the_first_half_and_shift_the_second() {
-        let device = Device::flex();
-        let h = Tensor::<3>::from_data(TensorData::new(vec![1.0f32, 2.0, 3.0, 4.0], [1, 2, 2]), &device);
+        let device = crate::test_device();
+        // Channels-last h: two steps of two channels, [[1, 3], [2, 4]].
+        let h = Tensor::<3>::from_data(TensorData::new(vec![1.0f32, 3.0, 2.0, 4.0], [1, 2, 2]), &device);
         let e = Tensor::<2>::from_data(TensorData::new(vec![10.0f32, 100.0, 0.5, 0.25], [1, 4]), &device);
         let out = film_modulate(h, e).into_data().try_to_vec::<f32>().unwrap();
-        assert_eq!(out, vec![10.5, 20.5, 300.25, 400.25]);
+        assert_eq!(out, vec![10.5, 300.25, 20.5, 400.25]);
     }
 
     struct GradientCheck<'a> {
@@ -552,7 +617,7 @@ mod tests {
     }
 
     fn gradients_reach_every_parameter(config: TemporalUnetConfig, residual_blocks: usize) {
-        let device = Device::flex().autodiff();
+        let device = crate::test_device().autodiff();
         let config = config.with_film_extra_dims(5);
         let net = config.init(&device).unwrap();
         let batch = 4;
@@ -582,7 +647,7 @@ mod tests {
 
     #[test]
     fn impossible_configs_name_the_field() {
-        let device = Device::flex();
+        let device = crate::test_device();
         let message = |config: TemporalUnetConfig| config.init(&device).unwrap_err().to_string();
         let pusht = TemporalUnetConfig::pusht;
         let cases = [

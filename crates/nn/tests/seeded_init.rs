@@ -23,7 +23,9 @@ fn values(net: &impl Module) -> Vec<f32> {
 #[test]
 fn the_same_seed_gives_identical_weights() {
     let config = TemporalUnetConfig::square();
-    for device in [Device::flex(), Device::flex().autodiff()] {
+    #[allow(deprecated)]
+    let base = if std::env::var("MSFM_DEVICE").as_deref() == Ok("ndarray") { Device::ndarray() } else { Device::flex() };
+    for device in [base.clone(), base.autodiff()] {
         // Two initialisations before either is read: lazy parameters would draw both from one
         // continuing stream and differ.
         let a = init_seeded(&device, 7, |d| config.init(d)).unwrap();

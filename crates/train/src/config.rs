@@ -684,6 +684,24 @@ delta = 1e-6
     }
 
     #[test]
+    fn unet_sections_start_from_the_preset_and_name_bad_keys() {
+        let (_d, path) = write(MINIMAL);
+        let model = |m: &str| ExperimentConfig::load(&path, &[format!("model={m}")]).map(|c| c.model);
+        let square = model(r#"{kind = "unet", preset = "square", channels = 2, horizon = 1, widths = [8], groups = 4}"#).unwrap();
+        let unet = square.unet_config(2, 118).unwrap();
+        assert_eq!((unet.widths.clone(), unet.kernel, unet.time_dim, unet.cond_embed), (vec![8], 3, 78, Some(74)));
+        assert_eq!(square.unet_config(2, 0).unwrap().cond_embed, None);
+        let err = model(r#"{kind = "unet", preset = "pusht"}"#).unwrap_err().to_string();
+        assert!(err.contains("model.horizon") && err.contains("state dimension 2"), "{err}");
+        let err = model(r#"{kind = "unet", channels = 2, horizon = 1}"#).unwrap_err().to_string();
+        assert!(err.contains("model.widths"), "{err}");
+        let err = model(r#"{kind = "unet", preset = "pusht", channels = 2, horizon = 1, widths = [12]}"#).unwrap_err().to_string();
+        assert!(err.contains("model.widths") && err.contains("[12]"), "{err}");
+        let err = model(r#"{kind = "unet", preset = "pusht", channels = 2, horizon = 1, widths = [16], bogus = 1}"#).unwrap_err().to_string();
+        assert!(err.contains("bogus"), "{err}");
+    }
+
+    #[test]
     fn resolved_config_round_trips() {
         let (_d, path) = write(MINIMAL);
         let c = ExperimentConfig::load(&path, &[]).unwrap();

@@ -19,7 +19,7 @@ pub use error::TrainError;
 pub use experiment::{Experiment, Prior};
 pub use export::{Exported, export_run, load_safetensors, save_safetensors};
 pub use metrics::{MetricsLog, write_atomic};
-pub use network::VelocityNet;
+pub use network::{Planner, VelocityNet};
 pub use optim::{clip_global_norm, learning_rate, update_ema};
 pub use policy::{Evaluation, Policy, Samples, Summary};
 pub use trainer::{Quiet, TrainObserver, TrainOutcome, selection_metric, train};

@@ -2,9 +2,9 @@
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
-use msfm_flow::FlowError;
 use msfm_flow::tensor::{matrix, to_host};
-use msfm_nn::{Mlp, TemporalUnet};
+use msfm_flow::{FlowError, Network};
+use msfm_nn::{InferenceKernels, Mlp, TemporalUnet};
 
 /// `w_θ(x, t, c)`.
 #[derive(Module, Debug)]
@@ -16,8 +16,7 @@ pub enum VelocityNet {
 }
 
 impl VelocityNet {
-    /// The condition as the network consumes it (the U-Net's encoder, if it has one); compute
-    /// it once per batch of plans, not once per solver evaluation.
+    /// The condition as the network consumes it (the U-Net's encoder, if it has one).
     ///
     /// # Shapes
     /// - `cond`: `[batch, c]` → `[batch, c']`
@@ -40,18 +39,36 @@ impl VelocityNet {
         }
     }
 
-    /// `w_θ` on host rows at one flow time, as the solvers call it; `cond` is the encoded
-    /// condition of each row.
-    pub fn evaluate(
-        &self,
-        x: &[f64],
-        t: f64,
-        dim: usize,
-        cond: Option<&Tensor<2>>,
-        device: &Device,
-    ) -> Result<Vec<f64>, FlowError> {
-        let rows = x.len() / dim;
-        let time = Tensor::<2>::full([rows, 1], t, device);
-        to_host(self.forward(matrix(x, rows, dim, device), time, cond.cloned()))
+    /// The network as a solver sees it for one batch of plans: the raw condition `[rows, c]` is
+    /// encoded once and the U-Net's kernels are prepared once, for every evaluation of the solve.
+    /// Use it on weights that no longer change (`valid()`).
+    pub fn planner(&self, dim: usize, cond: Option<Tensor<2>>, device: &Device) -> Planner<'_> {
+        let kernels = match self {
+            Self::Mlp(_) => None,
+            Self::Unet(u) => Some(u.inference_kernels()),
+        };
+        Planner { net: self, kernels, cond: cond.map(|c| self.encode_condition(c)), dim, device: device.clone() }
+    }
+}
+
+/// `w_θ(·, ·, c)` for fixed conditions, on host rows (see [`VelocityNet::planner`]).
+pub struct Planner<'a> {
+    net: &'a VelocityNet,
+    kernels: Option<InferenceKernels>,
+    cond: Option<Tensor<2>>,
+    dim: usize,
+    device: Device,
+}
+
+impl Network for Planner<'_> {
+    fn evaluate(&self, x: &[f64], t: f64) -> Result<Vec<f64>, FlowError> {
+        let rows = x.len() / self.dim;
+        let x = matrix(x, rows, self.dim, &self.device);
+        let time = Tensor::<2>::full([rows, 1], t, &self.device);
+        let w = match (self.net, &self.kernels) {
+            (VelocityNet::Unet(u), Some(k)) => u.forward_rows_prepared(x, time, self.cond.clone(), k),
+            (net, _) => net.forward(x, time, self.cond.clone()),
+        };
+        to_host(w)
     }
 }

@@ -122,7 +122,7 @@ impl Policy {
         let n = exp.dim();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let x0 = exp.prior.sample(&mut rng, count);
-        let network = |x: &[f64], t: f64| self.network.evaluate(x, t, n, None, &self.device);
+        let network = self.network.planner(n, None, &self.device);
         let field: Box<dyn VelocityField + '_> = match exp.config.experiment.method {
             Method::Msfm => Box::new(ManifoldStableField::new(network, &exp.geometry, exp.schedule, None)),
             Method::Fm => Box::new(FlowMatchingField::new(network)),
