@@ -2,8 +2,12 @@
 
 mod ellipse;
 mod error;
+mod normalize;
+pub mod pusht;
 mod targets;
 
 pub use ellipse::EllipseConfig;
 pub use error::DataError;
+pub use normalize::{MinMax, Normalization};
+pub use pusht::{EpisodeSplit, Horizons, PushtReplay};
 pub use targets::TargetSet;

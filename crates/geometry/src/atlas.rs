@@ -5,6 +5,8 @@
 //! `M̂_i = x_i* + range(T_i)`. Points may carry a condition vector `c_i` (an observation); then
 //! neighbours and the joint selector use `‖c − c_i‖² + w‖x − x_i*‖²`.
 
+use std::path::Path;
+
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
 use rayon::prelude::*;
 
@@ -126,6 +128,9 @@ impl KeyIndex {
     }
 }
 
+/// First bytes of an atlas cache file (format version 1).
+const CACHE_MAGIC: &[u8; 8] = b"MSFMATL1";
+
 /// Query rows handled per distance block; bounds memory at `CHUNK × N` doubles.
 const CHUNK: usize = 256;
 
@@ -182,28 +187,113 @@ impl AffineProxyAtlas {
             action_index: KeyIndex::default(),
             joint_index: KeyIndex::default(),
         };
-        atlas.action_index = KeyIndex::new(&atlas.anchors, dim);
-        let joint = if cond_dim > 0 {
-            joint_keys(&atlas.anchors, dim, &atlas.conditions, cond_dim, config.action_weight)
-        } else {
-            atlas.anchors.clone()
-        };
-        atlas.joint_index = KeyIndex::new(&joint, dim + cond_dim);
+        let joint = atlas.index_keys();
         let neighbours = nearest_neighbours(&atlas.joint_index, &joint, config.neighbours);
         let local: Vec<(usize, Vec<f64>)> = (0..count)
             .into_par_iter()
             .map(|i| atlas.local_basis(i, &neighbours[i], config.rank))
             .collect();
-        let mut offset = 0;
         for (rank, basis) in local {
-            atlas.basis_offsets.push(offset);
-            offset += basis.len();
             atlas.ranks.push(rank);
             atlas.bases.extend(basis);
         }
-        atlas.basis_offsets.push(offset);
-        atlas.projectors = (0..count).flat_map(|i| atlas.projector(i)).collect();
+        atlas.finish();
         Ok(atlas)
+    }
+
+    /// Builds the selectors' distance indexes; returns the joint keys (the anchors themselves
+    /// without conditions), which Algorithm 1's neighbour search also uses.
+    fn index_keys(&mut self) -> Vec<f64> {
+        self.action_index = KeyIndex::new(&self.anchors, self.dim);
+        let joint = if self.cond_dim > 0 {
+            joint_keys(&self.anchors, self.dim, &self.conditions, self.cond_dim, self.action_weight)
+        } else {
+            self.anchors.clone()
+        };
+        self.joint_index = KeyIndex::new(&joint, self.dim + self.cond_dim);
+        joint
+    }
+
+    /// Derives the basis offsets and projectors from `ranks` and `bases`.
+    fn finish(&mut self) {
+        self.basis_offsets = std::iter::once(0)
+            .chain(self.ranks.iter().scan(0, |offset, &r| {
+                *offset += r * self.dim;
+                Some(*offset)
+            }))
+            .collect();
+        self.projectors = (0..self.len()).flat_map(|i| self.projector(i)).collect();
+    }
+
+    /// FNV-1a over the inputs of [`AffineProxyAtlas::build`]: a cache written for other data or
+    /// another config has another fingerprint.
+    pub fn fingerprint(anchors: &[f64], dim: usize, conditions: &[f64], config: &AtlasConfig) -> u64 {
+        let (rank_kind, rank_value) = match config.rank {
+            RankRule::Fixed(d) => (1u64, d as f64),
+            RankRule::Energy(e) => (2u64, e),
+        };
+        let header = [dim as u64, config.neighbours as u64, rank_kind, rank_value.to_bits(), config.action_weight.to_bits()];
+        let words = header.into_iter().chain(anchors.iter().chain(conditions).map(|v| v.to_bits()));
+        words.fold(0xcbf2_9ce4_8422_2325u64, |hash, word| {
+            word.to_le_bytes().iter().fold(hash, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
+        })
+    }
+
+    /// Writes the atlas (anchors, conditions, ranks, bases) to `path` through a temporary file.
+    pub fn save(&self, path: &Path, fingerprint: u64) -> Result<(), GeometryError> {
+        let cache_error = |e: std::io::Error| GeometryError::Cache { path: path.to_path_buf(), message: e.to_string() };
+        let mut bytes = Vec::with_capacity(8 * (8 + self.anchors.len() + self.conditions.len() + self.bases.len()));
+        bytes.extend_from_slice(CACHE_MAGIC);
+        let header = [fingerprint, self.dim as u64, self.cond_dim as u64, self.action_weight.to_bits(), self.len() as u64];
+        for word in header.into_iter().chain(self.ranks.iter().map(|&r| r as u64)) {
+            bytes.extend_from_slice(&word.to_le_bytes());
+        }
+        for v in self.anchors.iter().chain(&self.conditions).chain(&self.bases) {
+            bytes.extend_from_slice(&v.to_le_bytes());
+        }
+        let tmp = path.with_extension("tmp");
+        std::fs::write(&tmp, &bytes).map_err(cache_error)?;
+        std::fs::rename(&tmp, path).map_err(cache_error)
+    }
+
+    /// Reads an atlas written by [`AffineProxyAtlas::save`]; `None` when the file is absent or was
+    /// written for another fingerprint (the caller rebuilds).
+    pub fn load(path: &Path, fingerprint: u64) -> Result<Option<Self>, GeometryError> {
+        let Ok(bytes) = std::fs::read(path) else { return Ok(None) };
+        let corrupt = |what: &str| GeometryError::Cache { path: path.to_path_buf(), message: format!("corrupt: {what}") };
+        let body = bytes.strip_prefix(CACHE_MAGIC.as_slice()).ok_or_else(|| corrupt("magic"))?;
+        if body.len() % 8 != 0 {
+            return Err(corrupt("length"));
+        }
+        let mut words = body.chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")));
+        let mut next = || words.next().ok_or_else(|| corrupt("truncated"));
+        if next()? != fingerprint {
+            return Ok(None);
+        }
+        let (dim, cond_dim) = (next()? as usize, next()? as usize);
+        let action_weight = f64::from_bits(next()?);
+        let count = next()? as usize;
+        let ranks = (0..count).map(|_| next().map(|r| r as usize)).collect::<Result<Vec<_>, _>>()?;
+        let mut floats = |len: usize| (0..len).map(|_| next().map(f64::from_bits)).collect::<Result<Vec<_>, _>>();
+        let anchors = floats(count * dim)?;
+        let conditions = floats(count * cond_dim)?;
+        let bases = floats(ranks.iter().sum::<usize>() * dim)?;
+        let mut atlas = Self {
+            dim,
+            cond_dim,
+            action_weight,
+            anchors,
+            conditions,
+            ranks,
+            bases,
+            basis_offsets: Vec::new(),
+            projectors: Vec::new(),
+            action_index: KeyIndex::default(),
+            joint_index: KeyIndex::default(),
+        };
+        atlas.index_keys();
+        atlas.finish();
+        Ok(Some(atlas))
     }
 
     /// Action dimension `n`.
@@ -303,6 +393,27 @@ impl AffineProxyAtlas {
                 Ok(self.joint_index.argmin(&queries))
             }
             Selector::MinResidual => Ok(self.argmin_residual(points)),
+        }
+    }
+
+    /// The keys a distance selector compares queries against, `N` rows of `width` (row-major),
+    /// for callers that run the nearest-key search elsewhere (the trainer does it on its
+    /// device); `None` for [`Selector::MinResidual`], which is not a nearest-key search.
+    pub fn selection_keys(&self, selector: Selector) -> Option<(Vec<f64>, usize)> {
+        let index = match selector {
+            Selector::NearestAnchor => &self.action_index,
+            Selector::Joint => &self.joint_index,
+            Selector::MinResidual => return None,
+        };
+        Some((index.keys.transpose().as_slice().to_vec(), index.width))
+    }
+
+    /// Query keys matching [`AffineProxyAtlas::selection_keys`]: the points, or for
+    /// [`Selector::Joint`] `[c, √w·x]` per row.
+    pub fn query_keys(&self, points: &[f64], conditions: &[f64], selector: Selector) -> Vec<f64> {
+        match selector {
+            Selector::Joint => joint_keys(points, self.dim, conditions, self.cond_dim, self.action_weight),
+            Selector::NearestAnchor | Selector::MinResidual => points.to_vec(),
         }
     }
 
@@ -445,6 +556,19 @@ pub struct ProxyGeometry {
     pub selector: Selector,
 }
 
+impl ProxyGeometry {
+    /// The frames of `points` (rows of `n`) under the proxies `indices`, however they were
+    /// selected.
+    pub fn frames_at(&self, points: &[f64], indices: &[usize]) -> Frames {
+        let n = self.atlas.dim();
+        let mut frames = Frames::with_capacity(n, indices.len());
+        for (row, &i) in points.chunks(n).zip(indices) {
+            frames.push(self.atlas.tangent_projector(i), &self.atlas.residual(i, row), i);
+        }
+        frames
+    }
+}
+
 impl Geometry for ProxyGeometry {
     fn dim(&self) -> usize {
         self.atlas.dim()
@@ -452,12 +576,7 @@ impl Geometry for ProxyGeometry {
 
     fn frames(&self, points: &[f64], conditions: Option<&[f64]>) -> Result<Frames, GeometryError> {
         let indices = self.atlas.select(points, conditions, self.selector)?;
-        let n = self.atlas.dim();
-        let mut frames = Frames::with_capacity(n, indices.len());
-        for (row, &i) in points.chunks(n).zip(&indices) {
-            frames.push(self.atlas.tangent_projector(i), &self.atlas.residual(i, row), i);
-        }
-        Ok(frames)
+        Ok(self.frames_at(points, &indices))
     }
 }
 
@@ -542,6 +661,44 @@ mod tests {
         assert_eq!(atlas.select(&queries, None, Selector::NearestAnchor).unwrap(), nearest);
         assert_eq!(atlas.select(&queries, Some(&qc), Selector::Joint).unwrap(), joint);
         assert_eq!(atlas.select(&queries, None, Selector::MinResidual).unwrap(), residual);
+    }
+
+    #[test]
+    fn the_cache_round_trips_and_refuses_other_fingerprints() {
+        let (points, _, _) = planar_points(120, 4);
+        let conditions: Vec<f64> = points.chunks(5).map(|p| p[0] * 0.5).collect();
+        let config = config(RankRule::Energy(0.9));
+        let atlas = AffineProxyAtlas::build(points.clone(), 5, Some((conditions.clone(), 1)), &config).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("atlas.bin");
+        let print = AffineProxyAtlas::fingerprint(&points, 5, &conditions, &config);
+        atlas.save(&path, print).unwrap();
+        let loaded = AffineProxyAtlas::load(&path, print).unwrap().unwrap();
+        assert_eq!(loaded.ranks, atlas.ranks);
+        assert_eq!(loaded.projectors, atlas.projectors);
+        let query: Vec<f64> = points[..50].iter().map(|v| v + 0.01).collect();
+        let query_conditions = &conditions[..10];
+        let (keys, width) = atlas.selection_keys(Selector::Joint).unwrap();
+        let queries = atlas.query_keys(&query, query_conditions, Selector::Joint);
+        let nearest: Vec<usize> = queries
+            .chunks(width)
+            .map(|q| {
+                let d = |k: &[f64]| k.iter().zip(q).map(|(a, b)| (a - b).powi(2)).sum::<f64>();
+                (0..keys.len() / width).min_by(|&a, &b| d(&keys[a * width..][..width]).total_cmp(&d(&keys[b * width..][..width]))).unwrap()
+            })
+            .collect();
+        assert_eq!(nearest, atlas.select(&query, Some(query_conditions), Selector::Joint).unwrap());
+        assert_eq!(
+            loaded.select(&query, Some(query_conditions), Selector::Joint).unwrap(),
+            atlas.select(&query, Some(query_conditions), Selector::Joint).unwrap()
+        );
+        let other = AffineProxyAtlas::fingerprint(&points, 5, &conditions, &AtlasConfig { neighbours: 9, ..config });
+        assert_ne!(other, print);
+        assert!(AffineProxyAtlas::load(&path, other).unwrap().is_none());
+        assert!(AffineProxyAtlas::load(&dir.path().join("absent.bin"), print).unwrap().is_none());
+        let bytes = std::fs::read(&path).unwrap();
+        std::fs::write(&path, &bytes[..bytes.len() - 12]).unwrap();
+        assert!(AffineProxyAtlas::load(&path, print).unwrap_err().to_string().contains("atlas.bin"));
     }
 
     #[test]

@@ -64,4 +64,12 @@ pub enum GeometryError {
         /// Point dimension.
         dim: usize,
     },
+    /// An atlas cache file could not be read or written.
+    #[error("atlas cache {}: {message}", path.display())]
+    Cache {
+        /// The cache file.
+        path: std::path::PathBuf,
+        /// What went wrong.
+        message: String,
+    },
 }

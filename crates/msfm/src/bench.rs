@@ -25,7 +25,7 @@ fn measure(config: &ExperimentConfig, device: &Device, name: &str) -> Result<Fig
     let s = &config.sample;
     let solver = policy.solver(s.steps, s.method, s.delta)?;
     let start = Instant::now();
-    policy.sample(s.count, s.seed, &solver, 0)?;
+    policy.sample(s.count, s.seed, &solver, 0, None)?;
     let sample_seconds = start.elapsed().as_secs_f64();
     let evaluations = solver.steps * solver.method.evaluations();
     std::fs::remove_dir_all(&dir).with_context(|| format!("{}: cannot remove", dir.display()))?;

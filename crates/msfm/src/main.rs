@@ -11,7 +11,7 @@ use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
-use msfm_train::{ExperimentConfig, Policy, TrainObserver, Which, export_run, train, write_atomic};
+use msfm_train::{Experiment, ExperimentConfig, Policy, Split, TrainObserver, Which, export_run, train, write_atomic};
 
 mod bench;
 mod bench_unet;
@@ -40,6 +40,23 @@ enum DeviceKind {
 enum CheckpointKind {
     Best,
     Last,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+enum SplitArg {
+    Train,
+    Val,
+    Test,
+}
+
+impl From<SplitArg> for Split {
+    fn from(s: SplitArg) -> Self {
+        match s {
+            SplitArg::Train => Split::Train,
+            SplitArg::Val => Split::Val,
+            SplitArg::Test => Split::Test,
+        }
+    }
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
@@ -96,6 +113,18 @@ enum Command {
         /// Compute device.
         #[arg(long, value_enum)]
         device: Option<DeviceKind>,
+        /// Conditioned data: plan for this split's horizons (default: the config's `sample.split`).
+        #[arg(long, value_enum)]
+        split: Option<SplitArg>,
+    },
+    /// Print what a config will train on, as JSON: splits, normalisation, atlas statistics.
+    Inspect {
+        /// The experiment config (TOML).
+        #[arg(long)]
+        config: PathBuf,
+        /// Override a config value (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        overrides: Vec<String>,
     },
     /// Draw the run's figures (losses, trajectories, terminal-error histogram) as PNG.
     Report {
@@ -226,17 +255,24 @@ fn run(cli: Cli) -> Result<()> {
                 eprintln!("paused; continue with: msfm train --resume {}", run_dir.display());
                 return Ok(());
             }
-            let evaluation = sample_and_write(&run_dir, Which::Best, None, None, &device, true)?;
+            let evaluation = sample_and_write(&run_dir, Which::Best, SampleRequest::default(), &device, true)?;
             println!("{evaluation}");
             Ok(())
         }
-        Command::Sample { run, checkpoint, n, seed, device: kind } => {
+        Command::Sample { run, checkpoint, n, seed, device: kind, split } => {
             let which = match checkpoint {
                 CheckpointKind::Best => Which::Best,
                 CheckpointKind::Last => Which::Last,
             };
-            let evaluation = sample_and_write(&run, which, n, seed, &device(kind)?, false)?;
+            let request = SampleRequest { n, seed, split: split.map(Split::from) };
+            let evaluation = sample_and_write(&run, which, request, &device(kind)?, false)?;
             println!("{evaluation}");
+            Ok(())
+        }
+        Command::Inspect { config, overrides } => {
+            let config = ExperimentConfig::load(&config, &overrides)?;
+            let experiment = Experiment::build(&config, None)?;
+            println!("{}", serde_json::to_string_pretty(&experiment.summary())?);
             Ok(())
         }
         Command::Report { run } => report::write(&run),
@@ -261,21 +297,29 @@ fn run(cli: Cli) -> Result<()> {
     }
 }
 
+/// What `msfm sample` may override of the config's `[sample]`.
+#[derive(Default)]
+struct SampleRequest {
+    n: Option<usize>,
+    seed: Option<u64>,
+    split: Option<Split>,
+}
+
 /// Samples a checkpoint, writes `samples-<which>.json` (and `metrics.json` for the final
 /// evaluation) atomically, and returns the evaluation as pretty JSON.
 fn sample_and_write(
     run_dir: &Path,
     which: Which,
-    n: Option<usize>,
-    seed: Option<u64>,
+    request: SampleRequest,
     device: &Device,
     final_evaluation: bool,
 ) -> Result<String> {
+    let SampleRequest { n, seed, split } = request;
     let policy = Policy::load(run_dir, which, device)?;
     let s = policy.experiment.config.sample.clone();
     let solver = policy.solver(s.steps, s.method, s.delta)?;
     let start = Instant::now();
-    let samples = policy.sample(n.unwrap_or(s.count), seed.unwrap_or(s.seed), &solver, s.trajectories)?;
+    let samples = policy.sample(n.unwrap_or(s.count), seed.unwrap_or(s.seed), &solver, s.trajectories, split)?;
     let seconds = start.elapsed().as_secs_f64();
     let evaluation = policy.evaluate(&samples, &solver);
     let mut value = serde_json::to_value(&evaluation)?;

@@ -61,7 +61,7 @@ pub fn write(run: &Path) -> Result<()> {
     let samples_path = run.join("samples-best.json");
     let samples = read_json(&samples_path)?;
     let config = ExperimentConfig::load(&run.join("config.toml"), &[])?;
-    let experiment = Experiment::build(&config)?;
+    let experiment = Experiment::build(&config, Some(run))?;
     if experiment.dim() == 2 {
         let data: Vec<(f64, f64)> = (0..experiment.targets.len())
             .map(|i| {

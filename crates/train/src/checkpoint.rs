@@ -56,7 +56,8 @@ fn backup_dir(run_dir: &Path, which: Which) -> PathBuf {
     run_dir.join("checkpoints").join(format!(".{}.old", which.name()))
 }
 
-/// Writes a checkpoint atomically. `ema` is saved as `ema.bpk` when present; the optimizer only
+/// Writes a checkpoint atomically, with `files` (name, contents: the resolved config, the
+/// normalisation) beside the weights. `ema` is saved as `ema.bpk` when present; the optimizer only
 /// when given (the best checkpoint is for evaluation and omits it).
 pub fn save(
     run_dir: &Path,
@@ -65,7 +66,7 @@ pub fn save(
     ema: Option<&VelocityNet>,
     optimizer: Option<&ModuleOptimizer>,
     state: &TrainerState,
-    config_toml: &str,
+    files: &[(&str, String)],
 ) -> Result<(), TrainError> {
     let root = run_dir.join("checkpoints");
     std::fs::create_dir_all(&root).map_err(|e| TrainError::io(&root, e))?;
@@ -90,7 +91,9 @@ pub fn save(
     }
     let state_json = serde_json::to_string_pretty(state).unwrap_or_default();
     std::fs::write(tmp.join("state.json"), state_json).map_err(|e| TrainError::io(tmp.join("state.json"), e))?;
-    std::fs::write(tmp.join("config.toml"), config_toml).map_err(|e| TrainError::io(tmp.join("config.toml"), e))?;
+    for (name, contents) in files {
+        std::fs::write(tmp.join(name), contents).map_err(|e| TrainError::io(tmp.join(name), e))?;
+    }
     let dir = checkpoint_dir(run_dir, which);
     let backup = backup_dir(run_dir, which);
     if dir.exists() {

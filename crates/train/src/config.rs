@@ -38,6 +38,31 @@ pub struct ExperimentSection {
 pub enum DataKind {
     /// The synthetic ellipse arc of Appendix E.
     Ellipse,
+    /// The Push-T replay demonstrations (Appendix G): 8-step pusher-target horizons
+    /// conditioned on the pusher and block state.
+    Pusht,
+}
+
+/// How the episodes of a demonstration dataset are split.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum SplitKind {
+    /// The episode lists in `data.split_file`.
+    File,
+    /// A seeded random split with `data.val_episodes` and `data.test_episodes`.
+    Random,
+}
+
+/// A split of a demonstration dataset.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum Split {
+    /// Training episodes.
+    Train,
+    /// Validation episodes.
+    Val,
+    /// Held-out test episodes.
+    Test,
 }
 
 /// `[data]`.
@@ -55,6 +80,66 @@ pub struct DataSection {
     /// Ellipse: last angle (excluded).
     #[serde(default = "default_phi_end")]
     pub phi_end: f64,
+    /// Where datasets live (default `../shared/data` when it exists, else `data/`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub root: Option<std::path::PathBuf>,
+    /// Push-T: actions per horizon.
+    #[serde(default = "default_horizon")]
+    pub horizon: usize,
+    /// Push-T: how episodes are split.
+    #[serde(default = "default_split")]
+    pub split: SplitKind,
+    /// Push-T: the split file, relative to the data root unless absolute.
+    #[serde(default = "default_split_file")]
+    pub split_file: std::path::PathBuf,
+    /// Push-T, random split: validation episodes.
+    #[serde(default)]
+    pub val_episodes: usize,
+    /// Push-T, random split: test episodes.
+    #[serde(default)]
+    pub test_episodes: usize,
+    /// Push-T, random split: its seed.
+    #[serde(default)]
+    pub split_seed: u64,
+}
+
+fn default_horizon() -> usize {
+    8
+}
+fn default_split() -> SplitKind {
+    SplitKind::File
+}
+fn default_split_file() -> std::path::PathBuf {
+    "pusht/split_episodes.json".into()
+}
+
+impl DataSection {
+    /// The data root: `root` if set, else `../shared/data` when it exists, else `data/`.
+    pub fn data_root(&self) -> std::path::PathBuf {
+        match &self.root {
+            Some(r) => r.clone(),
+            None => {
+                let shared = std::path::Path::new("../shared/data");
+                if shared.is_dir() { shared.to_path_buf() } else { "data".into() }
+            }
+        }
+    }
+
+    /// State dimension `n` of the dataset.
+    pub fn state_dim(&self) -> usize {
+        match self.kind {
+            DataKind::Ellipse => 2,
+            DataKind::Pusht => self.horizon * msfm_data::pusht::ACTION_DIM,
+        }
+    }
+
+    /// Condition dimension of the dataset (0: unconditioned).
+    pub fn cond_dim(&self) -> usize {
+        match self.kind {
+            DataKind::Ellipse => 0,
+            DataKind::Pusht => msfm_data::pusht::COND_DIM,
+        }
+    }
 }
 
 fn default_count() -> usize {
@@ -386,6 +471,24 @@ pub struct TrainSection {
     /// Training metrics are averaged and logged every this many steps.
     #[serde(default = "log_every")]
     pub log_every: usize,
+    /// How training rows are drawn.
+    #[serde(default = "random_order")]
+    pub batches: BatchOrder,
+}
+
+/// How a training batch picks its target rows.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum BatchOrder {
+    /// Independent uniform draws with replacement.
+    Random,
+    /// Epochs: a seeded permutation of the training rows per epoch, walked in batches (the last
+    /// batch of an epoch holds the remainder). An epoch is `ceil(rows / batch_size)` steps.
+    Epochs,
+}
+
+fn random_order() -> BatchOrder {
+    BatchOrder::Random
 }
 
 fn constant() -> LrDecay {
@@ -428,6 +531,14 @@ pub struct SampleSection {
     /// Trajectories kept for figures.
     #[serde(default = "trajectories")]
     pub trajectories: usize,
+    /// Conditioned data: the split whose conditions are planned for (one plan per horizon, at
+    /// most `count`), scored against its demonstrations.
+    #[serde(default = "test_split")]
+    pub split: Split,
+}
+
+fn test_split() -> Split {
+    Split::Test
 }
 
 fn trajectories() -> usize {
@@ -506,14 +617,14 @@ impl ExperimentConfig {
         {
             return Err(invalid("experiment.name", &self.experiment.name, "use letters, digits, '_', '-' or '.'"));
         }
-        let dim = 2;
+        let dim = self.data.state_dim();
         match self.prior.kind {
             PriorKind::Uniform => {
                 if self.prior.low.len() != dim {
-                    return Err(invalid("prior.low", format!("{:?}", self.prior.low), "needs one value per state dimension (2)"));
+                    return Err(invalid("prior.low", format!("{:?}", self.prior.low), "needs one value per state dimension"));
                 }
                 if self.prior.high.len() != dim {
-                    return Err(invalid("prior.high", format!("{:?}", self.prior.high), "needs one value per state dimension (2)"));
+                    return Err(invalid("prior.high", format!("{:?}", self.prior.high), "needs one value per state dimension"));
                 }
                 for (l, h) in self.prior.low.iter().zip(&self.prior.high) {
                     if !(h > l) || !l.is_finite() || !h.is_finite() {
@@ -524,8 +635,19 @@ impl ExperimentConfig {
             PriorKind::Gaussian => positive("prior.std", self.prior.std)?,
         }
         nonzero("geometry.neighbours", self.geometry.neighbours)?;
-        if self.geometry.neighbours >= self.data.count {
-            return Err(invalid("geometry.neighbours", self.geometry.neighbours, "must be smaller than the number of data points"));
+        match self.data.kind {
+            DataKind::Ellipse => {
+                if self.geometry.neighbours >= self.data.count {
+                    return Err(invalid("geometry.neighbours", self.geometry.neighbours, "must be smaller than the number of data points"));
+                }
+            }
+            DataKind::Pusht => {
+                nonzero("data.horizon", self.data.horizon)?;
+                if self.data.split == SplitKind::Random {
+                    nonzero("data.val_episodes", self.data.val_episodes)?;
+                    nonzero("data.test_episodes", self.data.test_episodes)?;
+                }
+            }
         }
         match (self.geometry.rank, self.geometry.energy) {
             (Some(r), None) => {
@@ -541,7 +663,7 @@ impl ExperimentConfig {
             _ => return Err(invalid("geometry.rank", format!("{:?}", self.geometry.rank), "set exactly one of geometry.rank and geometry.energy")),
         }
         positive("geometry.action_weight", self.geometry.action_weight)?;
-        if self.geometry.selector == SelectorKind::Joint {
+        if self.geometry.selector == SelectorKind::Joint && self.data.cond_dim() == 0 {
             return Err(invalid("geometry.selector", "joint", "needs a conditioned dataset; the ellipse has no condition"));
         }
         nonneg("schedule.alpha0", self.schedule.alpha0)?;
@@ -556,7 +678,7 @@ impl ExperimentConfig {
                 }
             }
             ModelKind::Unet => {
-                self.model.unet_config(dim, 0)?;
+                self.model.unet_config(dim, self.data.cond_dim())?;
             }
         }
         positive("optimizer.lr", self.optimizer.lr)?;

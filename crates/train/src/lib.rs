@@ -11,15 +11,16 @@ mod metrics;
 mod network;
 mod optim;
 mod policy;
+mod selection;
 mod trainer;
 
 pub use checkpoint::{TrainerState, Which, checkpoint_dir};
 pub use config::*;
 pub use error::TrainError;
-pub use experiment::{Experiment, Prior};
+pub use experiment::{ATLAS_CACHE, Demonstrations, Experiment, Prior, SplitRows};
 pub use export::{Exported, export_run, load_safetensors, save_safetensors};
 pub use metrics::{MetricsLog, write_atomic};
 pub use network::{Planner, VelocityNet};
 pub use optim::{clip_global_norm, learning_rate, update_ema};
 pub use policy::{Evaluation, Policy, Samples, Summary};
-pub use trainer::{Quiet, TrainObserver, TrainOutcome, selection_metric, train};
+pub use trainer::{NORMALIZATION_FILE, Quiet, TrainObserver, TrainOutcome, selection_metric, train};

@@ -124,6 +124,7 @@ mod tests {
             patience_steps: 0,
             t_gap: 1e-6,
             log_every: 1,
+            batches: crate::config::BatchOrder::Random,
         }
     }
 

@@ -12,10 +12,14 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::checkpoint::{self, TrainerState, Which};
-use crate::config::{DataKind, ExperimentConfig, Method, SolverMethod};
+use msfm_data::TargetSet;
+use msfm_flow::tensor::matrix;
+
+use crate::config::{DataKind, ExperimentConfig, Method, SolverMethod, Split};
 use crate::error::TrainError;
 use crate::experiment::Experiment;
 use crate::network::VelocityNet;
+use crate::trainer::NORMALIZATION_FILE;
 
 /// Generated samples with what the figures need.
 #[derive(Clone, Debug, Serialize)]
@@ -26,6 +30,11 @@ pub struct Samples {
     pub trajectories: Vec<Vec<Vec<f64>>>,
     /// Terminal off-proxy error `‖Q_{i(z)}(z − x*_{i(z)})‖` of each sample.
     pub off_proxy: Vec<f64>,
+    /// Conditioned data: the split whose conditions were planned for.
+    pub split: Option<Split>,
+    /// Conditioned data: each plan decoded to raw units (denormalised, clipped to the action
+    /// bounds), in the order of the split's horizons.
+    pub decoded: Vec<Vec<f64>>,
 }
 
 /// Summary statistics of a set of errors.
@@ -76,6 +85,13 @@ pub struct Evaluation {
     pub analytic_residual_mean: Option<f64>,
     /// Field evaluations per sample.
     pub field_evaluations: usize,
+    /// Conditioned data: the split planned for.
+    pub split: Option<Split>,
+    /// Conditioned data: mean squared error of the decoded plans against the demonstrated
+    /// horizons, per coordinate, in raw units (Push-T: px²).
+    pub action_mse: Option<f64>,
+    /// The same in normalised units.
+    pub action_mse_normalized: Option<f64>,
 }
 
 /// A checkpoint ready to sample.
@@ -93,7 +109,21 @@ impl Policy {
     pub fn load(run_dir: &Path, which: Which, device: &Device) -> Result<Self, TrainError> {
         let config_path = checkpoint::checkpoint_dir(run_dir, which).join("config.toml");
         let config = ExperimentConfig::load(&config_path, &[])?;
-        let experiment = Experiment::build(&config)?;
+        let experiment = Experiment::build(&config, Some(run_dir))?;
+        if let Some(demos) = &experiment.demonstrations {
+            // Sampling must decode with the normalisation the network was trained under.
+            let path = checkpoint::checkpoint_dir(run_dir, which).join(NORMALIZATION_FILE);
+            let text = std::fs::read_to_string(&path).map_err(|e| TrainError::io(&path, e))?;
+            let saved: msfm_data::Normalization = serde_json::from_str(&text)
+                .map_err(|e| TrainError::Checkpoint { path: path.clone(), message: e.to_string() })?;
+            if saved != demos.normalization {
+                return Err(TrainError::Checkpoint {
+                    path,
+                    message: "differs from the normalisation of the data now under the data root: the data changed since training"
+                        .into(),
+                });
+            }
+        }
         let template = experiment.init_network(device, config.experiment.seed)?;
         let loaded = checkpoint::load(run_dir, which, template, None)?;
         // The best checkpoint stores the evaluation weights as its model; `last` keeps the EMA
@@ -116,15 +146,35 @@ impl Policy {
         Ok(Solver::new(rule, steps, grid)?)
     }
 
-    /// Draws `count` sources with `seed` and integrates them; keeps `keep` trajectories.
-    pub fn sample(&self, count: usize, seed: u64, solver: &Solver, keep: usize) -> Result<Samples, TrainError> {
+    /// Draws `count` sources with `seed` and integrates them; keeps `keep` trajectories. For
+    /// conditioned data the plans are for the first `count` horizons of `sample.split`, each
+    /// with its own observed condition (the default split, unless `split` overrides it).
+    pub fn sample(
+        &self,
+        count: usize,
+        seed: u64,
+        solver: &Solver,
+        keep: usize,
+        split: Option<Split>,
+    ) -> Result<Samples, TrainError> {
         let exp = &self.experiment;
         let n = exp.dim();
+        let (count, conditions, split) = match &exp.demonstrations {
+            Some(demos) => {
+                let split = split.unwrap_or(exp.config.sample.split);
+                let rows = &demos.rows(split).normalized;
+                let count = count.min(rows.len());
+                (count, Some(rows.conditions[..count * rows.cond_dim].to_vec()), Some(split))
+            }
+            None => (count, None, None),
+        };
+        let cond_dim = exp.targets.cond_dim;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let x0 = exp.prior.sample(&mut rng, count);
-        let network = self.network.planner(n, None, &self.device);
+        let cond_tensor = conditions.as_ref().map(|c| matrix(c, count, cond_dim, &self.device));
+        let network = self.network.planner(n, cond_tensor, &self.device);
         let field: Box<dyn VelocityField + '_> = match exp.config.experiment.method {
-            Method::Msfm => Box::new(ManifoldStableField::new(network, &exp.geometry, exp.schedule, None)),
+            Method::Msfm => Box::new(ManifoldStableField::new(network, &exp.geometry, exp.schedule, conditions.clone())),
             Method::Fm => Box::new(FlowMatchingField::new(network)),
         };
         let keep = keep.min(count);
@@ -134,8 +184,19 @@ impl Policy {
                 traj.push(x[k * n..(k + 1) * n].to_vec());
             }
         })?;
-        let off_proxy = exp.geometry.frames(&end, None)?.residual_norms();
-        Ok(Samples { points: end.chunks(n).map(<[f64]>::to_vec).collect(), trajectories, off_proxy })
+        let off_proxy = exp.geometry.frames(&end, conditions.as_deref())?.residual_norms();
+        let decoded = match &exp.demonstrations {
+            Some(demos) => {
+                let mut raw = end.clone();
+                demos.normalization.target.invert(&mut raw);
+                if let Some((low, high)) = demos.action_bounds {
+                    raw.iter_mut().for_each(|v| *v = v.clamp(low, high));
+                }
+                raw.chunks(n).map(<[f64]>::to_vec).collect()
+            }
+            None => Vec::new(),
+        };
+        Ok(Samples { points: end.chunks(n).map(<[f64]>::to_vec).collect(), trajectories, off_proxy, split, decoded })
     }
 
     /// Geometric metrics of `samples`.
@@ -154,6 +215,24 @@ impl Policy {
         let analytic = (exp.config.data.kind == DataKind::Ellipse).then(|| {
             samples.points.iter().map(|z| ellipse_residual(z)).sum::<f64>() / samples.points.len() as f64
         });
+        let (action_mse, action_mse_normalized) = match (&exp.demonstrations, samples.split) {
+            (Some(demos), Some(split)) => {
+                let rows = demos.rows(split);
+                let mse = |plans: &mut dyn Iterator<Item = &[f64]>, truth: &TargetSet| {
+                    let (mut total, mut values) = (0.0, 0usize);
+                    for (i, plan) in plans.enumerate() {
+                        total += plan.iter().zip(truth.target(i)).map(|(a, b)| (a - b).powi(2)).sum::<f64>();
+                        values += plan.len();
+                    }
+                    total / values.max(1) as f64
+                };
+                (
+                    Some(mse(&mut samples.decoded.iter().map(Vec::as_slice), &rows.raw)),
+                    Some(mse(&mut samples.points.iter().map(Vec::as_slice), &rows.normalized)),
+                )
+            }
+            _ => (None, None),
+        };
         Evaluation {
             method: exp.config.experiment.method,
             checkpoint: match self.which {
@@ -168,6 +247,9 @@ impl Policy {
             nearest_data_mean: nearest.iter().sum::<f64>() / nearest.len().max(1) as f64,
             analytic_residual_mean: analytic,
             field_evaluations: solver.steps * solver.method.evaluations(),
+            split: samples.split,
+            action_mse,
+            action_mse_normalized,
         }
     }
 }

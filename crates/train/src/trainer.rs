@@ -10,16 +10,22 @@ use burn::tensor::{Device, Tensor};
 use msfm_flow::tensor::{matrix, projectors};
 use msfm_flow::{TrainingPath, flow_matching_loss, normal_residual, parallel_loss};
 use msfm_geometry::Geometry;
+use msfm_data::TargetSet;
+use rand::seq::SliceRandom;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::checkpoint::{self, TrainerState, Which};
-use crate::config::{ExperimentConfig, Method};
+use crate::config::{BatchOrder, ExperimentConfig, Method};
 use crate::error::TrainError;
 use crate::experiment::Experiment;
 use crate::metrics::{MetricsLog, write_atomic};
 use crate::network::VelocityNet;
 use crate::optim::{clip_global_norm, learning_rate, update_ema};
+use crate::selection::DeviceSelection;
+
+/// The normalisation fitted on the training split, saved in the run and in every checkpoint.
+pub const NORMALIZATION_FILE: &str = "normalization.json";
 
 /// The validation stream is seeded apart from training so the set never depends on the run.
 const VALIDATION_SEED_SALT: u64 = 0x7a11_da7e_5eed_0001;
@@ -60,32 +66,99 @@ struct Batch {
     xt: Vec<f64>,
     t: Vec<f64>,
     ut: Vec<f64>,
+    conditions: Vec<f64>,
     projectors: Vec<f64>,
     normal: f64,
 }
 
-fn draw_batch(exp: &Experiment, rng: &mut ChaCha8Rng, rows: usize) -> Result<Batch, TrainError> {
+/// A regression batch of `rows` rows of `source`: sources, then the rows `pick` chooses, then
+/// times, all from `rng` in that order.
+fn draw_batch(
+    exp: &Experiment,
+    selection: Option<&(DeviceSelection, Device)>,
+    source: &TargetSet,
+    rows: usize,
+    rng: &mut ChaCha8Rng,
+    pick: impl FnOnce(&mut ChaCha8Rng) -> Vec<usize>,
+) -> Result<Batch, TrainError> {
     let n = exp.dim();
     let x0 = exp.prior.sample(rng, rows);
-    let index: Vec<usize> = (0..rows).map(|_| rng.random_range(0..exp.targets.len())).collect();
+    let index = pick(rng);
     let t_max = 1.0 - exp.config.train.t_gap;
     let t: Vec<f64> = (0..rows).map(|_| rng.random_range(0.0..t_max)).collect();
-    let x1: Vec<f64> = index.iter().flat_map(|&i| exp.targets.target(i).to_vec()).collect();
-    // Only the affine-compatible path needs the targets' own proxies.
+    let x1: Vec<f64> = index.iter().flat_map(|&i| source.target(i).to_vec()).collect();
+    let conditions: Vec<f64> = index.iter().flat_map(|&i| source.condition(i).to_vec()).collect();
+    // Only the affine-compatible path needs the targets' own proxies (training rows only).
     let target_projectors: Option<Vec<f64>> = matches!(exp.path, TrainingPath::AffineProxy)
         .then(|| index.iter().flat_map(|&i| exp.geometry.atlas.tangent_projector(i).to_vec()).collect());
     let path = exp.path.sample(&x0, &x1, &t, n, &exp.schedule, target_projectors.as_deref())?;
     let (projectors, normal) = match exp.config.experiment.method {
         Method::Msfm => {
-            // Algorithm 2: the geometry is evaluated at x_t with the sampling selector.
-            let frames = exp.geometry.frames(&path.xt, None)?;
+            // Algorithm 2: the geometry is evaluated at x_t (and the observed condition) with
+            // the sampling selector, never at the target.
+            let frames = match selection {
+                Some((search, device)) => {
+                    let active = search.select(&exp.geometry, &path.xt, &conditions, device)?;
+                    exp.geometry.frames_at(&path.xt, &active)
+                }
+                None => exp.geometry.frames(&path.xt, (source.cond_dim > 0).then_some(conditions.as_slice()))?,
+            };
             let alpha: Vec<f64> = t.iter().map(|&ti| exp.schedule.alpha(ti)).collect();
             let normal = normal_residual(&frames, &path.ut, &alpha).iter().sum::<f64>() / rows as f64;
             (frames.projectors, normal)
         }
         Method::Fm => (Vec::new(), 0.0),
     };
-    Ok(Batch { rows, xt: path.xt, t, ut: path.ut, projectors, normal })
+    Ok(Batch { rows, xt: path.xt, t, ut: path.ut, conditions, projectors, normal })
+}
+
+/// Rows of one training step under the config's batch order.
+struct BatchIndices {
+    order: BatchOrder,
+    rows: usize,
+    batch: usize,
+    seed: u64,
+    epoch: Option<(usize, Vec<usize>)>,
+}
+
+/// Seeds each epoch's permutation apart from the sources and times.
+const EPOCH_SEED_SALT: u64 = 0x0e90_c4ba_7c4e_5eed;
+
+impl BatchIndices {
+    /// Steps per epoch: `ceil(rows / batch)`.
+    fn steps_per_epoch(&self) -> usize {
+        self.rows.div_ceil(self.batch)
+    }
+
+    /// Rows in the batch of `step`.
+    fn rows_at(&self, step: usize) -> usize {
+        match self.order {
+            BatchOrder::Random => self.batch,
+            BatchOrder::Epochs => {
+                let within = step % self.steps_per_epoch();
+                ((within + 1) * self.batch).min(self.rows) - within * self.batch
+            }
+        }
+    }
+
+    fn at(&mut self, step: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
+        match self.order {
+            BatchOrder::Random => (0..self.batch).map(|_| rng.random_range(0..self.rows)).collect(),
+            BatchOrder::Epochs => {
+                let (epoch, within) = (step / self.steps_per_epoch(), step % self.steps_per_epoch());
+                if self.epoch.as_ref().is_none_or(|(e, _)| *e != epoch) {
+                    // A pure function of (seed, epoch), so a resumed run walks the same order.
+                    let mut epoch_rng = ChaCha8Rng::seed_from_u64(self.seed ^ EPOCH_SEED_SALT);
+                    epoch_rng.set_stream(epoch as u64);
+                    let mut order: Vec<usize> = (0..self.rows).collect();
+                    order.shuffle(&mut epoch_rng);
+                    self.epoch = Some((epoch, order));
+                }
+                let order = &self.epoch.as_ref().expect("set above").1;
+                order[within * self.batch..((within + 1) * self.batch).min(self.rows)].to_vec()
+            }
+        }
+    }
 }
 
 /// The loss on one batch: MSFM's parallel loss or FM's full loss, `[1]`.
@@ -94,7 +167,9 @@ fn batch_loss(exp: &Experiment, net: &VelocityNet, batch: &Batch, device: &Devic
     let xt = matrix(&batch.xt, batch.rows, n, device);
     let t = matrix(&batch.t, batch.rows, 1, device);
     let u = matrix(&batch.ut, batch.rows, n, device);
-    let w = net.forward(xt, t, None);
+    let cond_dim = exp.targets.cond_dim;
+    let cond = (cond_dim > 0).then(|| net.encode_condition(matrix(&batch.conditions, batch.rows, cond_dim, device)));
+    let w = net.forward(xt, t, cond);
     let weights = Tensor::<1>::full([batch.rows], 1.0 / batch.rows as f64, device);
     match exp.config.experiment.method {
         Method::Msfm => parallel_loss(projectors(&batch.projectors, batch.rows, n, device), w, u, weights),
@@ -133,7 +208,6 @@ pub fn train(
     until_step: Option<usize>,
     observer: &mut dyn TrainObserver,
 ) -> Result<TrainOutcome, TrainError> {
-    let exp = Experiment::build(config)?;
     let ad = device.clone().autodiff();
     let train_cfg = &config.train;
     let method = config.experiment.method;
@@ -147,6 +221,13 @@ pub fn train(
         });
     }
     write_atomic(&run_dir.join("config.toml"), config_toml.as_bytes())?;
+    let exp = Experiment::build(config, Some(run_dir))?;
+    let mut run_files = vec![("config.toml", config_toml.clone())];
+    if let Some(demos) = &exp.demonstrations {
+        let json = serde_json::to_string_pretty(&demos.normalization).unwrap_or_default();
+        write_atomic(&run_dir.join(NORMALIZATION_FILE), json.as_bytes())?;
+        run_files.push((NORMALIZATION_FILE, json));
+    }
 
     let mut model = exp.init_network(&ad, config.experiment.seed)?;
     let mut ema = (train_cfg.ema_decay > 0.0).then(|| model.valid());
@@ -178,15 +259,33 @@ pub fn train(
     let log = MetricsLog::open(&run_dir.join("metrics.jsonl"), resume.then_some(state.step))?;
 
     let mut val_rng = ChaCha8Rng::seed_from_u64(config.experiment.seed ^ VALIDATION_SEED_SALT);
-    let validation = draw_batch(&exp, &mut val_rng, train_cfg.val_size)?;
+    let selection = match method {
+        Method::Msfm => DeviceSelection::new(&exp.geometry, device).map(|s| (s, device.clone())),
+        Method::Fm => None,
+    };
+    let val_rows = exp.validation_rows();
+    let validation = draw_batch(&exp, selection.as_ref(), val_rows, train_cfg.val_size, &mut val_rng, |r| {
+        (0..train_cfg.val_size).map(|_| r.random_range(0..val_rows.len())).collect()
+    })?;
+    let mut indices = BatchIndices {
+        order: train_cfg.batches,
+        rows: exp.targets.len(),
+        batch: train_cfg.batch_size,
+        seed: config.experiment.seed,
+        epoch: None,
+    };
 
     let stop_at = until_step.unwrap_or(train_cfg.steps).min(train_cfg.steps);
+    // Wall time of this call (a resumed run starts counting again).
+    let started = std::time::Instant::now();
+    let first_step = state.step;
     let mut window: Option<Tensor<1>> = None;
     let (mut window_normal, mut window_grad, mut window_len) = (0.0, 0.0, 0usize);
     let mut summary = String::new();
     let mut saved_at = state.step;
     while state.step < stop_at && !state.stopped_early {
-        let batch = draw_batch(&exp, &mut rng, train_cfg.batch_size)?;
+        let step = state.step;
+        let batch = draw_batch(&exp, selection.as_ref(), &exp.targets, indices.rows_at(step), &mut rng, |r| indices.at(step, r))?;
         let loss = batch_loss(&exp, &model, &batch, &ad);
         let detached = loss.clone().detach().inner();
         window = Some(match window.take() {
@@ -228,7 +327,7 @@ pub fn train(
         if validate_now {
             let eval_net = ema.clone().unwrap_or_else(|| model.valid());
             let value = batch_loss(&exp, &eval_net, &validation, device).into_scalar::<f64>();
-            let fields: Vec<(&str, f64)> = match method {
+            let mut fields: Vec<(&str, f64)> = match method {
                 Method::Msfm => vec![
                     ("val_parallel", value),
                     ("val_normal", validation.normal),
@@ -236,18 +335,21 @@ pub fn train(
                 ],
                 Method::Fm => vec![("val_loss", value)],
             };
+            if train_cfg.batches == BatchOrder::Epochs {
+                fields.push(("epoch", (state.step / indices.steps_per_epoch()) as f64));
+            }
             log.record(state.step, "val", &fields)?;
             if state.best_metric.is_none_or(|best| value < best) {
                 state.best_metric = Some(value);
                 state.best_step = state.step;
                 state.rng_word_pos = rng.get_word_pos().to_string();
-                checkpoint::save(run_dir, Which::Best, &eval_net, None, None, &state, &config_toml)?;
+                checkpoint::save(run_dir, Which::Best, &eval_net, None, None, &state, &run_files)?;
             }
             if train_cfg.patience_steps > 0 && state.step - state.best_step >= train_cfg.patience_steps {
                 state.stopped_early = true;
             }
             state.rng_word_pos = rng.get_word_pos().to_string();
-            checkpoint::save(run_dir, Which::Last, &model, ema.as_ref(), Some(&optim), &state, &config_toml)?;
+            checkpoint::save(run_dir, Which::Last, &model, ema.as_ref(), Some(&optim), &state, &run_files)?;
             saved_at = state.step;
         }
         observer.step(state.step, train_cfg.steps, &summary);
@@ -255,8 +357,16 @@ pub fn train(
     if saved_at != state.step {
         // Paused between validations: leave a checkpoint to resume from.
         state.rng_word_pos = rng.get_word_pos().to_string();
-        checkpoint::save(run_dir, Which::Last, &model, ema.as_ref(), Some(&optim), &state, &config_toml)?;
+        checkpoint::save(run_dir, Which::Last, &model, ema.as_ref(), Some(&optim), &state, &run_files)?;
     }
+    // Wall time is kept out of metrics.jsonl, which must not depend on the machine.
+    let seconds = started.elapsed().as_secs_f64();
+    let timing = serde_json::json!({
+        "steps_this_call": state.step - first_step,
+        "seconds": seconds,
+        "steps_per_second": (state.step - first_step) as f64 / seconds,
+    });
+    write_atomic(&run_dir.join("timing.json"), timing.to_string().as_bytes())?;
     Ok(TrainOutcome {
         steps: state.step,
         best_step: state.best_step,

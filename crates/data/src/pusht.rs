@@ -1,0 +1,290 @@
+//! The Push-T replay dataset (`pusht_cchi_v7_replay.zarr`, zarr v2 with Blosc chunks): states,
+//! absolute pusher-target actions and episode ends, the episode split, and the complete
+//! 8-step action horizons with their conditions.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use zarrs::array::Array;
+use zarrs::filesystem::FilesystemStore;
+
+use crate::error::DataError;
+use crate::targets::TargetSet;
+
+/// Width of a recorded state: agent x, agent y, block x, block y, block angle.
+pub const STATE_DIM: usize = 5;
+/// Width of an action: the absolute pusher target (x, y).
+pub const ACTION_DIM: usize = 2;
+/// Width of the policy condition `(p_a, p_b, cos θ_b, sin θ_b)`.
+pub const COND_DIM: usize = 6;
+
+/// The replay arrays, in memory (the low-dimensional arrays are about 0.6 MB).
+#[derive(Clone, Debug, PartialEq)]
+pub struct PushtReplay {
+    /// `steps × 5` states.
+    pub states: Vec<f32>,
+    /// `steps × 2` actions.
+    pub actions: Vec<f32>,
+    /// Exclusive end step of each episode, increasing, the last equal to the step count.
+    pub episode_ends: Vec<usize>,
+}
+
+fn format_error(path: &Path, what: impl Into<String>) -> DataError {
+    DataError::Format { path: path.to_path_buf(), message: what.into() }
+}
+
+/// The `.zarray` fields the loader relies on, checked before any chunk is read.
+#[derive(Deserialize)]
+struct ArrayHeader {
+    shape: Vec<u64>,
+    dtype: String,
+    order: String,
+    zarr_format: u32,
+}
+
+fn check_header(root: &Path, name: &str, dtype: &str, width: Option<u64>) -> Result<Vec<u64>, DataError> {
+    let path = root.join(name).join(".zarray");
+    let text = std::fs::read_to_string(&path)
+        .map_err(|e| format_error(&path, format!("array {name} is missing or unreadable: {e}")))?;
+    let header: ArrayHeader =
+        serde_json::from_str(&text).map_err(|e| format_error(&path, format!("array {name}: bad metadata: {e}")))?;
+    if header.zarr_format != 2 || header.order != "C" {
+        return Err(format_error(&path, format!("array {name}: expected zarr v2 in C order")));
+    }
+    if header.dtype != dtype {
+        return Err(format_error(&path, format!("array {name}: dtype = {:?}, expected {dtype:?}", header.dtype)));
+    }
+    let rank_ok = match width {
+        Some(w) => header.shape.len() == 2 && header.shape[1] == w,
+        None => header.shape.len() == 1,
+    };
+    if !rank_ok {
+        let expected = width.map_or("[N]".to_string(), |w| format!("[N, {w}]"));
+        return Err(format_error(&path, format!("array {name}: shape = {:?}, expected {expected}", header.shape)));
+    }
+    Ok(header.shape)
+}
+
+/// Reads a whole array chunk by chunk, so a missing or corrupt chunk is reported by its key.
+fn read_array<T>(store: &Arc<FilesystemStore>, root: &Path, name: &str) -> Result<Vec<T>, DataError>
+where
+    T: Copy + zarrs::array::ElementOwned,
+    Vec<T>: zarrs::array::FromArrayBytes,
+{
+    let array = Array::open(store.clone(), &format!("/{name}"))
+        .map_err(|e| format_error(&root.join(name), format!("array {name}: cannot open: {e}")))?;
+    let grid = array.chunk_grid_shape().to_vec();
+    let mut values = Vec::new();
+    for chunk in 0..grid[0] {
+        let mut indices = vec![0u64; grid.len()];
+        indices[0] = chunk;
+        let key = array.chunk_key(&indices);
+        let chunk_path = root.join(key.as_str());
+        let stored: Option<Vec<T>> = array
+            .retrieve_chunk_if_exists(&indices)
+            .map_err(|e| format_error(&chunk_path, format!("array {name}, chunk {chunk}: {e}")))?;
+        let stored = stored.ok_or_else(|| format_error(&chunk_path, format!("array {name}, chunk {chunk} is missing")))?;
+        // Edge chunks are stored whole; keep the rows inside the array.
+        let bounded = array
+            .chunk_subset_bounded(&indices)
+            .map_err(|e| format_error(&chunk_path, format!("array {name}, chunk {chunk}: {e}")))?;
+        let kept = bounded.num_elements_usize();
+        values.extend_from_slice(&stored[..kept]);
+    }
+    Ok(values)
+}
+
+impl PushtReplay {
+    /// Reads `data/state`, `data/action` and `meta/episode_ends` from the zarr directory at
+    /// `path` and validates their shapes, dtypes and the episode ends.
+    pub fn open(path: &Path) -> Result<Self, DataError> {
+        if !path.is_dir() {
+            return Err(DataError::Io {
+                path: path.to_path_buf(),
+                message: "no such directory (download pusht.zip and unpack it under the data root, see data/README.md)"
+                    .into(),
+            });
+        }
+        let state_shape = check_header(path, "data/state", "<f4", Some(STATE_DIM as u64))?;
+        let action_shape = check_header(path, "data/action", "<f4", Some(ACTION_DIM as u64))?;
+        let ends_shape = check_header(path, "meta/episode_ends", "<i8", None)?;
+        if state_shape[0] != action_shape[0] {
+            return Err(format_error(
+                &path.join("data/action"),
+                format!("data/action has {} rows but data/state has {}", action_shape[0], state_shape[0]),
+            ));
+        }
+        let store = Arc::new(
+            FilesystemStore::new(path).map_err(|e| DataError::Io { path: path.to_path_buf(), message: e.to_string() })?,
+        );
+        let states: Vec<f32> = read_array(&store, path, "data/state")?;
+        let actions: Vec<f32> = read_array(&store, path, "data/action")?;
+        let ends: Vec<i64> = read_array(&store, path, "meta/episode_ends")?;
+        let steps = state_shape[0] as usize;
+        debug_assert_eq!(ends.len() as u64, ends_shape[0]);
+        let ends_path = path.join("meta/episode_ends");
+        let mut previous = 0i64;
+        for (e, &end) in ends.iter().enumerate() {
+            if end <= previous || end as usize > steps {
+                return Err(format_error(
+                    &ends_path,
+                    format!("episode_ends[{e}] = {end}: ends must increase strictly and stay within the {steps} steps"),
+                ));
+            }
+            previous = end;
+        }
+        if previous as usize != steps {
+            return Err(format_error(&ends_path, format!("the last episode ends at {previous}, but there are {steps} steps")));
+        }
+        if let Some(i) = states.iter().chain(&actions).position(|v| !v.is_finite()) {
+            return Err(format_error(path, format!("non-finite value at flat index {i} of data/state or data/action")));
+        }
+        Ok(Self { states, actions, episode_ends: ends.into_iter().map(|e| e as usize).collect() })
+    }
+
+    /// Number of episodes.
+    pub fn episodes(&self) -> usize {
+        self.episode_ends.len()
+    }
+
+    /// Steps `[start, end)` of episode `e`.
+    pub fn episode_range(&self, e: usize) -> std::ops::Range<usize> {
+        let start = if e == 0 { 0 } else { self.episode_ends[e - 1] };
+        start..self.episode_ends[e]
+    }
+
+    /// `(p_a,x, p_a,y, p_b,x, p_b,y, cos θ_b, sin θ_b)` of step `t`.
+    pub fn condition(&self, t: usize) -> [f64; COND_DIM] {
+        let s = &self.states[t * STATE_DIM..(t + 1) * STATE_DIM];
+        let angle = f64::from(s[4]);
+        [f64::from(s[0]), f64::from(s[1]), f64::from(s[2]), f64::from(s[3]), angle.cos(), angle.sin()]
+    }
+
+    /// The complete horizons of `episodes`: for every step `t` with `horizon` actions left in its
+    /// episode, the condition of `state[t]` and the target `action[t..t + horizon]` (flattened
+    /// step by step). Incomplete horizons at episode ends are dropped. Raw (unnormalised) values.
+    pub fn horizons(&self, episodes: &[usize], horizon: usize) -> Horizons {
+        let mut set = TargetSet { dim: horizon * ACTION_DIM, targets: Vec::new(), conditions: Vec::new(), cond_dim: COND_DIM };
+        let mut steps = Vec::new();
+        let mut dropped = 0;
+        for &e in episodes {
+            let range = self.episode_range(e);
+            for t in range.clone() {
+                if t + horizon > range.end {
+                    dropped += 1;
+                    continue;
+                }
+                set.conditions.extend(self.condition(t));
+                set.targets.extend(self.actions[t * ACTION_DIM..(t + horizon) * ACTION_DIM].iter().map(|&v| f64::from(v)));
+                steps.push(t);
+            }
+        }
+        Horizons { set, steps, dropped }
+    }
+}
+
+/// Complete horizons of some episodes.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Horizons {
+    /// Targets (`horizon × 2`) and conditions (6).
+    pub set: TargetSet,
+    /// The step each sample starts at.
+    pub steps: Vec<usize>,
+    /// Steps whose horizon would cross the episode end.
+    pub dropped: usize,
+}
+
+/// Episode indices of the train / validation / test splits.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EpisodeSplit {
+    /// Training episodes.
+    pub train: Vec<usize>,
+    /// Validation episodes (checkpoint selection).
+    pub val: Vec<usize>,
+    /// Held-out test episodes.
+    pub test: Vec<usize>,
+}
+
+impl EpisodeSplit {
+    /// Reads `train`, `val` and `test` from a split file such as `split_episodes.json`, and
+    /// checks they are disjoint indices below `episodes`.
+    pub fn from_file(path: &Path, episodes: usize) -> Result<Self, DataError> {
+        let text = std::fs::read_to_string(path).map_err(|e| DataError::Io { path: path.to_path_buf(), message: e.to_string() })?;
+        let split: Self = serde_json::from_str(&text).map_err(|e| format_error(path, format!("not a split file: {e}")))?;
+        split.check(episodes).map_err(|m| format_error(path, m))?;
+        Ok(split)
+    }
+
+    /// A seeded random split with `val` and `test` episodes; the rest train.
+    pub fn random(episodes: usize, val: usize, test: usize, seed: u64) -> Result<Self, DataError> {
+        if val + test >= episodes {
+            return Err(DataError::Invalid {
+                field: "data.split",
+                value: format!("val {val} + test {test}"),
+                reason: "must leave at least one training episode",
+            });
+        }
+        let mut order: Vec<usize> = (0..episodes).collect();
+        order.shuffle(&mut ChaCha8Rng::seed_from_u64(seed));
+        let sorted = |s: &[usize]| {
+            let mut v = s.to_vec();
+            v.sort_unstable();
+            v
+        };
+        Ok(Self { val: sorted(&order[..val]), test: sorted(&order[val..val + test]), train: sorted(&order[val + test..]) })
+    }
+
+    fn check(&self, episodes: usize) -> Result<(), String> {
+        let mut seen = vec![false; episodes];
+        for (name, list) in [("train", &self.train), ("val", &self.val), ("test", &self.test)] {
+            if list.is_empty() {
+                return Err(format!("split {name} is empty"));
+            }
+            for &e in list {
+                if e >= episodes {
+                    return Err(format!("split {name} names episode {e}, but there are {episodes}"));
+                }
+                if std::mem::replace(&mut seen[e], true) {
+                    return Err(format!("episode {e} appears twice ({name})"));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Where the Push-T files live under a data root.
+pub fn replay_path(data_root: &Path) -> PathBuf {
+    data_root.join("pusht").join("pusht_cchi_v7_replay.zarr")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn random_splits_are_seeded_disjoint_and_complete() {
+        let a = EpisodeSplit::random(206, 21, 21, 3).unwrap();
+        assert_eq!(a, EpisodeSplit::random(206, 21, 21, 3).unwrap());
+        assert_ne!(a, EpisodeSplit::random(206, 21, 21, 4).unwrap());
+        assert_eq!((a.train.len(), a.val.len(), a.test.len()), (164, 21, 21));
+        a.check(206).unwrap();
+        assert!(EpisodeSplit::random(10, 5, 5, 0).is_err());
+    }
+
+    #[test]
+    fn split_files_with_overlaps_or_bad_indices_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("split.json");
+        std::fs::write(&path, r#"{"train": [0, 1], "val": [2], "test": [1]}"#).unwrap();
+        let err = EpisodeSplit::from_file(&path, 4).unwrap_err().to_string();
+        assert!(err.contains("split.json") && err.contains("episode 1 appears twice"), "{err}");
+        std::fs::write(&path, r#"{"train": [0, 9], "val": [2], "test": [3]}"#).unwrap();
+        let err = EpisodeSplit::from_file(&path, 4).unwrap_err().to_string();
+        assert!(err.contains("episode 9"), "{err}");
+    }
+}
