@@ -1,5 +1,5 @@
-//! Repository automation: `cargo xtask ci` (exactly what CI runs) and `cargo xtask ellipse`
-//! (the ellipse experiment end to end: MSFM, the FM baseline, and their figures).
+//! Repository automation: `cargo xtask ci` (exactly what CI runs), `cargo xtask ellipse` and
+//! `cargo xtask pusht` (an experiment end to end: MSFM, the FM baseline, and their figures).
 
 use std::process::{Command, ExitCode};
 
@@ -15,10 +15,11 @@ fn msfm(args: &[&str]) -> Result<(), String> {
     run("cargo", &full)
 }
 
-fn ellipse() -> Result<(), String> {
+/// Trains and reports `configs/<experiment>_{msfm,fm}.toml` into `runs/`.
+fn experiment(name: &str) -> Result<(), String> {
     for method in ["msfm", "fm"] {
-        let config = format!("configs/ellipse_{method}.toml");
-        let run_dir = format!("runs/ellipse_{method}");
+        let config = format!("configs/{name}_{method}.toml");
+        let run_dir = format!("runs/{name}_{method}");
         msfm(&["train", "--config", &config, "--run-dir", &run_dir])?;
         msfm(&["report", "--run", &run_dir])?;
     }
@@ -29,8 +30,8 @@ fn main() -> ExitCode {
     let task = std::env::args().nth(1).unwrap_or_default();
     let result = match task.as_str() {
         "ci" => run("bash", &[".ci/run"]),
-        "ellipse" => ellipse(),
-        _ => Err(format!("unknown task {task:?}; tasks: ci, ellipse")),
+        "ellipse" | "pusht" => experiment(&task),
+        _ => Err(format!("unknown task {task:?}; tasks: ci, ellipse, pusht")),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -23,7 +23,11 @@ fn pairs(value: &Value) -> Vec<(f64, f64)> {
         .unwrap_or_default()
 }
 
-/// Writes `figures/losses.png`, `figures/trajectories.png` and `figures/terminal_errors.png`.
+/// Plans drawn in `plans.png`.
+const PLANS_SHOWN: usize = 48;
+
+/// Writes `figures/losses.png`, `figures/terminal_errors.png`, and `figures/trajectories.png`
+/// (2-D states) or `figures/plans.png` (decoded demonstration plans).
 pub fn write(run: &Path) -> Result<()> {
     let metrics_path = run.join("metrics.jsonl");
     let text = std::fs::read_to_string(&metrics_path)
@@ -73,6 +77,24 @@ pub fn write(run: &Path) -> Result<()> {
             samples["trajectories"].as_array().map(|a| a.iter().map(pairs).collect()).unwrap_or_default();
         let title = format!("{} sampling trajectories", config.experiment.name);
         trajectories_2d(&figures.join("trajectories.png"), &title, &data, &trajectories, &pairs(&samples["points"]))?;
+    }
+    if let (Some(demos), Some(plans)) = (&experiment.demonstrations, samples["decoded"].as_array()) {
+        // Plans are horizons of 2-D pusher targets: draw each as a path, over the demonstrated
+        // targets of the same horizons.
+        let split = serde_json::from_value(samples["split"].clone()).unwrap_or(config.sample.split);
+        let shown = plans.len().min(PLANS_SHOWN);
+        let truth = &demos.rows(split).raw;
+        let demonstrated: Vec<(f64, f64)> =
+            (0..shown).flat_map(|i| truth.target(i).chunks(2).map(|p| (p[0], p[1])).collect::<Vec<_>>()).collect();
+        let paths: Vec<Vec<(f64, f64)>> = plans[..shown]
+            .iter()
+            .map(|p| {
+                let values: Vec<f64> = p.as_array().map(|a| a.iter().filter_map(Value::as_f64).collect()).unwrap_or_default();
+                values.chunks(2).map(|xy| (xy[0], xy[1])).collect()
+            })
+            .collect();
+        let title = format!("{}: {shown} decoded plans (lines) and their demonstrations (dots), px", config.experiment.name);
+        trajectories_2d(&figures.join("plans.png"), &title, &demonstrated, &paths, &[])?;
     }
     let errors: Vec<f64> = samples["off_proxy"]
         .as_array()
