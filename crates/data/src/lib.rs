@@ -4,6 +4,7 @@ mod ellipse;
 mod error;
 mod normalize;
 pub mod pusht;
+pub mod robomimic;
 mod targets;
 
 pub use ellipse::EllipseConfig;

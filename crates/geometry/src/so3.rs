@@ -119,9 +119,60 @@ pub fn logmap(r: &Mat3, s: &Mat3) -> Mat3 {
     r * log_rotation(&(r.transpose() * s))
 }
 
-/// Geodesic distance `‖log(R₀ᵀR₁)‖_F / √2`, the rotation angle between the two rotations.
+/// Geodesic distance `‖log(R₀ᵀR₁)‖_F / √2`, the rotation angle between the two rotations, as
+/// `atan2(sin θ, cos θ)` from the skew and trace parts of `D = R₀ᵀR₁`: unlike `acos` of the
+/// trace, it resolves angles of 1e-8 from matrices accurate to 1e-8.
 pub fn geodesic_angle(r0: &Mat3, r1: &Mat3) -> f64 {
-    vee(&log_rotation(&(r0.transpose() * r1))).norm()
+    let d = r0.transpose() * r1;
+    vee(&d).norm().atan2((d.trace() - 1.0) * 0.5)
+}
+
+/// The rotation vector (axis · angle, angle in `[0, π]`) of a rotation matrix, through its unit
+/// quaternion by Shepperd's method, which stays well conditioned at angles near π (where
+/// the skew part of `R` vanishes).
+pub fn rotation_vector(r: &Mat3) -> Vector3<f64> {
+    let trace = r.trace();
+    let diagonal = [r[(0, 0)], r[(1, 1)], r[(2, 2)]];
+    // (w, x, y, z) from the largest of 1 + tr, 1 + 2R_ii − tr.
+    let (w, x, y, z) = if trace >= diagonal.iter().copied().fold(f64::NEG_INFINITY, f64::max) {
+        let s = (1.0 + trace).sqrt() * 2.0;
+        (0.25 * s, (r[(2, 1)] - r[(1, 2)]) / s, (r[(0, 2)] - r[(2, 0)]) / s, (r[(1, 0)] - r[(0, 1)]) / s)
+    } else if diagonal[0] >= diagonal[1] && diagonal[0] >= diagonal[2] {
+        let s = (1.0 + 2.0 * diagonal[0] - trace).sqrt() * 2.0;
+        ((r[(2, 1)] - r[(1, 2)]) / s, 0.25 * s, (r[(0, 1)] + r[(1, 0)]) / s, (r[(0, 2)] + r[(2, 0)]) / s)
+    } else if diagonal[1] >= diagonal[2] {
+        let s = (1.0 + 2.0 * diagonal[1] - trace).sqrt() * 2.0;
+        ((r[(0, 2)] - r[(2, 0)]) / s, (r[(0, 1)] + r[(1, 0)]) / s, 0.25 * s, (r[(1, 2)] + r[(2, 1)]) / s)
+    } else {
+        let s = (1.0 + 2.0 * diagonal[2] - trace).sqrt() * 2.0;
+        ((r[(1, 0)] - r[(0, 1)]) / s, (r[(0, 2)] + r[(2, 0)]) / s, (r[(1, 2)] + r[(2, 1)]) / s, 0.25 * s)
+    };
+    // q and −q are the same rotation; w ≥ 0 gives the angle in [0, π].
+    let sign = if w < 0.0 { -1.0 } else { 1.0 };
+    let v = Vector3::new(x, y, z) * sign;
+    let norm = v.norm();
+    if norm < SMALL_ANGLE {
+        return v * 2.0;
+    }
+    v * (2.0 * norm.atan2(w * sign) / norm)
+}
+
+/// The rotation matrix of a unit quaternion given as `(x, y, z, w)` (robosuite's order).
+pub fn quaternion_xyzw_to_matrix(q: &[f64; 4]) -> Mat3 {
+    let [x, y, z, w] = *q;
+    let n = (x * x + y * y + z * z + w * w).sqrt();
+    let (x, y, z, w) = (x / n, y / n, z / n, w / n);
+    Mat3::new(
+        1.0 - 2.0 * (y * y + z * z),
+        2.0 * (x * y - z * w),
+        2.0 * (x * z + y * w),
+        2.0 * (x * y + z * w),
+        1.0 - 2.0 * (x * x + z * z),
+        2.0 * (y * z - x * w),
+        2.0 * (x * z - y * w),
+        2.0 * (y * z + x * w),
+        1.0 - 2.0 * (x * x + y * y),
+    )
 }
 
 /// The Appendix A tubular path from an ambient source `X₀` to a target rotation `R₁`.
@@ -242,7 +293,31 @@ mod tests {
         }
     }
 
+    #[test]
+    fn rotation_vectors_near_pi_and_quaternions_round_trip() {
+        for (axis, angle) in [(Vector3::new(1.0, 1.0, 0.0).normalize(), 3.09), (Vector3::z(), std::f64::consts::PI - 1e-9)] {
+            let r = exp_skew(&hat(&(axis * angle)));
+            let back = exp_skew(&hat(&rotation_vector(&r)));
+            assert!((back - r).norm() < 1e-12, "{back} vs {r}");
+            assert!((rotation_vector(&r).norm() - angle).abs() < 1e-9);
+        }
+        // Rz(−90°) as robosuite's xyzw quaternion.
+        let h = std::f64::consts::FRAC_1_SQRT_2;
+        let c = quaternion_xyzw_to_matrix(&[0.0, 0.0, -h, h]);
+        assert!((c - Mat3::new(0.0, 1.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 1.0)).norm() < 1e-15);
+        // A 1e-8 rad rotation is resolved, not rounded to ~1e-4 as acos of the trace would be.
+        let tiny = exp_skew(&hat(&Vector3::new(1e-8, 0.0, 0.0)));
+        assert!((geodesic_angle(&Mat3::identity(), &tiny) - 1e-8).abs() < 1e-15);
+    }
+
     proptest! {
+        #[test]
+        fn rotation_vector_inverts_the_exponential(w in proptest::array::uniform3(-1.8f64..1.8)) {
+            let r = exp_skew(&hat(&Vector3::from(w)));
+            let back = exp_skew(&hat(&rotation_vector(&r)));
+            prop_assert!((back - r).norm() < 1e-10);
+        }
+
         #[test]
         fn projection_is_rotation_and_idempotent(x in matrix()) {
             let r = projx(&x).unwrap();
