@@ -322,3 +322,63 @@ impl RobomimicFile {
 pub fn square_obs_keys() -> Vec<(String, usize)> {
     SQUARE_OBS_KEYS.iter().map(|(k, w)| (k.to_string(), *w)).collect()
 }
+
+/// One sample per (demo, anchor step): the `horizon × 13` tokens, their mask, the anchor and
+/// the condition `[o_{k−1}, o_k]` (the first step repeats itself).
+#[derive(Clone, Debug)]
+pub struct TokenSamples {
+    /// Tokens (`horizon × 13` per row) and conditions (`2 · obs_dim`).
+    pub set: crate::TargetSet,
+    /// `horizon` flags per row: false for padding past the episode end.
+    pub mask: Vec<bool>,
+    /// The anchor of each row (decoding needs it).
+    pub anchors: Vec<Anchor>,
+    /// Which demo (index into the list given) and step each row anchors at.
+    pub origin: Vec<(usize, usize)>,
+}
+
+/// The anchor at step `k` of a demo: its grip-site pose.
+pub fn anchor_at(demo: &Demo, k: usize) -> Anchor {
+    let (position, rotation) = demo.site_pose(k);
+    Anchor { position, rotation }
+}
+
+/// `σ_p` from training demos: the root mean square, over every valid token of every anchor and
+/// the three axes, of the anchor-frame goal offset `R_aᵀ(p_h − p_a)` (metres), so that the
+/// scaled translation tokens have unit mean square, like the rotation and gripper entries.
+pub fn sigma_p_rule(demos: &[&Demo], horizon: usize) -> f64 {
+    let (mut sum, mut count) = (0.0, 0usize);
+    for demo in demos {
+        let goals = absolute_goals(demo);
+        for k in 0..demo.len() {
+            let anchor = anchor_at(demo, k);
+            for goal in &goals[k..(k + horizon).min(goals.len())] {
+                sum += (anchor.rotation.transpose() * (goal.position - anchor.position)).norm_squared();
+                count += 3;
+            }
+        }
+    }
+    (sum / count.max(1) as f64).sqrt()
+}
+
+/// The token samples of `demos` with `horizon` tokens each and translation scale `sigma_p`.
+pub fn token_samples(demos: &[&Demo], horizon: usize, sigma_p: f64) -> TokenSamples {
+    let obs_dim = demos.first().map_or(0, |d| d.observations.len() / d.len().max(1));
+    let mut set = crate::TargetSet { dim: horizon * TOKEN_DIM, targets: Vec::new(), conditions: Vec::new(), cond_dim: 2 * obs_dim };
+    let (mut mask, mut anchors, mut origin) = (Vec::new(), Vec::new(), Vec::new());
+    for (d, demo) in demos.iter().enumerate() {
+        let goals = absolute_goals(demo);
+        for k in 0..demo.len() {
+            let anchor = anchor_at(demo, k);
+            let (values, valid) = tokens(&goals, &anchor, k, horizon, sigma_p);
+            set.targets.extend(values);
+            let previous = k.saturating_sub(1);
+            set.conditions.extend_from_slice(&demo.observations[previous * obs_dim..(previous + 1) * obs_dim]);
+            set.conditions.extend_from_slice(&demo.observations[k * obs_dim..(k + 1) * obs_dim]);
+            mask.extend(valid);
+            anchors.push(anchor);
+            origin.push((d, k));
+        }
+    }
+    TokenSamples { set, mask, anchors, origin }
+}

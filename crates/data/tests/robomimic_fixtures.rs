@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use msfm_data::robomimic::{Anchor, RobomimicFile, absolute_goals, decode_token, hand_to_site, square_obs_keys, tokens};
+use msfm_data::robomimic::{RobomimicFile, absolute_goals, anchor_at, decode_token, hand_to_site, square_obs_keys, tokens};
 use msfm_geometry::so3::{from_row_major, geodesic_angle, quaternion_xyzw_to_matrix, to_row_major};
 use serde_json::Value;
 
@@ -81,11 +81,10 @@ fn tokens_pad_with_a_mask_and_decode_back_to_the_goals() {
     let demo = &file.demos[0];
     let goals = absolute_goals(demo);
     let k = demo.len() - 10;
+    let anchor = anchor_at(demo, k);
+    // The anchor is the grip site: the hand quaternion corrected by C = Rz(−90°).
     let q: [f64; 4] = demo.eef_quat[4 * k..4 * k + 4].try_into().unwrap();
-    let anchor = Anchor {
-        position: nalgebra::Vector3::from_column_slice(&demo.eef_pos[3 * k..3 * k + 3]),
-        rotation: quaternion_xyzw_to_matrix(&q) * hand_to_site(),
-    };
+    assert!(geodesic_angle(&anchor.rotation, &(quaternion_xyzw_to_matrix(&q) * hand_to_site())) < 1e-15);
     let sigma_p = 0.106773;
     let (values, mask) = tokens(&goals, &anchor, k, 64, sigma_p);
     assert_eq!(values.len(), 64 * 13);
@@ -114,4 +113,33 @@ fn missing_and_unknown_keys_name_the_demo_and_key() {
     assert!(err.contains("data/demo_0/obs/robot0_eef_pos") && err.contains("shape"), "{err}");
     let err = RobomimicFile::open(Path::new("/nonexistent/square.hdf5"), &keys).unwrap_err().to_string();
     assert!(err.contains("/nonexistent/square.hdf5"), "{err}");
+}
+
+#[test]
+fn one_sample_per_timestep_with_stacked_conditions_and_a_training_sigma() {
+    let file = RobomimicFile::open(&fixture("square_ph_sim_fixture.hdf5"), &square_obs_keys()).unwrap();
+    let want = expected("square_ph_sim_fixture");
+    let train = file.masked("train").unwrap();
+    let sigma_p = msfm_data::robomimic::sigma_p_rule(&train, 64);
+    assert!(sigma_p > 0.005 && sigma_p < 0.5, "σ_p = {sigma_p} m");
+    let samples = msfm_data::robomimic::token_samples(&train, 64, sigma_p);
+    assert_eq!(samples.set.len() as u64, want["train_horizons"].as_u64().unwrap());
+    assert_eq!((samples.set.dim, samples.set.cond_dim), (64 * 13, 118));
+    // The first step's condition repeats its observation; later ones stack the previous one.
+    let first = samples.set.condition(0);
+    assert_eq!(first[..59], first[59..]);
+    assert_eq!(samples.set.condition(1)[..59], train[0].observations[..59]);
+    assert_eq!(samples.set.condition(1)[59..], train[0].observations[59..118]);
+    // Translation tokens have unit mean square over valid tokens, by the rule's definition.
+    let (mut sum, mut count) = (0.0, 0);
+    for (row, token_mask) in samples.mask.chunks(64).enumerate() {
+        for (j, valid) in token_mask.iter().enumerate() {
+            if *valid {
+                let t = &samples.set.target(row)[j * 13..j * 13 + 3];
+                sum += t.iter().map(|v| v * v).sum::<f64>();
+                count += 3;
+            }
+        }
+    }
+    assert!((sum / count as f64 - 1.0).abs() < 1e-9);
 }
