@@ -15,7 +15,7 @@ use crate::checkpoint::{self, TrainerState, Which};
 use msfm_data::TargetSet;
 use msfm_flow::tensor::matrix;
 
-use crate::config::{DataKind, ExperimentConfig, Method, SolverMethod, Split};
+use crate::config::{BatchOrder, DataKind, ExperimentConfig, Method, SolverMethod, Split};
 use crate::error::TrainError;
 use crate::experiment::Experiment;
 use crate::network::VelocityNet;
@@ -71,6 +71,8 @@ pub struct Evaluation {
     pub checkpoint: String,
     /// Its training step.
     pub checkpoint_step: usize,
+    /// With epoch batches: the epoch that step completes (`step / ceil(rows / batch)`).
+    pub checkpoint_epoch: Option<usize>,
     /// The selection metric's name and value at that step.
     pub select_metric: String,
     /// Value of the selection metric.
@@ -240,6 +242,8 @@ impl Policy {
                 Which::Last => "last".into(),
             },
             checkpoint_step: self.state.step,
+            checkpoint_epoch: (exp.config.train.batches == BatchOrder::Epochs)
+                .then(|| self.state.step / exp.targets.len().div_ceil(exp.config.train.batch_size)),
             select_metric: self.state.select_metric.clone(),
             select_value: self.state.best_metric,
             samples: samples.points.len(),
