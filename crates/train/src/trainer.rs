@@ -376,3 +376,36 @@ pub fn train(
         finished: state.step >= train_cfg.steps || state.stopped_early,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn epochs(rows: usize, batch: usize) -> BatchIndices {
+        BatchIndices { order: BatchOrder::Epochs, rows, batch, seed: 3, epoch: None }
+    }
+
+    #[test]
+    fn epoch_batches_cover_every_row_once_and_resume_identically() {
+        let (rows, batch) = (1_000, 64);
+        let mut walk = epochs(rows, batch);
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let spe = walk.steps_per_epoch();
+        assert_eq!(spe, 16);
+        let all: Vec<Vec<usize>> = (0..3 * spe).map(|s| walk.at(s, &mut rng)).collect();
+        for (s, b) in all.iter().enumerate() {
+            assert_eq!(b.len(), walk.rows_at(s));
+        }
+        for epoch in all.chunks(spe) {
+            let mut seen: Vec<usize> = epoch.iter().flatten().copied().collect();
+            seen.sort_unstable();
+            assert_eq!(seen, (0..rows).collect::<Vec<_>>());
+        }
+        assert_ne!(all[0], all[spe], "each epoch has its own order");
+        // A fresh walker (a resumed run) starting mid-epoch draws the same rows.
+        let mut resumed = epochs(rows, batch);
+        for s in 20..3 * spe {
+            assert_eq!(resumed.at(s, &mut rng), all[s]);
+        }
+    }
+}
