@@ -73,7 +73,14 @@ pub fn log_lines(path: &Path, title: &str, x_label: &str, series: &[(String, Vec
         .y_label_area_size(70)
         .build_cartesian_2d(x0..x1, (y0 * 0.8..y1 * 1.25).log_scale())
         .map_err(|e| err(&e))?;
-    chart.configure_mesh().x_desc(x_label).y_desc("value (log scale)").draw().map_err(|e| err(&e))?;
+    // Log-axis ticks such as 0.1·3 print as 0.30000000000000004 by default.
+    chart
+        .configure_mesh()
+        .x_desc(x_label)
+        .y_desc("value (log scale)")
+        .y_label_formatter(&|v| format!("{v:.3e}"))
+        .draw()
+        .map_err(|e| err(&e))?;
     for (k, (name, s)) in series.iter().enumerate() {
         let color = PALETTE[k % PALETTE.len()];
         chart
