@@ -109,17 +109,16 @@ impl Demonstrations {
             target: MinMax::fit(&train.set.targets, pusht::ACTION_DIM, &[], "data (pusher actions)")?,
             condition: MinMax::fit(&train.set.conditions, pusht::COND_DIM, &[4, 5], "data (states)")?,
         };
-        let rows = |episodes: &[usize]| {
-            let horizons = replay.horizons(episodes, data.horizon);
+        let rows = |episodes: &[usize], horizons: msfm_data::Horizons| {
             let mut normalized = horizons.set.clone();
             normalization.target.apply(&mut normalized.targets);
             normalization.condition.apply(&mut normalized.conditions);
             SplitRows { normalized, raw: horizons.set, episodes: episodes.len(), dropped: horizons.dropped }
         };
         Ok(Self {
-            train: rows(&split.train),
-            val: rows(&split.val),
-            test: rows(&split.test),
+            val: rows(&split.val, replay.horizons(&split.val, data.horizon)),
+            test: rows(&split.test, replay.horizons(&split.test, data.horizon)),
+            train: rows(&split.train, train),
             normalization,
             action_bounds: Some((0.0, PUSHT_WORKSPACE)),
         })
