@@ -152,10 +152,11 @@ pub fn tokens(goals: &[Goal], anchor: &Anchor, k: usize, horizon: usize, sigma_p
 pub fn decode_token(token: &[f64], anchor: &Anchor, sigma_p: f64) -> Result<Goal, DataError> {
     let u = Vector3::new(token[0], token[1], token[2]);
     let m = so3::from_row_major(&token[3..12]);
-    let rotation = projx(&(anchor.rotation * m)).map_err(|e| DataError::Invalid {
+    // The projection fails only on non-finite input.
+    let rotation = projx(&(anchor.rotation * m)).map_err(|_| DataError::Invalid {
         field: "token",
         value: format!("{:?}", &token[3..12]),
-        reason: if e.to_string().is_empty() { "not a rotation block" } else { "rotation block is not finite" },
+        reason: "rotation block is not finite",
     })?;
     Ok(Goal { position: anchor.position + anchor.rotation * u * sigma_p, rotation, gripper: token[12].clamp(-1.0, 1.0) })
 }

@@ -73,6 +73,15 @@ enum BenchTarget {
     Unet,
 }
 
+impl From<CheckpointKind> for Which {
+    fn from(kind: CheckpointKind) -> Self {
+        match kind {
+            CheckpointKind::Best => Which::Best,
+            CheckpointKind::Last => Which::Last,
+        }
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Train a policy from a config (or resume a run) and evaluate the selected checkpoint.
@@ -260,10 +269,7 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Sample { run, checkpoint, n, seed, device: kind, split } => {
-            let which = match checkpoint {
-                CheckpointKind::Best => Which::Best,
-                CheckpointKind::Last => Which::Last,
-            };
+            let which = Which::from(checkpoint);
             let request = SampleRequest { n, seed, split: split.map(Split::from) };
             let evaluation = sample_and_write(&run, which, request, &device(kind)?, false)?;
             println!("{evaluation}");
@@ -277,10 +283,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Report { run } => report::write(&run),
         Command::Export { run, checkpoint, format: WeightFormat::Safetensors, out } => {
-            let which = match checkpoint {
-                CheckpointKind::Best => Which::Best,
-                CheckpointKind::Last => Which::Last,
-            };
+            let which = Which::from(checkpoint);
             let out = out.unwrap_or_else(|| run.join("export").join(format!("{checkpoint:?}").to_lowercase()));
             let exported = export_run(&run, which, &out, &device(None)?)?;
             println!("{}", serde_json::to_string_pretty(&exported)?);

@@ -344,10 +344,14 @@ impl TemporalUnet {
     /// - `x`: `[batch, horizon · input_channels]`, `t`: `[batch, 1]`, `cond` (encoded): `[batch, c]`
     /// - output: `[batch, horizon · output_channels]`
     pub fn forward_rows(&self, x: Tensor<2>, t: Tensor<2>, cond: Option<Tensor<2>>) -> Tensor<2> {
+        self.rows_with(x, t, cond, Kernels::Live)
+    }
+
+    fn rows_with(&self, x: Tensor<2>, t: Tensor<2>, cond: Option<Tensor<2>>, kernels: Kernels) -> Tensor<2> {
         let batch = x.dims()[0];
         // Row-major `[horizon, channels]` rows are already the channels-last layout.
         let sequence = x.reshape([batch, self.horizon, self.input_channels]);
-        let out = self.forward_channels_last(sequence, t, cond, Kernels::Live, &mut |_, _, _| {});
+        let out = self.forward_channels_last(sequence, t, cond, kernels, &mut |_, _, _| {});
         out.reshape([batch, self.horizon * self.output_channels])
     }
 
@@ -381,10 +385,7 @@ impl TemporalUnet {
         cond: Option<Tensor<2>>,
         kernels: &InferenceKernels,
     ) -> Tensor<2> {
-        let batch = x.dims()[0];
-        let sequence = x.reshape([batch, self.horizon, self.input_channels]);
-        let out = self.forward_channels_last(sequence, t, cond, Kernels::Prepared(kernels), &mut |_, _, _| {});
-        out.reshape([batch, self.horizon * self.output_channels])
+        self.rows_with(x, t, cond, Kernels::Prepared(kernels))
     }
 
     /// `emb(t) = [sin(s·t·f), cos(s·t·f)]`, `f_i = exp(−ln(10⁴)·i/(d/2 − 1))`.

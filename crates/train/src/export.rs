@@ -51,11 +51,11 @@ pub fn save_safetensors(net: &VelocityNet, path: &Path, config_toml: &str) -> Re
         .overwrite(true)
         .metadata("msfm.architecture", architecture(net))
         .metadata("msfm.config", config_toml);
-    let written = match net {
-        VelocityNet::Mlp(m) => m.save_into(&mut store).map(|_| m.num_params()),
-        VelocityNet::Unet(u) => u.save_into(&mut store).map(|_| u.num_params()),
-    };
-    written.map_err(|e| store_error(path, e))?;
+    match net {
+        VelocityNet::Mlp(m) => m.save_into(&mut store),
+        VelocityNet::Unet(u) => u.save_into(&mut store),
+    }
+    .map_err(|e| store_error(path, e))?;
     std::fs::rename(&tmp, path).map_err(|e| TrainError::io(path, e))?;
     Ok(tensor_count(net))
 }
