@@ -46,7 +46,7 @@ impl EllipseConfig {
                 [2.0 * phi.cos(), phi.sin()]
             })
             .collect();
-        Ok(TargetSet { dim: 2, targets, conditions: Vec::new(), cond_dim: 0 })
+        Ok(TargetSet { dim: 2, targets, conditions: Vec::new(), cond_dim: 0, mask: Vec::new() })
     }
 }
 

@@ -4,7 +4,9 @@
 //! training minimum and maximum of that feature. A row's value `j` belongs to feature
 //! `j mod period`, so the eight steps of a Push-T horizon share the pusher's x and y scales.
 //! Features listed as `fixed` keep `low = −1, high = 1` (the identity): `cos θ` and `sin θ` are
-//! already in range and their joint geometry must not be distorted.
+//! already in range and their joint geometry must not be distorted. A feature that is constant
+//! on the training split carries no information there; it is centred with unit scale
+//! (`low = v − 1, high = v + 1`, so `x̂ = x − v`) rather than divided by zero.
 
 use serde::{Deserialize, Serialize};
 
@@ -32,12 +34,14 @@ impl MinMax {
         for f in 0..period {
             if fixed.contains(&f) {
                 (low[f], high[f]) = (-1.0, 1.0);
-            } else if !(high[f] > low[f]) {
+            } else if !(low[f].is_finite() && high[f].is_finite()) {
                 return Err(DataError::Invalid {
                     field: what,
                     value: format!("feature {f}: min {} max {}", low[f], high[f]),
-                    reason: "needs a non-constant feature on the training split to normalise",
+                    reason: "needs finite values on the training split to normalise",
                 });
+            } else if high[f] == low[f] {
+                (low[f], high[f]) = (low[f] - 1.0, high[f] + 1.0);
             }
         }
         Ok(Self { low, high })
@@ -86,7 +90,10 @@ mod tests {
         assert_eq!(normalised, rows);
         let fixed = MinMax::fit(&[0.5, 3.0, -0.5, 4.0], 2, &[0], "c").unwrap();
         assert_eq!((fixed.low[0], fixed.high[0]), (-1.0, 1.0));
-        let err = MinMax::fit(&[1.0, 1.0], 1, &[], "data.targets").unwrap_err().to_string();
+        let mut constant = vec![4.0, 4.0, 5.0];
+        MinMax::fit(&constant[..2], 1, &[], "c").unwrap().apply(&mut constant);
+        assert_eq!(constant, vec![0.0, 0.0, 1.0], "a constant feature is centred, unit scale");
+        let err = MinMax::fit(&[], 1, &[], "data.targets").unwrap_err().to_string();
         assert!(err.contains("data.targets") && err.contains("feature 0"), "{err}");
     }
 }

@@ -168,7 +168,7 @@ impl PushtReplay {
     /// episode, the condition of `state[t]` and the target `action[t..t + horizon]` (flattened
     /// step by step). Incomplete horizons at episode ends are dropped. Raw (unnormalised) values.
     pub fn horizons(&self, episodes: &[usize], horizon: usize) -> Horizons {
-        let mut set = TargetSet { dim: horizon * ACTION_DIM, targets: Vec::new(), conditions: Vec::new(), cond_dim: COND_DIM };
+        let mut set = TargetSet { dim: horizon * ACTION_DIM, targets: Vec::new(), conditions: Vec::new(), cond_dim: COND_DIM, mask: Vec::new() };
         let mut steps = Vec::new();
         let mut dropped = 0;
         for &e in episodes {

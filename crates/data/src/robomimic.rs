@@ -174,6 +174,8 @@ pub struct RobomimicFile {
     pub masks: BTreeMap<String, Vec<String>>,
     /// Width of the concatenated observation.
     pub obs_dim: usize,
+    /// Where it was read from.
+    pub path: std::path::PathBuf,
 }
 
 fn format_error(path: &Path, message: impl Into<String>) -> DataError {
@@ -260,7 +262,7 @@ impl RobomimicFile {
                 masks.insert(key, entries);
             }
         }
-        Ok(Self { demos, total, env_args, masks, obs_dim })
+        Ok(Self { demos, total, env_args, masks, obs_dim, path: path.to_path_buf() })
     }
 
     fn read_demo(path: &Path, data: &hdf5_pure::Group, name: &str, obs_keys: &[(String, usize)]) -> Result<Demo, DataError> {
@@ -310,10 +312,9 @@ impl RobomimicFile {
 
     /// The demos a mask names, in file order.
     pub fn masked(&self, mask: &str) -> Result<Vec<&Demo>, DataError> {
-        let names = self.masks.get(mask).ok_or_else(|| DataError::Invalid {
-            field: "data.mask",
-            value: mask.to_string(),
-            reason: "the file has no such filter key under mask/",
+        let names = self.masks.get(mask).ok_or_else(|| {
+            let present: Vec<&str> = self.masks.keys().map(String::as_str).collect();
+            format_error(&self.path, format!("mask/{mask}: no such filter key (the file has {})", present.join(", ")))
         })?;
         Ok(self.demos.iter().filter(|d| names.contains(&d.name)).collect())
     }
@@ -328,10 +329,9 @@ pub fn square_obs_keys() -> Vec<(String, usize)> {
 /// the condition `[o_{k−1}, o_k]` (the first step repeats itself).
 #[derive(Clone, Debug)]
 pub struct TokenSamples {
-    /// Tokens (`horizon × 13` per row) and conditions (`2 · obs_dim`).
+    /// Tokens (`horizon × 13` per row), conditions (`2 · obs_dim`) and the token mask
+    /// (`horizon` flags per row, false for padding past the episode end).
     pub set: crate::TargetSet,
-    /// `horizon` flags per row: false for padding past the episode end.
-    pub mask: Vec<bool>,
     /// The anchor of each row (decoding needs it).
     pub anchors: Vec<Anchor>,
     /// Which demo (index into the list given) and step each row anchors at.
@@ -365,8 +365,14 @@ pub fn sigma_p_rule(demos: &[&Demo], horizon: usize) -> f64 {
 /// The token samples of `demos` with `horizon` tokens each and translation scale `sigma_p`.
 pub fn token_samples(demos: &[&Demo], horizon: usize, sigma_p: f64) -> TokenSamples {
     let obs_dim = demos.first().map_or(0, |d| d.observations.len() / d.len().max(1));
-    let mut set = crate::TargetSet { dim: horizon * TOKEN_DIM, targets: Vec::new(), conditions: Vec::new(), cond_dim: 2 * obs_dim };
-    let (mut mask, mut anchors, mut origin) = (Vec::new(), Vec::new(), Vec::new());
+    let mut set = crate::TargetSet {
+        dim: horizon * TOKEN_DIM,
+        targets: Vec::new(),
+        conditions: Vec::new(),
+        cond_dim: 2 * obs_dim,
+        mask: Vec::new(),
+    };
+    let (mut anchors, mut origin) = (Vec::new(), Vec::new());
     for (d, demo) in demos.iter().enumerate() {
         let goals = absolute_goals(demo);
         for k in 0..demo.len() {
@@ -376,10 +382,10 @@ pub fn token_samples(demos: &[&Demo], horizon: usize, sigma_p: f64) -> TokenSamp
             let previous = k.saturating_sub(1);
             set.conditions.extend_from_slice(&demo.observations[previous * obs_dim..(previous + 1) * obs_dim]);
             set.conditions.extend_from_slice(&demo.observations[k * obs_dim..(k + 1) * obs_dim]);
-            mask.extend(valid);
+            set.mask.extend(valid);
             anchors.push(anchor);
             origin.push((d, k));
         }
     }
-    TokenSamples { set, mask, anchors, origin }
+    TokenSamples { set, anchors, origin }
 }

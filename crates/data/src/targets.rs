@@ -11,6 +11,9 @@ pub struct TargetSet {
     pub conditions: Vec<f64>,
     /// Condition dimension.
     pub cond_dim: usize,
+    /// Rows that are token sequences with padding: one validity flag per token of every row
+    /// (`false` past an episode end, excluded from every loss). Empty when every value counts.
+    pub mask: Vec<bool>,
 }
 
 impl TargetSet {
@@ -27,6 +30,12 @@ impl TargetSet {
     /// Row `i`.
     pub fn target(&self, i: usize) -> &[f64] {
         &self.targets[i * self.dim..(i + 1) * self.dim]
+    }
+
+    /// Token validity flags of row `i` (empty without a mask).
+    pub fn row_mask(&self, i: usize) -> &[bool] {
+        let per_row = self.mask.len() / self.len().max(1);
+        &self.mask[i * per_row..(i + 1) * per_row]
     }
 
     /// Condition of row `i` (empty without conditions).

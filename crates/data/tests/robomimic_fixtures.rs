@@ -132,7 +132,7 @@ fn one_sample_per_timestep_with_stacked_conditions_and_a_training_sigma() {
     assert_eq!(samples.set.condition(1)[59..], train[0].observations[59..118]);
     // Translation tokens have unit mean square over valid tokens, by the rule's definition.
     let (mut sum, mut count) = (0.0, 0);
-    for (row, token_mask) in samples.mask.chunks(64).enumerate() {
+    for (row, token_mask) in samples.set.mask.chunks(64).enumerate() {
         for (j, valid) in token_mask.iter().enumerate() {
             if *valid {
                 let t = &samples.set.target(row)[j * 13..j * 13 + 3];

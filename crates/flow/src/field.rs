@@ -7,7 +7,7 @@
 //! instead of decaying to `δ‖r₀‖` (measured in this crate's tests before the state moved to f64).
 
 use burn::tensor::Tensor;
-use msfm_geometry::{Frames, Geometry};
+use msfm_geometry::Geometry;
 
 use crate::error::FlowError;
 use crate::schedule::{ContractionSchedule, time_from_log};
@@ -20,23 +20,6 @@ use crate::schedule::{ContractionSchedule, time_from_log};
 /// - output: `[rows, n]`
 pub fn apply_projector(projectors: Tensor<3>, v: Tensor<2>) -> Tensor<2> {
     projectors.matmul(v.unsqueeze_dim::<3>(2)).squeeze_dim::<2>(2)
-}
-
-/// The MSFM field `v = c·P w − a·r` row by row (eqs. known_vector_field and proxy_vector_field),
-/// with the tangent factor `c` and normal rate `a` given separately so the same function serves
-/// flow time (`c = 1`, `a = α(t)`) and log time (`c = 1 − t`, `a = (1 − t)α(t)`).
-pub fn msfm_velocity(frames: &Frames, w: &[f64], c: f64, a: f64) -> Vec<f64> {
-    let n = frames.dim;
-    let mut v = Vec::with_capacity(w.len());
-    for (row, wr) in w.chunks(n).enumerate() {
-        let p = &frames.projectors[row * n * n..(row + 1) * n * n];
-        let r = &frames.residuals[row * n..(row + 1) * n];
-        for i in 0..n {
-            let pw: f64 = p[i * n..(i + 1) * n].iter().zip(wr).map(|(x, y)| x * y).sum();
-            v.push(c * pw - a * r[i]);
-        }
-    }
-    v
 }
 
 /// The network `w_θ(x, t)` as the solvers see it: host rows in, host rows out.
@@ -102,8 +85,7 @@ impl<'g, N: Network> ManifoldStableField<'g, N> {
     }
 
     fn eval(&self, t: f64, x: &[f64], c: f64, a: f64) -> Result<Vec<f64>, FlowError> {
-        let frames = self.geometry.frames(x, self.conditions.as_deref())?;
-        Ok(msfm_velocity(&frames, &self.network.evaluate(x, t)?, c, a))
+        Ok(self.geometry.velocity(x, self.conditions.as_deref(), &self.network.evaluate(x, t)?, c, a)?)
     }
 }
 

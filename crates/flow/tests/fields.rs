@@ -63,15 +63,26 @@ fn loss_decomposition_holds_numerically() {
         }
     }
     full /= (rows * n) as f64;
-    let weights = Tensor::<1>::full([rows], 1.0 / rows as f64, &device);
+    let weights = LossWeights::mean(rows);
     let parallel = parallel_loss(
         projectors(&frames.projectors, rows, n, &device),
         matrix(&w, rows, n, &device),
         matrix(&u, rows, n, &device),
-        weights,
+        &weights,
     );
     let parallel = to_host(parallel).unwrap()[0];
-    let normal: f64 = normal_residual(&frames, &u, &alpha).iter().sum::<f64>() / rows as f64;
+    // The block-structured loss equals the dense one.
+    let rotations = geometry.rotations(&x).unwrap();
+    let blockwise = rotation_parallel_loss(
+        Tensor::from_data(burn::tensor::TensorData::new(rotations, [rows, 3, 3]), &device),
+        geometry.offsets(),
+        matrix(&w, rows, n, &device),
+        matrix(&u, rows, n, &device),
+        &weights,
+    );
+    let blockwise = to_host(blockwise).unwrap()[0];
+    assert!((blockwise - parallel).abs() < 1e-5 * parallel, "{blockwise} vs {parallel}");
+    let normal = normal_residual(&geometry.normal_mismatch(&x, None, &u, &alpha).unwrap(), n, &weights);
     assert!((parallel + normal - full).abs() < 1e-4 * full, "{parallel} + {normal} vs {full}");
 }
 

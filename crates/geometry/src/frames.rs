@@ -45,6 +45,24 @@ impl Frames {
         self.residuals.chunks(self.dim).map(|r| r.iter().map(|v| v * v).sum::<f64>().sqrt()).collect()
     }
 
+    /// The MSFM field `v = c·P w − a·r` row by row (eqs. known_vector_field and
+    /// proxy_vector_field), with the tangent factor `c` and normal rate `a` given separately so
+    /// one function serves flow time (`c = 1`, `a = α(t)`) and log time (`c = 1 − t`,
+    /// `a = (1 − t)α(t)`).
+    pub fn velocity(&self, w: &[f64], c: f64, a: f64) -> Vec<f64> {
+        let n = self.dim;
+        let mut v = Vec::with_capacity(w.len());
+        for (row, wr) in w.chunks(n).enumerate() {
+            let p = &self.projectors[row * n * n..(row + 1) * n * n];
+            let r = &self.residuals[row * n..(row + 1) * n];
+            for i in 0..n {
+                let pw: f64 = p[i * n..(i + 1) * n].iter().zip(wr).map(|(x, y)| x * y).sum();
+                v.push(c * pw - a * r[i]);
+            }
+        }
+        v
+    }
+
     /// `Qu + αr` of each row, for the normal residual of the loss decomposition.
     pub fn normal_mismatch(&self, u: &[f64], alpha: &[f64]) -> Vec<f64> {
         let n = self.dim;
@@ -69,6 +87,22 @@ pub trait Geometry: Send + Sync {
     /// `(P(x), r(x))` for each row of `points` (`rows × n`); `conditions` are the observed
     /// conditions of each row where the geometry uses them.
     fn frames(&self, points: &[f64], conditions: Option<&[f64]>) -> Result<Frames, GeometryError>;
+
+    /// `v = c·P(x)w − a·r(x)` for each row (see [`Frames::velocity`]). Geometries whose
+    /// projector has structure override this so that no dense `n × n` matrix is formed.
+    fn velocity(&self, points: &[f64], conditions: Option<&[f64]>, w: &[f64], c: f64, a: f64) -> Result<Vec<f64>, GeometryError> {
+        Ok(self.frames(points, conditions)?.velocity(w, c, a))
+    }
+
+    /// `‖r(x)‖` of each row.
+    fn distances(&self, points: &[f64], conditions: Option<&[f64]>) -> Result<Vec<f64>, GeometryError> {
+        Ok(self.frames(points, conditions)?.residual_norms())
+    }
+
+    /// `Q(x)u + α r(x)` of each row (one `α` per row).
+    fn normal_mismatch(&self, points: &[f64], conditions: Option<&[f64]>, u: &[f64], alpha: &[f64]) -> Result<Vec<f64>, GeometryError> {
+        Ok(self.frames(points, conditions)?.normal_mismatch(u, alpha))
+    }
 }
 
 /// A known manifold made of SO(3) blocks: rows of dimension `n` in which each listed offset starts
@@ -90,6 +124,52 @@ impl RotationBlocks {
             covered[offset..offset + 9].iter_mut().for_each(|c| *c = true);
         }
         Ok(Self { dim, offsets })
+    }
+
+    /// `count` tokens of `token_dim` values, each with one rotation block at `offset`
+    /// (Square: 64 tokens of 13 with the block at 3).
+    pub fn tokens(count: usize, token_dim: usize, offset: usize) -> Result<Self, GeometryError> {
+        Self::new(count * token_dim, (0..count).map(|j| j * token_dim + offset).collect())
+    }
+
+    /// Where each rotation block starts within a row.
+    pub fn offsets(&self) -> &[usize] {
+        &self.offsets
+    }
+
+    fn check(&self, what: &'static str, values: &[f64]) -> Result<usize, GeometryError> {
+        if values.len() % self.dim != 0 {
+            return Err(GeometryError::Shape { what, expected: self.dim, got: values.len() });
+        }
+        Ok(values.len() / self.dim)
+    }
+
+    /// Calls `each(row, offset, M, R = Π(M))` for every block of every row.
+    fn for_blocks(&self, points: &[f64], mut each: impl FnMut(usize, usize, &Mat3, &Mat3)) -> Result<(), GeometryError> {
+        let rows = self.check("points", points)?;
+        for row in 0..rows {
+            for &offset in &self.offsets {
+                let at = row * self.dim + offset;
+                let m = so3::from_row_major(&points[at..at + 9]);
+                each(row, offset, &m, &so3::projx(&m)?);
+            }
+        }
+        Ok(())
+    }
+
+    /// `Π(M)` of every block, `rows × blocks × 9` row-major: what the tangent projection of
+    /// the training loss needs on the device.
+    pub fn rotations(&self, points: &[f64]) -> Result<Vec<f64>, GeometryError> {
+        let mut out = Vec::with_capacity(points.len() / self.dim * self.offsets.len() * 9);
+        self.for_blocks(points, |_, _, _, r| out.extend(so3::to_row_major(r)))?;
+        Ok(out)
+    }
+
+    /// `‖M − Π(M)‖_F` of every block, `rows × blocks`: the pre-projection rotation deviation.
+    pub fn block_deviations(&self, points: &[f64]) -> Result<Vec<f64>, GeometryError> {
+        let mut out = Vec::with_capacity(points.len() / self.dim * self.offsets.len());
+        self.for_blocks(points, |_, _, m, r| out.push((m - r).norm()))?;
+        Ok(out)
     }
 }
 
@@ -131,6 +211,41 @@ impl Geometry for RotationBlocks {
         frames.proxies.clear();
         Ok(frames)
     }
+
+    /// Per block `c·P_R(W) − a(M − R)` with `R = Π(M)` (eq. known_vector_field); `c·w`
+    /// elsewhere.
+    fn velocity(&self, points: &[f64], _conditions: Option<&[f64]>, w: &[f64], c: f64, a: f64) -> Result<Vec<f64>, GeometryError> {
+        if w.len() != points.len() {
+            return Err(GeometryError::Shape { what: "w", expected: points.len(), got: w.len() });
+        }
+        let mut v: Vec<f64> = w.iter().map(|x| c * x).collect();
+        self.for_blocks(points, |row, offset, m, r| {
+            let at = row * self.dim + offset;
+            let tangent = so3::proju(r, &so3::from_row_major(&w[at..at + 9]));
+            v[at..at + 9].copy_from_slice(&so3::to_row_major(&(tangent * c - (m - r) * a)));
+        })?;
+        Ok(v)
+    }
+
+    fn distances(&self, points: &[f64], _conditions: Option<&[f64]>) -> Result<Vec<f64>, GeometryError> {
+        let mut squares = vec![0.0; self.check("points", points)?];
+        self.for_blocks(points, |row, _, m, r| squares[row] += (m - r).norm_squared())?;
+        Ok(squares.into_iter().map(f64::sqrt).collect())
+    }
+
+    /// Per block `Q_R U + α(M − R)`; zero on the unconstrained coordinates.
+    fn normal_mismatch(&self, points: &[f64], _conditions: Option<&[f64]>, u: &[f64], alpha: &[f64]) -> Result<Vec<f64>, GeometryError> {
+        if u.len() != points.len() {
+            return Err(GeometryError::Shape { what: "u", expected: points.len(), got: u.len() });
+        }
+        let mut out = vec![0.0; u.len()];
+        self.for_blocks(points, |row, offset, m, r| {
+            let at = row * self.dim + offset;
+            let mismatch = so3::normal_projection(r, &so3::from_row_major(&u[at..at + 9])) + (m - r) * alpha[row];
+            out[at..at + 9].copy_from_slice(&so3::to_row_major(&mismatch));
+        })?;
+        Ok(out)
+    }
 }
 
 /// `Π(X)` applied to each rotation block of a row, for decoding generated tokens.
@@ -166,6 +281,32 @@ mod tests {
             assert!(pr.abs() < 1e-12);
         }
         assert!(frames.residuals[..3].iter().chain(&frames.residuals[12..]).all(|v| *v == 0.0));
+    }
+
+    #[test]
+    fn structured_rotation_maths_equals_the_dense_frames() {
+        let geometry = RotationBlocks::tokens(3, 13, 3).unwrap();
+        let n = 39;
+        let values = |seed: usize| -> Vec<f64> { (0..2 * n).map(|i| (((i + seed) * 37 % 23) as f64 - 11.0) / 9.0).collect() };
+        let mut points = values(1);
+        for row in points.chunks_mut(n) {
+            for &offset in geometry.offsets() {
+                for d in [0, 4, 8] {
+                    row[offset + d] += 1.0;
+                }
+            }
+        }
+        let (w, alpha) = (values(5), [0.7, 3.0]);
+        let frames = geometry.frames(&points, None).unwrap();
+        let close = |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-12);
+        assert!(close(&geometry.velocity(&points, None, &w, 0.3, 2.0).unwrap(), &frames.velocity(&w, 0.3, 2.0)));
+        assert!(close(&geometry.distances(&points, None).unwrap(), &frames.residual_norms()));
+        assert!(close(&geometry.normal_mismatch(&points, None, &w, &alpha).unwrap(), &frames.normal_mismatch(&w, &alpha)));
+        let deviations = geometry.block_deviations(&points).unwrap();
+        assert_eq!(deviations.len(), 6);
+        let row0: f64 = deviations[..3].iter().map(|d| d * d).sum::<f64>().sqrt();
+        assert!((row0 - frames.residual_norms()[0]).abs() < 1e-12);
+        assert_eq!(geometry.rotations(&points).unwrap().len(), 6 * 9);
     }
 
     #[test]

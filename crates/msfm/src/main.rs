@@ -125,6 +125,9 @@ enum Command {
         /// Conditioned data: plan for this split's horizons (default: the config's `sample.split`).
         #[arg(long, value_enum)]
         split: Option<SplitArg>,
+        /// Solver steps (default: the config's `sample.steps`).
+        #[arg(long)]
+        steps: Option<usize>,
     },
     /// Print what a config will train on, as JSON: splits, normalisation, atlas statistics.
     Inspect {
@@ -268,9 +271,9 @@ fn run(cli: Cli) -> Result<()> {
             println!("{evaluation}");
             Ok(())
         }
-        Command::Sample { run, checkpoint, n, seed, device: kind, split } => {
+        Command::Sample { run, checkpoint, n, seed, device: kind, split, steps } => {
             let which = Which::from(checkpoint);
-            let request = SampleRequest { n, seed, split: split.map(Split::from) };
+            let request = SampleRequest { n, seed, split: split.map(Split::from), steps };
             let evaluation = sample_and_write(&run, which, request, &device(kind)?, false)?;
             println!("{evaluation}");
             Ok(())
@@ -306,6 +309,7 @@ struct SampleRequest {
     n: Option<usize>,
     seed: Option<u64>,
     split: Option<Split>,
+    steps: Option<usize>,
 }
 
 /// Samples a checkpoint, writes `samples-<which>.json` (and `metrics.json` for the final
@@ -317,14 +321,14 @@ fn sample_and_write(
     device: &Device,
     final_evaluation: bool,
 ) -> Result<String> {
-    let SampleRequest { n, seed, split } = request;
+    let SampleRequest { n, seed, split, steps } = request;
     let policy = Policy::load(run_dir, which, device)?;
     let s = policy.experiment.config.sample.clone();
-    let solver = policy.solver(s.steps, s.method, s.delta)?;
+    let solver = policy.solver(steps.unwrap_or(s.steps), s.method, s.delta)?;
     let start = Instant::now();
     let samples = policy.sample(n.unwrap_or(s.count), seed.unwrap_or(s.seed), &solver, s.trajectories, split)?;
     let seconds = start.elapsed().as_secs_f64();
-    let evaluation = policy.evaluate(&samples, &solver);
+    let evaluation = policy.evaluate(&samples, &solver)?;
     let mut value = serde_json::to_value(&evaluation)?;
     value["sampling_seconds"] = seconds.into();
     let text = serde_json::to_string_pretty(&value)?;

@@ -4,7 +4,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result, bail};
 use msfm_plot::{log10_histogram, log_lines, trajectories_2d};
-use msfm_train::{Experiment, ExperimentConfig};
+use msfm_train::{Decoder, Experiment, ExperimentConfig};
 use serde_json::Value;
 
 fn read_json(path: &Path) -> Result<Value> {
@@ -78,12 +78,14 @@ pub fn write(run: &Path) -> Result<()> {
         let title = format!("{} sampling trajectories", config.experiment.name);
         trajectories_2d(&figures.join("trajectories.png"), &title, &data, &trajectories, &pairs(&samples["points"]))?;
     }
-    if let (Some(demos), Some(plans)) = (&experiment.demonstrations, samples["decoded"].as_array()) {
+    if let (Some(demos), Some(plans)) = (&experiment.demonstrations, samples["decoded"].as_array())
+        && matches!(demos.decoder, Decoder::Clip { .. })
+    {
         // Plans are horizons of 2-D pusher targets: draw each as a path, over the demonstrated
         // targets of the same horizons.
         let split = serde_json::from_value(samples["split"].clone()).unwrap_or(config.sample.split);
         let shown = plans.len().min(PLANS_SHOWN);
-        let truth = &demos.rows(split).raw;
+        let truth = &demos.rows(split)?.raw;
         let demonstrated: Vec<(f64, f64)> =
             (0..shown).flat_map(|i| truth.target(i).chunks(2).map(|p| (p[0], p[1])).collect::<Vec<_>>()).collect();
         let paths: Vec<Vec<(f64, f64)>> = plans[..shown]

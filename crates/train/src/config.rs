@@ -41,6 +41,9 @@ pub enum DataKind {
     /// The Push-T replay demonstrations (Appendix G): 8-step pusher-target horizons
     /// conditioned on the pusher and block state.
     Pusht,
+    /// robomimic Square (PH, low-dim; Appendix H): 64-token absolute-goal horizons on
+    /// `(R³ × SO(3) × R)^64`, conditioned on two successive 59-dim observations.
+    Square,
 }
 
 /// How the episodes of a demonstration dataset are split.
@@ -101,6 +104,35 @@ pub struct DataSection {
     /// Push-T, random split: its seed.
     #[serde(default)]
     pub split_seed: u64,
+    /// Square: the HDF5 file, relative to the data root unless absolute.
+    #[serde(default = "default_square_path")]
+    pub path: std::path::PathBuf,
+    /// Square: the observation keys and widths, concatenated in this order.
+    #[serde(default = "default_obs_keys")]
+    pub obs_keys: Vec<(String, usize)>,
+    /// Square: the translation scale `σ_p` in metres (absent: the training-data rule,
+    /// `msfm_data::robomimic::sigma_p_rule`; the paper's value is 0.106773).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sigma_p: Option<f64>,
+    /// Square: the filter key under `mask/` of the training demos.
+    #[serde(default = "default_train_mask")]
+    pub train_mask: String,
+    /// Square: the filter key of the validation demos.
+    #[serde(default = "default_val_mask")]
+    pub val_mask: String,
+}
+
+fn default_square_path() -> std::path::PathBuf {
+    "robomimic/square_ph_low_dim.hdf5".into()
+}
+fn default_obs_keys() -> Vec<(String, usize)> {
+    msfm_data::robomimic::square_obs_keys()
+}
+fn default_train_mask() -> String {
+    "train".into()
+}
+fn default_val_mask() -> String {
+    "valid".into()
 }
 
 fn default_horizon() -> usize {
@@ -125,11 +157,17 @@ impl DataSection {
         }
     }
 
+    /// `path` under the data root (unless absolute).
+    pub fn resolve(&self, path: &Path) -> std::path::PathBuf {
+        if path.is_absolute() { path.to_path_buf() } else { self.data_root().join(path) }
+    }
+
     /// State dimension `n` of the dataset.
     pub fn state_dim(&self) -> usize {
         match self.kind {
             DataKind::Ellipse => 2,
             DataKind::Pusht => self.horizon * msfm_data::pusht::ACTION_DIM,
+            DataKind::Square => self.horizon * msfm_data::robomimic::TOKEN_DIM,
         }
     }
 
@@ -138,6 +176,7 @@ impl DataSection {
         match self.kind {
             DataKind::Ellipse => 0,
             DataKind::Pusht => msfm_data::pusht::COND_DIM,
+            DataKind::Square => 2 * self.obs_keys.iter().map(|(_, w)| w).sum::<usize>(),
         }
     }
 }
@@ -195,11 +234,30 @@ pub enum SelectorKind {
     Joint,
 }
 
-/// `[geometry]`: the local affine proxy atlas (Algorithm 1).
+/// Which geometry the field and the losses use.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum GeometryKind {
+    /// The unknown manifold: local affine proxies fitted to the training targets (Algorithm 1).
+    AffineProxies,
+    /// The known manifold of token sequences: each token's 3×3 block lies on SO(3), the rest
+    /// is unconstrained (Square).
+    RotationBlocks,
+}
+
+fn affine_proxies() -> GeometryKind {
+    GeometryKind::AffineProxies
+}
+
+/// `[geometry]`: the local affine proxy atlas (Algorithm 1) or the known SO(3) blocks.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct GeometrySection {
-    /// Neighbours per anchor.
+    /// Which geometry.
+    #[serde(default = "affine_proxies")]
+    pub kind: GeometryKind,
+    /// Proxies: neighbours per anchor.
+    #[serde(default)]
     pub neighbours: usize,
     /// Fixed tangent dimension (set this or `energy`).
     #[serde(default)]
@@ -207,8 +265,9 @@ pub struct GeometrySection {
     /// Share of squared singular-value energy to keep (set this or `rank`).
     #[serde(default)]
     pub energy: Option<f64>,
-    /// Active-proxy selector.
-    pub selector: SelectorKind,
+    /// Proxies: the active-proxy selector.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub selector: Option<SelectorKind>,
     /// Weight of the action term in the joint distance.
     #[serde(default = "one")]
     pub action_weight: f64,
@@ -234,6 +293,8 @@ pub enum PathKind {
     Linear,
     /// The affine-compatible path of the target's own proxy.
     AffineProxy,
+    /// The SO(3) tubular path of Appendix A on every rotation block, linear elsewhere.
+    So3Tubular,
 }
 
 /// `[path]`.
@@ -474,6 +535,44 @@ pub struct TrainSection {
     /// How training rows are drawn.
     #[serde(default = "random_order")]
     pub batches: BatchOrder,
+    /// What selects the best checkpoint.
+    #[serde(default = "velocity_selection")]
+    pub select: Selection,
+    /// Integrated score: fixed validation examples.
+    #[serde(default = "score_examples")]
+    pub score_examples: usize,
+    /// Integrated score: Gaussian draws per example.
+    #[serde(default = "score_draws")]
+    pub score_draws: usize,
+    /// Integrated score: leading actions scored (the ones a rollout executes).
+    #[serde(default = "score_actions")]
+    pub score_actions: usize,
+}
+
+/// The validation metric that selects checkpoints.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum Selection {
+    /// The velocity loss on fixed validation tuples (MSFM: its parallel part).
+    Velocity,
+    /// Square: the integrated validation score of sampled plans (Appendix H): the first
+    /// `score_actions` tokens of plans for `score_examples` validation examples ×
+    /// `score_draws` draws, scored by (squared position error in σ_p units + squared geodesic
+    /// angle after projection + squared clipped-gripper error) / 7.
+    IntegratedScore,
+}
+
+fn velocity_selection() -> Selection {
+    Selection::Velocity
+}
+fn score_examples() -> usize {
+    256
+}
+fn score_draws() -> usize {
+    4
+}
+fn score_actions() -> usize {
+    4
 }
 
 /// How a training batch picks its target rows.
@@ -634,7 +733,6 @@ impl ExperimentConfig {
             }
             PriorKind::Gaussian => positive("prior.std", self.prior.std)?,
         }
-        nonzero("geometry.neighbours", self.geometry.neighbours)?;
         match self.data.kind {
             DataKind::Ellipse => {
                 if self.geometry.neighbours >= self.data.count {
@@ -648,23 +746,46 @@ impl ExperimentConfig {
                     nonzero("data.test_episodes", self.data.test_episodes)?;
                 }
             }
-        }
-        match (self.geometry.rank, self.geometry.energy) {
-            (Some(r), None) => {
-                if r == 0 || r > dim {
-                    return Err(invalid("geometry.rank", r, "must be between 1 and the state dimension"));
+            DataKind::Square => {
+                nonzero("data.horizon", self.data.horizon)?;
+                if let Some(sigma) = self.data.sigma_p {
+                    positive("data.sigma_p", sigma)?;
+                }
+                if self.data.obs_keys.is_empty() || self.data.obs_keys.iter().any(|(k, w)| k.is_empty() || *w == 0) {
+                    return Err(invalid("data.obs_keys", format!("{:?}", self.data.obs_keys), "needs at least one [name, width] pair, widths >= 1"));
+                }
+                if self.sample.split == Split::Test {
+                    return Err(invalid("sample.split", "test", "square_ph has no test partition (train/valid masks only); use \"val\""));
                 }
             }
-            (None, Some(e)) => {
-                if !(e > 0.0 && e <= 1.0) {
-                    return Err(invalid("geometry.energy", e, "must be in (0, 1]"));
-                }
-            }
-            _ => return Err(invalid("geometry.rank", format!("{:?}", self.geometry.rank), "set exactly one of geometry.rank and geometry.energy")),
         }
-        positive("geometry.action_weight", self.geometry.action_weight)?;
-        if self.geometry.selector == SelectorKind::Joint && self.data.cond_dim() == 0 {
-            return Err(invalid("geometry.selector", "joint", "needs a conditioned dataset; the ellipse has no condition"));
+        let rotations = self.geometry.kind == GeometryKind::RotationBlocks;
+        if rotations != (self.data.kind == DataKind::Square) {
+            return Err(invalid(
+                "geometry.kind",
+                if rotations { "rotation_blocks" } else { "affine_proxies" },
+                "rotation_blocks is the known manifold of data.kind = \"square\"; other data use affine_proxies",
+            ));
+        }
+        if (self.path.kind == PathKind::So3Tubular) != rotations && self.path.kind != PathKind::Linear {
+            return Err(invalid("path.kind", format!("{:?}", self.path.kind), "so3_tubular needs rotation_blocks and affine_proxy needs affine_proxies"));
+        }
+        if self.path.kind == PathKind::AffineProxy && rotations {
+            return Err(invalid("path.kind", "affine_proxy", "needs geometry.kind = affine_proxies"));
+        }
+        if self.train.select == Selection::IntegratedScore {
+            if self.data.kind != DataKind::Square {
+                return Err(invalid("train.select", "integrated_score", "scores decoded SO(3) tokens; it needs data.kind = \"square\""));
+            }
+            nonzero("train.score_examples", self.train.score_examples)?;
+            nonzero("train.score_draws", self.train.score_draws)?;
+            nonzero("train.score_actions", self.train.score_actions)?;
+            if self.train.score_actions > self.data.horizon {
+                return Err(invalid("train.score_actions", self.train.score_actions, "must not exceed data.horizon"));
+            }
+        }
+        if !rotations {
+            self.validate_proxies(dim)?;
         }
         nonneg("schedule.alpha0", self.schedule.alpha0)?;
         positive("schedule.beta", self.schedule.beta)?;
@@ -720,6 +841,36 @@ impl ExperimentConfig {
             return Err(invalid("sample.delta", s.delta, "must be in (0, 1) for msfm and [0, 1) for fm"));
         }
         Ok(())
+    }
+
+    fn validate_proxies(&self, dim: usize) -> Result<(), TrainError> {
+        let positive = |key: &str, v: f64| {
+            if v > 0.0 && v.is_finite() { Ok(()) } else { Err(invalid(key, v, "must be positive and finite")) }
+        };
+        if self.geometry.neighbours == 0 {
+            return Err(invalid("geometry.neighbours", 0, "must be at least 1"));
+        }
+        match (self.geometry.rank, self.geometry.energy) {
+            (Some(r), None) => {
+                if r == 0 || r > dim {
+                    return Err(invalid("geometry.rank", r, "must be between 1 and the state dimension"));
+                }
+            }
+            (None, Some(e)) => {
+                if !(e > 0.0 && e <= 1.0) {
+                    return Err(invalid("geometry.energy", e, "must be in (0, 1]"));
+                }
+            }
+            _ => return Err(invalid("geometry.rank", format!("{:?}", self.geometry.rank), "set exactly one of geometry.rank and geometry.energy")),
+        }
+        positive("geometry.action_weight", self.geometry.action_weight)?;
+        match self.geometry.selector {
+            None => Err(invalid("geometry.selector", "(absent)", "affine proxies need a selector")),
+            Some(SelectorKind::Joint) if self.data.cond_dim() == 0 => {
+                Err(invalid("geometry.selector", "joint", "needs a conditioned dataset; the ellipse has no condition"))
+            }
+            Some(_) => Ok(()),
+        }
     }
 }
 

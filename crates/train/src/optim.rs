@@ -125,6 +125,10 @@ mod tests {
             t_gap: 1e-6,
             log_every: 1,
             batches: crate::config::BatchOrder::Random,
+            select: crate::config::Selection::Velocity,
+            score_examples: 1,
+            score_draws: 1,
+            score_actions: 1,
         }
     }
 

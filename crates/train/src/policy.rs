@@ -5,19 +5,20 @@ use std::path::Path;
 
 use burn::module::Module;
 use burn::tensor::Device;
-use msfm_flow::{FlowMatchingField, ManifoldStableField, Method as StepRule, Solver, TimeGrid, VelocityField};
-use msfm_geometry::{Geometry, ellipse_residual};
+use msfm_flow::Solver;
+use msfm_geometry::ellipse_residual;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::checkpoint::{self, TrainerState, Which};
 use msfm_data::TargetSet;
-use msfm_flow::tensor::matrix;
+use msfm_data::robomimic::{TOKEN_DIM, decode_token};
 
 use crate::config::{BatchOrder, DataKind, ExperimentConfig, Method, SolverMethod, Split};
 use crate::error::TrainError;
-use crate::experiment::Experiment;
+use crate::experiment::{Decoder, Experiment, ExperimentGeometry};
+use crate::score::integrated_score;
 use crate::network::VelocityNet;
 use crate::trainer::NORMALIZATION_FILE;
 
@@ -32,9 +33,13 @@ pub struct Samples {
     pub off_proxy: Vec<f64>,
     /// Conditioned data: the split whose conditions were planned for.
     pub split: Option<Split>,
-    /// Conditioned data: each plan decoded to raw units (denormalised, clipped to the action
-    /// bounds), in the order of the split's horizons.
+    /// Conditioned data: each plan decoded, in the order of the split's horizons: Push-T
+    /// denormalised and clipped to the workspace; Square its leading tokens as absolute
+    /// OSC_POSE commands `[p, axis-angle, g]` (7 per action).
     pub decoded: Vec<Vec<f64>>,
+    /// Known manifold: `‖M − Π(M)‖_F` of every rotation block of every plan before any
+    /// projection.
+    pub rotation_deviation: Vec<f64>,
 }
 
 /// Summary statistics of a set of errors.
@@ -94,6 +99,12 @@ pub struct Evaluation {
     pub action_mse: Option<f64>,
     /// The same in normalised units.
     pub action_mse_normalized: Option<f64>,
+    /// Square: the integrated score of the plans (one draw per horizon) against the split's
+    /// demonstrations, over the decoded leading actions.
+    pub integrated_score: Option<f64>,
+    /// Known manifold: the pre-projection rotation deviation `‖M − Π(M)‖_F` over every token
+    /// of every plan.
+    pub rotation_deviation: Option<Summary>,
 }
 
 /// A checkpoint ready to sample.
@@ -134,18 +145,9 @@ impl Policy {
         Ok(Self { experiment, network, state: loaded.state, which, device: device.clone() })
     }
 
-    /// The solver the method prescribes: MSFM in log time to `1 − δ`, FM in `t` to `1 − δ`.
+    /// The solver the method prescribes (see [`Experiment::solver`]).
     pub fn solver(&self, steps: usize, method: SolverMethod, delta: f64) -> Result<Solver, TrainError> {
-        let rule = match method {
-            SolverMethod::Euler => StepRule::Euler,
-            SolverMethod::Midpoint => StepRule::Midpoint,
-            SolverMethod::Rk4 => StepRule::Rk4,
-        };
-        let grid = match self.experiment.config.experiment.method {
-            Method::Msfm => TimeGrid::Log { delta },
-            Method::Fm => TimeGrid::Flow { end: 1.0 - delta },
-        };
-        Ok(Solver::new(rule, steps, grid)?)
+        self.experiment.solver(steps, method, delta)
     }
 
     /// Draws `count` sources with `seed` and integrates them; keeps `keep` trajectories. For
@@ -164,45 +166,61 @@ impl Policy {
         let (count, conditions, split) = match &exp.demonstrations {
             Some(demos) => {
                 let split = split.unwrap_or(exp.config.sample.split);
-                let rows = &demos.rows(split).normalized;
+                let rows = &demos.rows(split)?.normalized;
                 let count = count.min(rows.len());
                 (count, Some(rows.conditions[..count * rows.cond_dim].to_vec()), Some(split))
             }
             None => (count, None, None),
         };
-        let cond_dim = exp.targets.cond_dim;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let x0 = exp.prior.sample(&mut rng, count);
-        let cond_tensor = conditions.as_ref().map(|c| matrix(c, count, cond_dim, &self.device));
-        let network = self.network.planner(n, cond_tensor, &self.device);
-        let field: Box<dyn VelocityField + '_> = match exp.config.experiment.method {
-            Method::Msfm => Box::new(ManifoldStableField::new(network, &exp.geometry, exp.schedule, conditions.clone())),
-            Method::Fm => Box::new(FlowMatchingField::new(network)),
-        };
         let keep = keep.min(count);
         let mut trajectories = vec![Vec::new(); keep];
-        let end = solver.integrate(field.as_ref(), x0, |_, _, x| {
+        let end = exp.plan(&self.network, x0, conditions.clone(), solver, &self.device, |_, _, x| {
             for (k, traj) in trajectories.iter_mut().enumerate() {
                 traj.push(x[k * n..(k + 1) * n].to_vec());
             }
         })?;
-        let off_proxy = exp.geometry.frames(&end, conditions.as_deref())?.residual_norms();
-        let decoded = match &exp.demonstrations {
-            Some(demos) => {
-                let mut raw = end.clone();
-                demos.normalization.target.invert(&mut raw);
-                if let Some((low, high)) = demos.action_bounds {
-                    raw.iter_mut().for_each(|v| *v = v.clamp(low, high));
-                }
-                raw.chunks(n).map(<[f64]>::to_vec).collect()
-            }
-            None => Vec::new(),
+        let off_proxy = exp.geometry.as_dyn().distances(&end, conditions.as_deref())?;
+        let rotation_deviation = match &exp.geometry {
+            ExperimentGeometry::Rotations(blocks) => blocks.block_deviations(&end)?,
+            ExperimentGeometry::Proxies(_) => Vec::new(),
         };
-        Ok(Samples { points: end.chunks(n).map(<[f64]>::to_vec).collect(), trajectories, off_proxy, split, decoded })
+        let decoded = match (&exp.demonstrations, split) {
+            (Some(demos), Some(split)) => match demos.decoder {
+                Decoder::Clip { low, high } => {
+                    let mut raw = end.clone();
+                    demos.normalization.target.invert(&mut raw);
+                    raw.iter_mut().for_each(|v| *v = v.clamp(low, high));
+                    raw.chunks(n).map(<[f64]>::to_vec).collect()
+                }
+                Decoder::Tokens { sigma_p, actions } => {
+                    let anchors = &demos.rows(split)?.anchors;
+                    let mut plans = Vec::with_capacity(count);
+                    for (plan, anchor) in end.chunks(n).zip(anchors) {
+                        let mut commands = Vec::with_capacity(actions * 7);
+                        for token in plan.chunks(TOKEN_DIM).take(actions) {
+                            commands.extend(decode_token(token, anchor, sigma_p)?.command());
+                        }
+                        plans.push(commands);
+                    }
+                    plans
+                }
+            },
+            _ => Vec::new(),
+        };
+        Ok(Samples {
+            points: end.chunks(n).map(<[f64]>::to_vec).collect(),
+            trajectories,
+            off_proxy,
+            split,
+            decoded,
+            rotation_deviation,
+        })
     }
 
     /// Geometric metrics of `samples`.
-    pub fn evaluate(&self, samples: &Samples, solver: &Solver) -> Evaluation {
+    pub fn evaluate(&self, samples: &Samples, solver: &Solver) -> Result<Evaluation, TrainError> {
         let exp = &self.experiment;
         let nearest: Vec<f64> = samples
             .points
@@ -217,9 +235,13 @@ impl Policy {
         let analytic = (exp.config.data.kind == DataKind::Ellipse).then(|| {
             samples.points.iter().map(|z| ellipse_residual(z)).sum::<f64>() / samples.points.len() as f64
         });
-        let (action_mse, action_mse_normalized) = match (&exp.demonstrations, samples.split) {
-            (Some(demos), Some(split)) => {
-                let rows = demos.rows(split);
+        let (mut action_mse, mut action_mse_normalized, mut score) = (None, None, None);
+        if let (Some(demos), Some(split)) = (&exp.demonstrations, samples.split) {
+            let rows = demos.rows(split)?;
+            if let Decoder::Tokens { actions, .. } = demos.decoder {
+                let plans: Vec<f64> = samples.points.concat();
+                score = Some(integrated_score(&plans, &rows.raw, &(0..samples.points.len()).collect::<Vec<_>>(), actions)?);
+            } else {
                 let mse = |plans: &mut dyn Iterator<Item = &[f64]>, truth: &TargetSet| {
                     let (mut total, mut values) = (0.0, 0usize);
                     for (i, plan) in plans.enumerate() {
@@ -228,14 +250,11 @@ impl Policy {
                     }
                     total / values.max(1) as f64
                 };
-                (
-                    Some(mse(&mut samples.decoded.iter().map(Vec::as_slice), &rows.raw)),
-                    Some(mse(&mut samples.points.iter().map(Vec::as_slice), &rows.normalized)),
-                )
+                action_mse = Some(mse(&mut samples.decoded.iter().map(Vec::as_slice), &rows.raw));
+                action_mse_normalized = Some(mse(&mut samples.points.iter().map(Vec::as_slice), &rows.normalized));
             }
-            _ => (None, None),
-        };
-        Evaluation {
+        }
+        Ok(Evaluation {
             method: exp.config.experiment.method,
             checkpoint: match self.which {
                 Which::Best => "best".into(),
@@ -254,6 +273,8 @@ impl Policy {
             split: samples.split,
             action_mse,
             action_mse_normalized,
-        }
+            integrated_score: score,
+            rotation_deviation: (!samples.rotation_deviation.is_empty()).then(|| Summary::of(&samples.rotation_deviation)),
+        })
     }
 }

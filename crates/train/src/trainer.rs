@@ -7,21 +7,23 @@ use std::path::Path;
 use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor};
-use msfm_flow::tensor::{matrix, projectors};
-use msfm_flow::{TrainingPath, flow_matching_loss, normal_residual, parallel_loss};
-use msfm_geometry::Geometry;
+use burn::tensor::TensorData;
 use msfm_data::TargetSet;
+use msfm_flow::tensor::{matrix, projectors};
+use msfm_flow::{LossWeights, TrainingPath, flow_matching_loss, normal_residual, parallel_loss, rotation_parallel_loss};
+use msfm_geometry::Geometry;
 use rand::seq::SliceRandom;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::checkpoint::{self, TrainerState, Which};
-use crate::config::{BatchOrder, ExperimentConfig, Method};
+use crate::config::{BatchOrder, ExperimentConfig, Method, Selection};
 use crate::error::TrainError;
-use crate::experiment::Experiment;
+use crate::experiment::{Experiment, ExperimentGeometry};
 use crate::metrics::{MetricsLog, write_atomic};
 use crate::network::VelocityNet;
 use crate::optim::{clip_global_norm, learning_rate, update_ema};
+use crate::score::ScoreSet;
 use crate::selection::DeviceSelection;
 
 /// The normalisation fitted on the training split, saved in the run and in every checkpoint.
@@ -60,6 +62,16 @@ pub struct TrainOutcome {
     pub finished: bool,
 }
 
+/// What the parallel loss projects with, host side.
+enum Tangent {
+    /// FM: nothing, the full error is regressed.
+    Full,
+    /// Proxies: one dense `n × n` projector per row.
+    Dense(Vec<f64>),
+    /// SO(3) blocks: the nearest rotation of every block of every row (`rows × blocks × 9`).
+    Rotations(Vec<f64>),
+}
+
 /// One batch of regression data, host side.
 struct Batch {
     rows: usize,
@@ -67,7 +79,8 @@ struct Batch {
     t: Vec<f64>,
     ut: Vec<f64>,
     conditions: Vec<f64>,
-    projectors: Vec<f64>,
+    tangent: Tangent,
+    weights: LossWeights,
     normal: f64,
 }
 
@@ -89,27 +102,36 @@ fn draw_batch(
     let x1: Vec<f64> = index.iter().flat_map(|&i| source.target(i).to_vec()).collect();
     let conditions: Vec<f64> = index.iter().flat_map(|&i| source.condition(i).to_vec()).collect();
     // Only the affine-compatible path needs the targets' own proxies (training rows only).
-    let target_projectors: Option<Vec<f64>> = matches!(exp.path, TrainingPath::AffineProxy)
-        .then(|| index.iter().flat_map(|&i| exp.geometry.atlas.tangent_projector(i).to_vec()).collect());
+    let target_projectors: Option<Vec<f64>> = match (&exp.path, &exp.geometry) {
+        (TrainingPath::AffineProxy, ExperimentGeometry::Proxies(proxies)) => {
+            Some(index.iter().flat_map(|&i| proxies.atlas.tangent_projector(i).to_vec()).collect())
+        }
+        _ => None,
+    };
     let path = exp.path.sample(&x0, &x1, &t, n, &exp.schedule, target_projectors.as_deref())?;
-    let (projectors, normal) = match exp.config.experiment.method {
-        Method::Msfm => {
-            // Algorithm 2: the geometry is evaluated at x_t (and the observed condition) with
-            // the sampling selector, never at the target.
+    let weights = exp.loss_weights(source, &index);
+    let alpha: Vec<f64> = t.iter().map(|&ti| exp.schedule.alpha(ti)).collect();
+    // Algorithm 2: the geometry is evaluated at x_t (and the observed condition) with the
+    // sampling selector, never at the target.
+    let (tangent, normal) = match (exp.config.experiment.method, &exp.geometry) {
+        (Method::Fm, _) => (Tangent::Full, 0.0),
+        (Method::Msfm, ExperimentGeometry::Proxies(proxies)) => {
             let frames = match selection {
                 Some((search, device)) => {
-                    let active = search.select(&exp.geometry, &path.xt, &conditions, device)?;
-                    exp.geometry.frames_at(&path.xt, &active)
+                    let active = search.select(proxies, &path.xt, &conditions, device)?;
+                    proxies.frames_at(&path.xt, &active)
                 }
-                None => exp.geometry.frames(&path.xt, (source.cond_dim > 0).then_some(conditions.as_slice()))?,
+                None => proxies.frames(&path.xt, (source.cond_dim > 0).then_some(conditions.as_slice()))?,
             };
-            let alpha: Vec<f64> = t.iter().map(|&ti| exp.schedule.alpha(ti)).collect();
-            let normal = normal_residual(&frames, &path.ut, &alpha).iter().sum::<f64>() / rows as f64;
-            (frames.projectors, normal)
+            let normal = normal_residual(&frames.normal_mismatch(&path.ut, &alpha), n, &weights);
+            (Tangent::Dense(frames.projectors), normal)
         }
-        Method::Fm => (Vec::new(), 0.0),
+        (Method::Msfm, ExperimentGeometry::Rotations(blocks)) => {
+            let mismatch = blocks.normal_mismatch(&path.xt, None, &path.ut, &alpha)?;
+            (Tangent::Rotations(blocks.rotations(&path.xt)?), normal_residual(&mismatch, n, &weights))
+        }
     };
-    Ok(Batch { rows, xt: path.xt, t, ut: path.ut, conditions, projectors, normal })
+    Ok(Batch { rows, xt: path.xt, t, ut: path.ut, conditions, tangent, weights, normal })
 }
 
 /// Rows of one training step under the config's batch order.
@@ -170,10 +192,14 @@ fn batch_loss(exp: &Experiment, net: &VelocityNet, batch: &Batch, device: &Devic
     let cond_dim = exp.targets.cond_dim;
     let cond = (cond_dim > 0).then(|| net.encode_condition(matrix(&batch.conditions, batch.rows, cond_dim, device)));
     let w = net.forward(xt, t, cond);
-    let weights = Tensor::<1>::full([batch.rows], 1.0 / batch.rows as f64, device);
-    match exp.config.experiment.method {
-        Method::Msfm => parallel_loss(projectors(&batch.projectors, batch.rows, n, device), w, u, weights),
-        Method::Fm => flow_matching_loss(w, u, weights),
+    match (&batch.tangent, &exp.geometry) {
+        (Tangent::Full, _) => flow_matching_loss(w, u, &batch.weights),
+        (Tangent::Dense(p), _) => parallel_loss(projectors(p, batch.rows, n, device), w, u, &batch.weights),
+        (Tangent::Rotations(r), ExperimentGeometry::Rotations(blocks)) => {
+            let rotations = Tensor::<3>::from_data(TensorData::new(r.clone(), [r.len() / 9, 3, 3]), device);
+            rotation_parallel_loss(rotations, blocks.offsets(), w, u, &batch.weights)
+        }
+        (Tangent::Rotations(_), ExperimentGeometry::Proxies(_)) => unreachable!("rotations come from rotation blocks"),
     }
 }
 
@@ -188,10 +214,11 @@ fn optimizer(config: &ExperimentConfig) -> ModuleOptimizer {
 }
 
 /// Name of the validation metric that selects checkpoints.
-pub fn selection_metric(method: Method) -> &'static str {
-    match method {
-        Method::Msfm => "val_parallel",
-        Method::Fm => "val_loss",
+pub fn selection_metric(config: &ExperimentConfig) -> &'static str {
+    match (config.train.select, config.experiment.method) {
+        (Selection::IntegratedScore, _) => "val_score",
+        (Selection::Velocity, Method::Msfm) => "val_parallel",
+        (Selection::Velocity, Method::Fm) => "val_loss",
     }
 }
 
@@ -211,7 +238,7 @@ pub fn train(
     let ad = device.clone().autodiff();
     let train_cfg = &config.train;
     let method = config.experiment.method;
-    let select_metric = selection_metric(method);
+    let select_metric = selection_metric(config);
     let config_toml = config.to_toml();
     std::fs::create_dir_all(run_dir).map_err(|e| TrainError::io(run_dir, e))?;
     if !resume && run_dir.join("checkpoints").exists() {
@@ -259,14 +286,15 @@ pub fn train(
     let log = MetricsLog::open(&run_dir.join("metrics.jsonl"), resume.then_some(state.step))?;
 
     let mut val_rng = ChaCha8Rng::seed_from_u64(config.experiment.seed ^ VALIDATION_SEED_SALT);
-    let selection = match method {
-        Method::Msfm => DeviceSelection::new(&exp.geometry, device).map(|s| (s, device.clone())),
-        Method::Fm => None,
+    let selection = match (method, &exp.geometry) {
+        (Method::Msfm, ExperimentGeometry::Proxies(proxies)) => DeviceSelection::new(proxies, device).map(|s| (s, device.clone())),
+        _ => None,
     };
     let val_rows = exp.validation_rows();
     let validation = draw_batch(&exp, selection.as_ref(), val_rows, train_cfg.val_size, &mut val_rng, |r| {
         (0..train_cfg.val_size).map(|_| r.random_range(0..val_rows.len())).collect()
     })?;
+    let score_set = (train_cfg.select == Selection::IntegratedScore).then(|| ScoreSet::draw(&exp, val_rows, config.experiment.seed));
     let mut indices = BatchIndices {
         order: train_cfg.batches,
         rows: exp.targets.len(),
@@ -326,14 +354,22 @@ pub fn train(
         }
         if validate_now {
             let eval_net = ema.clone().unwrap_or_else(|| model.valid());
-            let value = batch_loss(&exp, &eval_net, &validation, device).into_scalar::<f64>();
+            let velocity = batch_loss(&exp, &eval_net, &validation, device).into_scalar::<f64>();
             let mut fields: Vec<(&str, f64)> = match method {
                 Method::Msfm => vec![
-                    ("val_parallel", value),
+                    ("val_parallel", velocity),
                     ("val_normal", validation.normal),
-                    ("val_total", value + validation.normal),
+                    ("val_total", velocity + validation.normal),
                 ],
-                Method::Fm => vec![("val_loss", value)],
+                Method::Fm => vec![("val_loss", velocity)],
+            };
+            let value = match &score_set {
+                Some(set) => {
+                    let score = set.score(&exp, &eval_net, val_rows, device)?;
+                    fields.push(("val_score", score));
+                    score
+                }
+                None => velocity,
             };
             if train_cfg.batches == BatchOrder::Epochs {
                 fields.push(("epoch", (state.step / indices.steps_per_epoch()) as f64));

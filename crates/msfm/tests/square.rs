@@ -1,0 +1,140 @@
+//! Square on the robosuite-physics fixture (read from the data root beside the checkout): short
+//! FM and MSFM runs through the binary with integrated-score selection, the pre-projection
+//! rotation deviation of their plans, decoding, and `msfm inspect`.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use serde_json::Value;
+
+fn msfm(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_msfm")).args(args).current_dir(workspace()).output().expect("the msfm binary runs")
+}
+
+fn workspace() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn stderr(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+fn json(path: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn config(method: &str) -> String {
+    workspace().join(format!("configs/square_{method}.toml")).display().to_string()
+}
+
+const SIM_FIXTURE: &str = "data.path=\"robomimic/square_ph_sim_fixture.hdf5\"";
+
+/// 40 updates of 32 (8 epochs of the 158 fixture horizons), scored every 20 on 8 examples × 2
+/// draws, then one plan per validation horizon (43) with the configs' 20-step RK4 sampler.
+const SHORT: [&str; 20] = [
+    "--set", SIM_FIXTURE, "--set", "train.steps=40", "--set", "train.batch_size=32", "--set", "train.warmup_steps=5",
+    "--set", "train.val_every=20", "--set", "train.log_every=10", "--set", "train.val_size=64",
+    "--set", "train.score_examples=8", "--set", "train.score_draws=2", "--set", "sample.trajectories=1",
+];
+
+fn val_records(run: &Path) -> Vec<Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<Value>(l).unwrap())
+        .filter(|r| r["split"] == "val")
+        .collect()
+}
+
+fn short_run(run: &Path, method: &str) -> Value {
+    let config = config(method);
+    let run_s = run.display().to_string();
+    let mut args = vec!["train", "--config", &config, "--run-dir", &run_s];
+    args.extend(SHORT);
+    let out = msfm(&args);
+    assert!(out.status.success(), "{}", stderr(&out));
+    json(&run.join("metrics.json"))
+}
+
+#[test]
+fn msfm_plans_stay_on_so3_while_fm_plans_do_not() {
+    let dir = tempfile::tempdir().unwrap();
+    let msfm_run = dir.path().join("msfm");
+    let msfm_metrics = short_run(&msfm_run, "msfm");
+    let fm_metrics = short_run(&dir.path().join("fm"), "fm");
+
+    // Selection by the integrated score, logged beside the velocity losses at every validation.
+    let records = val_records(&msfm_run);
+    assert_eq!(records.len(), 2);
+    let scores: Vec<f64> = records.iter().map(|r| r["val_score"].as_f64().unwrap()).collect();
+    let best = scores.iter().copied().fold(f64::INFINITY, f64::min);
+    assert_eq!(msfm_metrics["select_metric"], "val_score");
+    assert_eq!(msfm_metrics["select_value"].as_f64().unwrap(), best);
+    // The tubular path is compatible: its normal residual vanishes to rounding.
+    assert!(records.iter().all(|r| r["val_normal"].as_f64().unwrap() < 1e-20), "{records:?}");
+    assert!(records.iter().all(|r| r["val_parallel"].as_f64().unwrap().is_finite()));
+
+    let deviation = |m: &Value| m["rotation_deviation"]["mean"].as_f64().unwrap();
+    let (msfm_deviation, fm_deviation) = (deviation(&msfm_metrics), deviation(&fm_metrics));
+    assert!(msfm_deviation < 1e-5, "MSFM mean pre-projection deviation {msfm_deviation}");
+    assert!(fm_deviation > 1e3 * msfm_deviation, "FM {fm_deviation} vs MSFM {msfm_deviation}");
+    for metrics in [&msfm_metrics, &fm_metrics] {
+        assert_eq!((metrics["split"].as_str(), metrics["samples"].as_u64()), (Some("val"), Some(43)));
+        assert!(metrics["integrated_score"].as_f64().unwrap().is_finite());
+    }
+
+    // Each plan decodes its first four tokens to absolute [p, axis-angle, g] commands.
+    let samples = json(&msfm_run.join("samples-best.json"));
+    let plans = samples["decoded"].as_array().unwrap();
+    assert_eq!(plans.len(), 43);
+    for plan in plans {
+        let values: Vec<f64> = plan.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        assert_eq!(values.len(), 4 * 7);
+        for command in values.chunks(7) {
+            let angle = command[3..6].iter().map(|v| v * v).sum::<f64>().sqrt();
+            assert!(angle <= std::f64::consts::PI + 1e-9 && (-1.0..=1.0).contains(&command[6]), "{command:?}");
+            assert!(command[..3].iter().all(|p| p.abs() < 5.0), "positions are metres near the robot: {command:?}");
+        }
+    }
+
+    // square_ph has no test partition.
+    let run_s = msfm_run.display().to_string();
+    let out = msfm(&["sample", "--run", &run_s, "--split", "test"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("no test partition"), "{}", stderr(&out));
+}
+
+#[test]
+fn inspect_reports_demos_horizons_sigma_and_the_observation_layout() {
+    let expected = json(&workspace().join("../shared/data/robomimic/square_ph_sim_fixture.expected.json"));
+    let out = msfm(&["inspect", "--config", &config("msfm"), "--set", SIM_FIXTURE]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let summary: Value = serde_json::from_slice(&out.stdout).unwrap();
+    for (split, key) in [("train", "train_horizons"), ("val", "valid_horizons")] {
+        let entry = &summary["splits"][split];
+        assert_eq!(entry["samples"], expected[key], "{split}: one horizon per timestep");
+        let tokens = entry["valid_tokens"].as_u64().unwrap() + entry["padded_tokens"].as_u64().unwrap();
+        assert_eq!(tokens, 64 * entry["samples"].as_u64().unwrap());
+    }
+    assert_eq!((summary["splits"]["train"]["episodes"].as_u64(), summary["splits"]["val"]["episodes"].as_u64()), (Some(3), Some(1)));
+    assert!(summary["splits"].get("test").is_none());
+    assert_eq!((summary["state_dim"].as_u64(), summary["cond_dim"].as_u64()), (Some(832), Some(118)));
+    assert_eq!(summary["observation"]["dim"], 59);
+    assert_eq!(summary["observation"]["layout"][1], serde_json::json!({"key": "robot0_eef_pos", "width": 3, "offset": 14}));
+    // The training rule gives unit mean square translation tokens.
+    let rms: Vec<f64> = summary["tokens"]["train"]["translation_rms"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    assert!((rms.iter().map(|r| r * r).sum::<f64>() / 3.0 - 1.0).abs() < 1e-9, "{rms:?}");
+
+    let out = msfm(&["inspect", "--config", &config("msfm"), "--set", SIM_FIXTURE, "--set", "data.sigma_p=0.106773"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let summary: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!((summary["sigma_p"]["value"].as_f64(), summary["sigma_p"]["source"].as_str()), (Some(0.106773), Some("data.sigma_p")));
+
+    // The default path names the file to download when it is missing.
+    let out = msfm(&["inspect", "--config", &config("msfm"), "--set", "data.root=\"/nonexistent\""]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("/nonexistent/robomimic/square_ph_low_dim.hdf5"), "{}", stderr(&out));
+    let out = msfm(&["inspect", "--config", &config("msfm"), "--set", SIM_FIXTURE, "--set", "data.train_mask=\"90_percent\""]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("90_percent"), "{}", stderr(&out));
+}

@@ -1,0 +1,120 @@
+//! The integrated validation score of Square plans (Appendix H): sampled plans, not velocity
+//! regression, select the checkpoint a rollout would use.
+
+use burn::tensor::Device;
+use msfm_data::TargetSet;
+use msfm_data::robomimic::TOKEN_DIM;
+use msfm_geometry::so3::{from_row_major, geodesic_angle, projx};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+
+use crate::error::TrainError;
+use crate::experiment::Experiment;
+use crate::network::VelocityNet;
+
+/// The score of one generated token against its demonstration:
+/// `(‖u − u*‖² + θ(Π(M), M*)² + (clip(g, −1, 1) − g*)²) / 7`, with `u` in σ_p units and `θ` the
+/// geodesic angle after the final projection; 7 is the width of the executed command.
+pub fn token_score(token: &[f64], truth: &[f64]) -> Result<f64, TrainError> {
+    let position: f64 = (0..3).map(|i| (token[i] - truth[i]).powi(2)).sum();
+    let rotation = projx(&from_row_major(&token[3..12]))?;
+    let angle = geodesic_angle(&rotation, &from_row_major(&truth[3..12]));
+    let gripper = (token[12].clamp(-1.0, 1.0) - truth[12]).powi(2);
+    Ok((position + angle * angle + gripper) / 7.0)
+}
+
+/// The mean [`token_score`] over the first `actions` valid tokens of every plan; plan `p`
+/// (`horizon × 13` values) is scored against row `rows[p]` of `truth`.
+pub fn integrated_score(plans: &[f64], truth: &TargetSet, rows: &[usize], actions: usize) -> Result<f64, TrainError> {
+    let (mut total, mut count) = (0.0, 0usize);
+    for (plan, &row) in plans.chunks(truth.dim).zip(rows) {
+        let mask = truth.row_mask(row);
+        let target = truth.target(row);
+        for j in (0..actions).filter(|&j| mask[j]) {
+            total += token_score(&plan[j * TOKEN_DIM..(j + 1) * TOKEN_DIM], &target[j * TOKEN_DIM..(j + 1) * TOKEN_DIM])?;
+            count += 1;
+        }
+    }
+    Ok(total / count.max(1) as f64)
+}
+
+/// The fixed validation examples and Gaussian draws the score is computed on at every
+/// validation, so scores at different steps compare the same plans.
+pub struct ScoreSet {
+    rows: Vec<usize>,
+    x0: Vec<f64>,
+    conditions: Vec<f64>,
+}
+
+/// Seeds the score's examples and draws apart from training and the velocity validation.
+const SCORE_SEED_SALT: u64 = 0x5c0e_1a7e_5eed_0002;
+
+impl ScoreSet {
+    /// `train.score_examples` distinct rows of `validation` (all of them if fewer), each with
+    /// `train.score_draws` sources from `seed`.
+    pub fn draw(exp: &Experiment, validation: &TargetSet, seed: u64) -> Self {
+        let train = &exp.config.train;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ SCORE_SEED_SALT);
+        let mut order: Vec<usize> = (0..validation.len()).collect();
+        order.shuffle(&mut rng);
+        order.truncate(train.score_examples);
+        let rows: Vec<usize> = order.iter().flat_map(|&r| std::iter::repeat_n(r, train.score_draws)).collect();
+        let x0 = exp.prior.sample(&mut rng, rows.len());
+        let conditions = rows.iter().flat_map(|&r| validation.condition(r).to_vec()).collect();
+        Self { rows, x0, conditions }
+    }
+
+    /// Plans every example with `network` under the config's sampler and scores them against
+    /// `validation`.
+    pub fn score(&self, exp: &Experiment, network: &VelocityNet, validation: &TargetSet, device: &Device) -> Result<f64, TrainError> {
+        let s = &exp.config.sample;
+        let solver = exp.solver(s.steps, s.method, s.delta)?;
+        let plans = exp.plan(network, self.x0.clone(), Some(self.conditions.clone()), &solver, device, |_, _, _| {})?;
+        integrated_score(&plans, validation, &self.rows, exp.config.train.score_actions)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn token(angle: f64, position: [f64; 3], gripper: f64) -> Vec<f64> {
+        let (c, s) = (angle.cos(), angle.sin());
+        let mut t = position.to_vec();
+        t.extend([c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0]);
+        t.push(gripper);
+        t
+    }
+
+    #[test]
+    fn score_adds_position_angle_and_clipped_gripper_over_seven() {
+        let truth = token(0.0, [0.0; 3], 1.0);
+        assert_eq!(token_score(&truth, &truth).unwrap(), 0.0);
+        let generated = token(0.3, [1.0, 0.0, 2.0], 3.0);
+        let want = (5.0 + 0.09 + 0.0) / 7.0;
+        assert!((token_score(&generated, &truth).unwrap() - want).abs() < 1e-12);
+        // Off-group matrices are projected first: a scaled rotation scores as the rotation.
+        let mut scaled = token(0.3, [0.0; 3], 1.0);
+        scaled[3..12].iter_mut().for_each(|v| *v *= 1.5);
+        assert!((token_score(&scaled, &truth).unwrap() - 0.09 / 7.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn only_valid_leading_tokens_count() {
+        let good = token(0.0, [0.0; 3], 1.0);
+        let far = token(0.0, [7.0, 0.0, 0.0], 1.0);
+        let truth = TargetSet {
+            dim: 3 * TOKEN_DIM,
+            targets: [good.clone(), good.clone(), good.clone()].concat(),
+            conditions: Vec::new(),
+            cond_dim: 0,
+            mask: vec![true, false, true],
+        };
+        // Token 1 is padding and token 2 lies beyond the two scored actions.
+        let plan = [good.clone(), far.clone(), far].concat();
+        assert_eq!(integrated_score(&plan, &truth, &[0], 2).unwrap(), 0.0);
+        let plan = [token(0.0, [1.0, 0.0, 0.0], 1.0), good.clone(), good].concat();
+        assert!((integrated_score(&plan, &truth, &[0], 2).unwrap() - 1.0 / 7.0).abs() < 1e-12);
+    }
+}
