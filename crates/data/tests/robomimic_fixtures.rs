@@ -143,3 +143,24 @@ fn one_sample_per_timestep_with_stacked_conditions_and_a_training_sigma() {
     }
     assert!((sum / count as f64 - 1.0).abs() < 1e-9);
 }
+
+#[test]
+fn a_non_finite_observation_names_the_demo_key_and_position() {
+    let dir = tempfile::tempdir().unwrap();
+    let copy = dir.path().join("square.hdf5");
+    std::fs::copy(fixture("square_ph_sim_fixture.hdf5"), &copy).unwrap();
+    // The fixture's datasets are contiguous little-endian f64 (as robomimic writes them): find
+    // the dataset's bytes, which occur once in the file, and put a NaN at row 3, column 4.
+    let file = hdf5_pure::File::open(fixture("square_ph_sim_fixture.hdf5")).unwrap();
+    let values = file.dataset("data/demo_2/obs/robot0_joint_vel").unwrap().read_f64().unwrap();
+    let needle: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let mut bytes = std::fs::read(&copy).unwrap();
+    let at: Vec<usize> = bytes.windows(needle.len()).enumerate().filter(|(_, w)| *w == needle).map(|(i, _)| i).collect();
+    assert_eq!(at.len(), 1, "the dataset's bytes must be unique in the file");
+    let element = at[0] + (3 * 7 + 4) * 8;
+    bytes[element..element + 8].copy_from_slice(&f64::NAN.to_le_bytes());
+    std::fs::write(&copy, bytes).unwrap();
+    let err = RobomimicFile::open(&copy, &square_obs_keys()).unwrap_err().to_string();
+    assert!(err.contains("square.hdf5") && err.contains("data/demo_2/obs/robot0_joint_vel"), "{err}");
+    assert!(err.contains("non-finite value at row 3, column 4"), "{err}");
+}
