@@ -1,33 +1,12 @@
 //! Runs the real `msfm` binary and checks what it leaves on disk.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
 
+use std::path::Path;
+use std::process::Output;
+
+use common::{config, json, msfm, stderr};
 use serde_json::Value;
-
-fn msfm(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_msfm"))
-        .args(args)
-        .current_dir(workspace())
-        .output()
-        .expect("the msfm binary runs")
-}
-
-fn workspace() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-fn config(name: &str) -> String {
-    workspace().join("configs").join(name).display().to_string()
-}
-
-fn json(path: &Path) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
-}
-
-fn stderr(out: &Output) -> String {
-    String::from_utf8_lossy(&out.stderr).into_owned()
-}
 
 /// A short run: the tiny overrides keep it to a couple of seconds.
 const SHORT: [&str; 6] = ["--set", "train.steps=60", "--set", "train.val_every=20", "--set", "sample.count=50"];

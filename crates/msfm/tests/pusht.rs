@@ -1,26 +1,12 @@
 //! Push-T on the real replay (read from the data root beside the checkout): short FM and MSFM
 //! runs through the binary, and `msfm inspect`.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
 
+use std::path::Path;
+
+use common::{json, msfm, stderr, workspace};
 use serde_json::Value;
-
-fn msfm(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_msfm")).args(args).current_dir(workspace()).output().expect("the msfm binary runs")
-}
-
-fn workspace() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-fn stderr(out: &Output) -> String {
-    String::from_utf8_lossy(&out.stderr).into_owned()
-}
-
-fn json(path: &Path) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
-}
 
 /// Three epochs (76 steps each), validated every epoch, 256 test plans.
 const SHORT: [&str; 10] = [
@@ -29,23 +15,11 @@ const SHORT: [&str; 10] = [
 ];
 
 fn records(run: &Path, split: &str, key: &str) -> Vec<f64> {
-    std::fs::read_to_string(run.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str::<Value>(l).unwrap())
-        .filter(|r| r["split"] == split)
-        .map(|r| r[key].as_f64().unwrap())
-        .collect()
+    common::records(run, split).iter().map(|r| r[key].as_f64().unwrap()).collect()
 }
 
 fn short_run(run: &Path, method: &str) -> Value {
-    let config = workspace().join(format!("configs/pusht_{method}.toml")).display().to_string();
-    let run_s = run.display().to_string();
-    let mut args = vec!["train", "--config", &config, "--run-dir", &run_s];
-    args.extend(SHORT);
-    let out = msfm(&args);
-    assert!(out.status.success(), "{}", stderr(&out));
-    json(&run.join("metrics.json"))
+    common::train(run, &format!("pusht_{method}.toml"), &SHORT)
 }
 
 #[test]

@@ -2,29 +2,15 @@
 //! FM and MSFM runs through the binary with integrated-score selection, the pre-projection
 //! rotation deviation of their plans, decoding, and `msfm inspect`.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
 
+use std::path::Path;
+
+use common::{json, msfm, records, stderr, workspace};
 use serde_json::Value;
 
-fn msfm(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_msfm")).args(args).current_dir(workspace()).output().expect("the msfm binary runs")
-}
-
-fn workspace() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-fn stderr(out: &Output) -> String {
-    String::from_utf8_lossy(&out.stderr).into_owned()
-}
-
-fn json(path: &Path) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
-}
-
 fn config(method: &str) -> String {
-    workspace().join(format!("configs/square_{method}.toml")).display().to_string()
+    common::config(&format!("square_{method}.toml"))
 }
 
 const SIM_FIXTURE: &str = "data.path=\"robomimic/square_ph_sim_fixture.hdf5\"";
@@ -37,23 +23,8 @@ const SHORT: [&str; 20] = [
     "--set", "train.score_examples=8", "--set", "train.score_draws=2", "--set", "sample.trajectories=1",
 ];
 
-fn val_records(run: &Path) -> Vec<Value> {
-    std::fs::read_to_string(run.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str::<Value>(l).unwrap())
-        .filter(|r| r["split"] == "val")
-        .collect()
-}
-
 fn short_run(run: &Path, method: &str) -> Value {
-    let config = config(method);
-    let run_s = run.display().to_string();
-    let mut args = vec!["train", "--config", &config, "--run-dir", &run_s];
-    args.extend(SHORT);
-    let out = msfm(&args);
-    assert!(out.status.success(), "{}", stderr(&out));
-    json(&run.join("metrics.json"))
+    common::train(run, &format!("square_{method}.toml"), &SHORT)
 }
 
 #[test]
@@ -64,7 +35,7 @@ fn msfm_plans_stay_on_so3_while_fm_plans_do_not() {
     let fm_metrics = short_run(&dir.path().join("fm"), "fm");
 
     // Selection by the integrated score, logged beside the velocity losses at every validation.
-    let records = val_records(&msfm_run);
+    let records = records(&msfm_run, "val");
     assert_eq!(records.len(), 2);
     let scores: Vec<f64> = records.iter().map(|r| r["val_score"].as_f64().unwrap()).collect();
     let best = scores.iter().copied().fold(f64::INFINITY, f64::min);

@@ -1,0 +1,55 @@
+//! What every binary test shares: running `msfm` from the workspace root and reading what it
+//! leaves on disk.
+
+#![allow(dead_code)] // each test binary uses its own subset
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use serde_json::Value;
+
+/// Runs the binary with `args` in the workspace root.
+pub fn msfm(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_msfm")).args(args).current_dir(workspace()).output().expect("the msfm binary runs")
+}
+
+/// The workspace root.
+pub fn workspace() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// `configs/<name>` as an argument.
+pub fn config(name: &str) -> String {
+    workspace().join("configs").join(name).display().to_string()
+}
+
+/// A JSON file.
+pub fn json(path: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+/// What the command wrote to stderr.
+pub fn stderr(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+/// The records of `split` in a run's `metrics.jsonl`.
+pub fn records(run: &Path, split: &str) -> Vec<Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<Value>(l).unwrap())
+        .filter(|r| r["split"] == split)
+        .collect()
+}
+
+/// Trains `configs/<name>` into `run` with `overrides` and returns its `metrics.json`.
+pub fn train(run: &Path, name: &str, overrides: &[&str]) -> Value {
+    let config = config(name);
+    let run_s = run.display().to_string();
+    let mut args = vec!["train", "--config", &config, "--run-dir", &run_s];
+    args.extend(overrides);
+    let out = msfm(&args);
+    assert!(out.status.success(), "{}", stderr(&out));
+    json(&run.join("metrics.json"))
+}
