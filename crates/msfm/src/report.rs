@@ -27,7 +27,8 @@ fn pairs(value: &Value) -> Vec<(f64, f64)> {
 const PLANS_SHOWN: usize = 48;
 
 /// Writes `figures/losses.png`, `figures/terminal_errors.png`, and `figures/trajectories.png`
-/// (2-D states) or `figures/plans.png` (decoded demonstration plans).
+/// (2-D states) or `figures/plans.png` (decoded Push-T plans) or
+/// `figures/rotation_deviation.png` (SO(3) blocks).
 pub fn write(run: &Path) -> Result<()> {
     let metrics_path = run.join("metrics.jsonl");
     let text = std::fs::read_to_string(&metrics_path)
@@ -47,6 +48,7 @@ pub fn write(run: &Path) -> Result<()> {
         ("val", "val_parallel", "val parallel"),
         ("val", "val_normal", "val normal residual"),
         ("val", "val_loss", "val loss"),
+        ("val", "val_score", "val integrated score (selects)"),
     ] {
         let points: Vec<(f64, f64)> = records
             .iter()
@@ -105,6 +107,11 @@ pub fn write(run: &Path) -> Result<()> {
         .filter_map(Value::as_f64)
         .collect();
     log10_histogram(&figures.join("terminal_errors.png"), "Terminal off-proxy error", "log10 error", &errors, 30)?;
+    if let Some(deviations) = samples["rotation_deviation"].as_array().filter(|d| !d.is_empty()) {
+        let deviations: Vec<f64> = deviations.iter().filter_map(Value::as_f64).collect();
+        let title = "Pre-projection rotation deviation ‖M − Π(M)‖_F, every token of every plan";
+        log10_histogram(&figures.join("rotation_deviation.png"), title, "log10 deviation", &deviations, 30)?;
+    }
     eprintln!("figures written to {}", figures.display());
     Ok(())
 }
