@@ -16,6 +16,7 @@ use msfm_train::{Experiment, ExperimentConfig, Policy, Split, TrainObserver, Whi
 mod bench;
 mod bench_unet;
 mod report;
+mod sim;
 
 #[derive(Parser)]
 #[command(name = "msfm", version, about = "Manifold-stable flow matching: train, sample, report, bench")]
@@ -159,6 +160,11 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// The Push-T simulator.
+    Sim {
+        #[command(subcommand)]
+        command: SimCommand,
+    },
     /// Measure throughput on the CPU backends: the ellipse experiment, or the U-Net presets.
     Bench {
         /// What to measure.
@@ -179,6 +185,22 @@ enum Command {
         /// The config to measure.
         #[arg(long, default_value = "configs/ellipse_msfm.toml")]
         config: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
+enum SimCommand {
+    /// Replay the Push-T demonstrations open-loop and print the fidelity figures as JSON.
+    Replay {
+        /// Episodes, `a..b` (end excluded) or one number.
+        #[arg(long, default_value = "0..206")]
+        episodes: String,
+        /// Add one row per episode.
+        #[arg(long)]
+        verbose: bool,
+        /// The data root (default `../shared/data` when present, else `data/`).
+        #[arg(long)]
+        root: Option<PathBuf>,
     },
 }
 
@@ -278,6 +300,7 @@ fn run(cli: Cli) -> Result<()> {
             println!("{evaluation}");
             Ok(())
         }
+        Command::Sim { command: SimCommand::Replay { episodes, verbose, root } } => sim::run(root, Some(episodes), verbose),
         Command::Inspect { config, overrides } => {
             let config = ExperimentConfig::load(&config, &overrides)?;
             let experiment = Experiment::build(&config, None)?;

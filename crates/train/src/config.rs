@@ -148,13 +148,7 @@ fn default_split_file() -> std::path::PathBuf {
 impl DataSection {
     /// The data root: `root` if set, else `../shared/data` when it exists, else `data/`.
     pub fn data_root(&self) -> std::path::PathBuf {
-        match &self.root {
-            Some(r) => r.clone(),
-            None => {
-                let shared = std::path::Path::new("../shared/data");
-                if shared.is_dir() { shared.to_path_buf() } else { "data".into() }
-            }
-        }
+        self.root.clone().unwrap_or_else(msfm_data::default_root)
     }
 
     /// `path` under the data root (unless absolute).
