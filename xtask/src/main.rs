@@ -1,5 +1,6 @@
 //! Repository automation: `cargo xtask ci` (exactly what CI runs), `cargo xtask ellipse` and
-//! `cargo xtask pusht` (an experiment end to end: MSFM, the FM baseline, and their figures).
+//! `cargo xtask pusht` (an experiment end to end: MSFM, the FM baseline, and their figures;
+//! for Push-T also the disturbed closed-loop evaluation of both in the native simulator).
 
 use std::process::{Command, ExitCode};
 
@@ -22,6 +23,12 @@ fn experiment(name: &str) -> Result<(), String> {
         let run_dir = format!("runs/{name}_{method}");
         msfm(&["train", "--config", &config, "--run-dir", &run_dir])?;
         msfm(&["report", "--run", &run_dir])?;
+    }
+    if name == "pusht" {
+        for method in ["fm", "msfm"] {
+            msfm(&["eval", "pusht", "--run", &format!("runs/pusht_{method}"), "--disturb"])?;
+        }
+        msfm(&["report", "--run", "runs/pusht_msfm", "--baseline", "runs/pusht_fm"])?;
     }
     Ok(())
 }

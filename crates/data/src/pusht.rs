@@ -160,8 +160,7 @@ impl PushtReplay {
     /// `(p_a,x, p_a,y, p_b,x, p_b,y, cos θ_b, sin θ_b)` of step `t`.
     pub fn condition(&self, t: usize) -> [f64; COND_DIM] {
         let s = &self.states[t * STATE_DIM..(t + 1) * STATE_DIM];
-        let angle = f64::from(s[4]);
-        [f64::from(s[0]), f64::from(s[1]), f64::from(s[2]), f64::from(s[3]), angle.cos(), angle.sin()]
+        condition_of(std::array::from_fn(|k| f64::from(s[k])))
     }
 
     /// The complete horizons of `episodes`: for every step `t` with `horizon` actions left in its
@@ -255,6 +254,11 @@ impl EpisodeSplit {
         }
         Ok(())
     }
+}
+
+/// The policy's condition of a state `[p_a, p_b, θ_b]`: `(p_a, p_b, cos θ_b, sin θ_b)`.
+pub fn condition_of(state: [f64; STATE_DIM]) -> [f64; COND_DIM] {
+    [state[0], state[1], state[2], state[3], state[4].cos(), state[4].sin()]
 }
 
 /// Where the Push-T files live under a data root.

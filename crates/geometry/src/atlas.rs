@@ -108,8 +108,11 @@ impl KeyIndex {
     }
 
     fn argmin(&self, queries: &[f64]) -> Vec<usize> {
+        // Small batches (closed-loop planning) are split across the threads too.
+        let rows = queries.len() / self.width.max(1);
+        let chunk = rows.div_ceil(rayon::current_num_threads()).clamp(1, CHUNK);
         queries
-            .par_chunks(CHUNK * self.width)
+            .par_chunks(chunk * self.width)
             .flat_map_iter(|block| {
                 let d = self.distances(block);
                 d.column_iter()

@@ -15,7 +15,9 @@ use msfm_train::{Experiment, ExperimentConfig, Policy, Split, TrainObserver, Whi
 
 mod bench;
 mod bench_unet;
+mod eval;
 mod report;
+mod report_eval;
 mod sim;
 
 #[derive(Parser)]
@@ -72,6 +74,8 @@ enum BenchTarget {
     Ellipse,
     /// One training step and one action plan of the Push-T and Square U-Nets.
     Unet,
+    /// Push-T simulator actions per second (open-loop replay of the demonstrations).
+    Sim,
 }
 
 impl From<CheckpointKind> for Which {
@@ -144,6 +148,9 @@ enum Command {
         /// The run directory.
         #[arg(long)]
         run: PathBuf,
+        /// Another run drawn beside this one in the closed-loop figures (e.g. FM for MSFM).
+        #[arg(long)]
+        baseline: Option<PathBuf>,
     },
     /// Write a checkpoint's weights in a portable format (PyTorch names and layouts).
     Export {
@@ -160,17 +167,22 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Closed-loop evaluation in the native simulator.
+    Eval {
+        #[command(subcommand)]
+        command: EvalCommand,
+    },
     /// The Push-T simulator.
     Sim {
         #[command(subcommand)]
         command: SimCommand,
     },
-    /// Measure throughput on the CPU backends: the ellipse experiment, or the U-Net presets.
+    /// Measure throughput: the ellipse experiment, the U-Net presets, or the Push-T simulator.
     Bench {
         /// What to measure.
         #[arg(value_enum, default_value = "ellipse")]
         target: BenchTarget,
-        /// U-Net: timed repetitions per figure (the median is reported).
+        /// U-Net and sim: timed repetitions per figure (the median is reported).
         #[arg(long, default_value_t = 10)]
         reps: usize,
         /// U-Net: measure only this backend (default: flex and ndarray, with ratios).
@@ -185,6 +197,34 @@ enum Command {
         /// The config to measure.
         #[arg(long, default_value = "configs/ellipse_msfm.toml")]
         config: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
+enum EvalCommand {
+    /// Receding-horizon Push-T episodes (plan 8 targets, execute the first, replan).
+    Pusht {
+        /// The run directory.
+        #[arg(long)]
+        run: PathBuf,
+        /// Which checkpoint.
+        #[arg(long, value_enum, default_value = "best")]
+        checkpoint: CheckpointKind,
+        /// Seeds of eval_protocol.json, `a..b` (end excluded).
+        #[arg(long, default_value = "0..50")]
+        seeds: String,
+        /// Initial-state mapping.
+        #[arg(long, value_enum, default_value = "legacy")]
+        init: eval::InitMapping,
+        /// Apply the protocol's ten block translations per episode.
+        #[arg(long)]
+        disturb: bool,
+        /// Step limit (default: the protocol's 1,000).
+        #[arg(long)]
+        max_steps: Option<usize>,
+        /// Compute device.
+        #[arg(long, value_enum)]
+        device: Option<DeviceKind>,
     },
 }
 
@@ -301,13 +341,18 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Sim { command: SimCommand::Replay { episodes, verbose, root } } => sim::run(root, Some(episodes), verbose),
+        Command::Eval { command: EvalCommand::Pusht { run, checkpoint, seeds, init, disturb, max_steps, device: kind } } => {
+            let seeds = sim::parse_range(&seeds, usize::MAX).context("--seeds")?;
+            let request = eval::EvalRequest { run, which: Which::from(checkpoint), seeds, init, disturb, max_steps };
+            eval::run(request, &device(kind)?)
+        }
         Command::Inspect { config, overrides } => {
             let config = ExperimentConfig::load(&config, &overrides)?;
             let experiment = Experiment::build(&config, None)?;
             println!("{}", serde_json::to_string_pretty(&experiment.summary())?);
             Ok(())
         }
-        Command::Report { run } => report::write(&run),
+        Command::Report { run, baseline } => report::write(&run, baseline.as_deref()),
         Command::Export { run, checkpoint, format: WeightFormat::Safetensors, out } => {
             let which = Which::from(checkpoint);
             let out = out.unwrap_or_else(|| run.join("export").join(format!("{checkpoint:?}").to_lowercase()));
@@ -323,6 +368,7 @@ fn run(cli: Cli) -> Result<()> {
             let only = kind.map(|k| device(Some(k)).map(|d| (format!("{k:?}").to_lowercase(), d))).transpose()?;
             bench_unet::run(reps, only)
         }
+        Command::Bench { target: BenchTarget::Sim, reps, .. } => sim::bench(reps),
     }
 }
 

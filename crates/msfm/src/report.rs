@@ -29,7 +29,7 @@ const PLANS_SHOWN: usize = 48;
 /// Writes `figures/losses.png`, `figures/terminal_errors.png`, and `figures/trajectories.png`
 /// (2-D states) or `figures/plans.png` (decoded Push-T plans) or
 /// `figures/rotation_deviation.png` (SO(3) blocks).
-pub fn write(run: &Path) -> Result<()> {
+pub fn write(run: &Path, baseline: Option<&Path>) -> Result<()> {
     let metrics_path = run.join("metrics.jsonl");
     let text = std::fs::read_to_string(&metrics_path)
         .with_context(|| format!("{}: cannot read (is this a run directory?)", metrics_path.display()))?;
@@ -112,6 +112,7 @@ pub fn write(run: &Path) -> Result<()> {
         let title = "Pre-projection rotation deviation ‖M − Π(M)‖_F, every token of every plan";
         log10_histogram(&figures.join("rotation_deviation.png"), title, "log10 deviation", &deviations, 30)?;
     }
+    crate::report_eval::write(run, baseline, &figures)?;
     eprintln!("figures written to {}", figures.display());
     Ok(())
 }

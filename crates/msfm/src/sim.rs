@@ -131,3 +131,42 @@ pub fn run(root: Option<PathBuf>, episodes: Option<String>, verbose: bool) -> Re
     println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(())
 }
+
+/// `msfm bench sim`: open-loop replay of every demonstration, `reps` times on one thread;
+/// prints actions (and substeps) per second, the median over repetitions.
+pub fn bench(reps: usize) -> Result<()> {
+    let root = msfm_data::default_root();
+    let data = PushtReplay::open(&msfm_data::pusht::replay_path(&root))?;
+    let episodes: Vec<(State, Vec<[f64; 2]>)> = (0..data.episodes())
+        .map(|e| {
+            let steps = data.episode_range(e);
+            let init = state(&data.states[5 * steps.start..5 * steps.start + 5]);
+            (init, steps.map(|t| [f64::from(data.actions[2 * t]), f64::from(data.actions[2 * t + 1])]).collect())
+        })
+        .collect();
+    let actions: usize = episodes.iter().map(|(_, a)| a.len()).sum();
+    let mut rates: Vec<f64> = (0..reps.max(1))
+        .map(|_| {
+            let start = Instant::now();
+            let mut checksum = 0.0;
+            for (init, acts) in &episodes {
+                checksum += replay(*init, acts, &[]).final_coverage;
+            }
+            std::hint::black_box(checksum);
+            actions as f64 / start.elapsed().as_secs_f64()
+        })
+        .collect();
+    rates.sort_by(f64::total_cmp);
+    let median = rates[rates.len() / 2];
+    let report = json!({
+        "what": "open-loop replay of all demonstrations (reset, then 10 substeps per action), one thread",
+        "episodes": episodes.len(),
+        "actions_per_repetition": actions,
+        "repetitions": rates.len(),
+        "actions_per_second": median,
+        "substeps_per_second": median * msfm_sim::SUBSTEPS as f64,
+        "over_the_20000_target": median / 20_000.0,
+    });
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}

@@ -168,3 +168,56 @@ pub fn log10_histogram(path: &Path, title: &str, x_label: &str, values: &[f64], 
         .map_err(|e| err(&e))?;
     root.present().map_err(|e| err(&e))
 }
+
+/// One bar: its label, height and optional interval (drawn as a whisker).
+pub struct Bar {
+    /// Label under the bar.
+    pub label: String,
+    /// Height.
+    pub value: f64,
+    /// `(low, high)` whisker.
+    pub interval: Option<(f64, f64)>,
+}
+
+/// Bars with interval whiskers on a `[0, top]` axis, one colour per bar.
+pub fn bars(path: &Path, title: &str, y_label: &str, top: f64, bars: &[Bar]) -> Result<(), PlotError> {
+    register_font();
+    let err = fail(path);
+    if bars.is_empty() {
+        return Err(PlotError { path: path.to_path_buf(), message: "no bars to plot".into() });
+    }
+    let root = BitMapBackend::new(path, (560, 480)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let count = bars.len();
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 20))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .build_cartesian_2d(0.0..count as f64, 0.0..top)
+        .map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(2 * count + 1)
+        .y_desc(y_label)
+        .x_label_formatter(&|x| {
+            // Labels sit at the bar centres, i + 0.5.
+            let i = (x - 0.5).round();
+            if (x - 0.5 - i).abs() < 1e-6 && i >= 0.0 { bars.get(i as usize).map_or(String::new(), |b| b.label.clone()) } else { String::new() }
+        })
+        .draw()
+        .map_err(|e| err(&e))?;
+    for (i, bar) in bars.iter().enumerate() {
+        let (x, color) = (i as f64, PALETTE[i % PALETTE.len()]);
+        chart
+            .draw_series(std::iter::once(Rectangle::new([(x + 0.15, 0.0), (x + 0.85, bar.value)], color.mix(0.75).filled())))
+            .map_err(|e| err(&e))?;
+        if let Some((lo, hi)) = bar.interval {
+            chart
+                .draw_series(std::iter::once(PathElement::new(vec![(x + 0.5, lo), (x + 0.5, hi)], BLACK.stroke_width(2))))
+                .map_err(|e| err(&e))?;
+        }
+    }
+    root.present().map_err(|e| err(&e))
+}

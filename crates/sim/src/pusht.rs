@@ -28,6 +28,8 @@ const STEM: [(f64, f64); 4] = [(-15.0, 30.0), (-15.0, 120.0), (15.0, 120.0), (15
 const WALLS: [((f64, f64), (f64, f64)); 4] =
     [((5.0, 506.0), (5.0, 5.0)), ((5.0, 5.0), (506.0, 5.0)), ((506.0, 5.0), (506.0, 506.0)), ((5.0, 506.0), (506.0, 506.0))];
 const WALL_RADIUS: f64 = 2.0;
+/// The free interior between the walls' inner faces.
+const INNER: (f64, f64) = (7.0, 504.0);
 
 /// The dataset's 9 block keypoints in the T's local frame (recovered from the data; shared
 /// docs/pusht_env.md §5).
@@ -42,6 +44,11 @@ pub const KEYPOINTS: [(f64, f64); 9] = [
     (-16.8243, 62.8632),
     (23.5415, -1.7003),
 ];
+
+/// The four walls' centre lines (capsules of radius 2).
+pub(crate) fn wall_segments() -> [(Vec2, Vec2); 4] {
+    WALLS.map(|((ax, ay), (bx, by))| (Vec2::new(ax, ay), Vec2::new(bx, by)))
+}
 
 fn points(list: &[(f64, f64)]) -> Vec<Vec2> {
     list.iter().map(|&(x, y)| Vec2::new(x, y)).collect()
@@ -170,13 +177,30 @@ impl PushT {
         }
     }
 
-    /// Teleports the T's origin to `xy` (angle kept) and zeroes its velocities: the
-    /// disturbance of the closed-loop protocol.
-    pub fn move_block(&mut self, xy: [f64; 2]) {
+    /// The disturbance of the closed-loop protocol: translates the T's origin by `delta`,
+    /// clipped so that the whole T stays inside `[7, 504]²` (the walls' inner faces), with its
+    /// angle kept and its velocities zeroed. Returns the origin it ends at.
+    pub fn disturb(&mut self, delta: [f64; 2]) -> [f64; 2] {
+        let origin = self.space.bodies[self.block].position();
+        let vertices: Vec<Vec2> = self.block_polygons().into_iter().flatten().collect();
+        let bound = |offsets: &mut dyn Iterator<Item = f64>| offsets.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+        let (x_lo, x_hi) = bound(&mut vertices.iter().map(|v| v.x - origin.x));
+        let (y_lo, y_hi) = bound(&mut vertices.iter().map(|v| v.y - origin.y));
+        let x = (origin.x + delta[0]).clamp(INNER.0 - x_lo, INNER.1 - x_hi);
+        let y = (origin.y + delta[1]).clamp(INNER.0 - y_lo, INNER.1 - y_hi);
+        self.place_block([x, y]);
+        [x, y]
+    }
+
+    /// Puts the T's origin at `xy` (angle kept) at rest: how a recorded disturbance is replayed.
+    pub fn place_block(&mut self, xy: [f64; 2]) {
         let block = &mut self.space.bodies[self.block];
         block.set_position(Vec2::new(xy[0], xy[1]));
         block.v = Vec2::ZERO;
         block.w = 0.0;
+        for &piece in &self.pieces {
+            self.space.shapes[piece].cache(&self.space.bodies[self.block].transform);
+        }
     }
 
     /// Executes one action: the PD law then a substep, 10 times.
@@ -273,6 +297,20 @@ mod tests {
         let s = env.state();
         assert!(s[0] < 0.0, "the kinematic pusher ignores walls: {s:?}");
         assert_eq!(&s[2..], &[256.0, 300.0, 0.0], "nothing touched the T");
+    }
+
+    #[test]
+    fn disturbances_keep_the_whole_t_inside_the_walls() {
+        let mut env = PushT::new([100.0, 100.0, 256.0, 300.0, 0.5]);
+        let at = env.disturb([3.0, -4.0]);
+        assert!((at[0] - 259.0).abs() < 1e-9 && (at[1] - 296.0).abs() < 1e-9, "{at:?}");
+        let at = env.disturb([1000.0, 1000.0]);
+        let vertices: Vec<Vec2> = env.block_polygons().into_iter().flatten().collect();
+        let max_x = vertices.iter().map(|v| v.x).fold(f64::MIN, f64::max);
+        let max_y = vertices.iter().map(|v| v.y).fold(f64::MIN, f64::max);
+        assert!((max_x - 504.0).abs() < 1e-9 && (max_y - 504.0).abs() < 1e-9, "{at:?}: {max_x} {max_y}");
+        assert_eq!(env.velocities()[2..], [0.0; 3]);
+        assert_eq!(env.state()[4], 0.5);
     }
 
     #[test]

@@ -188,12 +188,7 @@ impl Policy {
         };
         let decoded = match (&exp.demonstrations, split) {
             (Some(demos), Some(split)) => match demos.decoder {
-                Decoder::Clip { low, high } => {
-                    let mut raw = end.clone();
-                    demos.normalization.target.invert(&mut raw);
-                    raw.iter_mut().for_each(|v| *v = v.clamp(low, high));
-                    raw.chunks(n).map(<[f64]>::to_vec).collect()
-                }
+                Decoder::Clip { low, high } => decode_clipped(demos, &end, n, low, high),
                 Decoder::Tokens { sigma_p, actions } => {
                     let anchors = &demos.rows(split)?.anchors;
                     let mut plans = Vec::with_capacity(count);
@@ -217,6 +212,25 @@ impl Policy {
             decoded,
             rotation_deviation,
         })
+    }
+
+    /// The closed-loop planner: one plan per row of raw (unnormalised) `conditions` from the
+    /// sources `x0`, with the method's sampler. Returns the plans decoded to raw units (Push-T:
+    /// pixels, clipped to the workspace) and each plan's terminal off-proxy error.
+    pub fn plan(&self, conditions: &[f64], x0: Vec<f64>, solver: &Solver) -> Result<(Vec<Vec<f64>>, Vec<f64>), TrainError> {
+        let exp = &self.experiment;
+        let not_pusht = || TrainError::Config {
+            key: "data.kind".into(),
+            value: format!("{:?}", exp.config.data.kind).to_lowercase(),
+            reason: "closed-loop planning decodes Push-T pusher targets".into(),
+        };
+        let demos = exp.demonstrations.as_ref().ok_or_else(not_pusht)?;
+        let Decoder::Clip { low, high } = demos.decoder else { return Err(not_pusht()) };
+        let mut normalized = conditions.to_vec();
+        demos.normalization.condition.apply(&mut normalized);
+        let end = exp.plan(&self.network, x0, Some(normalized.clone()), solver, &self.device, |_, _, _| {})?;
+        let off_proxy = exp.geometry.as_dyn().distances(&end, Some(&normalized))?;
+        Ok((decode_clipped(demos, &end, exp.dim(), low, high), off_proxy))
     }
 
     /// Geometric metrics of `samples`.
@@ -277,4 +291,12 @@ impl Policy {
             rotation_deviation: (!samples.rotation_deviation.is_empty()).then(|| Summary::of(&samples.rotation_deviation)),
         })
     }
+}
+
+/// Plans (normalised, `rows × n`) in raw units, clipped to `[low, high]`.
+fn decode_clipped(demos: &crate::experiment::Demonstrations, plans: &[f64], n: usize, low: f64, high: f64) -> Vec<Vec<f64>> {
+    let mut raw = plans.to_vec();
+    demos.normalization.target.invert(&mut raw);
+    raw.iter_mut().for_each(|v| *v = v.clamp(low, high));
+    raw.chunks(n).map(<[f64]>::to_vec).collect()
 }
