@@ -46,7 +46,7 @@ struct ArrayHeader {
     zarr_format: u32,
 }
 
-fn check_header(root: &Path, name: &str, dtype: &str, width: Option<u64>) -> Result<Vec<u64>, DataError> {
+fn check_header(root: &Path, name: &str, dtype: &str, trailing: &[u64]) -> Result<Vec<u64>, DataError> {
     let path = root.join(name).join(".zarray");
     let text = std::fs::read_to_string(&path)
         .map_err(|e| format_error(&path, format!("array {name} is missing or unreadable: {e}")))?;
@@ -58,12 +58,9 @@ fn check_header(root: &Path, name: &str, dtype: &str, width: Option<u64>) -> Res
     if header.dtype != dtype {
         return Err(format_error(&path, format!("array {name}: dtype = {:?}, expected {dtype:?}", header.dtype)));
     }
-    let rank_ok = match width {
-        Some(w) => header.shape.len() == 2 && header.shape[1] == w,
-        None => header.shape.len() == 1,
-    };
-    if !rank_ok {
-        let expected = width.map_or("[N]".to_string(), |w| format!("[N, {w}]"));
+    if header.shape.len() != 1 + trailing.len() || header.shape[1..] != *trailing {
+        let expected = std::iter::once("N".to_string()).chain(trailing.iter().map(u64::to_string)).collect::<Vec<_>>().join(", ");
+        let expected = format!("[{expected}]");
         return Err(format_error(&path, format!("array {name}: shape = {:?}, expected {expected}", header.shape)));
     }
     Ok(header.shape)
@@ -109,9 +106,9 @@ impl PushtReplay {
                     .into(),
             });
         }
-        let state_shape = check_header(path, "data/state", "<f4", Some(STATE_DIM as u64))?;
-        let action_shape = check_header(path, "data/action", "<f4", Some(ACTION_DIM as u64))?;
-        let ends_shape = check_header(path, "meta/episode_ends", "<i8", None)?;
+        let state_shape = check_header(path, "data/state", "<f4", &[STATE_DIM as u64])?;
+        let action_shape = check_header(path, "data/action", "<f4", &[ACTION_DIM as u64])?;
+        let ends_shape = check_header(path, "meta/episode_ends", "<i8", &[])?;
         if state_shape[0] != action_shape[0] {
             return Err(format_error(
                 &path.join("data/action"),
@@ -144,6 +141,16 @@ impl PushtReplay {
             return Err(format_error(path, format!("non-finite value at flat index {i} of data/state or data/action")));
         }
         Ok(Self { states, actions, episode_ends: ends.into_iter().map(|e| e as usize).collect() })
+    }
+
+    /// The dataset's `data/keypoint` array of the zarr directory at `path` (`steps × 9 × 2`,
+    /// world pixels): the 9 block keypoints recorded with each state.
+    pub fn read_keypoints(path: &Path) -> Result<Vec<f32>, DataError> {
+        check_header(path, "data/keypoint", "<f4", &[9, 2])?;
+        let store = Arc::new(
+            FilesystemStore::new(path).map_err(|e| DataError::Io { path: path.to_path_buf(), message: e.to_string() })?,
+        );
+        read_array(&store, path, "data/keypoint")
     }
 
     /// Number of episodes.
