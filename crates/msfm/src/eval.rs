@@ -127,26 +127,25 @@ pub fn run(request: EvalRequest, device: &Device) -> Result<()> {
                 InitMapping::Legacy => entry.init_legacy_randomstate,
                 InitMapping::Gym018 => entry.init_gym,
             };
+            let env = PushT::new(init);
             Episode {
-            seed: entry.seed,
-            init,
-            env: PushT::new(init),
-            actions: Vec::new(),
-            rng: ChaCha8Rng::seed_from_u64(entry.seed ^ NOISE_SEED_SALT),
-            disturbances: if request.disturb { entry.disturbances.clone() } else { Vec::new() },
-            steps: 0,
-            max_reward: 0.0,
-            max_coverage: 0.0,
-            final_coverage: 0.0,
-            success_step: None,
-            off_proxy: Vec::new(),
-            done: false,
-            moved_to: Vec::new(),
-        }})
+                seed: entry.seed,
+                init,
+                final_coverage: env.coverage(),
+                env,
+                actions: Vec::new(),
+                rng: ChaCha8Rng::seed_from_u64(entry.seed ^ NOISE_SEED_SALT),
+                disturbances: if request.disturb { entry.disturbances.clone() } else { Vec::new() },
+                steps: 0,
+                max_reward: 0.0,
+                max_coverage: 0.0,
+                success_step: None,
+                off_proxy: Vec::new(),
+                done: false,
+                moved_to: Vec::new(),
+            }
+        })
         .collect();
-    for episode in &mut episodes {
-        episode.final_coverage = episode.env.coverage();
-    }
     let start = Instant::now();
     let (mut plans_made, mut plan_seconds) = (0usize, 0.0);
     for step in 0..max_steps {
