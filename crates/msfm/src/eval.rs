@@ -256,7 +256,7 @@ mod tests {
     #[test]
     fn wilson_interval_matches_known_values() {
         let (low, high) = wilson(37, 50);
-        assert!((low - 0.6060).abs() < 1e-3 && (high - 0.8409).abs() < 1e-3, "{low} {high}");
+        assert!((low - 0.6045).abs() < 1e-4 && (high - 0.8413).abs() < 1e-4, "{low} {high}");
         assert_eq!(wilson(0, 10).0, 0.0);
         assert_eq!(wilson(10, 10).1, 1.0);
     }
