@@ -165,6 +165,31 @@ impl RotationBlocks {
         Ok(out)
     }
 
+    /// `Q_R U + α(M − R)` per block given the nearest rotations `R` of every block (as
+    /// [`RotationBlocks::rotations`] returns them), so a caller that needs both pays for one SVD
+    /// per block; zero on the unconstrained coordinates.
+    pub fn normal_mismatch_at(&self, points: &[f64], rotations: &[f64], u: &[f64], alpha: &[f64]) -> Result<Vec<f64>, GeometryError> {
+        let rows = self.check("points", points)?;
+        if u.len() != points.len() {
+            return Err(GeometryError::Shape { what: "u", expected: points.len(), got: u.len() });
+        }
+        if rotations.len() != rows * self.offsets.len() * 9 || alpha.len() != rows {
+            return Err(GeometryError::Shape { what: "rotations", expected: rows * self.offsets.len() * 9, got: rotations.len() });
+        }
+        let mut out = vec![0.0; u.len()];
+        let mut blocks = rotations.chunks(9);
+        for row in 0..rows {
+            for &offset in &self.offsets {
+                let at = row * self.dim + offset;
+                let r = so3::from_row_major(blocks.next().expect("checked length"));
+                let m = so3::from_row_major(&points[at..at + 9]);
+                let mismatch = so3::normal_projection(&r, &so3::from_row_major(&u[at..at + 9])) + (m - r) * alpha[row];
+                out[at..at + 9].copy_from_slice(&so3::to_row_major(&mismatch));
+            }
+        }
+        Ok(out)
+    }
+
     /// `‖M − Π(M)‖_F` of every block, `rows × blocks`: the pre-projection rotation deviation.
     pub fn block_deviations(&self, points: &[f64]) -> Result<Vec<f64>, GeometryError> {
         let mut out = Vec::with_capacity(points.len() / self.dim * self.offsets.len());
@@ -235,16 +260,7 @@ impl Geometry for RotationBlocks {
 
     /// Per block `Q_R U + α(M − R)`; zero on the unconstrained coordinates.
     fn normal_mismatch(&self, points: &[f64], _conditions: Option<&[f64]>, u: &[f64], alpha: &[f64]) -> Result<Vec<f64>, GeometryError> {
-        if u.len() != points.len() {
-            return Err(GeometryError::Shape { what: "u", expected: points.len(), got: u.len() });
-        }
-        let mut out = vec![0.0; u.len()];
-        self.for_blocks(points, |row, offset, m, r| {
-            let at = row * self.dim + offset;
-            let mismatch = so3::normal_projection(r, &so3::from_row_major(&u[at..at + 9])) + (m - r) * alpha[row];
-            out[at..at + 9].copy_from_slice(&so3::to_row_major(&mismatch));
-        })?;
-        Ok(out)
+        self.normal_mismatch_at(points, &self.rotations(points)?, u, alpha)
     }
 }
 

@@ -6,8 +6,7 @@ use std::path::Path;
 
 use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
-use burn::tensor::{Device, Tensor};
-use burn::tensor::TensorData;
+use burn::tensor::{Device, Tensor, TensorData};
 use msfm_data::TargetSet;
 use msfm_flow::tensor::{matrix, projectors};
 use msfm_flow::{LossWeights, TrainingPath, flow_matching_loss, normal_residual, parallel_loss, rotation_parallel_loss};
@@ -127,8 +126,9 @@ fn draw_batch(
             (Tangent::Dense(frames.projectors), normal)
         }
         (Method::Msfm, ExperimentGeometry::Rotations(blocks)) => {
-            let mismatch = blocks.normal_mismatch(&path.xt, None, &path.ut, &alpha)?;
-            (Tangent::Rotations(blocks.rotations(&path.xt)?), normal_residual(&mismatch, n, &weights))
+            let rotations = blocks.rotations(&path.xt)?;
+            let mismatch = blocks.normal_mismatch_at(&path.xt, &rotations, &path.ut, &alpha)?;
+            (Tangent::Rotations(rotations), normal_residual(&mismatch, n, &weights))
         }
     };
     Ok(Batch { rows, xt: path.xt, t, ut: path.ut, conditions, tangent, weights, normal })
