@@ -5,6 +5,7 @@
 
 mod collision;
 mod coverage;
+mod error;
 mod pusht;
 mod render;
 mod replay;
@@ -16,5 +17,6 @@ pub use coverage::{convex_area, convex_intersection_area};
 pub use pusht::{AGENT_RADIUS, DT, GOAL_POSE, K_P, K_V, KEYPOINTS, PushT, SUBSTEPS, SUCCESS_COVERAGE, State, Step, Velocities};
 pub use render::{Frame, write_gif};
 pub use replay::{EpisodeReplay, angle_difference, replay};
-pub use trajectory::{SimError, Trajectory, read_trajectories, teacher_forced_errors};
+pub use error::SimError;
+pub use trajectory::{Trajectory, read_trajectories, teacher_forced_errors};
 pub use vec2::Vec2;

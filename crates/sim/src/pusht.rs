@@ -112,12 +112,14 @@ impl PushT {
     /// A fresh world with the pusher and the T exactly at `state` (the T's origin at
     /// `state[2..4]`, angle `state[4]`), all velocities 0, after gym-pusht's settling substep.
     pub fn new(state: State) -> Self {
-        let mut env = Self::placed(state, [0.0; 5]);
+        let mut env = Self::setup();
+        env.set_state(state, [0.0; 5]);
         env.space.step(DT);
         env
     }
 
-    fn placed(state: State, velocities: Velocities) -> Self {
+    /// gym-pusht's `_setup`: the walls, the pusher at (256, 400), the T at (256, 300), angle 0.
+    fn setup() -> Self {
         let mut space = Space::new(0.0);
         let walls = space.add_body(Body::new(BodyKind::Static, f64::INFINITY, f64::INFINITY));
         let wall_shapes: Vec<usize> = WALLS
@@ -151,7 +153,6 @@ impl PushT {
         let goal = goal_body.transform;
         let mut env = Self { space, agent, block, pieces, goal, goal_area: 0.0 };
         env.goal_area = env.goal_polygons().iter().map(|p| convex_area(p)).sum();
-        env.place(state, velocities);
         env
     }
 
@@ -159,10 +160,6 @@ impl PushT {
     /// steps (contact impulses for warm starting, bias velocities): a teacher-forced step
     /// starts from the reference's state with the simulator's own history.
     pub fn set_state(&mut self, state: State, velocities: Velocities) {
-        self.place(state, velocities);
-    }
-
-    fn place(&mut self, state: State, velocities: Velocities) {
         let agent = &mut self.space.bodies[self.agent];
         agent.set_position(Vec2::new(state[0], state[1]));
         agent.v = Vec2::new(velocities[0], velocities[1]);

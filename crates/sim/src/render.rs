@@ -7,7 +7,7 @@ use std::io::BufWriter;
 use std::path::Path;
 
 use crate::pusht::{AGENT_RADIUS, PushT};
-use crate::trajectory::SimError;
+use crate::error::SimError;
 use crate::vec2::Vec2;
 
 const WORLD: f64 = 512.0;

@@ -1,34 +1,12 @@
 //! The `pusht-traj/1` exchange format (JSON lines, one episode per line; shared
 //! data/pusht/golden/FORMAT.md) and the teacher-forced check it enables.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde::Deserialize;
 
+use crate::error::SimError;
 use crate::pusht::{PushT, State, Velocities};
-
-/// What can go wrong reading trajectories.
-#[derive(Debug, thiserror::Error)]
-pub enum SimError {
-    /// The file could not be read.
-    #[error("{}: {message}", path.display())]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// The OS message.
-        message: String,
-    },
-    /// A line is not a valid trajectory.
-    #[error("{} line {line}: {message}", path.display())]
-    Format {
-        /// The file.
-        path: PathBuf,
-        /// 1-based line number.
-        line: usize,
-        /// What is wrong.
-        message: String,
-    },
-}
 
 /// One episode of another simulator.
 #[derive(Clone, Debug, Deserialize)]
