@@ -184,18 +184,15 @@ pub fn run(request: EvalRequest, device: &Device) -> Result<()> {
     }
     let seconds = start.elapsed().as_secs_f64();
 
-    let name = format!(
-        "pusht-{}-{}-{}",
-        match request.init {
-            InitMapping::Legacy => "legacy",
-            InitMapping::Gym018 => "gym0.1.8",
-        },
-        if request.disturb { "disturbed" } else { "nominal" },
-        match request.which {
-            Which::Best => "best",
-            Which::Last => "last",
-        }
-    );
+    let init_name = match request.init {
+        InitMapping::Legacy => "legacy",
+        InitMapping::Gym018 => "gym0.1.8",
+    };
+    let checkpoint_name = match request.which {
+        Which::Best => "best",
+        Which::Last => "last",
+    };
+    let name = format!("pusht-{init_name}-{}-{checkpoint_name}", if request.disturb { "disturbed" } else { "nominal" });
     let dir = request.run.join("eval");
     std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create", dir.display()))?;
     let mut lines = String::new();
@@ -226,8 +223,8 @@ pub fn run(request: EvalRequest, device: &Device) -> Result<()> {
     let summary = json!({
         "run": request.run.display().to_string(),
         "method": config.experiment.method,
-        "checkpoint": name.rsplit('-').next(),
-        "init": name.split('-').nth(1),
+        "checkpoint": checkpoint_name,
+        "init": init_name,
         "disturbed": request.disturb,
         "episodes": episodes.len(),
         "max_steps": max_steps,
