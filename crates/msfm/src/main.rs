@@ -143,7 +143,8 @@ enum Command {
         #[arg(long = "set", value_name = "KEY=VALUE")]
         overrides: Vec<String>,
     },
-    /// Draw the run's figures (losses, trajectories, terminal-error histogram) as PNG.
+    /// Draw the run's figures as PNG: losses, trajectories or plans, terminal errors, and the
+    /// closed-loop results beside a baseline run.
     Report {
         /// The run directory.
         #[arg(long)]
