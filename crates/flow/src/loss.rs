@@ -103,8 +103,9 @@ pub fn rotation_parallel_loss(
     let [rows, n] = w.dims();
     let device = w.device();
     let rotation_columns: Vec<usize> = offsets.iter().flat_map(|&o| o..o + 9).collect();
-    let mut free_columns: Vec<usize> = (0..n).collect();
-    free_columns.retain(|j| !rotation_columns.contains(j));
+    let mut constrained = vec![false; n];
+    rotation_columns.iter().for_each(|&j| constrained[j] = true);
+    let free_columns: Vec<usize> = (0..n).filter(|&j| !constrained[j]).collect();
     let index = |columns: &[usize]| {
         let values: Vec<i64> = columns.iter().map(|&j| j as i64).collect();
         Tensor::<1, Int>::from_data(TensorData::new(values, [columns.len()]), &device)

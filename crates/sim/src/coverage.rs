@@ -3,13 +3,13 @@
 use crate::vec2::Vec2;
 
 /// Shoelace area of a polygon (positive for counter-clockwise vertices).
-pub fn convex_area(poly: &[Vec2]) -> f64 {
+pub(crate) fn convex_area(poly: &[Vec2]) -> f64 {
     let n = poly.len();
     0.5 * (0..n).map(|i| poly[i].cross(poly[(i + 1) % n])).sum::<f64>()
 }
 
 /// Area of the intersection of two counter-clockwise convex polygons.
-pub fn convex_intersection_area(subject: &[Vec2], clip: &[Vec2]) -> f64 {
+pub(crate) fn convex_intersection_area(subject: &[Vec2], clip: &[Vec2]) -> f64 {
     let mut output = subject.to_vec();
     let m = clip.len();
     for i in 0..m {

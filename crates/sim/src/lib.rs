@@ -1,7 +1,7 @@
 //! A native Push-T simulator faithful to gym-pusht 0.1.8 on pymunk 6.11.1 (Chipmunk 7.0.3):
 //! the few algorithms the scene uses, ported in f64 with the reference's step order, contact
 //! generation, bias impulses, warm starting and contact persistence (shared
-//! docs/pusht_env.md). Also the coverage reward and the dataset's keypoints.
+//! docs/pusht_env.md). Also the coverage reward, the dataset's keypoints and frames.
 
 mod collision;
 mod coverage;
@@ -13,10 +13,9 @@ mod space;
 mod trajectory;
 mod vec2;
 
-pub use coverage::{convex_area, convex_intersection_area};
 pub use pusht::{AGENT_RADIUS, DT, GOAL_POSE, K_P, K_V, KEYPOINTS, PushT, SUBSTEPS, SUCCESS_COVERAGE, State, Step, Velocities};
 pub use render::{Frame, write_gif};
-pub use replay::{EpisodeReplay, angle_difference, replay};
+pub use replay::{EpisodeReplay, replay};
 pub use error::SimError;
 pub use trajectory::{Trajectory, read_trajectories, teacher_forced_errors};
 pub use vec2::Vec2;

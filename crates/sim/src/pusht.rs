@@ -228,11 +228,6 @@ impl PushT {
         [agent.v.x, agent.v.y, block.v.x, block.v.y, block.w]
     }
 
-    /// Contact points solved in the last substep.
-    pub fn contact_points(&self) -> usize {
-        self.space.contact_count()
-    }
-
     /// The T's two pieces in world coordinates (hull order, counter-clockwise).
     pub fn block_polygons(&self) -> [Vec<Vec2>; 2] {
         let t = self.space.bodies[self.block].transform;

@@ -26,7 +26,7 @@ pub struct EpisodeReplay {
 }
 
 /// Wraps an angle difference to `(−π, π]`.
-pub fn angle_difference(a: f64, b: f64) -> f64 {
+fn angle_difference(a: f64, b: f64) -> f64 {
     let tau = 2.0 * std::f64::consts::PI;
     let d = (a - b).rem_euclid(tau);
     if d > std::f64::consts::PI { d - tau } else { d }

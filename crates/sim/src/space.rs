@@ -192,11 +192,6 @@ impl Space {
         self.pairs = pairs;
     }
 
-    /// Contact points of the arbiters solved in the last step.
-    pub(crate) fn contact_count(&self) -> usize {
-        self.active.iter().map(|k| self.cached[k].contacts.len()).sum()
-    }
-
     /// One `cpSpaceStep(dt)`.
     pub(crate) fn step(&mut self, dt: f64) {
         self.stamp += 1;

@@ -159,7 +159,7 @@ impl Demonstrations {
 
     /// Square: token samples of the train and valid masks; `σ_p` from the config or the
     /// training rule. Tokens are already scaled, so only the observations are normalised.
-    fn square(config: &ExperimentConfig) -> Result<(Self, f64), TrainError> {
+    fn square(config: &ExperimentConfig) -> Result<Self, TrainError> {
         let data = &config.data;
         let file = RobomimicFile::open(&data.resolve(&data.path), &data.obs_keys)?;
         let train = file.masked(&data.train_mask)?;
@@ -183,14 +183,13 @@ impl Demonstrations {
             normalization.condition.apply(&mut normalized.conditions);
             SplitRows { normalized, raw: samples.set, episodes: demos, dropped: 0, anchors: samples.anchors }
         };
-        let demos = Self {
+        Ok(Self {
             val: rows(val.len(), robomimic::token_samples(&val, data.horizon, sigma_p)),
             train: rows(train.len(), train_samples),
             test: None,
             normalization,
             decoder: Decoder::Tokens { sigma_p, actions: config.train.score_actions },
-        };
-        Ok((demos, sigma_p))
+        })
     }
 }
 
@@ -302,7 +301,7 @@ impl Experiment {
                 (demos.train.normalized.clone(), Some(demos))
             }
             DataKind::Square => {
-                let (demos, _) = Demonstrations::square(config)?;
+                let demos = Demonstrations::square(config)?;
                 (demos.train.normalized.clone(), Some(demos))
             }
         };
