@@ -4,8 +4,10 @@
 use crate::error::DataError;
 use crate::targets::TargetSet;
 
-/// Which arc, and how densely it is sampled.
-#[derive(Clone, Debug, PartialEq)]
+/// Which arc, and how densely it is sampled (`[data] kind = "ellipse"` in a config; absent keys
+/// take the paper's values).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct EllipseConfig {
     /// Number of points.
     pub count: usize,
@@ -26,13 +28,9 @@ impl EllipseConfig {
     /// The points `(2 cos φ_k, sin φ_k)`, `φ_k = φ_start + k(φ_end − φ_start)/count`.
     pub fn generate(&self) -> Result<TargetSet, DataError> {
         if self.count < 2 {
-            return Err(DataError::Invalid {
-                field: "data.count",
-                value: self.count.to_string(),
-                reason: "need at least 2 points",
-            });
+            return Err(DataError::Invalid { field: "data.count", value: self.count.to_string(), reason: "need at least 2 points" });
         }
-        if !(self.phi_end > self.phi_start) || !self.phi_start.is_finite() || !self.phi_end.is_finite() {
+        if self.phi_end <= self.phi_start || !self.phi_start.is_finite() || !self.phi_end.is_finite() {
             return Err(DataError::Invalid {
                 field: "data.phi_end",
                 value: self.phi_end.to_string(),

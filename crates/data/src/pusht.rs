@@ -48,10 +48,8 @@ struct ArrayHeader {
 
 fn check_header(root: &Path, name: &str, dtype: &str, trailing: &[u64]) -> Result<Vec<u64>, DataError> {
     let path = root.join(name).join(".zarray");
-    let text = std::fs::read_to_string(&path)
-        .map_err(|e| format_error(&path, format!("array {name} is missing or unreadable: {e}")))?;
-    let header: ArrayHeader =
-        serde_json::from_str(&text).map_err(|e| format_error(&path, format!("array {name}: bad metadata: {e}")))?;
+    let text = std::fs::read_to_string(&path).map_err(|e| format_error(&path, format!("array {name} is missing or unreadable: {e}")))?;
+    let header: ArrayHeader = serde_json::from_str(&text).map_err(|e| format_error(&path, format!("array {name}: bad metadata: {e}")))?;
     if header.zarr_format != 2 || header.order != "C" {
         return Err(format_error(&path, format!("array {name}: expected zarr v2 in C order")));
     }
@@ -81,14 +79,12 @@ where
         indices[0] = chunk;
         let key = array.chunk_key(&indices);
         let chunk_path = root.join(key.as_str());
-        let stored: Option<Vec<T>> = array
-            .retrieve_chunk_if_exists(&indices)
-            .map_err(|e| format_error(&chunk_path, format!("array {name}, chunk {chunk}: {e}")))?;
+        let stored: Option<Vec<T>> =
+            array.retrieve_chunk_if_exists(&indices).map_err(|e| format_error(&chunk_path, format!("array {name}, chunk {chunk}: {e}")))?;
         let stored = stored.ok_or_else(|| format_error(&chunk_path, format!("array {name}, chunk {chunk} is missing")))?;
         // Edge chunks are stored whole; keep the rows inside the array.
-        let bounded = array
-            .chunk_subset_bounded(&indices)
-            .map_err(|e| format_error(&chunk_path, format!("array {name}, chunk {chunk}: {e}")))?;
+        let bounded =
+            array.chunk_subset_bounded(&indices).map_err(|e| format_error(&chunk_path, format!("array {name}, chunk {chunk}: {e}")))?;
         let kept = bounded.num_elements_usize();
         values.extend_from_slice(&stored[..kept]);
     }
@@ -102,8 +98,7 @@ impl PushtReplay {
         if !path.is_dir() {
             return Err(DataError::Io {
                 path: path.to_path_buf(),
-                message: "no such directory (download pusht.zip and unpack it under the data root, see data/README.md)"
-                    .into(),
+                message: "no such directory (download pusht.zip and unpack it under the data root, see data/README.md)".into(),
             });
         }
         let state_shape = check_header(path, "data/state", "<f4", &[STATE_DIM as u64])?;
@@ -115,9 +110,7 @@ impl PushtReplay {
                 format!("data/action has {} rows but data/state has {}", action_shape[0], state_shape[0]),
             ));
         }
-        let store = Arc::new(
-            FilesystemStore::new(path).map_err(|e| DataError::Io { path: path.to_path_buf(), message: e.to_string() })?,
-        );
+        let store = Arc::new(FilesystemStore::new(path).map_err(|e| DataError::Io { path: path.to_path_buf(), message: e.to_string() })?);
         let states: Vec<f32> = read_array(&store, path, "data/state")?;
         let actions: Vec<f32> = read_array(&store, path, "data/action")?;
         let ends: Vec<i64> = read_array(&store, path, "meta/episode_ends")?;
@@ -147,9 +140,7 @@ impl PushtReplay {
     /// world pixels): the 9 block keypoints recorded with each state.
     pub fn read_keypoints(path: &Path) -> Result<Vec<f32>, DataError> {
         check_header(path, "data/keypoint", "<f4", &[9, 2])?;
-        let store = Arc::new(
-            FilesystemStore::new(path).map_err(|e| DataError::Io { path: path.to_path_buf(), message: e.to_string() })?,
-        );
+        let store = Arc::new(FilesystemStore::new(path).map_err(|e| DataError::Io { path: path.to_path_buf(), message: e.to_string() })?);
         read_array(&store, path, "data/keypoint")
     }
 
@@ -174,7 +165,8 @@ impl PushtReplay {
     /// episode, the condition of `state[t]` and the target `action[t..t + horizon]` (flattened
     /// step by step). Incomplete horizons at episode ends are dropped. Raw (unnormalised) values.
     pub fn horizons(&self, episodes: &[usize], horizon: usize) -> Horizons {
-        let mut set = TargetSet { dim: horizon * ACTION_DIM, targets: Vec::new(), conditions: Vec::new(), cond_dim: COND_DIM, mask: Vec::new() };
+        let mut set =
+            TargetSet { dim: horizon * ACTION_DIM, targets: Vec::new(), conditions: Vec::new(), cond_dim: COND_DIM, mask: Vec::new() };
         let mut steps = Vec::new();
         let mut dropped = 0;
         for &e in episodes {

@@ -70,9 +70,9 @@ impl Demo {
 
     /// The grip-site pose `(p, R_site = R_hand · C)` at step `t`.
     pub fn site_pose(&self, t: usize) -> (Vector3<f64>, Mat3) {
-        let p = Vector3::from_column_slice(&self.eef_pos[3 * t..3 * t + 3]);
         let q: [f64; 4] = self.eef_quat[4 * t..4 * t + 4].try_into().expect("4 values");
-        (p, quaternion_xyzw_to_matrix(&q) * hand_to_site())
+        let anchor = site_anchor(&self.eef_pos[3 * t..3 * t + 3], q);
+        (anchor.position, anchor.rotation)
     }
 }
 
@@ -107,11 +107,7 @@ pub fn absolute_goals(demo: &Demo) -> Vec<Goal> {
             let (p_site, r_site) = demo.site_pose(t);
             let position = p_site + Vector3::new(a[0], a[1], a[2]) * POSITION_SCALE;
             let delta = Vector3::new(a[3], a[4], a[5]) * ROTATION_SCALE;
-            let rotation = if delta == Vector3::zeros() {
-                previous.unwrap_or(r_site)
-            } else {
-                exp_skew(&hat(&delta)) * r_site
-            };
+            let rotation = if delta == Vector3::zeros() { previous.unwrap_or(r_site) } else { exp_skew(&hat(&delta)) * r_site };
             previous = Some(rotation);
             Goal { position, rotation, gripper: a[6] }
         })
@@ -125,6 +121,12 @@ pub struct Anchor {
     pub position: Vector3<f64>,
     /// `R_a = R_hand,a · C` (the hand-to-controller correction applied to the anchor).
     pub rotation: Mat3,
+}
+
+/// The grip-site pose of an observation: `robot0_eef_pos` (3 values) and the hand quaternion
+/// `robot0_eef_quat` `(x, y, z, w)`, corrected by [`hand_to_site`].
+pub fn site_anchor(eef_pos: &[f64], eef_quat: [f64; 4]) -> Anchor {
+    Anchor { position: Vector3::from_column_slice(&eef_pos[..3]), rotation: quaternion_xyzw_to_matrix(&eef_quat) * hand_to_site() }
 }
 
 /// Tokens of the `horizon` goals from anchor step `k`: `(R_aᵀ(p_h − p_a)/σ_p, vec(R_aᵀR_h), g_h)`
@@ -210,10 +212,9 @@ impl RobomimicFile {
         let file = File::open_streaming(path).map_err(h5)?;
         let data = file.group("data").map_err(|e| format_error(path, format!("group data: {e}")))?;
         let attrs = data.attrs().map_err(h5)?;
-        let total = attrs
-            .get("total")
-            .and_then(integer)
-            .ok_or_else(|| format_error(path, "data attribute total is missing or not an integer"))? as usize;
+        let total =
+            attrs.get("total").and_then(integer).ok_or_else(|| format_error(path, "data attribute total is missing or not an integer"))?
+                as usize;
         // h5py writes a `str` as variable-length UTF-8; accept ASCII and fixed-length too.
         let env_args = match attrs.get("env_args") {
             Some(
@@ -227,12 +228,8 @@ impl RobomimicFile {
                 .map_err(|e| format_error(path, format!("data attribute env_args is not JSON: {e}")))?,
             _ => return Err(format_error(path, "data attribute env_args is missing or not a string")),
         };
-        let mut names: Vec<(u64, String)> = data
-            .groups()
-            .map_err(h5)?
-            .into_iter()
-            .filter_map(|name| demo_number(&name).map(|n| (n, name)))
-            .collect();
+        let mut names: Vec<(u64, String)> =
+            data.groups().map_err(h5)?.into_iter().filter_map(|name| demo_number(&name).map(|n| (n, name))).collect();
         names.sort_unstable();
         if names.is_empty() {
             return Err(format_error(path, "no data/demo_<n> groups"));
@@ -284,17 +281,11 @@ impl RobomimicFile {
         };
         let actions = read("actions", ACTION_DIM, None)?;
         let steps = actions.len() / ACTION_DIM;
-        let available = group
-            .group("obs")
-            .and_then(|g| g.datasets())
-            .map_err(|e| format_error(path, format!("data/{name}/obs: {e}")))?;
+        let available = group.group("obs").and_then(|g| g.datasets()).map_err(|e| format_error(path, format!("data/{name}/obs: {e}")))?;
         let mut columns = Vec::with_capacity(obs_keys.len());
         for (key, width) in obs_keys {
             if !available.contains(key) {
-                return Err(format_error(
-                    path,
-                    format!("data/{name}/obs/{key}: unknown observation key (the file has {available:?})"),
-                ));
+                return Err(format_error(path, format!("data/{name}/obs/{key}: unknown observation key (the file has {available:?})")));
             }
             columns.push(read(&format!("obs/{key}"), *width, Some(steps))?);
         }
@@ -365,13 +356,8 @@ pub fn sigma_p_rule(demos: &[&Demo], horizon: usize) -> f64 {
 /// The token samples of `demos` with `horizon` tokens each and translation scale `sigma_p`.
 pub fn token_samples(demos: &[&Demo], horizon: usize, sigma_p: f64) -> TokenSamples {
     let obs_dim = demos.first().map_or(0, |d| d.observations.len() / d.len().max(1));
-    let mut set = crate::TargetSet {
-        dim: horizon * TOKEN_DIM,
-        targets: Vec::new(),
-        conditions: Vec::new(),
-        cond_dim: 2 * obs_dim,
-        mask: Vec::new(),
-    };
+    let mut set =
+        crate::TargetSet { dim: horizon * TOKEN_DIM, targets: Vec::new(), conditions: Vec::new(), cond_dim: 2 * obs_dim, mask: Vec::new() };
     let (mut anchors, mut origin) = (Vec::new(), Vec::new());
     for (d, demo) in demos.iter().enumerate() {
         let goals = absolute_goals(demo);

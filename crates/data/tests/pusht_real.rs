@@ -18,10 +18,8 @@ fn the_split_gives_the_papers_horizon_counts() {
     assert_eq!(replay.states[..5], [222.0, 97.0, 222.99382, 381.59903, 3.0079994]);
     assert_eq!(replay.actions[..2], [233.0, 71.0]);
     let split = EpisodeSplit::from_file(&root.join("pusht/split_episodes.json"), replay.episodes()).unwrap();
-    let counts: Vec<usize> = [&split.train, &split.val, &split.test]
-        .iter()
-        .map(|episodes| replay.horizons(episodes, 8).set.len())
-        .collect();
+    let counts: Vec<usize> =
+        [&split.train, &split.val, &split.test].iter().map(|episodes| replay.horizons(episodes, 8).set.len()).collect();
     assert_eq!(counts, [19_232, 2_469, 2_507]);
     let all: Vec<usize> = (0..206).collect();
     let horizons = replay.horizons(&all, 8);

@@ -8,9 +8,46 @@
 
 use burn::tensor::Tensor;
 use msfm_geometry::Geometry;
+use serde::{Deserialize, Serialize};
 
 use crate::error::FlowError;
 use crate::schedule::{ContractionSchedule, time_from_log};
+use crate::solver::TimeGrid;
+
+/// FM or MSFM (`experiment.method` in a config): which field is sampled, on which time grid.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    /// Plain flow matching: regress `w_θ` on `u_t`, integrate `w_θ` in `t`.
+    Fm,
+    /// Manifold-stable flow matching: regress `P(w_θ − u_t)`, integrate `Pw_θ − αr` in log time.
+    Msfm,
+}
+
+impl Method {
+    /// The grid the method integrates on: MSFM uniformly in log time to `t = 1 − δ`, FM
+    /// uniformly in `t` to `1 − δ` (`δ = 0`: to `t = 1`).
+    pub fn time_grid(self, delta: f64) -> TimeGrid {
+        match self {
+            Self::Msfm => TimeGrid::Log { delta },
+            Self::Fm => TimeGrid::Flow { end: 1.0 - delta },
+        }
+    }
+
+    /// The sampling field: `w_θ` for FM, `P w_θ − α r` over `geometry` for MSFM.
+    pub fn field<'g, N: Network + 'g>(
+        self,
+        network: N,
+        geometry: &'g dyn Geometry,
+        schedule: ContractionSchedule,
+        conditions: Option<Vec<f64>>,
+    ) -> Box<dyn VelocityField + 'g> {
+        match self {
+            Self::Msfm => Box::new(ManifoldStableField::new(network, geometry, schedule, conditions)),
+            Self::Fm => Box::new(FlowMatchingField::new(network)),
+        }
+    }
+}
 
 /// `P v` row by row, on tensors (the training loss).
 ///
@@ -75,12 +112,7 @@ pub struct ManifoldStableField<'g, N> {
 
 impl<'g, N: Network> ManifoldStableField<'g, N> {
     /// `conditions` (rows × width) are the fixed observations the geometry's selector may use.
-    pub fn new(
-        network: N,
-        geometry: &'g dyn Geometry,
-        schedule: ContractionSchedule,
-        conditions: Option<Vec<f64>>,
-    ) -> Self {
+    pub fn new(network: N, geometry: &'g dyn Geometry, schedule: ContractionSchedule, conditions: Option<Vec<f64>>) -> Self {
         Self { network, geometry, schedule, conditions }
     }
 

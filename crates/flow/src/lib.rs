@@ -11,8 +11,8 @@ mod solver;
 pub mod tensor;
 
 pub use error::FlowError;
-pub use field::{FlowMatchingField, ManifoldStableField, Network, VelocityField, apply_projector};
+pub use field::{FlowMatchingField, ManifoldStableField, Method, Network, VelocityField, apply_projector};
 pub use loss::{LossWeights, flow_matching_loss, normal_residual, parallel_loss, rotation_parallel_loss};
-pub use path::{PathSample, TrainingPath, affine_proxy_path, linear_path, so3_tubular_path};
+pub use path::{PathGeometry, PathSample, TrainingPath, affine_proxy_path, linear_path, so3_tubular_path};
 pub use schedule::{ContractionSchedule, log_time, time_from_log};
-pub use solver::{Method, Solver, TimeGrid};
+pub use solver::{Solver, StepRule, TimeGrid};

@@ -32,10 +32,7 @@ impl LossWeights {
         let valid = mask.iter().filter(|&&m| m).count();
         let n = mask.len() / rows.max(1) * token_weights.len();
         let row_weight = if valid == 0 { 0.0 } else { n as f64 / (token_weights.len() * valid) as f64 };
-        let coordinates = mask
-            .iter()
-            .flat_map(|&m| token_weights.iter().map(move |w| if m { *w } else { 0.0 }))
-            .collect();
+        let coordinates = mask.iter().flat_map(|&m| token_weights.iter().map(move |w| if m { *w } else { 0.0 })).collect();
         Self { rows: vec![row_weight; rows], coordinates: Some(coordinates) }
     }
 
@@ -93,13 +90,7 @@ pub fn parallel_loss(projectors: Tensor<3>, w: Tensor<2>, u: Tensor<2>, weights:
 /// - `rotations`: `[rows · blocks, 3, 3]`, `R` of every block in row order
 /// - `w`, `u`: `[rows, n]`
 /// - output: `[1]`
-pub fn rotation_parallel_loss(
-    rotations: Tensor<3>,
-    offsets: &[usize],
-    w: Tensor<2>,
-    u: Tensor<2>,
-    weights: &LossWeights,
-) -> Tensor<1> {
+pub fn rotation_parallel_loss(rotations: Tensor<3>, offsets: &[usize], w: Tensor<2>, u: Tensor<2>, weights: &LossWeights) -> Tensor<1> {
     let [rows, n] = w.dims();
     let device = w.device();
     let rotation_columns: Vec<usize> = offsets.iter().flat_map(|&o| o..o + 9).collect();

@@ -4,6 +4,7 @@
 //! `(x₀, x₁, t)` come from the host RNG and the SO(3) path needs an SVD per block.
 
 use msfm_geometry::so3::{self, So3TubularPath};
+use serde::{Deserialize, Serialize};
 
 use crate::error::FlowError;
 use crate::schedule::ContractionSchedule;
@@ -17,18 +18,17 @@ pub struct PathSample {
     pub ut: Vec<f64>,
 }
 
-/// Which conditional path supplies the regression targets.
-#[derive(Clone, Debug, PartialEq)]
+/// Which conditional path supplies the regression targets (`path.kind` in a config).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum TrainingPath {
     /// `x_t = (1 − t)x₀ + t x₁`, `u_t = x₁ − x₀` (the FM baseline, and MSFM's linear special case).
     Linear,
     /// The affine-compatible path for a fixed proxy containing `x₁` (eq. affine_compatible_path).
     AffineProxy,
-    /// The SO(3) tubular path on each listed 3×3 block (Appendix A), linear elsewhere.
-    So3Tubular {
-        /// Offsets of the row-major rotation blocks within a row.
-        offsets: Vec<usize>,
-    },
+    /// The SO(3) tubular path on each rotation block of the geometry (Appendix A), linear
+    /// elsewhere.
+    So3Tubular,
 }
 
 fn check(what: &'static str, expected: usize, got: usize) -> Result<(), FlowError> {
@@ -107,9 +107,18 @@ pub fn so3_tubular_path(
     Ok(sample)
 }
 
+/// What a path needs of the geometry besides `(x₀, x₁, t)`.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PathGeometry<'a> {
+    /// One row-major `n × n` tangent projector of each target's proxy
+    /// ([`TrainingPath::AffineProxy`]).
+    pub target_projectors: Option<&'a [f64]>,
+    /// Where each row-major 3×3 rotation block starts within a row ([`TrainingPath::So3Tubular`]).
+    pub rotation_offsets: &'a [usize],
+}
+
 impl TrainingPath {
-    /// Samples the path; `target_projectors` (one `n × n` per row) is needed by
-    /// [`TrainingPath::AffineProxy`] only.
+    /// Samples the path with what it needs of the geometry.
     pub fn sample(
         &self,
         x0: &[f64],
@@ -117,19 +126,19 @@ impl TrainingPath {
         t: &[f64],
         dim: usize,
         schedule: &ContractionSchedule,
-        target_projectors: Option<&[f64]>,
+        geometry: PathGeometry<'_>,
     ) -> Result<PathSample, FlowError> {
         match self {
             Self::Linear => linear_path(x0, x1, t, dim),
             Self::AffineProxy => {
-                let projectors = target_projectors.ok_or(FlowError::Shape {
+                let projectors = geometry.target_projectors.ok_or(FlowError::Shape {
                     what: "target projectors of the affine proxy path",
                     expected: x0.len() * dim,
                     got: 0,
                 })?;
                 affine_proxy_path(x0, x1, t, projectors, dim, schedule)
             }
-            Self::So3Tubular { offsets } => so3_tubular_path(x0, x1, t, offsets, dim, schedule),
+            Self::So3Tubular => so3_tubular_path(x0, x1, t, geometry.rotation_offsets, dim, schedule),
         }
     }
 }
@@ -171,8 +180,10 @@ mod tests {
     #[test]
     fn mismatched_lengths_are_errors() {
         assert!(linear_path(&[0.0; 4], &[0.0; 2], &[0.5, 0.5], 2).is_err());
-        assert!(TrainingPath::AffineProxy
-            .sample(&[0.0; 2], &[0.0; 2], &[0.5], 2, &ContractionSchedule::new(0.0, 1.0).unwrap(), None)
-            .is_err());
+        assert!(
+            TrainingPath::AffineProxy
+                .sample(&[0.0; 2], &[0.0; 2], &[0.5], 2, &ContractionSchedule::new(0.0, 1.0).unwrap(), PathGeometry::default())
+                .is_err()
+        );
     }
 }

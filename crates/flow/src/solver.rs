@@ -1,12 +1,15 @@
 //! Fixed-step ODE solvers (Euler, midpoint, RK4) in flow time `t` or log time `τ = −log(1 − t)`.
 
+use serde::{Deserialize, Serialize};
+
 use crate::error::FlowError;
 use crate::field::VelocityField;
 use crate::schedule::log_time;
 
-/// The one-step rule.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Method {
+/// The one-step rule (`sample.method` in a config).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StepRule {
     /// Forward Euler (1 evaluation per step).
     Euler,
     /// Explicit midpoint (2 evaluations per step).
@@ -15,7 +18,7 @@ pub enum Method {
     Rk4,
 }
 
-impl Method {
+impl StepRule {
     /// Field evaluations per step.
     pub fn evaluations(&self) -> usize {
         match self {
@@ -45,7 +48,7 @@ pub enum TimeGrid {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Solver {
     /// Step rule.
-    pub method: Method,
+    pub method: StepRule,
     /// Number of steps.
     pub steps: usize,
     /// Time variable and end point.
@@ -54,17 +57,13 @@ pub struct Solver {
 
 impl Solver {
     /// Validated solver.
-    pub fn new(method: Method, steps: usize, grid: TimeGrid) -> Result<Self, FlowError> {
+    pub fn new(method: StepRule, steps: usize, grid: TimeGrid) -> Result<Self, FlowError> {
         if steps == 0 {
             return Err(FlowError::Solver { name: "steps", value: 0.0 });
         }
         match grid {
-            TimeGrid::Flow { end } if !(end > 0.0 && end <= 1.0) => {
-                Err(FlowError::Solver { name: "end", value: end })
-            }
-            TimeGrid::Log { delta } if !(delta > 0.0 && delta < 1.0) => {
-                Err(FlowError::Solver { name: "delta", value: delta })
-            }
+            TimeGrid::Flow { end } if !(end > 0.0 && end <= 1.0) => Err(FlowError::Solver { name: "end", value: end }),
+            TimeGrid::Log { delta } if !(delta > 0.0 && delta < 1.0) => Err(FlowError::Solver { name: "delta", value: delta }),
             _ => Ok(Self { method, steps, grid }),
         }
     }
@@ -91,12 +90,12 @@ impl Solver {
         for step in 0..self.steps {
             let s = step as f64 * h;
             x = match self.method {
-                Method::Euler => axpy(&x, &f(s, &x)?, h),
-                Method::Midpoint => {
+                StepRule::Euler => axpy(&x, &f(s, &x)?, h),
+                StepRule::Midpoint => {
                     let k1 = f(s, &x)?;
                     axpy(&x, &f(s + h / 2.0, &axpy(&x, &k1, h / 2.0))?, h)
                 }
-                Method::Rk4 => {
+                StepRule::Rk4 => {
                     let k1 = f(s, &x)?;
                     let k2 = f(s + h / 2.0, &axpy(&x, &k1, h / 2.0))?;
                     let k3 = f(s + h / 2.0, &axpy(&x, &k2, h / 2.0))?;

@@ -37,7 +37,7 @@ fn solvers_converge_at_their_order() {
         let x = solver.integrate(&Decay, vec![1.0], |_, _, _| {}).unwrap()[0];
         (x - (-1.0f64).exp()).abs()
     };
-    for (method, order, steps) in [(Method::Euler, 1.0, 16), (Method::Midpoint, 2.0, 16), (Method::Rk4, 4.0, 16)] {
+    for (method, order, steps) in [(StepRule::Euler, 1.0, 16), (StepRule::Midpoint, 2.0, 16), (StepRule::Rk4, 4.0, 16)] {
         let ratio = error(method, steps) / error(method, 2 * steps);
         let observed = ratio.log2();
         assert!((observed - order).abs() < 0.35, "{method:?}: observed order {observed}");
@@ -109,7 +109,7 @@ fn ellipse_atlas(count: usize, rank: usize) -> AffineProxyAtlas {
 }
 
 fn sample(field: &dyn VelocityField, x0: &[f64], steps: usize) -> Vec<Vec<f64>> {
-    let solver = Solver::new(Method::Rk4, steps, TimeGrid::Log { delta: 1e-6 }).unwrap();
+    let solver = Solver::new(StepRule::Rk4, steps, TimeGrid::Log { delta: 1e-6 }).unwrap();
     let mut states = Vec::new();
     solver.integrate(field, x0.to_vec(), |_, _, x| states.push(x.to_vec())).unwrap();
     states
@@ -137,7 +137,7 @@ fn fixed_proxy_residual_contracts_as_theorem_2() {
     let bound = schedule.q_perp(1.0 - delta);
     for (s, e) in start.iter().zip(&end) {
         // RK4 on dr/dτ = −(α₀e^{−τ} + β) r overshoots the exact decay by well under 10% here.
-                assert!(*e <= 1.1 * bound * s + 1e-12, "{e} > {bound} × {s}");
+        assert!(*e <= 1.1 * bound * s + 1e-12, "{e} > {bound} × {s}");
     }
 }
 

@@ -22,8 +22,9 @@ pub enum RankRule {
     Energy(f64),
 }
 
-/// Which proxy is active at a state.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// Which proxy is active at a state (`geometry.selector` in a config).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Selector {
     /// The anchor nearest to the state in action space.
     NearestAnchor,
@@ -147,17 +148,13 @@ impl AffineProxyAtlas {
         conditions: Option<(Vec<f64>, usize)>,
         config: &AtlasConfig,
     ) -> Result<Self, GeometryError> {
-        if dim == 0 || anchors.len() % dim != 0 {
+        if dim == 0 || !anchors.len().is_multiple_of(dim) {
             return Err(GeometryError::Shape { what: "anchors", expected: dim, got: anchors.len() });
         }
         let count = anchors.len() / dim;
         let (conditions, cond_dim) = conditions.unwrap_or((Vec::new(), 0));
         if conditions.len() != count * cond_dim {
-            return Err(GeometryError::Shape {
-                what: "conditions",
-                expected: count * cond_dim,
-                got: conditions.len(),
-            });
+            return Err(GeometryError::Shape { what: "conditions", expected: count * cond_dim, got: conditions.len() });
         }
         if config.neighbours == 0 || config.neighbours >= count {
             return Err(GeometryError::Neighbours { neighbours: config.neighbours, points: count });
@@ -192,10 +189,7 @@ impl AffineProxyAtlas {
         };
         let joint = atlas.index_keys();
         let neighbours = nearest_neighbours(&atlas.joint_index, &joint, config.neighbours);
-        let local: Vec<(usize, Vec<f64>)> = (0..count)
-            .into_par_iter()
-            .map(|i| atlas.local_basis(i, &neighbours[i], config.rank))
-            .collect();
+        let local: Vec<(usize, Vec<f64>)> = (0..count).into_par_iter().map(|i| atlas.local_basis(i, &neighbours[i], config.rank)).collect();
         for (rank, basis) in local {
             atlas.ranks.push(rank);
             atlas.bases.extend(basis);
@@ -369,13 +363,8 @@ impl AffineProxyAtlas {
     ///
     /// `points` holds `B` rows of `n`; `conditions` `B` rows of the condition width, required by
     /// [`Selector::Joint`] and ignored otherwise.
-    pub fn select(
-        &self,
-        points: &[f64],
-        conditions: Option<&[f64]>,
-        selector: Selector,
-    ) -> Result<Vec<usize>, GeometryError> {
-        if points.len() % self.dim != 0 {
+    pub fn select(&self, points: &[f64], conditions: Option<&[f64]>, selector: Selector) -> Result<Vec<usize>, GeometryError> {
+        if !points.len().is_multiple_of(self.dim) {
             return Err(GeometryError::Shape { what: "query points", expected: self.dim, got: points.len() });
         }
         let batch = points.len() / self.dim;

@@ -138,7 +138,7 @@ impl RotationBlocks {
     }
 
     fn check(&self, what: &'static str, values: &[f64]) -> Result<usize, GeometryError> {
-        if values.len() % self.dim != 0 {
+        if !values.len().is_multiple_of(self.dim) {
             return Err(GeometryError::Shape { what, expected: self.dim, got: values.len() });
         }
         Ok(values.len() / self.dim)
@@ -178,12 +178,12 @@ impl RotationBlocks {
         }
         let mut out = vec![0.0; u.len()];
         let mut blocks = rotations.chunks(9);
-        for row in 0..rows {
+        for (row, &a) in alpha.iter().enumerate() {
             for &offset in &self.offsets {
                 let at = row * self.dim + offset;
                 let r = so3::from_row_major(blocks.next().expect("checked length"));
                 let m = so3::from_row_major(&points[at..at + 9]);
-                let mismatch = so3::normal_projection(&r, &so3::from_row_major(&u[at..at + 9])) + (m - r) * alpha[row];
+                let mismatch = so3::normal_projection(&r, &so3::from_row_major(&u[at..at + 9])) + (m - r) * a;
                 out[at..at + 9].copy_from_slice(&so3::to_row_major(&mismatch));
             }
         }
@@ -205,7 +205,7 @@ impl Geometry for RotationBlocks {
 
     fn frames(&self, points: &[f64], _conditions: Option<&[f64]>) -> Result<Frames, GeometryError> {
         let n = self.dim;
-        if points.len() % n != 0 {
+        if !points.len().is_multiple_of(n) {
             return Err(GeometryError::Shape { what: "points", expected: n, got: points.len() });
         }
         let mut frames = Frames::with_capacity(n, points.len() / n);
@@ -262,16 +262,6 @@ impl Geometry for RotationBlocks {
     fn normal_mismatch(&self, points: &[f64], _conditions: Option<&[f64]>, u: &[f64], alpha: &[f64]) -> Result<Vec<f64>, GeometryError> {
         self.normal_mismatch_at(points, &self.rotations(points)?, u, alpha)
     }
-}
-
-/// `Π(X)` applied to each rotation block of a row, for decoding generated tokens.
-pub fn project_blocks(row: &[f64], offsets: &[usize]) -> Result<Vec<f64>, GeometryError> {
-    let mut out = row.to_vec();
-    for &offset in offsets {
-        let r: Mat3 = so3::projx(&so3::from_row_major(&row[offset..offset + 9]))?;
-        out[offset..offset + 9].copy_from_slice(&so3::to_row_major(&r));
-    }
-    Ok(out)
 }
 
 #[cfg(test)]

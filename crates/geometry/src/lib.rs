@@ -13,4 +13,4 @@ pub mod so3;
 pub use atlas::{AffineProxyAtlas, AtlasConfig, ProxyGeometry, RankRule, RankStatistics, Selector};
 pub use ellipse::{ellipse_point, ellipse_residual};
 pub use error::GeometryError;
-pub use frames::{Frames, Geometry, RotationBlocks, project_blocks};
+pub use frames::{Frames, Geometry, RotationBlocks};

@@ -210,13 +210,8 @@ impl So3TubularPath {
         self.r0 * exp_skew(&(self.omega * t))
     }
 
-    /// Normal offset `r_t = q⊥(t) R₀ e^{tΩ/2} S₀ e^{tΩ/2}` (Appendix A, eq. so3_normal_path).
-    pub fn normal_offset(&self, t: f64, q_perp: f64) -> Mat3 {
-        let half = exp_skew(&(self.omega * (0.5 * t)));
-        self.r0 * half * self.s0 * half * q_perp
-    }
-
-    /// Point and analytic velocity `(X_t, U_t = Ẋ_t)` given `q⊥(t)` and its derivative.
+    /// Point and analytic velocity `(X_t, U_t = Ẋ_t)` given `q⊥(t)` and its derivative, with the
+    /// normal offset `r_t = q⊥(t) R₀ e^{tΩ/2} S₀ e^{tΩ/2}` (Appendix A, eq. so3_normal_path).
     ///
     /// `U_t = R_tΩ + q̇⊥ R₀ E S₀ E + q⊥ R₀ (Ω E S₀ E + E S₀ E Ω)/2` with `E = e^{tΩ/2}`, using that
     /// `Ω` commutes with its own exponential.
@@ -225,9 +220,7 @@ impl So3TubularPath {
         let half = exp_skew(&(self.omega * (0.5 * t)));
         let core = half * self.s0 * half;
         let x_t = base + self.r0 * core * q_perp;
-        let u_t = base * self.omega
-            + self.r0 * core * dq_perp
-            + self.r0 * (self.omega * core + core * self.omega) * (0.5 * q_perp);
+        let u_t = base * self.omega + self.r0 * core * dq_perp + self.r0 * (self.omega * core + core * self.omega) * (0.5 * q_perp);
         (x_t, u_t)
     }
 }

@@ -81,7 +81,9 @@ fn atlas_benchmark() -> Result<serde_json::Value> {
     let queries: Vec<f64> = (0..256).flat_map(|i| (0..dim).map(move |k| action(latent(i * 7 + 3), k) + 0.01)).collect();
     let query_conditions: Vec<f64> = (0..256).flat_map(|i| (0..cond_dim).map(move |k| action(latent(i * 7 + 3), k + 40))).collect();
     let mut timings = serde_json::Map::new();
-    for (name, selector) in [("joint", Selector::Joint), ("nearest_anchor", Selector::NearestAnchor), ("min_residual", Selector::MinResidual)] {
+    for (name, selector) in
+        [("joint", Selector::Joint), ("nearest_anchor", Selector::NearestAnchor), ("min_residual", Selector::MinResidual)]
+    {
         let start = Instant::now();
         atlas.select(&queries, Some(&query_conditions), selector)?;
         timings.insert(name.into(), (start.elapsed().as_secs_f64() * 1e3).into());

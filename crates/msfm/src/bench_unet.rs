@@ -9,7 +9,7 @@ use anyhow::Result;
 use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
-use msfm_flow::{FlowMatchingField, Method, Solver, TimeGrid};
+use msfm_flow::{FlowMatchingField, Solver, StepRule, TimeGrid};
 use msfm_nn::{TemporalUnetConfig, init_seeded};
 use msfm_train::VelocityNet;
 use rand::SeedableRng;
@@ -73,7 +73,7 @@ fn measure(config: &TemporalUnetConfig, device: &Device, reps: usize) -> Result<
 
     // Planning: the policy sampler (host f64 state, RK4 in t), condition encoded once per plan.
     let net = model.valid();
-    let solver = Solver::new(Method::Rk4, PLAN_STEPS, TimeGrid::Flow { end: 1.0 })?;
+    let solver = Solver::new(StepRule::Rk4, PLAN_STEPS, TimeGrid::Flow { end: 1.0 })?;
     let mut plan_ms = Vec::new();
     for batch in PLAN_BATCHES {
         let cond_values = gaussian(&mut rng, batch * config.cond_dim);

@@ -11,6 +11,7 @@ use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
+use msfm_eval::pusht::EvalRequest;
 use msfm_train::{Experiment, ExperimentConfig, Policy, Split, TrainObserver, Which, export_run, train, write_atomic};
 
 mod bench;
@@ -216,7 +217,7 @@ enum EvalCommand {
         seeds: String,
         /// Initial-state mapping.
         #[arg(long, value_enum, default_value = "legacy")]
-        init: eval::InitMapping,
+        init: eval::InitArg,
         /// Apply the protocol's ten block translations per episode.
         #[arg(long)]
         disturb: bool,
@@ -260,8 +261,9 @@ pub(crate) fn device(kind: Option<DeviceKind>) -> Result<Device> {
     let kind = match kind {
         Some(k) => k,
         None => match std::env::var("MSFM_DEVICE") {
-            Ok(v) => DeviceKind::from_str(&v, true)
-                .map_err(|_| anyhow::anyhow!("MSFM_DEVICE = {v:?}: expected flex, ndarray, cuda or wgpu"))?,
+            Ok(v) => {
+                DeviceKind::from_str(&v, true).map_err(|_| anyhow::anyhow!("MSFM_DEVICE = {v:?}: expected flex, ndarray, cuda or wgpu"))?
+            }
             Err(_) => DeviceKind::Flex,
         },
     };
@@ -274,7 +276,10 @@ pub(crate) fn device(kind: Option<DeviceKind>) -> Result<Device> {
         #[cfg(feature = "wgpu")]
         DeviceKind::Wgpu => Ok(Device::wgpu(Default::default())),
         #[allow(unreachable_patterns)]
-        other => bail!("--device {other:?}: this msfm was built without that backend (rebuild with --features {})", format!("{other:?}").to_lowercase()),
+        other => bail!(
+            "--device {other:?}: this msfm was built without that backend (rebuild with --features {})",
+            format!("{other:?}").to_lowercase()
+        ),
     }
 }
 
@@ -341,10 +346,10 @@ fn run(cli: Cli) -> Result<()> {
             println!("{evaluation}");
             Ok(())
         }
-        Command::Sim { command: SimCommand::Replay { episodes, verbose, root } } => sim::run(root, Some(episodes), verbose),
+        Command::Sim { command: SimCommand::Replay { episodes, verbose, root } } => sim::run(root, &episodes, verbose),
         Command::Eval { command: EvalCommand::Pusht { run, checkpoint, seeds, init, disturb, max_steps, device: kind } } => {
-            let seeds = sim::parse_range(&seeds, usize::MAX).context("--seeds")?;
-            let request = eval::EvalRequest { run, which: Which::from(checkpoint), seeds, init, disturb, max_steps };
+            let seeds = sim::parse_range("--seeds", &seeds, usize::MAX)?;
+            let request = EvalRequest { run, which: Which::from(checkpoint), seeds, init: init.into(), disturb, max_steps };
             eval::run(request, &device(kind)?)
         }
         Command::Inspect { config, overrides } => {
@@ -384,13 +389,7 @@ struct SampleRequest {
 
 /// Samples a checkpoint, writes `samples-<which>.json` (and `metrics.json` for the final
 /// evaluation) atomically, and returns the evaluation as pretty JSON.
-fn sample_and_write(
-    run_dir: &Path,
-    which: Which,
-    request: SampleRequest,
-    device: &Device,
-    final_evaluation: bool,
-) -> Result<String> {
+fn sample_and_write(run_dir: &Path, which: Which, request: SampleRequest, device: &Device, final_evaluation: bool) -> Result<String> {
     let SampleRequest { n, seed, split, steps } = request;
     let policy = Policy::load(run_dir, which, device)?;
     let s = policy.experiment.config.sample.clone();
@@ -398,15 +397,10 @@ fn sample_and_write(
     let start = Instant::now();
     let samples = policy.sample(n.unwrap_or(s.count), seed.unwrap_or(s.seed), &solver, s.trajectories, split)?;
     let seconds = start.elapsed().as_secs_f64();
-    let evaluation = policy.evaluate(&samples, &solver)?;
-    let mut value = serde_json::to_value(&evaluation)?;
-    value["sampling_seconds"] = seconds.into();
-    let text = serde_json::to_string_pretty(&value)?;
-    let name = match which {
-        Which::Best => "best",
-        Which::Last => "last",
-    };
-    write_atomic(&run_dir.join(format!("samples-{name}.json")), serde_json::to_string(&samples)?.as_bytes())?;
+    let mut evaluation = policy.evaluate(&samples, &solver)?;
+    evaluation.sampling_seconds = Some(seconds);
+    let text = serde_json::to_string_pretty(&evaluation)?;
+    write_atomic(&run_dir.join(format!("samples-{}.json", which.name())), serde_json::to_string(&samples)?.as_bytes())?;
     if final_evaluation {
         write_atomic(&run_dir.join("metrics.json"), text.as_bytes())?;
     }

@@ -54,11 +54,8 @@ fn training_writes_metrics_and_checkpoints() {
     let run = dir.path().join("run");
     let out = short_run(&run, "msfm");
     assert!(out.status.success(), "{}", stderr(&out));
-    let lines: Vec<Value> = std::fs::read_to_string(run.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let lines: Vec<Value> =
+        std::fs::read_to_string(run.join("metrics.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     let train = lines.iter().find(|r| r["split"] == "train").unwrap();
     for key in ["parallel", "normal", "total", "lr"] {
         assert!(train[key].is_number(), "train record lacks {key}: {train}");
@@ -77,7 +74,7 @@ fn training_writes_metrics_and_checkpoints() {
     assert!(run.join("config.toml").exists());
     let metrics = json(&run.join("metrics.json"));
     assert_eq!(metrics["method"], "msfm");
-    assert!(metrics["checkpoint_step"].as_u64().unwrap() % 20 == 0);
+    assert!(metrics["checkpoint_step"].as_u64().unwrap().is_multiple_of(20));
 
     let out = msfm(&["sample", "--run", &run.display().to_string(), "--checkpoint", "last", "--n", "7"]);
     assert!(out.status.success(), "{}", stderr(&out));
@@ -146,14 +143,30 @@ fn bad_input_exits_2_and_names_the_key() {
     assert!(stderr(&out).contains("broken.toml"), "{}", stderr(&out));
     let out = msfm(&["sample", "--run", &dir.path().join("missing").display().to_string()]);
     assert_eq!(out.status.code(), Some(2));
+    // Range flags name themselves.
+    let out = msfm(&["eval", "pusht", "--run", &run, "--seeds", "a..3"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("--seeds \"a..3\"") && !stderr(&out).contains("--episodes"), "{}", stderr(&out));
 }
 
 /// The ellipse with a one-level U-Net (2 channels × 1 step) in place of the MLP.
 const UNET_MODEL: [&str; 16] = [
-    "--set", "model={kind = \"unet\", channels = 2, horizon = 1, widths = [8], kernel = 1, groups = 4, activation = \"silu\", blocks_per_level = 1, mid_blocks = 1, time_dim = 8, time_hidden = 16}",
-    "--set", "train.steps=40", "--set", "train.val_every=20", "--set", "sample.count=50",
-    "--set", "train.ema_decay=0.9", "--set", "experiment.name=unet", "--set", "sample.trajectories=4",
-    "--set", "train.log_every=10",
+    "--set",
+    "model={kind = \"unet\", channels = 2, horizon = 1, widths = [8], kernel = 1, groups = 4, activation = \"silu\", blocks_per_level = 1, mid_blocks = 1, time_dim = 8, time_hidden = 16}",
+    "--set",
+    "train.steps=40",
+    "--set",
+    "train.val_every=20",
+    "--set",
+    "sample.count=50",
+    "--set",
+    "train.ema_decay=0.9",
+    "--set",
+    "experiment.name=unet",
+    "--set",
+    "sample.trajectories=4",
+    "--set",
+    "train.log_every=10",
 ];
 
 #[test]

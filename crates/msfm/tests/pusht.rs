@@ -10,8 +10,16 @@ use serde_json::Value;
 
 /// Three epochs (76 steps each), validated every epoch, 256 test plans.
 const SHORT: [&str; 10] = [
-    "--set", "train.steps=228", "--set", "train.patience_steps=0", "--set", "sample.count=256", "--set", "sample.trajectories=2",
-    "--set", "train.val_size=1024",
+    "--set",
+    "train.steps=228",
+    "--set",
+    "train.patience_steps=0",
+    "--set",
+    "sample.count=256",
+    "--set",
+    "sample.trajectories=2",
+    "--set",
+    "train.val_size=1024",
 ];
 
 fn records(run: &Path, split: &str, key: &str) -> Vec<f64> {

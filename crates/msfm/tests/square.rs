@@ -18,9 +18,26 @@ const SIM_FIXTURE: &str = "data.path=\"robomimic/square_ph_sim_fixture.hdf5\"";
 /// 40 updates of 32 (8 epochs of the 158 fixture horizons), scored every 20 on 8 examples × 2
 /// draws, then one plan per validation horizon (43) with the configs' 20-step RK4 sampler.
 const SHORT: [&str; 20] = [
-    "--set", SIM_FIXTURE, "--set", "train.steps=40", "--set", "train.batch_size=32", "--set", "train.warmup_steps=5",
-    "--set", "train.val_every=20", "--set", "train.log_every=10", "--set", "train.val_size=64",
-    "--set", "train.score_examples=8", "--set", "train.score_draws=2", "--set", "sample.trajectories=1",
+    "--set",
+    SIM_FIXTURE,
+    "--set",
+    "train.steps=40",
+    "--set",
+    "train.batch_size=32",
+    "--set",
+    "train.warmup_steps=5",
+    "--set",
+    "train.val_every=20",
+    "--set",
+    "train.log_every=10",
+    "--set",
+    "train.val_size=64",
+    "--set",
+    "train.score_examples=8",
+    "--set",
+    "train.score_draws=2",
+    "--set",
+    "sample.trajectories=1",
 ];
 
 fn short_run(run: &Path, method: &str) -> Value {

@@ -1,10 +1,12 @@
 //! The activations the paper's networks use, selectable from a config.
 
-use burn::config::Config;
 use burn::tensor::{Tensor, activation};
+use serde::{Deserialize, Serialize};
 
-/// A pointwise activation. Burn's own `Activation` enum lacks SiLU and Mish, hence this one.
-#[derive(Config, Debug, Copy, PartialEq, Eq)]
+/// A pointwise activation (`model.activation` in a config). Burn's own `Activation` enum lacks
+/// SiLU and Mish, hence this one.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Activation {
     /// `tanh(x)`.
     Tanh,

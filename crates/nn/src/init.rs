@@ -18,11 +18,7 @@ impl ModuleVisitor for Materialize {
 /// RNG at first use, so anything drawn in between (another module, a random tensor) would
 /// change the weights. The device RNG is process-wide, so two threads initialising on the same
 /// backend at once still race; training initialises once, before anything else runs.
-pub fn init_seeded<M: Module, E>(
-    device: &Device,
-    seed: u64,
-    build: impl FnOnce(&Device) -> Result<M, E>,
-) -> Result<M, E> {
+pub fn init_seeded<M: Module, E>(device: &Device, seed: u64, build: impl FnOnce(&Device) -> Result<M, E>) -> Result<M, E> {
     device.seed(seed);
     let module = build(device)?;
     module.visit(&mut Materialize);

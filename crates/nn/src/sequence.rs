@@ -191,9 +191,7 @@ pub(crate) fn group_norm(norm: &GroupNorm, x: Tensor<3>) -> Tensor<3> {
     let variance = centred.clone().square().mean_dim(3).mean_dim(1);
     let normalised = (centred / (variance + norm.epsilon).sqrt()).reshape([batch, length, channels]);
     match (&norm.gamma, &norm.beta) {
-        (Some(gamma), Some(beta)) => {
-            normalised * gamma.val().reshape([1, 1, channels]) + beta.val().reshape([1, 1, channels])
-        }
+        (Some(gamma), Some(beta)) => normalised * gamma.val().reshape([1, 1, channels]) + beta.val().reshape([1, 1, channels]),
         _ => normalised,
     }
 }

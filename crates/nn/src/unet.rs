@@ -100,18 +100,18 @@ impl TemporalUnetConfig {
                 format!("every width must be a positive multiple of groups = {} ({w} is not)", self.groups),
             ));
         }
-        if self.kernel % 2 == 0 {
+        if self.kernel.is_multiple_of(2) {
             return Err(invalid("kernel", self.kernel, "must be odd so that 'same' padding keeps the length"));
         }
         let factor = 1usize << (self.widths.len() - 1);
-        if self.horizon % factor != 0 {
+        if !self.horizon.is_multiple_of(factor) {
             return Err(invalid(
                 "horizon",
                 self.horizon,
                 format!("must be divisible by 2^(levels − 1) = {factor} so the skip lengths match"),
             ));
         }
-        if self.time_dim < 4 || self.time_dim % 2 != 0 {
+        if self.time_dim < 4 || !self.time_dim.is_multiple_of(2) {
             return Err(invalid("time_dim", self.time_dim, "must be even and at least 4 (half sine, half cosine)"));
         }
         if !(self.time_scale.is_finite() && self.time_scale > 0.0) {
@@ -169,10 +169,7 @@ impl TemporalUnetConfig {
             mid,
             up,
             upsample,
-            head: Head {
-                block: ConvNormAct::new(w0, w0, self, device),
-                out: Conv1dConfig::new(w0, self.output_channels, 1).init(device),
-            },
+            head: Head { block: ConvNormAct::new(w0, w0, self, device), out: Conv1dConfig::new(w0, self.output_channels, 1).init(device) },
             activation: self.activation,
             input_channels: self.input_channels,
             output_channels: self.output_channels,
@@ -378,13 +375,7 @@ impl TemporalUnet {
     ///
     /// # Shapes
     /// - as [`TemporalUnet::forward_rows`]
-    pub fn forward_rows_prepared(
-        &self,
-        x: Tensor<2>,
-        t: Tensor<2>,
-        cond: Option<Tensor<2>>,
-        kernels: &InferenceKernels,
-    ) -> Tensor<2> {
+    pub fn forward_rows_prepared(&self, x: Tensor<2>, t: Tensor<2>, cond: Option<Tensor<2>>, kernels: &InferenceKernels) -> Tensor<2> {
         self.rows_with(x, t, cond, Kernels::Prepared(kernels))
     }
 
@@ -628,7 +619,8 @@ mod tests {
         let target = host_tensor([batch, config.output_channels, config.horizon], 0.9, &device);
         let loss = (net.forward(x, t, Some(cond)) - target).powi_scalar(2).mean();
         let grads = loss.backward();
-        let mut check = GradientCheck { grads: &grads, path: vec![], film_weights: 0, extra_dims: 5, tensors: 0, zero: vec![], extra_nonzero: vec![] };
+        let mut check =
+            GradientCheck { grads: &grads, path: vec![], film_weights: 0, extra_dims: 5, tensors: 0, zero: vec![], extra_nonzero: vec![] };
         net.visit(&mut check);
         assert!(check.tensors > 40, "visited only {} tensors", check.tensors);
         assert_eq!(check.film_weights, residual_blocks);

@@ -204,7 +204,11 @@ pub fn bars(path: &Path, title: &str, y_label: &str, top: f64, bars: &[Bar]) -> 
         .x_label_formatter(&|x| {
             // Labels sit at the bar centres, i + 0.5.
             let i = (x - 0.5).round();
-            if (x - 0.5 - i).abs() < 1e-6 && i >= 0.0 { bars.get(i as usize).map_or(String::new(), |b| b.label.clone()) } else { String::new() }
+            if (x - 0.5 - i).abs() < 1e-6 && i >= 0.0 {
+                bars.get(i as usize).map_or(String::new(), |b| b.label.clone())
+            } else {
+                String::new()
+            }
         })
         .draw()
         .map_err(|e| err(&e))?;

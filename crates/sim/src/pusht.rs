@@ -2,9 +2,9 @@
 //! capsule walls, a kinematic disc pusher driven by a PD law before each of 10 substeps per
 //! action, and the two-piece T (mass 1, moment 3000, centre of gravity (0, 45)).
 
+use crate::collision::Shape;
 use crate::coverage::{convex_area, convex_intersection_area};
 use crate::space::{Body, BodyKind, Space};
-use crate::collision::Shape;
 use crate::vec2::{Transform, Vec2};
 
 /// Seconds per substep.
@@ -180,7 +180,8 @@ impl PushT {
     pub fn disturb(&mut self, delta: [f64; 2]) -> [f64; 2] {
         let origin = self.space.bodies[self.block].position();
         let vertices: Vec<Vec2> = self.block_polygons().into_iter().flatten().collect();
-        let bound = |offsets: &mut dyn Iterator<Item = f64>| offsets.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+        let bound =
+            |offsets: &mut dyn Iterator<Item = f64>| offsets.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
         let (x_lo, x_hi) = bound(&mut vertices.iter().map(|v| v.x - origin.x));
         let (y_lo, y_hi) = bound(&mut vertices.iter().map(|v| v.y - origin.y));
         let x = (origin.x + delta[0]).clamp(INNER.0 - x_lo, INNER.1 - x_hi);
@@ -314,7 +315,10 @@ mod tests {
             last = env.step([256.0, 330.0]).state;
         }
         assert!(last[3] > 305.0, "the T was pushed down: {last:?}");
-        assert!((last[2] - 256.0).abs() < 1e-6 && last[4].min(2.0 * std::f64::consts::PI - last[4]) < 1e-6, "a centred push does not turn it: {last:?}");
+        assert!(
+            (last[2] - 256.0).abs() < 1e-6 && last[4].min(2.0 * std::f64::consts::PI - last[4]) < 1e-6,
+            "a centred push does not turn it: {last:?}"
+        );
         assert!(last[1] - last[3] < -AGENT_RADIUS + 1.0, "the pusher stays at the bar: {last:?}");
     }
 }

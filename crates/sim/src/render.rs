@@ -6,8 +6,8 @@
 use std::io::BufWriter;
 use std::path::Path;
 
-use crate::pusht::{AGENT_RADIUS, PushT};
 use crate::error::SimError;
+use crate::pusht::{AGENT_RADIUS, PushT};
 use crate::vec2::Vec2;
 
 const WORLD: f64 = 512.0;

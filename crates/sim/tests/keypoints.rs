@@ -19,7 +19,9 @@ fn keypoints_agree_with_the_dataset() {
             let ours = PushT::new(state).keypoints();
             ours.iter()
                 .enumerate()
-                .map(|(k, p)| ((p[0] - f64::from(recorded[18 * t + 2 * k])).powi(2) + (p[1] - f64::from(recorded[18 * t + 2 * k + 1])).powi(2)).sqrt())
+                .map(|(k, p)| {
+                    ((p[0] - f64::from(recorded[18 * t + 2 * k])).powi(2) + (p[1] - f64::from(recorded[18 * t + 2 * k + 1])).powi(2)).sqrt()
+                })
                 .fold(0.0, f64::max)
         })
         .collect();

@@ -22,7 +22,8 @@ pub enum Which {
 }
 
 impl Which {
-    fn name(self) -> &'static str {
+    /// `best` or `last`, as directory and file names spell it.
+    pub fn name(self) -> &'static str {
         match self {
             Self::Best => "best",
             Self::Last => "last",
@@ -75,10 +76,7 @@ pub fn save(
         std::fs::remove_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
     }
     std::fs::create_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
-    let record_err = |path: &Path, e: &dyn std::fmt::Debug| TrainError::Checkpoint {
-        path: path.to_path_buf(),
-        message: format!("{e:?}"),
-    };
+    let record_err = |path: &Path, e: &dyn std::fmt::Debug| TrainError::Checkpoint { path: path.to_path_buf(), message: format!("{e:?}") };
     let model_path = tmp.join("model.bpk");
     model.clone().save_file(&model_path).map_err(|e| record_err(&model_path, &e))?;
     if let Some(ema) = ema {
@@ -123,12 +121,7 @@ pub struct Loaded {
 
 /// Loads a checkpoint into freshly initialised modules (`template` gives the architecture, on
 /// the device the weights should live on). Falls back to the backup left by an interrupted swap.
-pub fn load(
-    run_dir: &Path,
-    which: Which,
-    template: VelocityNet,
-    optimizer: Option<ModuleOptimizer>,
-) -> Result<Loaded, TrainError> {
+pub fn load(run_dir: &Path, which: Which, template: VelocityNet, optimizer: Option<ModuleOptimizer>) -> Result<Loaded, TrainError> {
     let mut dir = checkpoint_dir(run_dir, which);
     if !dir.exists() && backup_dir(run_dir, which).exists() {
         dir = backup_dir(run_dir, which);
@@ -146,11 +139,8 @@ pub fn load(
     let model_path = dir.join("model.bpk");
     let model = template.clone().try_load_file(&model_path).map_err(|e| bad(model_path.clone(), &e))?;
     let ema_path = dir.join("ema.bpk");
-    let ema = if ema_path.exists() {
-        Some(template.valid().try_load_file(&ema_path).map_err(|e| bad(ema_path.clone(), &e))?)
-    } else {
-        None
-    };
+    let ema =
+        if ema_path.exists() { Some(template.valid().try_load_file(&ema_path).map_err(|e| bad(ema_path.clone(), &e))?) } else { None };
     let optimizer = match optimizer {
         Some(optimizer) if dir.join("optimizer.bpk").exists() => {
             let path = dir.join("optimizer.bpk");

@@ -1,23 +1,25 @@
 //! Experiment configuration: TOML with every key known, every value validated, and `--set`
 //! overrides applied before validation. The resolved config is saved into the run directory.
+//!
+//! Sections that choose between alternatives are tagged by their `kind` key, each variant holding
+//! only its own keys; the enums of the lower crates (`Method`, `StepRule`, `TrainingPath`,
+//! `Selector`, `Activation`) are the values, and the U-Net section overrides
+//! `TemporalUnetConfig`'s own fields by name.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use msfm_nn::{Activation, NnError, TemporalUnetConfig};
+pub use msfm_data::EllipseConfig;
+pub use msfm_flow::{Method, StepRule, TrainingPath};
+pub use msfm_geometry::Selector;
+pub use msfm_nn::Activation;
+use msfm_nn::{NnError, TemporalUnetConfig};
 
 use crate::error::TrainError;
-
-/// FM or MSFM.
-#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
-#[serde(rename_all = "snake_case")]
-pub enum Method {
-    /// Plain flow matching: regress `w_θ` on `u_t`, integrate `w_θ` in `t`.
-    Fm,
-    /// Manifold-stable flow matching: regress `P(w_θ − u_t)`, integrate `Pw_θ − αr` in log time.
-    Msfm,
-}
+use crate::task::TaskSection;
+pub use crate::task::pusht::{PushtSection, SplitKind};
+pub use crate::task::square::SquareSection;
 
 /// `[experiment]`.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
@@ -32,30 +34,6 @@ pub struct ExperimentSection {
     pub method: Method,
 }
 
-/// Which dataset.
-#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
-#[serde(rename_all = "snake_case")]
-pub enum DataKind {
-    /// The synthetic ellipse arc of Appendix E.
-    Ellipse,
-    /// The Push-T replay demonstrations (Appendix G): 8-step pusher-target horizons
-    /// conditioned on the pusher and block state.
-    Pusht,
-    /// robomimic Square (PH, low-dim; Appendix H): 64-token absolute-goal horizons on
-    /// `(R³ × SO(3) × R)^64`, conditioned on two successive 59-dim observations.
-    Square,
-}
-
-/// How the episodes of a demonstration dataset are split.
-#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
-#[serde(rename_all = "snake_case")]
-pub enum SplitKind {
-    /// The episode lists in `data.split_file`.
-    File,
-    /// A seeded random split with `data.val_episodes` and `data.test_episodes`.
-    Random,
-}
-
 /// A split of a demonstration dataset.
 #[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
 #[serde(rename_all = "snake_case")]
@@ -68,146 +46,80 @@ pub enum Split {
     Test,
 }
 
-/// `[data]`.
+/// `[data]`: which task, with that task's own keys.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct DataSection {
-    /// Dataset kind.
-    pub kind: DataKind,
-    /// Ellipse: number of points.
-    #[serde(default = "default_count")]
-    pub count: usize,
-    /// Ellipse: first angle (included).
-    #[serde(default = "default_phi_start")]
-    pub phi_start: f64,
-    /// Ellipse: last angle (excluded).
-    #[serde(default = "default_phi_end")]
-    pub phi_end: f64,
-    /// Where datasets live (default `../shared/data` when it exists, else `data/`).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub root: Option<std::path::PathBuf>,
-    /// Push-T: actions per horizon.
-    #[serde(default = "default_horizon")]
-    pub horizon: usize,
-    /// Push-T: how episodes are split.
-    #[serde(default = "default_split")]
-    pub split: SplitKind,
-    /// Push-T: the split file, relative to the data root unless absolute.
-    #[serde(default = "default_split_file")]
-    pub split_file: std::path::PathBuf,
-    /// Push-T, random split: validation episodes.
-    #[serde(default)]
-    pub val_episodes: usize,
-    /// Push-T, random split: test episodes.
-    #[serde(default)]
-    pub test_episodes: usize,
-    /// Push-T, random split: its seed.
-    #[serde(default)]
-    pub split_seed: u64,
-    /// Square: the HDF5 file, relative to the data root unless absolute.
-    #[serde(default = "default_square_path")]
-    pub path: std::path::PathBuf,
-    /// Square: the observation keys and widths, concatenated in this order.
-    #[serde(default = "default_obs_keys")]
-    pub obs_keys: Vec<(String, usize)>,
-    /// Square: the translation scale `σ_p` in metres (absent: the training-data rule,
-    /// `msfm_data::robomimic::sigma_p_rule`; the paper's value is 0.106773).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub sigma_p: Option<f64>,
-    /// Square: the filter key under `mask/` of the training demos.
-    #[serde(default = "default_train_mask")]
-    pub train_mask: String,
-    /// Square: the filter key of the validation demos.
-    #[serde(default = "default_val_mask")]
-    pub val_mask: String,
-}
-
-fn default_square_path() -> std::path::PathBuf {
-    "robomimic/square_ph_low_dim.hdf5".into()
-}
-fn default_obs_keys() -> Vec<(String, usize)> {
-    msfm_data::robomimic::square_obs_keys()
-}
-fn default_train_mask() -> String {
-    "train".into()
-}
-fn default_val_mask() -> String {
-    "valid".into()
-}
-
-fn default_horizon() -> usize {
-    8
-}
-fn default_split() -> SplitKind {
-    SplitKind::File
-}
-fn default_split_file() -> std::path::PathBuf {
-    "pusht/split_episodes.json".into()
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum DataSection {
+    /// The synthetic ellipse arc of Appendix E.
+    Ellipse(EllipseConfig),
+    /// The Push-T replay demonstrations (Appendix G): 8-step pusher-target horizons
+    /// conditioned on the pusher and block state.
+    Pusht(PushtSection),
+    /// robomimic Square (PH, low-dim; Appendix H): 64-token absolute-goal horizons on
+    /// `(R³ × SO(3) × R)^64`, conditioned on two successive 59-dim observations.
+    Square(SquareSection),
 }
 
 impl DataSection {
-    /// The data root: `root` if set, else `../shared/data` when it exists, else `data/`.
-    pub fn data_root(&self) -> std::path::PathBuf {
-        self.root.clone().unwrap_or_else(msfm_data::default_root)
+    /// The task's section.
+    pub fn section(&self) -> &dyn TaskSection {
+        match self {
+            Self::Ellipse(e) => e,
+            Self::Pusht(p) => p,
+            Self::Square(s) => s,
+        }
     }
 
-    /// `path` under the data root (unless absolute).
-    pub fn resolve(&self, path: &Path) -> std::path::PathBuf {
-        if path.is_absolute() { path.to_path_buf() } else { self.data_root().join(path) }
+    /// The task's name, as `data.kind` spells it.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Self::Ellipse(_) => "ellipse",
+            Self::Pusht(_) => "pusht",
+            Self::Square(_) => "square",
+        }
+    }
+
+    /// The data root: `root` if set, else `../shared/data` when it exists, else `data/`.
+    pub fn data_root(&self) -> PathBuf {
+        self.section().root().map_or_else(msfm_data::default_root, Path::to_path_buf)
     }
 
     /// State dimension `n` of the dataset.
     pub fn state_dim(&self) -> usize {
-        match self.kind {
-            DataKind::Ellipse => 2,
-            DataKind::Pusht => self.horizon * msfm_data::pusht::ACTION_DIM,
-            DataKind::Square => self.horizon * msfm_data::robomimic::TOKEN_DIM,
-        }
+        self.section().state_dim()
     }
 
     /// Condition dimension of the dataset (0: unconditioned).
     pub fn cond_dim(&self) -> usize {
-        match self.kind {
-            DataKind::Ellipse => 0,
-            DataKind::Pusht => msfm_data::pusht::COND_DIM,
-            DataKind::Square => 2 * self.obs_keys.iter().map(|(_, w)| w).sum::<usize>(),
-        }
+        self.section().cond_dim()
     }
-}
-
-fn default_count() -> usize {
-    800
-}
-fn default_phi_start() -> f64 {
-    -0.75 * std::f64::consts::PI
-}
-fn default_phi_end() -> f64 {
-    0.5 * std::f64::consts::PI
-}
-
-/// Source distribution kind.
-#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
-#[serde(rename_all = "snake_case")]
-pub enum PriorKind {
-    /// Uniform on the box `[low, high]`.
-    Uniform,
-    /// `N(0, std² I)`.
-    Gaussian,
 }
 
 /// `[prior]`: the source distribution `p₀`.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum PriorSection {
+    /// Uniform on the box `[low, high]`.
+    Uniform(UniformPrior),
+    /// `N(0, std² I)`.
+    Gaussian(GaussianPrior),
+}
+
+/// `[prior] kind = "uniform"`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
-pub struct PriorSection {
-    /// Kind.
-    pub kind: PriorKind,
-    /// Uniform: lower corner.
-    #[serde(default)]
+pub struct UniformPrior {
+    /// Lower corner.
     pub low: Vec<f64>,
-    /// Uniform: upper corner.
-    #[serde(default)]
+    /// Upper corner.
     pub high: Vec<f64>,
-    /// Gaussian: standard deviation.
+}
+
+/// `[prior] kind = "gaussian"`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct GaussianPrior {
+    /// Standard deviation.
     #[serde(default = "one")]
     pub std: f64,
 }
@@ -216,56 +128,41 @@ fn one() -> f64 {
     1.0
 }
 
-/// Proxy selector.
-#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
-#[serde(rename_all = "snake_case")]
-pub enum SelectorKind {
-    /// Nearest anchor.
-    NearestAnchor,
-    /// Minimum normal residual.
-    MinResidual,
-    /// Joint condition/action distance.
-    Joint,
-}
-
-/// Which geometry the field and the losses use.
-#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
-#[serde(rename_all = "snake_case")]
-pub enum GeometryKind {
-    /// The unknown manifold: local affine proxies fitted to the training targets (Algorithm 1).
-    AffineProxies,
+/// `[geometry]`: the local affine proxy atlas (Algorithm 1) or the known SO(3) blocks. Without
+/// `kind` the section is `affine_proxies`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum GeometrySection {
+    /// The unknown manifold: local affine proxies fitted to the training targets.
+    AffineProxies(ProxySection),
     /// The known manifold of token sequences: each token's 3×3 block lies on SO(3), the rest
     /// is unconstrained (Square).
-    RotationBlocks,
+    RotationBlocks(RotationSection),
 }
 
-fn affine_proxies() -> GeometryKind {
-    GeometryKind::AffineProxies
-}
-
-/// `[geometry]`: the local affine proxy atlas (Algorithm 1) or the known SO(3) blocks.
+/// `[geometry] kind = "affine_proxies"`.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
-pub struct GeometrySection {
-    /// Which geometry.
-    #[serde(default = "affine_proxies")]
-    pub kind: GeometryKind,
-    /// Proxies: neighbours per anchor.
-    #[serde(default)]
+pub struct ProxySection {
+    /// Neighbours per anchor.
     pub neighbours: usize,
     /// Fixed tangent dimension (set this or `energy`).
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rank: Option<usize>,
     /// Share of squared singular-value energy to keep (set this or `rank`).
-    #[serde(default)]
-    pub energy: Option<f64>,
-    /// Proxies: the active-proxy selector.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub selector: Option<SelectorKind>,
+    pub energy: Option<f64>,
+    /// The active-proxy selector.
+    pub selector: Selector,
     /// Weight of the action term in the joint distance.
     #[serde(default = "one")]
     pub action_weight: f64,
 }
+
+/// `[geometry] kind = "rotation_blocks"`: no keys, the blocks follow from the token layout.
+#[derive(Clone, Debug, Default, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RotationSection {}
 
 /// `[schedule]`: `α(t) = α₀ + β/(1 − t)`.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
@@ -279,60 +176,32 @@ pub struct ScheduleSection {
     pub beta: f64,
 }
 
-/// Training path kind.
-#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
-#[serde(rename_all = "snake_case")]
-pub enum PathKind {
-    /// `x_t = (1 − t)x₀ + t x₁`.
-    Linear,
-    /// The affine-compatible path of the target's own proxy.
-    AffineProxy,
-    /// The SO(3) tubular path of Appendix A on every rotation block, linear elsewhere.
-    So3Tubular,
-}
-
 /// `[path]`.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct PathSection {
-    /// Kind.
-    pub kind: PathKind,
+    /// Which path.
+    pub kind: TrainingPath,
 }
 
-/// Network kind.
-#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
-#[serde(rename_all = "snake_case")]
-pub enum ModelKind {
-    /// A multilayer perceptron on `[x, t]`.
-    Mlp,
+/// `[model]`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum ModelSection {
+    /// A multilayer perceptron on `[x, t, c]`.
+    Mlp(MlpSection),
     /// The temporal conditional U-Net (shared docs/unet.md).
-    Unet,
+    Unet(UnetSection),
 }
 
-/// Hidden activation.
-#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
-#[serde(rename_all = "snake_case")]
-pub enum ActivationKind {
-    /// tanh.
-    Tanh,
-    /// SiLU.
-    Silu,
-    /// Mish.
-    Mish,
-    /// ELU.
-    Elu,
-}
-
-impl ActivationKind {
-    /// The network crate's activation.
-    pub fn activation(self) -> Activation {
-        match self {
-            Self::Tanh => Activation::Tanh,
-            Self::Silu => Activation::Silu,
-            Self::Mish => Activation::Mish,
-            Self::Elu => Activation::Elu,
-        }
-    }
+/// `[model] kind = "mlp"`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct MlpSection {
+    /// Hidden widths.
+    pub hidden: Vec<usize>,
+    /// Hidden activation.
+    pub activation: Activation,
 }
 
 /// The paper's U-Net presets.
@@ -345,90 +214,77 @@ pub enum UnetPreset {
     Square,
 }
 
-/// `[model]`. The MLP reads `hidden` and `activation`; the U-Net starts from `preset` (or from
-/// nothing, then every field is required) and any field given here overrides it.
-#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct ModelSection {
-    /// Kind.
-    pub kind: ModelKind,
-    /// MLP: hidden widths.
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub hidden: Vec<usize>,
-    /// Activation (MLP: required; U-Net: overrides the preset).
-    pub activation: Option<ActivationKind>,
-    /// U-Net: the preset to start from.
-    pub preset: Option<UnetPreset>,
-    /// U-Net: channels per sequence step (the state is `horizon × channels`).
-    pub channels: Option<usize>,
-    /// U-Net: sequence length.
-    pub horizon: Option<usize>,
-    /// U-Net: channel width per level.
-    pub widths: Option<Vec<usize>>,
-    /// U-Net: kernel size.
-    pub kernel: Option<usize>,
-    /// U-Net: GroupNorm groups.
-    pub groups: Option<usize>,
-    /// U-Net: residual blocks per level.
-    pub blocks_per_level: Option<usize>,
-    /// U-Net: bottleneck residual blocks.
-    pub mid_blocks: Option<usize>,
-    /// U-Net: time-embedding width `d`.
-    pub time_dim: Option<usize>,
-    /// U-Net: time-MLP hidden width.
-    pub time_hidden: Option<usize>,
-    /// U-Net: the embedding sees `time_scale · t`.
-    pub time_scale: Option<f64>,
-    /// U-Net: condition-encoder output width (0 = raw condition into FiLM).
-    pub cond_embed: Option<usize>,
-    /// U-Net: zero-fed extra FiLM inputs (5 reproduces the paper's counts).
-    pub film_extra_dims: Option<usize>,
+impl UnetPreset {
+    fn config(self) -> TemporalUnetConfig {
+        match self {
+            Self::Pusht => TemporalUnetConfig::pusht(),
+            Self::Square => TemporalUnetConfig::square(),
+        }
+    }
 }
 
-impl ModelSection {
+/// `[model] kind = "unet"`: starts from `preset` (or from nothing, then every required field
+/// of `TemporalUnetConfig` must be given) and any `TemporalUnetConfig` field given here
+/// overrides it. `channels` sets both the input and output channels; `cond_embed = 0` feeds the
+/// raw condition to FiLM; `cond_dim` always follows the data.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+pub struct UnetSection {
+    /// The preset to start from.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub preset: Option<UnetPreset>,
+    /// Channels per sequence step (the state is `horizon × channels`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub channels: Option<usize>,
+    /// Fields of `TemporalUnetConfig` by name.
+    #[serde(flatten)]
+    pub fields: toml::Table,
+}
+
+/// The `TemporalUnetConfig` fields `TemporalUnetConfig::new` takes, which a preset-less section
+/// must give (`channels` stands for the two channel counts; `cond_dim` follows the data).
+const UNET_REQUIRED: [&str; 9] =
+    ["horizon", "widths", "kernel", "groups", "activation", "blocks_per_level", "mid_blocks", "time_dim", "time_hidden"];
+
+impl UnetSection {
     /// The U-Net this section describes for a `state_dim`-dimensional state and a
     /// `cond_dim`-dimensional raw condition; errors name the `model.*` key.
     pub fn unet_config(&self, state_dim: usize, cond_dim: usize) -> Result<TemporalUnetConfig, TrainError> {
-        let missing = |key: &str| invalid(&format!("model.{key}"), "(absent)", "required without model.preset");
-        let mut config = match self.preset {
-            Some(UnetPreset::Pusht) => TemporalUnetConfig::pusht(),
-            Some(UnetPreset::Square) => TemporalUnetConfig::square(),
+        let to_table = |config: &TemporalUnetConfig| {
+            toml::Table::try_from(config).map_err(|e| invalid("model", "", &format!("cannot expand the U-Net config: {e}")))
+        };
+        // Every field name, with the optional ones filled, and the defaults of `new`.
+        let known = to_table(&TemporalUnetConfig::square())?;
+        let mut table = match self.preset {
+            Some(preset) => to_table(&preset.config())?,
             None => {
-                let channels = self.channels.ok_or_else(|| missing("channels"))?;
-                TemporalUnetConfig::new(
-                    channels,
-                    channels,
-                    self.horizon.ok_or_else(|| missing("horizon"))?,
-                    self.widths.clone().ok_or_else(|| missing("widths"))?,
-                    self.kernel.ok_or_else(|| missing("kernel"))?,
-                    self.groups.ok_or_else(|| missing("groups"))?,
-                    self.activation.ok_or_else(|| missing("activation"))?.activation(),
-                    self.blocks_per_level.ok_or_else(|| missing("blocks_per_level"))?,
-                    self.mid_blocks.ok_or_else(|| missing("mid_blocks"))?,
-                    self.time_dim.ok_or_else(|| missing("time_dim"))?,
-                    self.time_hidden.ok_or_else(|| missing("time_hidden"))?,
-                    cond_dim,
-                )
+                let given = |key: &str| if key == "channels" { self.channels.is_some() } else { self.fields.contains_key(key) };
+                if let Some(key) = std::iter::once("channels").chain(UNET_REQUIRED).find(|k| !given(k)) {
+                    return Err(invalid(&format!("model.{key}"), "(absent)", "required without model.preset"));
+                }
+                let mut base = to_table(&TemporalUnetConfig::new(0, 0, 0, Vec::new(), 0, 0, Activation::Tanh, 0, 0, 0, 0, 0))?;
+                base.retain(|k, _| !UNET_REQUIRED.contains(&AsRef::<str>::as_ref(k)));
+                base
             }
         };
+        for (key, value) in &self.fields {
+            if !known.contains_key(key) || matches!(key.as_str(), "input_channels" | "output_channels" | "cond_dim") {
+                return Err(invalid(
+                    &format!("model.{key}"),
+                    value,
+                    "not a U-Net field (see TemporalUnetConfig; use channels for both channel counts)",
+                ));
+            }
+            table.insert(key.clone(), value.clone());
+        }
         if let Some(c) = self.channels {
-            config.input_channels = c;
-            config.output_channels = c;
+            table.insert("input_channels".into(), toml::Value::Integer(c as i64));
+            table.insert("output_channels".into(), toml::Value::Integer(c as i64));
         }
-        macro_rules! set {
-            ($($field:ident),*) => { $(if let Some(v) = self.$field.clone() { config.$field = v; })* };
+        if table.get("cond_embed").and_then(toml::Value::as_integer) == Some(0) || cond_dim == 0 {
+            table.remove("cond_embed");
         }
-        set!(horizon, widths, kernel, groups, blocks_per_level, mid_blocks, time_dim, time_hidden, time_scale, film_extra_dims);
-        if let Some(a) = self.activation {
-            config.activation = a.activation();
-        }
-        if let Some(e) = self.cond_embed {
-            config.cond_embed = (e > 0).then_some(e);
-        }
-        config.cond_dim = cond_dim;
-        if config.cond_dim == 0 {
-            config.cond_embed = None;
-        }
+        table.insert("cond_dim".into(), toml::Value::Integer(cond_dim as i64));
+        let config: TemporalUnetConfig = table.try_into().map_err(|e: toml::de::Error| invalid("model", "", e.message()))?;
         if config.input_channels * config.horizon != state_dim {
             return Err(invalid(
                 "model.horizon",
@@ -594,18 +450,6 @@ fn log_every() -> usize {
     10
 }
 
-/// ODE step rule.
-#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
-#[serde(rename_all = "snake_case")]
-pub enum SolverMethod {
-    /// Euler.
-    Euler,
-    /// Midpoint.
-    Midpoint,
-    /// RK4.
-    Rk4,
-}
-
 /// `[sample]`: the final evaluation and `msfm sample`.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -615,7 +459,7 @@ pub struct SampleSection {
     /// Solver steps.
     pub steps: usize,
     /// Step rule.
-    pub method: SolverMethod,
+    pub method: StepRule,
     /// Terminal gap: MSFM integrates in log time to `1 − δ`, FM in `t` to `1 − δ` (0 allowed).
     pub delta: f64,
     /// Seed of the source draws (independent of training).
@@ -669,24 +513,37 @@ fn default_schedule() -> ScheduleSection {
     ScheduleSection { alpha0: 0.0, beta: 1.0 }
 }
 
-fn invalid(key: &str, value: impl ToString, reason: &str) -> TrainError {
+pub(crate) fn invalid(key: &str, value: impl ToString, reason: &str) -> TrainError {
     TrainError::Config { key: key.to_string(), value: value.to_string(), reason: reason.to_string() }
+}
+
+pub(crate) fn positive(key: &str, v: f64) -> Result<(), TrainError> {
+    if v > 0.0 && v.is_finite() { Ok(()) } else { Err(invalid(key, v, "must be positive and finite")) }
+}
+
+pub(crate) fn nonzero(key: &str, v: usize) -> Result<(), TrainError> {
+    if v > 0 { Ok(()) } else { Err(invalid(key, v, "must be at least 1")) }
+}
+
+fn nonneg(key: &str, v: f64) -> Result<(), TrainError> {
+    if v >= 0.0 && v.is_finite() { Ok(()) } else { Err(invalid(key, v, "must be >= 0 and finite")) }
 }
 
 impl ExperimentConfig {
     /// Reads `path`, applies `overrides` (`key.path=value`, the value in TOML syntax or a bare
     /// string) and validates the result.
     pub fn load(path: &Path, overrides: &[String]) -> Result<Self, TrainError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| TrainError::Io { path: path.to_path_buf(), message: e.to_string() })?;
-        let mut table: toml::Table = toml::from_str(&text)
-            .map_err(|e| TrainError::Parse { path: path.to_path_buf(), message: e.to_string() })?;
+        let text = std::fs::read_to_string(path).map_err(|e| TrainError::Io { path: path.to_path_buf(), message: e.to_string() })?;
+        let mut table: toml::Table =
+            toml::from_str(&text).map_err(|e| TrainError::Parse { path: path.to_path_buf(), message: e.to_string() })?;
         for item in overrides {
             apply_override(&mut table, item)?;
         }
-        let config: Self = table
-            .try_into()
-            .map_err(|e: toml::de::Error| TrainError::Parse { path: path.to_path_buf(), message: e.to_string() })?;
+        if let Some(geometry) = table.get_mut("geometry").and_then(toml::Value::as_table_mut) {
+            geometry.entry("kind").or_insert_with(|| "affine_proxies".into());
+        }
+        let config: Self =
+            table.try_into().map_err(|e: toml::de::Error| TrainError::Parse { path: path.to_path_buf(), message: e.to_string() })?;
         config.validate()?;
         Ok(config)
     }
@@ -698,102 +555,64 @@ impl ExperimentConfig {
 
     /// Checks every value; the error names the key, the value and the rule.
     pub fn validate(&self) -> Result<(), TrainError> {
-        let positive = |key: &str, v: f64| {
-            if v > 0.0 && v.is_finite() { Ok(()) } else { Err(invalid(key, v, "must be positive and finite")) }
-        };
-        let nonneg = |key: &str, v: f64| {
-            if v >= 0.0 && v.is_finite() { Ok(()) } else { Err(invalid(key, v, "must be >= 0 and finite")) }
-        };
-        let nonzero = |key: &str, v: usize| if v > 0 { Ok(()) } else { Err(invalid(key, v, "must be at least 1")) };
-        if self.experiment.name.is_empty()
-            || !self.experiment.name.chars().all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c))
-        {
+        if self.experiment.name.is_empty() || !self.experiment.name.chars().all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c)) {
             return Err(invalid("experiment.name", &self.experiment.name, "use letters, digits, '_', '-' or '.'"));
         }
         let dim = self.data.state_dim();
-        match self.prior.kind {
-            PriorKind::Uniform => {
-                if self.prior.low.len() != dim {
-                    return Err(invalid("prior.low", format!("{:?}", self.prior.low), "needs one value per state dimension"));
+        match &self.prior {
+            PriorSection::Uniform(u) => {
+                if u.low.len() != dim {
+                    return Err(invalid("prior.low", format!("{:?}", u.low), "needs one value per state dimension"));
                 }
-                if self.prior.high.len() != dim {
-                    return Err(invalid("prior.high", format!("{:?}", self.prior.high), "needs one value per state dimension"));
+                if u.high.len() != dim {
+                    return Err(invalid("prior.high", format!("{:?}", u.high), "needs one value per state dimension"));
                 }
-                for (l, h) in self.prior.low.iter().zip(&self.prior.high) {
-                    if !(h > l) || !l.is_finite() || !h.is_finite() {
-                        return Err(invalid("prior.high", format!("{:?}", self.prior.high), "must exceed prior.low in every coordinate"));
+                for (l, h) in u.low.iter().zip(&u.high) {
+                    if h <= l || !l.is_finite() || !h.is_finite() {
+                        return Err(invalid("prior.high", format!("{:?}", u.high), "must exceed prior.low in every coordinate"));
                     }
                 }
             }
-            PriorKind::Gaussian => positive("prior.std", self.prior.std)?,
+            PriorSection::Gaussian(g) => positive("prior.std", g.std)?,
         }
-        match self.data.kind {
-            DataKind::Ellipse => {
-                if self.geometry.neighbours >= self.data.count {
-                    return Err(invalid("geometry.neighbours", self.geometry.neighbours, "must be smaller than the number of data points"));
-                }
-            }
-            DataKind::Pusht => {
-                nonzero("data.horizon", self.data.horizon)?;
-                if self.data.split == SplitKind::Random {
-                    nonzero("data.val_episodes", self.data.val_episodes)?;
-                    nonzero("data.test_episodes", self.data.test_episodes)?;
-                }
-            }
-            DataKind::Square => {
-                nonzero("data.horizon", self.data.horizon)?;
-                if let Some(sigma) = self.data.sigma_p {
-                    positive("data.sigma_p", sigma)?;
-                }
-                if self.data.obs_keys.is_empty() || self.data.obs_keys.iter().any(|(k, w)| k.is_empty() || *w == 0) {
-                    return Err(invalid("data.obs_keys", format!("{:?}", self.data.obs_keys), "needs at least one [name, width] pair, widths >= 1"));
-                }
-                if self.sample.split == Split::Test {
-                    return Err(invalid("sample.split", "test", "square_ph has no test partition (train/valid masks only); use \"val\""));
-                }
-            }
-        }
-        let rotations = self.geometry.kind == GeometryKind::RotationBlocks;
-        if rotations != (self.data.kind == DataKind::Square) {
+        self.data.section().validate(self)?;
+        let rotations = matches!(self.geometry, GeometrySection::RotationBlocks(_));
+        if rotations != matches!(self.data, DataSection::Square(_)) {
             return Err(invalid(
                 "geometry.kind",
                 if rotations { "rotation_blocks" } else { "affine_proxies" },
                 "rotation_blocks is the known manifold of data.kind = \"square\"; other data use affine_proxies",
             ));
         }
-        if (self.path.kind == PathKind::So3Tubular) != rotations && self.path.kind != PathKind::Linear {
-            return Err(invalid("path.kind", format!("{:?}", self.path.kind), "so3_tubular needs rotation_blocks and affine_proxy needs affine_proxies"));
-        }
-        if self.path.kind == PathKind::AffineProxy && rotations {
-            return Err(invalid("path.kind", "affine_proxy", "needs geometry.kind = affine_proxies"));
+        match (self.path.kind, rotations) {
+            (TrainingPath::So3Tubular, false) => return Err(invalid("path.kind", "so3_tubular", "needs geometry.kind = rotation_blocks")),
+            (TrainingPath::AffineProxy, true) => return Err(invalid("path.kind", "affine_proxy", "needs geometry.kind = affine_proxies")),
+            _ => {}
         }
         if self.train.select == Selection::IntegratedScore {
-            if self.data.kind != DataKind::Square {
+            let DataSection::Square(square) = &self.data else {
                 return Err(invalid("train.select", "integrated_score", "scores decoded SO(3) tokens; it needs data.kind = \"square\""));
-            }
+            };
             nonzero("train.score_examples", self.train.score_examples)?;
             nonzero("train.score_draws", self.train.score_draws)?;
             nonzero("train.score_actions", self.train.score_actions)?;
-            if self.train.score_actions > self.data.horizon {
+            if self.train.score_actions > square.horizon {
                 return Err(invalid("train.score_actions", self.train.score_actions, "must not exceed data.horizon"));
             }
         }
-        if !rotations {
-            self.validate_proxies(dim)?;
+        if let GeometrySection::AffineProxies(proxies) = &self.geometry {
+            self.validate_proxies(proxies, dim)?;
         }
         nonneg("schedule.alpha0", self.schedule.alpha0)?;
         positive("schedule.beta", self.schedule.beta)?;
-        match self.model.kind {
-            ModelKind::Mlp => {
-                if self.model.hidden.is_empty() || self.model.hidden.contains(&0) {
-                    return Err(invalid("model.hidden", format!("{:?}", self.model.hidden), "needs at least one layer, all widths >= 1"));
-                }
-                if self.model.activation.is_none() {
-                    return Err(invalid("model.activation", "(absent)", "the MLP needs an activation"));
+        match &self.model {
+            ModelSection::Mlp(m) => {
+                if m.hidden.is_empty() || m.hidden.contains(&0) {
+                    return Err(invalid("model.hidden", format!("{:?}", m.hidden), "needs at least one layer, all widths >= 1"));
                 }
             }
-            ModelKind::Unet => {
-                self.model.unet_config(dim, self.data.cond_dim())?;
+            ModelSection::Unet(u) => {
+                u.unet_config(dim, self.data.cond_dim())?;
             }
         }
         positive("optimizer.lr", self.optimizer.lr)?;
@@ -837,14 +656,14 @@ impl ExperimentConfig {
         Ok(())
     }
 
-    fn validate_proxies(&self, dim: usize) -> Result<(), TrainError> {
-        let positive = |key: &str, v: f64| {
-            if v > 0.0 && v.is_finite() { Ok(()) } else { Err(invalid(key, v, "must be positive and finite")) }
-        };
-        if self.geometry.neighbours == 0 {
-            return Err(invalid("geometry.neighbours", 0, "must be at least 1"));
+    fn validate_proxies(&self, g: &ProxySection, dim: usize) -> Result<(), TrainError> {
+        if let DataSection::Ellipse(ellipse) = &self.data
+            && g.neighbours >= ellipse.count
+        {
+            return Err(invalid("geometry.neighbours", g.neighbours, "must be smaller than the number of data points"));
         }
-        match (self.geometry.rank, self.geometry.energy) {
+        nonzero("geometry.neighbours", g.neighbours)?;
+        match (g.rank, g.energy) {
             (Some(r), None) => {
                 if r == 0 || r > dim {
                     return Err(invalid("geometry.rank", r, "must be between 1 and the state dimension"));
@@ -855,24 +674,19 @@ impl ExperimentConfig {
                     return Err(invalid("geometry.energy", e, "must be in (0, 1]"));
                 }
             }
-            _ => return Err(invalid("geometry.rank", format!("{:?}", self.geometry.rank), "set exactly one of geometry.rank and geometry.energy")),
+            _ => return Err(invalid("geometry.rank", format!("{:?}", g.rank), "set exactly one of geometry.rank and geometry.energy")),
         }
-        positive("geometry.action_weight", self.geometry.action_weight)?;
-        match self.geometry.selector {
-            None => Err(invalid("geometry.selector", "(absent)", "affine proxies need a selector")),
-            Some(SelectorKind::Joint) if self.data.cond_dim() == 0 => {
-                Err(invalid("geometry.selector", "joint", "needs a conditioned dataset; the ellipse has no condition"))
-            }
-            Some(_) => Ok(()),
+        positive("geometry.action_weight", g.action_weight)?;
+        if g.selector == Selector::Joint && self.data.cond_dim() == 0 {
+            return Err(invalid("geometry.selector", "joint", "needs a conditioned dataset; the ellipse has no condition"));
         }
+        Ok(())
     }
 }
 
 /// Sets `a.b.c = value` in a TOML table, creating tables on the way.
 fn apply_override(table: &mut toml::Table, item: &str) -> Result<(), TrainError> {
-    let (key, raw) = item
-        .split_once('=')
-        .ok_or_else(|| invalid("--set", item, "expected key.path=value"))?;
+    let (key, raw) = item.split_once('=').ok_or_else(|| invalid("--set", item, "expected key.path=value"))?;
     let key = key.trim();
     let value: toml::Value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
         Ok(mut t) => t.remove("v").unwrap_or(toml::Value::String(raw.to_string())),
@@ -885,9 +699,7 @@ fn apply_override(table: &mut toml::Table, item: &str) -> Result<(), TrainError>
     let mut node = table;
     for part in &parts[..parts.len() - 1] {
         let entry = node.entry(part.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
-        node = entry
-            .as_table_mut()
-            .ok_or_else(|| invalid(key, raw, "a parent of this key is not a table"))?;
+        node = entry.as_table_mut().ok_or_else(|| invalid(key, raw, "a parent of this key is not a table"))?;
     }
     node.insert(parts[parts.len() - 1].to_string(), value);
     Ok(())
@@ -954,7 +766,11 @@ delta = 1e-6
     fn unet_sections_start_from_the_preset_and_name_bad_keys() {
         let (_d, path) = write(MINIMAL);
         let model = |m: &str| ExperimentConfig::load(&path, &[format!("model={m}")]).map(|c| c.model);
-        let square = model(r#"{kind = "unet", preset = "square", channels = 2, horizon = 1, widths = [8], groups = 4}"#).unwrap();
+        let ModelSection::Unet(square) =
+            model(r#"{kind = "unet", preset = "square", channels = 2, horizon = 1, widths = [8], groups = 4}"#).unwrap()
+        else {
+            panic!("a U-Net section");
+        };
         let unet = square.unet_config(2, 118).unwrap();
         assert_eq!((unet.widths.clone(), unet.kernel, unet.time_dim, unet.cond_embed), (vec![8], 3, 78, Some(74)));
         assert_eq!(square.unet_config(2, 0).unwrap().cond_embed, None);
@@ -964,7 +780,8 @@ delta = 1e-6
         assert!(err.contains("model.widths"), "{err}");
         let err = model(r#"{kind = "unet", preset = "pusht", channels = 2, horizon = 1, widths = [12]}"#).unwrap_err().to_string();
         assert!(err.contains("model.widths") && err.contains("[12]"), "{err}");
-        let err = model(r#"{kind = "unet", preset = "pusht", channels = 2, horizon = 1, widths = [16], bogus = 1}"#).unwrap_err().to_string();
+        let err =
+            model(r#"{kind = "unet", preset = "pusht", channels = 2, horizon = 1, widths = [16], bogus = 1}"#).unwrap_err().to_string();
         assert!(err.contains("bogus"), "{err}");
     }
 
@@ -974,5 +791,28 @@ delta = 1e-6
         let c = ExperimentConfig::load(&path, &[]).unwrap();
         let (_d2, again) = write(&c.to_toml());
         assert_eq!(ExperimentConfig::load(&again, &[]).unwrap(), c);
+    }
+
+    #[test]
+    fn each_section_variant_takes_only_its_own_keys() {
+        let (_d, path) = write(MINIMAL);
+        let load = |set: &str| ExperimentConfig::load(&path, &[set.to_string()]);
+        // The geometry kind defaults to affine proxies; the selector is the geometry crate's.
+        let c = load("train.steps=10").unwrap();
+        assert!(matches!(&c.geometry, GeometrySection::AffineProxies(p) if p.selector == Selector::NearestAnchor));
+        assert_eq!(c.sample.method, StepRule::Rk4);
+        for (set, needle) in [
+            ("data.horizon=8", "horizon"),
+            ("data.kind=\"bogus\"", "bogus"),
+            ("geometry={kind = \"rotation_blocks\", neighbours = 3}", "neighbours"),
+            ("model={kind = \"mlp\", hidden = [8], activation = \"tanh\", preset = \"pusht\"}", "preset"),
+            ("model={kind = \"unet\", preset = \"pusht\", channels = 2, horizon = 1, widths = [16], cond_dim = 3}", "model.cond_dim"),
+            ("prior={kind = \"gaussian\", low = [0.0, 0.0]}", "low"),
+            ("model.activation=\"relu\"", "relu"),
+            ("path.kind=\"so3_tubular\"", "path.kind"),
+        ] {
+            let err = load(set).unwrap_err().to_string();
+            assert!(err.contains(needle), "{set}: {err}");
+        }
     }
 }

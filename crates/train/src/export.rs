@@ -20,12 +20,8 @@ use crate::network::VelocityNet;
 
 /// Burn field names where a PyTorch `Sequential` numbers its children (the activation between
 /// the two time-MLP layers takes index 1).
-const RENAMES: [(&str, &str); 4] = [
-    ("time_mlp.hidden.", "time_mlp.0."),
-    ("time_mlp.output.", "time_mlp.2."),
-    ("head.block.", "head.0."),
-    ("head.out.", "head.1."),
-];
+const RENAMES: [(&str, &str); 4] =
+    [("time_mlp.hidden.", "time_mlp.0."), ("time_mlp.output.", "time_mlp.2."), ("head.block.", "head.0."), ("head.out.", "head.1.")];
 
 fn store_error(path: &Path, e: impl std::fmt::Display) -> TrainError {
     TrainError::Checkpoint { path: path.to_path_buf(), message: e.to_string() }
@@ -44,9 +40,7 @@ pub fn save_safetensors(net: &VelocityNet, path: &Path, config_toml: &str) -> Re
     let tmp = path.with_extension("safetensors.tmp");
     let mut store = RENAMES
         .iter()
-        .fold(SafetensorsStore::from_file(&tmp), |s, (burn, torch)| {
-            s.with_key_remapping(format!("^{}", regex_escape(burn)), *torch)
-        })
+        .fold(SafetensorsStore::from_file(&tmp), |s, (burn, torch)| s.with_key_remapping(format!("^{}", regex_escape(burn)), *torch))
         .with_to_adapter(BurnToPyTorchAdapter)
         .overwrite(true)
         .metadata("msfm.architecture", architecture(net))
@@ -68,9 +62,7 @@ pub fn load_safetensors(template: VelocityNet, path: &Path) -> Result<VelocityNe
     }
     let mut store = RENAMES
         .iter()
-        .fold(SafetensorsStore::from_file(path), |s, (burn, torch)| {
-            s.with_key_remapping(format!("^{}", regex_escape(torch)), *burn)
-        })
+        .fold(SafetensorsStore::from_file(path), |s, (burn, torch)| s.with_key_remapping(format!("^{}", regex_escape(torch)), *burn))
         .with_from_adapter(PyTorchToBurnAdapter);
     let mut net = template;
     let result = match &mut net {
@@ -82,10 +74,7 @@ pub fn load_safetensors(template: VelocityNet, path: &Path) -> Result<VelocityNe
         let missing: Vec<&str> = result.missing.iter().map(|(p, _)| p.as_str()).collect();
         return Err(store_error(
             path,
-            format!(
-                "does not match the network: missing {missing:?}, unexpected {:?}, errors {:?}",
-                result.unused, result.errors
-            ),
+            format!("does not match the network: missing {missing:?}, unexpected {:?}, errors {:?}", result.unused, result.errors),
         ));
     }
     Ok(net)

@@ -1,6 +1,10 @@
 //! Training and sampling flow-matching policies: the experiment config, the custom Burn loop
 //! (AdamW, warmup + cosine, global-norm clipping, EMA, validation-based selection, early
 //! stopping, atomic checkpoints, exact resume) and a `Policy` that samples from a checkpoint.
+//!
+//! Everything that differs between datasets sits behind the [`Task`] trait (`task/`): a new
+//! task is a [`TaskSection`] for its `[data]` keys (one variant of [`DataSection`]) and a
+//! [`Task`] implementation; the [`Trainer`] and the [`Policy`] never look at the data kind.
 
 mod checkpoint;
 mod config;
@@ -13,16 +17,18 @@ mod optim;
 mod policy;
 mod score;
 mod selection;
+pub mod task;
 mod trainer;
 
 pub use checkpoint::{TrainerState, Which, checkpoint_dir};
 pub use config::*;
 pub use error::TrainError;
-pub use experiment::{ATLAS_CACHE, Decoder, Demonstrations, Experiment, ExperimentGeometry, Prior, SplitRows, TOKEN_LOSS_WEIGHTS};
+pub use experiment::{Experiment, Prior};
 pub use export::{Exported, export_run, load_safetensors, save_safetensors};
-pub use metrics::{MetricsLog, write_atomic};
+pub use metrics::{MetricsLog, MetricsRecord, RecordSplit, nullable, read_json, write_atomic};
 pub use network::{Planner, VelocityNet};
 pub use optim::{clip_global_norm, learning_rate, update_ema};
 pub use policy::{Evaluation, Policy, Samples, Summary};
 pub use score::{ScoreSet, integrated_score, token_score};
-pub use trainer::{NORMALIZATION_FILE, Quiet, TrainObserver, TrainOutcome, selection_metric, train};
+pub use task::{ATLAS_CACHE, ExperimentGeometry, PlanView, SplitRows, Task, TaskMetrics, TaskSection};
+pub use trainer::{NORMALIZATION_FILE, Quiet, StepReport, TrainObserver, TrainOutcome, Trainer, selection_metric, train};

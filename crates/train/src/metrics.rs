@@ -1,11 +1,91 @@
-//! `metrics.jsonl`: one JSON object per line, train and validation records side by side.
+//! The run files: `metrics.jsonl` (one [`MetricsRecord`] per line, train and validation records
+//! side by side) and the atomic writes and typed reads every run file goes through.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use serde_json::{Map, Value};
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
 
 use crate::error::TrainError;
+
+/// Which loop wrote a record.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum RecordSplit {
+    /// Training metrics, averaged over the steps since the previous record.
+    Train,
+    /// Validation on the fixed tuples (and the integrated score, if it selects).
+    Val,
+}
+
+/// One line of `metrics.jsonl`. Absent fields are not written: MSFM writes the parallel loss,
+/// the normal residual and their total, FM its loss.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+pub struct MetricsRecord {
+    /// Optimizer updates done.
+    pub step: usize,
+    /// Training or validation.
+    pub split: RecordSplit,
+    /// Learning rate of the last update.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lr: Option<f64>,
+    /// MSFM: `‖P(w − u)‖²`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub parallel: Option<f64>,
+    /// MSFM: the normal residual `‖Qu + αr‖²`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub normal: Option<f64>,
+    /// MSFM: parallel + normal.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub total: Option<f64>,
+    /// FM: `‖w − u‖²`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub loss: Option<f64>,
+    /// Mean global gradient norm before clipping.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grad_norm: Option<f64>,
+    /// MSFM: validation parallel loss.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val_parallel: Option<f64>,
+    /// MSFM: validation normal residual (model-independent).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val_normal: Option<f64>,
+    /// MSFM: validation total.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val_total: Option<f64>,
+    /// FM: validation loss.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val_loss: Option<f64>,
+    /// The integrated validation score of sampled plans.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val_score: Option<f64>,
+    /// With epoch batches: epochs completed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub epoch: Option<usize>,
+}
+
+impl MetricsRecord {
+    /// An empty record of `split` at `step`.
+    pub fn new(step: usize, split: RecordSplit) -> Self {
+        Self {
+            step,
+            split,
+            lr: None,
+            parallel: None,
+            normal: None,
+            total: None,
+            loss: None,
+            grad_norm: None,
+            val_parallel: None,
+            val_normal: None,
+            val_total: None,
+            val_loss: None,
+            val_score: None,
+            epoch: None,
+        }
+    }
+}
 
 /// Appends records to a run's `metrics.jsonl`.
 pub struct MetricsLog {
@@ -14,19 +94,15 @@ pub struct MetricsLog {
 
 impl MetricsLog {
     /// Opens the log of a run; with `keep_until = Some(step)` (a resume) drops records written
-    /// after that step, so a resumed run's log reads as if it had never stopped.
+    /// after that step (and a line a kill cut short), so a resumed run's log reads as if it had
+    /// never stopped.
     pub fn open(path: &Path, keep_until: Option<usize>) -> Result<Self, TrainError> {
         match keep_until {
             Some(step) if path.exists() => {
                 let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
                 let kept: String = text
                     .lines()
-                    .filter(|line| {
-                        serde_json::from_str::<Value>(line)
-                            .ok()
-                            .and_then(|v| v.get("step").and_then(Value::as_u64))
-                            .is_some_and(|s| s as usize <= step)
-                    })
+                    .filter(|line| serde_json::from_str::<MetricsRecord>(line).is_ok_and(|r| r.step <= step))
                     .map(|line| format!("{line}\n"))
                     .collect();
                 write_atomic(path, kept.as_bytes())?;
@@ -37,20 +113,24 @@ impl MetricsLog {
         Ok(Self { path: path.to_path_buf() })
     }
 
-    /// Appends `{"step": step, "split": split, ...fields}`.
-    pub fn record(&self, step: usize, split: &str, fields: &[(&str, f64)]) -> Result<(), TrainError> {
-        let mut object = Map::new();
-        object.insert("step".into(), step.into());
-        object.insert("split".into(), split.into());
-        for (k, v) in fields {
-            object.insert((*k).into(), serde_json::Number::from_f64(*v).map_or(Value::Null, Value::Number));
-        }
-        let mut file = std::fs::OpenOptions::new()
-            .append(true)
-            .create(true)
-            .open(&self.path)
-            .map_err(|e| TrainError::io(&self.path, e))?;
-        writeln!(file, "{}", Value::Object(object)).map_err(|e| TrainError::io(&self.path, e))
+    /// Appends one record.
+    pub fn record(&self, record: &MetricsRecord) -> Result<(), TrainError> {
+        let line = serde_json::to_string(record).map_err(|e| TrainError::io(&self.path, e))?;
+        let mut file = std::fs::OpenOptions::new().append(true).create(true).open(&self.path).map_err(|e| TrainError::io(&self.path, e))?;
+        writeln!(file, "{line}").map_err(|e| TrainError::io(&self.path, e))
+    }
+
+    /// Every record of the log at `path`; a malformed line is an error naming its number.
+    pub fn read(path: &Path) -> Result<Vec<MetricsRecord>, TrainError> {
+        let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
+        text.lines()
+            .enumerate()
+            .filter(|(_, line)| !line.trim().is_empty())
+            .map(|(i, line)| {
+                serde_json::from_str(line)
+                    .map_err(|e| TrainError::Checkpoint { path: path.to_path_buf(), message: format!("line {}: {e}", i + 1) })
+            })
+            .collect()
     }
 }
 
@@ -62,4 +142,66 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
     let tmp = dir.join(format!(".{name}.tmp"));
     std::fs::write(&tmp, bytes).map_err(|e| TrainError::io(&tmp, e))?;
     std::fs::rename(&tmp, path).map_err(|e| TrainError::io(path, e))
+}
+
+/// Reads a JSON run file into its type; errors name the file.
+pub fn read_json<T: DeserializeOwned>(path: &Path) -> Result<T, TrainError> {
+    let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
+    serde_json::from_str(&text).map_err(|e| TrainError::Checkpoint { path: path.to_path_buf(), message: e.to_string() })
+}
+
+/// Readers for run-file numbers that may be NaN: JSON has no NaN, so serde_json writes `null`
+/// and these read it back as NaN (for `#[serde(deserialize_with = "...")]`).
+pub mod nullable {
+    use serde::{Deserialize, Deserializer};
+
+    /// One number.
+    pub fn f64<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+    }
+
+    /// A list of numbers.
+    pub fn vec<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
+        Ok(Vec::<Option<f64>>::deserialize(d)?.into_iter().map(|v| v.unwrap_or(f64::NAN)).collect())
+    }
+
+    /// A list of lists of numbers.
+    pub fn vec2<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<Vec<f64>>, D::Error> {
+        let rows = Vec::<Vec<Option<f64>>>::deserialize(d)?;
+        Ok(rows.into_iter().map(|r| r.into_iter().map(|v| v.unwrap_or(f64::NAN)).collect()).collect())
+    }
+
+    /// A list of lists of lists of numbers.
+    pub fn vec3<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<Vec<Vec<f64>>>, D::Error> {
+        let rows = Vec::<Vec<Vec<Option<f64>>>>::deserialize(d)?;
+        Ok(rows.into_iter().map(|r| r.into_iter().map(|s| s.into_iter().map(|v| v.unwrap_or(f64::NAN)).collect()).collect()).collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn records_round_trip_and_a_resume_drops_later_and_cut_lines() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("metrics.jsonl");
+        let log = MetricsLog::open(&path, None).unwrap();
+        let mut train = MetricsRecord::new(10, RecordSplit::Train);
+        (train.lr, train.parallel, train.normal, train.total) = (Some(1e-3), Some(0.5), Some(f64::NAN), Some(0.75));
+        let mut val = MetricsRecord::new(20, RecordSplit::Val);
+        (val.val_loss, val.epoch) = (Some(0.25), Some(2));
+        log.record(&train).unwrap();
+        log.record(&val).unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert!(text.starts_with(r#"{"step":10,"split":"train","lr":0.001,"parallel":0.5,"normal":null,"total":0.75}"#), "{text}");
+        let read = MetricsLog::read(&path).unwrap();
+        train.normal = None; // NaN is written as null
+        assert_eq!(read, [train.clone(), val]);
+        std::fs::write(&path, format!("{text}{{\"step\":30,\"spl")).unwrap();
+        MetricsLog::open(&path, Some(10)).unwrap();
+        assert_eq!(MetricsLog::read(&path).unwrap(), [train]);
+        std::fs::write(&path, "{\"step\": 1}\n").unwrap();
+        assert!(MetricsLog::read(&path).unwrap_err().to_string().contains("line 1"));
+    }
 }

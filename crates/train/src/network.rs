@@ -7,6 +7,9 @@ use msfm_flow::{FlowError, Network};
 use msfm_nn::{InferenceKernels, Mlp, TemporalUnet};
 
 /// `w_θ(x, t, c)`.
+// One network per run, so the U-Net's size costs nothing unboxed (and Burn's Module derive
+// takes plain variants).
+#[allow(clippy::large_enum_variant)]
 #[derive(Module, Debug)]
 pub enum VelocityNet {
     /// A multilayer perceptron on `[x, t, c]`.

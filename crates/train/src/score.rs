@@ -66,12 +66,12 @@ impl ScoreSet {
     }
 
     /// Plans every example with `network` under the config's sampler and scores them against
-    /// `validation`.
+    /// `validation` with the task's integrated score.
     pub fn score(&self, exp: &Experiment, network: &VelocityNet, validation: &TargetSet, device: &Device) -> Result<f64, TrainError> {
         let s = &exp.config.sample;
         let solver = exp.solver(s.steps, s.method, s.delta)?;
         let plans = exp.plan(network, self.x0.clone(), Some(self.conditions.clone()), &solver, device, |_, _, _| {})?;
-        integrated_score(&plans, validation, &self.rows, exp.config.train.score_actions)
+        exp.task.score(&plans, validation, &self.rows)
     }
 }
 

@@ -40,22 +40,12 @@ impl DeviceSelection {
     }
 
     /// The active proxy of each row of `points` (with its observed condition).
-    pub fn select(
-        &self,
-        geometry: &ProxyGeometry,
-        points: &[f64],
-        conditions: &[f64],
-        device: &Device,
-    ) -> Result<Vec<usize>, TrainError> {
+    pub fn select(&self, geometry: &ProxyGeometry, points: &[f64], conditions: &[f64], device: &Device) -> Result<Vec<usize>, TrainError> {
         let queries = geometry.atlas.query_keys(points, conditions, self.selector);
         let rows = queries.len() / self.width;
         let distances = matrix(&queries, rows, self.width, device).matmul(self.keys_t.clone()) * -2.0 + self.norms.clone();
         let nearest: Tensor<2, Int> = distances.argmin(1);
-        let values = nearest
-            .into_data()
-            .convert::<i64>()
-            .try_into_vec::<i64>()
-            .map_err(|e| FlowError::Readback(format!("{e:?}")))?;
+        let values = nearest.into_data().convert::<i64>().try_into_vec::<i64>().map_err(|e| FlowError::Readback(format!("{e:?}")))?;
         Ok(values.into_iter().map(|i| i as usize).collect())
     }
 }

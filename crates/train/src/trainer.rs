@@ -1,15 +1,16 @@
 //! The custom training loop: host-seeded batches, the parallel loss with the normal residual
 //! reported beside it, AdamW with warmup + cosine, global-norm clipping, EMA, validation on fixed
-//! tuples, selection of the best checkpoint, early stopping, and exact resume.
+//! tuples, selection of the best checkpoint, early stopping, and exact resume, as a
+//! [`Trainer`] that can be driven one update at a time.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
 use msfm_data::TargetSet;
 use msfm_flow::tensor::{matrix, projectors};
-use msfm_flow::{LossWeights, TrainingPath, flow_matching_loss, normal_residual, parallel_loss, rotation_parallel_loss};
+use msfm_flow::{LossWeights, PathGeometry, TrainingPath, flow_matching_loss, normal_residual, parallel_loss, rotation_parallel_loss};
 use msfm_geometry::Geometry;
 use rand::seq::SliceRandom;
 use rand::{RngExt, SeedableRng};
@@ -18,12 +19,13 @@ use rand_chacha::ChaCha8Rng;
 use crate::checkpoint::{self, TrainerState, Which};
 use crate::config::{BatchOrder, ExperimentConfig, Method, Selection};
 use crate::error::TrainError;
-use crate::experiment::{Experiment, ExperimentGeometry};
-use crate::metrics::{MetricsLog, write_atomic};
+use crate::experiment::Experiment;
+use crate::metrics::{MetricsLog, MetricsRecord, RecordSplit, write_atomic};
 use crate::network::VelocityNet;
 use crate::optim::{clip_global_norm, learning_rate, update_ema};
 use crate::score::ScoreSet;
 use crate::selection::DeviceSelection;
+use crate::task::ExperimentGeometry;
 
 /// The normalisation fitted on the training split, saved in the run and in every checkpoint.
 pub const NORMALIZATION_FILE: &str = "normalization.json";
@@ -101,13 +103,20 @@ fn draw_batch(
     let x1: Vec<f64> = index.iter().flat_map(|&i| source.target(i).to_vec()).collect();
     let conditions: Vec<f64> = index.iter().flat_map(|&i| source.condition(i).to_vec()).collect();
     // Only the affine-compatible path needs the targets' own proxies (training rows only).
-    let target_projectors: Option<Vec<f64>> = match (&exp.path, &exp.geometry) {
+    let target_projectors: Option<Vec<f64>> = match (exp.path, &exp.geometry) {
         (TrainingPath::AffineProxy, ExperimentGeometry::Proxies(proxies)) => {
             Some(index.iter().flat_map(|&i| proxies.atlas.tangent_projector(i).to_vec()).collect())
         }
         _ => None,
     };
-    let path = exp.path.sample(&x0, &x1, &t, n, &exp.schedule, target_projectors.as_deref())?;
+    let path = exp.path.sample(
+        &x0,
+        &x1,
+        &t,
+        n,
+        &exp.schedule,
+        PathGeometry { target_projectors: target_projectors.as_deref(), rotation_offsets: exp.geometry.rotation_offsets() },
+    )?;
     let weights = exp.loss_weights(source, &index);
     let alpha: Vec<f64> = t.iter().map(|&ti| exp.schedule.alpha(ti)).collect();
     // Algorithm 2: the geometry is evaluated at x_t (and the observed condition) with the
@@ -189,7 +198,7 @@ fn batch_loss(exp: &Experiment, net: &VelocityNet, batch: &Batch, device: &Devic
     let xt = matrix(&batch.xt, batch.rows, n, device);
     let t = matrix(&batch.t, batch.rows, 1, device);
     let u = matrix(&batch.ut, batch.rows, n, device);
-    let cond_dim = exp.targets.cond_dim;
+    let cond_dim = exp.training().cond_dim;
     let cond = (cond_dim > 0).then(|| net.encode_condition(matrix(&batch.conditions, batch.rows, cond_dim, device)));
     let w = net.forward(xt, t, cond);
     match (&batch.tangent, &exp.geometry) {
@@ -222,11 +231,325 @@ pub fn selection_metric(config: &ExperimentConfig) -> &'static str {
     }
 }
 
-/// Trains `config` in `run_dir` on `device` (a plain device; autodiff is added here).
-///
-/// A fresh run refuses a directory that already holds checkpoints; `resume` continues from
-/// `checkpoints/last` exactly (weights, EMA, optimizer moments, step, RNG position, selection
-/// state). `until_step` pauses the run after that many updates, leaving a resumable checkpoint.
+/// Training metrics summed since the last train record.
+#[derive(Default)]
+struct Window {
+    loss: Option<Tensor<1>>,
+    normal: f64,
+    grad: f64,
+    steps: usize,
+}
+
+/// What one [`Trainer::step`] did.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StepReport {
+    /// Updates done after this one.
+    pub step: usize,
+    /// The train record written at this step, if one was due.
+    pub train: Option<MetricsRecord>,
+    /// The validation record written at this step, if one was due.
+    pub val: Option<MetricsRecord>,
+}
+
+/// A training run in a run directory, driven one update at a time: [`Trainer::start`] or
+/// [`Trainer::resume`], then [`Trainer::step`] (which logs, validates and checkpoints when the
+/// config says so) or [`Trainer::run`] to the end.
+pub struct Trainer {
+    exp: Experiment,
+    run_dir: PathBuf,
+    device: Device,
+    autodiff: Device,
+    model: VelocityNet,
+    ema: Option<VelocityNet>,
+    optim: ModuleOptimizer,
+    rng: ChaCha8Rng,
+    state: TrainerState,
+    log: MetricsLog,
+    selection: Option<(DeviceSelection, Device)>,
+    validation: Batch,
+    score_set: Option<ScoreSet>,
+    indices: BatchIndices,
+    run_files: Vec<(&'static str, String)>,
+    window: Window,
+    summary: String,
+    saved_at: usize,
+}
+
+impl Trainer {
+    /// A fresh run of `config` in `run_dir` on `device` (a plain device; autodiff is added
+    /// here). Refuses a directory that already holds checkpoints.
+    pub fn start(config: &ExperimentConfig, run_dir: &Path, device: &Device) -> Result<Self, TrainError> {
+        Self::open(config, run_dir, device, false)
+    }
+
+    /// Continues the run in `run_dir` from `checkpoints/last` exactly: weights, EMA, optimizer
+    /// moments, step, RNG position, selection state.
+    pub fn resume(config: &ExperimentConfig, run_dir: &Path, device: &Device) -> Result<Self, TrainError> {
+        Self::open(config, run_dir, device, true)
+    }
+
+    fn open(config: &ExperimentConfig, run_dir: &Path, device: &Device, resume: bool) -> Result<Self, TrainError> {
+        let autodiff = device.clone().autodiff();
+        let train_cfg = &config.train;
+        let config_toml = config.to_toml();
+        std::fs::create_dir_all(run_dir).map_err(|e| TrainError::io(run_dir, e))?;
+        if !resume && run_dir.join("checkpoints").exists() {
+            return Err(TrainError::Checkpoint {
+                path: run_dir.to_path_buf(),
+                message: "already holds a run; resume it with --resume or choose another --run-dir".into(),
+            });
+        }
+        write_atomic(&run_dir.join("config.toml"), config_toml.as_bytes())?;
+        let exp = Experiment::build(config, Some(run_dir))?;
+        let mut run_files = vec![("config.toml", config_toml)];
+        if let Some(normalization) = exp.task.normalization() {
+            let json = serde_json::to_string_pretty(normalization).unwrap_or_default();
+            write_atomic(&run_dir.join(NORMALIZATION_FILE), json.as_bytes())?;
+            run_files.push((NORMALIZATION_FILE, json));
+        }
+
+        let mut model = exp.init_network(&autodiff, config.experiment.seed)?;
+        let mut ema = (train_cfg.ema_decay > 0.0).then(|| model.valid());
+        let mut optim = optimizer(config);
+        let mut rng = ChaCha8Rng::seed_from_u64(config.experiment.seed);
+        let mut state = TrainerState {
+            step: 0,
+            rng_word_pos: "0".into(),
+            best_metric: None,
+            best_step: 0,
+            stopped_early: false,
+            select_metric: selection_metric(config).into(),
+        };
+        if resume {
+            let loaded = checkpoint::load(run_dir, Which::Last, model.clone(), Some(optim.clone()))?;
+            model = loaded.model;
+            ema = loaded.ema.or(ema);
+            optim = loaded.optimizer.ok_or_else(|| TrainError::Checkpoint {
+                path: checkpoint::checkpoint_dir(run_dir, Which::Last),
+                message: "optimizer.bpk missing".into(),
+            })?;
+            state = loaded.state;
+            let pos: u128 = state.rng_word_pos.parse().map_err(|_| TrainError::Checkpoint {
+                path: checkpoint::checkpoint_dir(run_dir, Which::Last),
+                message: format!("state.json rng_word_pos = {:?} is not an integer", state.rng_word_pos),
+            })?;
+            rng.set_word_pos(pos);
+        }
+        let log = MetricsLog::open(&run_dir.join("metrics.jsonl"), resume.then_some(state.step))?;
+
+        let mut val_rng = ChaCha8Rng::seed_from_u64(config.experiment.seed ^ VALIDATION_SEED_SALT);
+        let selection = match (config.experiment.method, &exp.geometry) {
+            (Method::Msfm, ExperimentGeometry::Proxies(proxies)) => DeviceSelection::new(proxies, device).map(|s| (s, device.clone())),
+            _ => None,
+        };
+        let val_rows = exp.validation_rows();
+        let validation = draw_batch(&exp, selection.as_ref(), val_rows, train_cfg.val_size, &mut val_rng, |r| {
+            (0..train_cfg.val_size).map(|_| r.random_range(0..val_rows.len())).collect()
+        })?;
+        let score_set = (train_cfg.select == Selection::IntegratedScore).then(|| ScoreSet::draw(&exp, val_rows, config.experiment.seed));
+        let indices = BatchIndices {
+            order: train_cfg.batches,
+            rows: exp.training().len(),
+            batch: train_cfg.batch_size,
+            seed: config.experiment.seed,
+            epoch: None,
+        };
+        let saved_at = state.step;
+        Ok(Self {
+            exp,
+            run_dir: run_dir.to_path_buf(),
+            device: device.clone(),
+            autodiff,
+            model,
+            ema,
+            optim,
+            rng,
+            state,
+            log,
+            selection,
+            validation,
+            score_set,
+            indices,
+            run_files,
+            window: Window::default(),
+            summary: String::new(),
+            saved_at,
+        })
+    }
+
+    /// The loop's state: step, selection, stopping.
+    pub fn state(&self) -> &TrainerState {
+        &self.state
+    }
+
+    /// The run's experiment.
+    pub fn experiment(&self) -> &Experiment {
+        &self.exp
+    }
+
+    /// Whether the run has reached its last step or stopped early.
+    pub fn done(&self) -> bool {
+        self.state.step >= self.exp.config.train.steps || self.state.stopped_early
+    }
+
+    /// One optimizer update; writes the train record, validates and checkpoints when due.
+    pub fn step(&mut self) -> Result<StepReport, TrainError> {
+        let exp = &self.exp;
+        let train_cfg = &exp.config.train;
+        let step = self.state.step;
+        let indices = &mut self.indices;
+        let batch =
+            draw_batch(exp, self.selection.as_ref(), exp.training(), indices.rows_at(step), &mut self.rng, |r| indices.at(step, r))?;
+        let loss = batch_loss(exp, &self.model, &batch, &self.autodiff);
+        let detached = loss.clone().detach().inner();
+        self.window.loss = Some(match self.window.loss.take() {
+            Some(w) => w + detached,
+            None => detached,
+        });
+        let mut grads = GradientsParams::from_grads(loss.backward(), &self.model);
+        if train_cfg.grad_clip > 0.0 {
+            self.window.grad += clip_global_norm(&self.model, &mut grads, train_cfg.grad_clip);
+        }
+        let lr = learning_rate(train_cfg, exp.config.optimizer.lr, step);
+        self.model = self.optim.step(lr, self.model.clone(), grads);
+        if let Some(e) = self.ema.take() {
+            self.ema = Some(update_ema(e, &self.model, train_cfg.ema_decay, step));
+        }
+        self.state.step += 1;
+        self.window.normal += batch.normal;
+        self.window.steps += 1;
+
+        let step = self.state.step;
+        let validate_now = step.is_multiple_of(train_cfg.val_every) || step == train_cfg.steps;
+        let mut report = StepReport { step, train: None, val: None };
+        if step.is_multiple_of(train_cfg.log_every) || validate_now {
+            report.train = Some(self.record_train(lr)?);
+        }
+        if validate_now {
+            report.val = Some(self.validate()?);
+        }
+        Ok(report)
+    }
+
+    /// Writes the train record of the steps since the last one.
+    fn record_train(&mut self, lr: f64) -> Result<MetricsRecord, TrainError> {
+        let window = std::mem::take(&mut self.window);
+        let steps = window.steps as f64;
+        let mean = window.loss.map_or(0.0, |w| w.into_scalar::<f64>()) / steps;
+        if !mean.is_finite() {
+            return Err(TrainError::Diverged { step: self.state.step, metric: "train loss", value: mean });
+        }
+        let mut record = MetricsRecord::new(self.state.step, RecordSplit::Train);
+        record.lr = Some(lr);
+        let mut shown = Vec::new();
+        match self.exp.config.experiment.method {
+            Method::Msfm => {
+                let normal = window.normal / steps;
+                (record.parallel, record.normal, record.total) = (Some(mean), Some(normal), Some(mean + normal));
+                shown.extend([("parallel", mean), ("normal", normal), ("total", mean + normal)]);
+            }
+            Method::Fm => {
+                record.loss = Some(mean);
+                shown.push(("loss", mean));
+            }
+        }
+        if self.exp.config.train.grad_clip > 0.0 {
+            let grad = window.grad / steps;
+            record.grad_norm = Some(grad);
+            shown.push(("grad_norm", grad));
+        }
+        self.log.record(&record)?;
+        self.summary = shown.iter().map(|(k, v)| format!("{k} {v:.4}")).collect::<Vec<_>>().join(" ");
+        Ok(record)
+    }
+
+    /// Validates the evaluation weights (the EMA when kept) on the fixed tuples (and the
+    /// integrated score when it selects), keeps the best checkpoint, decides early stopping and
+    /// writes `checkpoints/last`.
+    pub fn validate(&mut self) -> Result<MetricsRecord, TrainError> {
+        let exp = &self.exp;
+        let train_cfg = &exp.config.train;
+        let eval_net = self.ema.clone().unwrap_or_else(|| self.model.valid());
+        let velocity = batch_loss(exp, &eval_net, &self.validation, &self.device).into_scalar::<f64>();
+        let mut record = MetricsRecord::new(self.state.step, RecordSplit::Val);
+        match exp.config.experiment.method {
+            Method::Msfm => {
+                let normal = self.validation.normal;
+                (record.val_parallel, record.val_normal, record.val_total) = (Some(velocity), Some(normal), Some(velocity + normal));
+            }
+            Method::Fm => record.val_loss = Some(velocity),
+        }
+        let value = match &self.score_set {
+            Some(set) => {
+                let score = set.score(exp, &eval_net, exp.validation_rows(), &self.device)?;
+                record.val_score = Some(score);
+                score
+            }
+            None => velocity,
+        };
+        if train_cfg.batches == BatchOrder::Epochs {
+            record.epoch = Some(self.state.step / self.indices.steps_per_epoch());
+        }
+        self.log.record(&record)?;
+        let state = &mut self.state;
+        if state.best_metric.is_none_or(|best| value < best) {
+            state.best_metric = Some(value);
+            state.best_step = state.step;
+            state.rng_word_pos = self.rng.get_word_pos().to_string();
+            checkpoint::save(&self.run_dir, Which::Best, &eval_net, None, None, state, &self.run_files)?;
+        }
+        if train_cfg.patience_steps > 0 && state.step - state.best_step >= train_cfg.patience_steps {
+            state.stopped_early = true;
+        }
+        self.save_last()?;
+        Ok(record)
+    }
+
+    fn save_last(&mut self) -> Result<(), TrainError> {
+        self.state.rng_word_pos = self.rng.get_word_pos().to_string();
+        checkpoint::save(&self.run_dir, Which::Last, &self.model, self.ema.as_ref(), Some(&self.optim), &self.state, &self.run_files)?;
+        self.saved_at = self.state.step;
+        Ok(())
+    }
+
+    /// Steps until the end of the run (or `until_step` updates, leaving a resumable
+    /// checkpoint), then writes `timing.json`.
+    pub fn run(&mut self, until_step: Option<usize>, observer: &mut dyn TrainObserver) -> Result<TrainOutcome, TrainError> {
+        let total = self.exp.config.train.steps;
+        let stop_at = until_step.unwrap_or(total).min(total);
+        // Wall time of this call (a resumed run starts counting again).
+        let started = std::time::Instant::now();
+        let first_step = self.state.step;
+        while self.state.step < stop_at && !self.state.stopped_early {
+            self.step()?;
+            observer.step(self.state.step, total, &self.summary);
+        }
+        if self.saved_at != self.state.step {
+            // Paused between validations: leave a checkpoint to resume from.
+            self.save_last()?;
+        }
+        // Wall time is kept out of metrics.jsonl, which must not depend on the machine.
+        let seconds = started.elapsed().as_secs_f64();
+        let steps = self.state.step - first_step;
+        let timing = serde_json::json!({
+            "steps_this_call": steps,
+            "seconds": seconds,
+            "steps_per_second": steps as f64 / seconds,
+        });
+        write_atomic(&self.run_dir.join("timing.json"), timing.to_string().as_bytes())?;
+        Ok(TrainOutcome {
+            steps: self.state.step,
+            best_step: self.state.best_step,
+            best_metric: self.state.best_metric.unwrap_or(f64::NAN),
+            select_metric: self.state.select_metric.clone(),
+            stopped_early: self.state.stopped_early,
+            finished: self.done(),
+        })
+    }
+}
+
+/// Trains `config` in `run_dir` on `device`: a fresh [`Trainer::start`] or, with `resume`,
+/// [`Trainer::resume`], run to the end or paused after `until_step` updates.
 pub fn train(
     config: &ExperimentConfig,
     run_dir: &Path,
@@ -235,182 +558,8 @@ pub fn train(
     until_step: Option<usize>,
     observer: &mut dyn TrainObserver,
 ) -> Result<TrainOutcome, TrainError> {
-    let ad = device.clone().autodiff();
-    let train_cfg = &config.train;
-    let method = config.experiment.method;
-    let select_metric = selection_metric(config);
-    let config_toml = config.to_toml();
-    std::fs::create_dir_all(run_dir).map_err(|e| TrainError::io(run_dir, e))?;
-    if !resume && run_dir.join("checkpoints").exists() {
-        return Err(TrainError::Checkpoint {
-            path: run_dir.to_path_buf(),
-            message: "already holds a run; resume it with --resume or choose another --run-dir".into(),
-        });
-    }
-    write_atomic(&run_dir.join("config.toml"), config_toml.as_bytes())?;
-    let exp = Experiment::build(config, Some(run_dir))?;
-    let mut run_files = vec![("config.toml", config_toml.clone())];
-    if let Some(demos) = &exp.demonstrations {
-        let json = serde_json::to_string_pretty(&demos.normalization).unwrap_or_default();
-        write_atomic(&run_dir.join(NORMALIZATION_FILE), json.as_bytes())?;
-        run_files.push((NORMALIZATION_FILE, json));
-    }
-
-    let mut model = exp.init_network(&ad, config.experiment.seed)?;
-    let mut ema = (train_cfg.ema_decay > 0.0).then(|| model.valid());
-    let mut optim = optimizer(config);
-    let mut rng = ChaCha8Rng::seed_from_u64(config.experiment.seed);
-    let mut state = TrainerState {
-        step: 0,
-        rng_word_pos: "0".into(),
-        best_metric: None,
-        best_step: 0,
-        stopped_early: false,
-        select_metric: select_metric.into(),
-    };
-    if resume {
-        let loaded = checkpoint::load(run_dir, Which::Last, model.clone(), Some(optim.clone()))?;
-        model = loaded.model;
-        ema = loaded.ema.or(ema);
-        optim = loaded.optimizer.ok_or_else(|| TrainError::Checkpoint {
-            path: checkpoint::checkpoint_dir(run_dir, Which::Last),
-            message: "optimizer.bpk missing".into(),
-        })?;
-        state = loaded.state;
-        let pos: u128 = state.rng_word_pos.parse().map_err(|_| TrainError::Checkpoint {
-            path: checkpoint::checkpoint_dir(run_dir, Which::Last),
-            message: format!("state.json rng_word_pos = {:?} is not an integer", state.rng_word_pos),
-        })?;
-        rng.set_word_pos(pos);
-    }
-    let log = MetricsLog::open(&run_dir.join("metrics.jsonl"), resume.then_some(state.step))?;
-
-    let mut val_rng = ChaCha8Rng::seed_from_u64(config.experiment.seed ^ VALIDATION_SEED_SALT);
-    let selection = match (method, &exp.geometry) {
-        (Method::Msfm, ExperimentGeometry::Proxies(proxies)) => DeviceSelection::new(proxies, device).map(|s| (s, device.clone())),
-        _ => None,
-    };
-    let val_rows = exp.validation_rows();
-    let validation = draw_batch(&exp, selection.as_ref(), val_rows, train_cfg.val_size, &mut val_rng, |r| {
-        (0..train_cfg.val_size).map(|_| r.random_range(0..val_rows.len())).collect()
-    })?;
-    let score_set = (train_cfg.select == Selection::IntegratedScore).then(|| ScoreSet::draw(&exp, val_rows, config.experiment.seed));
-    let mut indices = BatchIndices {
-        order: train_cfg.batches,
-        rows: exp.targets.len(),
-        batch: train_cfg.batch_size,
-        seed: config.experiment.seed,
-        epoch: None,
-    };
-
-    let stop_at = until_step.unwrap_or(train_cfg.steps).min(train_cfg.steps);
-    // Wall time of this call (a resumed run starts counting again).
-    let started = std::time::Instant::now();
-    let first_step = state.step;
-    let mut window: Option<Tensor<1>> = None;
-    let (mut window_normal, mut window_grad, mut window_len) = (0.0, 0.0, 0usize);
-    let mut summary = String::new();
-    let mut saved_at = state.step;
-    while state.step < stop_at && !state.stopped_early {
-        let step = state.step;
-        let batch = draw_batch(&exp, selection.as_ref(), &exp.targets, indices.rows_at(step), &mut rng, |r| indices.at(step, r))?;
-        let loss = batch_loss(&exp, &model, &batch, &ad);
-        let detached = loss.clone().detach().inner();
-        window = Some(match window.take() {
-            Some(w) => w + detached,
-            None => detached,
-        });
-        let mut grads = GradientsParams::from_grads(loss.backward(), &model);
-        if train_cfg.grad_clip > 0.0 {
-            window_grad += clip_global_norm(&model, &mut grads, train_cfg.grad_clip);
-        }
-        let lr = learning_rate(train_cfg, config.optimizer.lr, state.step);
-        model = optim.step(lr, model, grads);
-        if let Some(e) = ema.take() {
-            ema = Some(update_ema(e, &model, train_cfg.ema_decay, state.step));
-        }
-        state.step += 1;
-        window_normal += batch.normal;
-        window_len += 1;
-
-        let validate_now = state.step % train_cfg.val_every == 0 || state.step == train_cfg.steps;
-        if state.step % train_cfg.log_every == 0 || validate_now {
-            let mean = window.take().map_or(0.0, |w| w.into_scalar::<f64>()) / window_len as f64;
-            if !mean.is_finite() {
-                return Err(TrainError::Diverged { step: state.step, metric: "train loss", value: mean });
-            }
-            let normal = window_normal / window_len as f64;
-            let mut fields = vec![("lr", lr)];
-            match method {
-                Method::Msfm => fields.extend([("parallel", mean), ("normal", normal), ("total", mean + normal)]),
-                Method::Fm => fields.push(("loss", mean)),
-            }
-            if train_cfg.grad_clip > 0.0 {
-                fields.push(("grad_norm", window_grad / window_len as f64));
-            }
-            log.record(state.step, "train", &fields)?;
-            summary = fields.iter().skip(1).map(|(k, v)| format!("{k} {v:.4}")).collect::<Vec<_>>().join(" ");
-            (window_normal, window_grad, window_len) = (0.0, 0.0, 0);
-        }
-        if validate_now {
-            let eval_net = ema.clone().unwrap_or_else(|| model.valid());
-            let velocity = batch_loss(&exp, &eval_net, &validation, device).into_scalar::<f64>();
-            let mut fields: Vec<(&str, f64)> = match method {
-                Method::Msfm => vec![
-                    ("val_parallel", velocity),
-                    ("val_normal", validation.normal),
-                    ("val_total", velocity + validation.normal),
-                ],
-                Method::Fm => vec![("val_loss", velocity)],
-            };
-            let value = match &score_set {
-                Some(set) => {
-                    let score = set.score(&exp, &eval_net, val_rows, device)?;
-                    fields.push(("val_score", score));
-                    score
-                }
-                None => velocity,
-            };
-            if train_cfg.batches == BatchOrder::Epochs {
-                fields.push(("epoch", (state.step / indices.steps_per_epoch()) as f64));
-            }
-            log.record(state.step, "val", &fields)?;
-            if state.best_metric.is_none_or(|best| value < best) {
-                state.best_metric = Some(value);
-                state.best_step = state.step;
-                state.rng_word_pos = rng.get_word_pos().to_string();
-                checkpoint::save(run_dir, Which::Best, &eval_net, None, None, &state, &run_files)?;
-            }
-            if train_cfg.patience_steps > 0 && state.step - state.best_step >= train_cfg.patience_steps {
-                state.stopped_early = true;
-            }
-            state.rng_word_pos = rng.get_word_pos().to_string();
-            checkpoint::save(run_dir, Which::Last, &model, ema.as_ref(), Some(&optim), &state, &run_files)?;
-            saved_at = state.step;
-        }
-        observer.step(state.step, train_cfg.steps, &summary);
-    }
-    if saved_at != state.step {
-        // Paused between validations: leave a checkpoint to resume from.
-        state.rng_word_pos = rng.get_word_pos().to_string();
-        checkpoint::save(run_dir, Which::Last, &model, ema.as_ref(), Some(&optim), &state, &run_files)?;
-    }
-    // Wall time is kept out of metrics.jsonl, which must not depend on the machine.
-    let seconds = started.elapsed().as_secs_f64();
-    let timing = serde_json::json!({
-        "steps_this_call": state.step - first_step,
-        "seconds": seconds,
-        "steps_per_second": (state.step - first_step) as f64 / seconds,
-    });
-    write_atomic(&run_dir.join("timing.json"), timing.to_string().as_bytes())?;
-    Ok(TrainOutcome {
-        steps: state.step,
-        best_step: state.best_step,
-        best_metric: state.best_metric.unwrap_or(f64::NAN),
-        select_metric: select_metric.into(),
-        stopped_early: state.stopped_early,
-        finished: state.step >= train_cfg.steps || state.stopped_early,
-    })
+    let mut trainer = if resume { Trainer::resume(config, run_dir, device)? } else { Trainer::start(config, run_dir, device)? };
+    trainer.run(until_step, observer)
 }
 
 #[cfg(test)]
@@ -440,8 +589,8 @@ mod tests {
         assert_ne!(all[0], all[spe], "each epoch has its own order");
         // A fresh walker (a resumed run) starting mid-epoch draws the same rows.
         let mut resumed = epochs(rows, batch);
-        for s in 20..3 * spe {
-            assert_eq!(resumed.at(s, &mut rng), all[s]);
+        for (s, rows) in all.iter().enumerate().skip(20) {
+            assert_eq!(&resumed.at(s, &mut rng), rows);
         }
     }
 }

@@ -1,0 +1,215 @@
+//! The seam between the trainer and what it learns: one [`Task`] per dataset (the ellipse,
+//! Push-T, Square). A task owns its config section, loading and splits, its geometry, its
+//! condition and decoder, its metrics, what `msfm inspect` shows, and planning for raw
+//! observations. The trainer and [`crate::Policy`] only call this trait.
+//!
+//! A new task is one [`TaskSection`] (its `[data] kind = "..."` keys, a variant of
+//! [`crate::DataSection`]) and one [`Task`] implementation; a new world to act in is one
+//! `msfm_eval::Environment`.
+
+pub mod ellipse;
+pub mod pusht;
+pub mod square;
+
+use std::path::Path;
+use std::sync::Arc;
+
+use msfm_data::{Normalization, TargetSet};
+use msfm_flow::LossWeights;
+use msfm_geometry::{AffineProxyAtlas, AtlasConfig, Geometry, ProxyGeometry, RankRule, RotationBlocks};
+
+use crate::config::{ExperimentConfig, GeometrySection, ProxySection, Split, invalid};
+use crate::error::TrainError;
+use crate::policy::Samples;
+
+/// A task's `[data]` keys: what the config needs to know before any data is read.
+pub trait TaskSection {
+    /// State dimension `n`.
+    fn state_dim(&self) -> usize;
+    /// Condition dimension (0: unconditioned).
+    fn cond_dim(&self) -> usize;
+    /// The data root this section names, if any.
+    fn root(&self) -> Option<&Path> {
+        None
+    }
+    /// Checks the section against the rest of the config; errors name the key.
+    fn validate(&self, config: &ExperimentConfig) -> Result<(), TrainError>;
+    /// Reads the data and builds the task.
+    fn load(&self, config: &ExperimentConfig) -> Result<Box<dyn Task>, TrainError>;
+}
+
+/// One split of a demonstration dataset: normalised rows for the flow, raw rows for scoring.
+#[derive(Clone, Debug)]
+pub struct SplitRows {
+    /// Targets and conditions in normalised units.
+    pub normalized: TargetSet,
+    /// The same rows in raw units (Push-T: pixels).
+    pub raw: TargetSet,
+    /// Episodes in the split.
+    pub episodes: usize,
+}
+
+/// What a task measures of a set of samples, beside the geometric metrics every task has.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct TaskMetrics {
+    /// Mean analytic residual of a known implicit manifold (the ellipse).
+    pub analytic_residual_mean: Option<f64>,
+    /// Mean squared error of the decoded plans against the demonstrations, raw units.
+    pub action_mse: Option<f64>,
+    /// The same in normalised units.
+    pub action_mse_normalized: Option<f64>,
+    /// The integrated score of the plans against the demonstrations.
+    pub integrated_score: Option<f64>,
+}
+
+/// How `msfm report` can draw a task's samples.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PlanView {
+    /// States are 2-D points: draw the sampling trajectories over the training data.
+    Points,
+    /// Decoded plans are sequences of 2-D waypoints: draw them over their demonstrations.
+    Waypoints,
+    /// Decoded plans are commands with no planar picture.
+    Commands,
+}
+
+/// The geometry of a run: MSFM's field and loss use it, and FM is evaluated against it.
+pub enum ExperimentGeometry {
+    /// The local affine proxy atlas with its selector (unknown manifold).
+    Proxies(ProxyGeometry),
+    /// SO(3) blocks of token sequences (known manifold).
+    Rotations(RotationBlocks),
+}
+
+impl ExperimentGeometry {
+    /// The geometry in the unified `(P, r)` notation.
+    pub fn as_dyn(&self) -> &dyn Geometry {
+        match self {
+            Self::Proxies(g) => g,
+            Self::Rotations(g) => g,
+        }
+    }
+
+    /// Where each rotation block starts within a row (none for proxies).
+    pub fn rotation_offsets(&self) -> &[usize] {
+        match self {
+            Self::Proxies(_) => &[],
+            Self::Rotations(blocks) => blocks.offsets(),
+        }
+    }
+}
+
+/// A dataset the flow learns, with everything that differs between datasets.
+pub trait Task: Send + Sync {
+    /// Training rows in the units the flow sees.
+    fn training(&self) -> &TargetSet;
+
+    /// The rows the fixed validation tuples and the selection score draw from.
+    fn validation(&self) -> &TargetSet;
+
+    /// The rows of a demonstration split; `None` for synthetic data, which plans without
+    /// conditions and validates on its training rows.
+    fn split(&self, split: Split) -> Result<Option<&SplitRows>, TrainError>;
+
+    /// The normalisation fitted on the training rows (saved with every checkpoint).
+    fn normalization(&self) -> Option<&Normalization> {
+        None
+    }
+
+    /// The geometry MSFM projects with; returns the seconds spent building it (0 if cached).
+    /// Proxy atlases are read from `cache_dir` when built from the same data and config.
+    fn geometry(&self, section: &GeometrySection, cache_dir: Option<&Path>) -> Result<(ExperimentGeometry, f64), TrainError> {
+        match section {
+            GeometrySection::AffineProxies(proxies) => proxy_geometry(proxies, self.training(), cache_dir),
+            GeometrySection::RotationBlocks(_) => {
+                Err(invalid("geometry.kind", "rotation_blocks", "this task has no rotation blocks; use affine_proxies"))
+            }
+        }
+    }
+
+    /// How the squared errors of rows `index` of `source` are weighted in the losses.
+    fn loss_weights(&self, source: &TargetSet, index: &[usize]) -> LossWeights {
+        let _ = source;
+        LossWeights::mean(index.len())
+    }
+
+    /// Plans (normalised, one per leading row of `split`) decoded to what a controller
+    /// consumes; empty for synthetic data.
+    fn decode(&self, plans: &[f64], split: Split) -> Result<Vec<Vec<f64>>, TrainError>;
+
+    /// What the task measures of `samples` (planned for `samples.split`).
+    fn metrics(&self, samples: &Samples) -> Result<TaskMetrics, TrainError>;
+
+    /// The integrated score of `plans` (one per entry of `rows`) against rows of `truth`, which
+    /// `train.select = "integrated_score"` selects checkpoints by.
+    fn score(&self, plans: &[f64], truth: &TargetSet, rows: &[usize]) -> Result<f64, TrainError> {
+        let _ = (plans, truth, rows);
+        Err(invalid("train.select", "integrated_score", "this task defines no integrated score"))
+    }
+
+    /// What `msfm inspect` shows of the data, splits and normalisation.
+    fn summary(&self) -> serde_json::Value;
+
+    /// Closed loop: raw observed conditions (`rows × cond_dim`) as the network sees them.
+    fn normalize_conditions(&self, raw: &[f64]) -> Vec<f64> {
+        let mut normalized = raw.to_vec();
+        if let Some(n) = self.normalization() {
+            n.condition.apply(&mut normalized);
+        }
+        normalized
+    }
+
+    /// Closed loop: plans (normalised, one per row of `raw_conditions`) decoded to commands
+    /// against the raw conditions they were planned from.
+    fn decode_observed(&self, plans: &[f64], raw_conditions: &[f64]) -> Result<Vec<Vec<f64>>, TrainError>;
+
+    /// How `msfm report` draws the samples.
+    fn plan_view(&self) -> PlanView;
+}
+
+/// The proxy atlas of `targets` with the section's selector, from the cache in `cache_dir` when
+/// it was built from the same data and geometry config; returns the build time (0 if cached).
+pub fn proxy_geometry(g: &ProxySection, targets: &TargetSet, cache_dir: Option<&Path>) -> Result<(ExperimentGeometry, f64), TrainError> {
+    let rank = match (g.rank, g.energy) {
+        (Some(r), _) => RankRule::Fixed(r),
+        (None, Some(e)) => RankRule::Energy(e),
+        (None, None) => return Err(invalid("geometry.rank", "None", "set exactly one of geometry.rank and geometry.energy")),
+    };
+    let atlas_config = AtlasConfig { neighbours: g.neighbours, rank, action_weight: g.action_weight };
+    let fingerprint = AffineProxyAtlas::fingerprint(&targets.targets, targets.dim, &targets.conditions, &atlas_config);
+    let cache = cache_dir.map(|d| d.join(ATLAS_CACHE));
+    let cached = match &cache {
+        Some(path) => AffineProxyAtlas::load(path, fingerprint)?,
+        None => None,
+    };
+    let start = std::time::Instant::now();
+    let (atlas, seconds) = match cached {
+        Some(atlas) => (atlas, 0.0),
+        None => {
+            let atlas = AffineProxyAtlas::build(
+                targets.targets.clone(),
+                targets.dim,
+                (targets.cond_dim > 0).then(|| (targets.conditions.clone(), targets.cond_dim)),
+                &atlas_config,
+            )?;
+            if let Some(path) = &cache {
+                atlas.save(path, fingerprint)?;
+            }
+            (atlas, start.elapsed().as_secs_f64())
+        }
+    };
+    Ok((ExperimentGeometry::Proxies(ProxyGeometry { atlas: Arc::new(atlas), selector: g.selector }), seconds))
+}
+
+/// File name of the atlas cache in a run directory.
+pub const ATLAS_CACHE: &str = "atlas.bin";
+
+/// Mean squared error per coordinate of `plans` against the leading rows of `truth`.
+pub(crate) fn plan_mse<'a>(plans: impl Iterator<Item = &'a [f64]>, truth: &TargetSet) -> f64 {
+    let (mut total, mut values) = (0.0, 0usize);
+    for (i, plan) in plans.enumerate() {
+        total += plan.iter().zip(truth.target(i)).map(|(a, b)| (a - b).powi(2)).sum::<f64>();
+        values += plan.len();
+    }
+    total / values.max(1) as f64
+}

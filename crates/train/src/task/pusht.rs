@@ -1,0 +1,214 @@
+//! Push-T (Appendix G): the real replay's 8-step pusher-target horizons, conditioned on the
+//! pusher and block state, min–max normalised on the training episodes and decoded back to
+//! workspace pixels.
+
+use std::path::{Path, PathBuf};
+
+use msfm_data::{EpisodeSplit, MinMax, Normalization, PushtReplay, TargetSet, pusht};
+use serde::{Deserialize, Serialize};
+
+use super::{PlanView, SplitRows, Task, TaskMetrics, TaskSection, plan_mse};
+use crate::config::{ExperimentConfig, Split, nonzero};
+use crate::error::TrainError;
+use crate::policy::Samples;
+
+/// How the episodes of the replay are split.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum SplitKind {
+    /// The episode lists in `data.split_file`.
+    File,
+    /// A seeded random split with `data.val_episodes` and `data.test_episodes`.
+    Random,
+}
+
+/// `[data] kind = "pusht"`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PushtSection {
+    /// Where datasets live (default `../shared/data` when it exists, else `data/`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub root: Option<PathBuf>,
+    /// Actions per horizon.
+    #[serde(default = "default_horizon")]
+    pub horizon: usize,
+    /// How episodes are split.
+    #[serde(default = "default_split")]
+    pub split: SplitKind,
+    /// The split file, relative to the data root unless absolute.
+    #[serde(default = "default_split_file")]
+    pub split_file: PathBuf,
+    /// Random split: validation episodes.
+    #[serde(default)]
+    pub val_episodes: usize,
+    /// Random split: test episodes.
+    #[serde(default)]
+    pub test_episodes: usize,
+    /// Random split: its seed.
+    #[serde(default)]
+    pub split_seed: u64,
+}
+
+fn default_horizon() -> usize {
+    8
+}
+fn default_split() -> SplitKind {
+    SplitKind::File
+}
+fn default_split_file() -> PathBuf {
+    "pusht/split_episodes.json".into()
+}
+
+impl PushtSection {
+    fn data_root(&self) -> PathBuf {
+        self.root.clone().unwrap_or_else(msfm_data::default_root)
+    }
+}
+
+impl TaskSection for PushtSection {
+    fn state_dim(&self) -> usize {
+        self.horizon * pusht::ACTION_DIM
+    }
+
+    fn cond_dim(&self) -> usize {
+        pusht::COND_DIM
+    }
+
+    fn root(&self) -> Option<&Path> {
+        self.root.as_deref()
+    }
+
+    fn validate(&self, _config: &ExperimentConfig) -> Result<(), TrainError> {
+        nonzero("data.horizon", self.horizon)?;
+        if self.split == SplitKind::Random {
+            nonzero("data.val_episodes", self.val_episodes)?;
+            nonzero("data.test_episodes", self.test_episodes)?;
+        }
+        Ok(())
+    }
+
+    fn load(&self, _config: &ExperimentConfig) -> Result<Box<dyn Task>, TrainError> {
+        Ok(Box::new(Pusht::load(self)?))
+    }
+}
+
+/// Side of the Push-T workspace in pixels: decoded targets are clipped to `[0, 512]`.
+const WORKSPACE: f64 = 512.0;
+
+/// The replay's splits and the normalisation fitted on the training episodes.
+pub struct Pusht {
+    root: PathBuf,
+    train: SplitRows,
+    val: SplitRows,
+    test: SplitRows,
+    /// Incomplete horizons dropped at episode ends, per split (train, val, test).
+    dropped: [usize; 3],
+    normalization: Normalization,
+}
+
+impl Pusht {
+    fn load(section: &PushtSection) -> Result<Self, TrainError> {
+        let root = section.data_root();
+        let replay = PushtReplay::open(&pusht::replay_path(&root))?;
+        let split = match section.split {
+            SplitKind::File => {
+                let file = if section.split_file.is_absolute() { section.split_file.clone() } else { root.join(&section.split_file) };
+                EpisodeSplit::from_file(&file, replay.episodes())?
+            }
+            SplitKind::Random => EpisodeSplit::random(replay.episodes(), section.val_episodes, section.test_episodes, section.split_seed)?,
+        };
+        let train = replay.horizons(&split.train, section.horizon);
+        // cos θ and sin θ (features 4 and 5) are already in [-1, 1].
+        let normalization = Normalization {
+            target: MinMax::fit(&train.set.targets, pusht::ACTION_DIM, &[], "data (pusher actions)")?,
+            condition: MinMax::fit(&train.set.conditions, pusht::COND_DIM, &[4, 5], "data (states)")?,
+        };
+        let rows = |episodes: &[usize], horizons: msfm_data::Horizons| {
+            let mut normalized = horizons.set.clone();
+            normalization.target.apply(&mut normalized.targets);
+            normalization.condition.apply(&mut normalized.conditions);
+            (SplitRows { normalized, raw: horizons.set, episodes: episodes.len() }, horizons.dropped)
+        };
+        let (val, val_dropped) = rows(&split.val, replay.horizons(&split.val, section.horizon));
+        let (test, test_dropped) = rows(&split.test, replay.horizons(&split.test, section.horizon));
+        let (train, train_dropped) = rows(&split.train, train);
+        Ok(Self { root, train, val, test, dropped: [train_dropped, val_dropped, test_dropped], normalization })
+    }
+
+    /// Normalised plans in pixels, clipped to the workspace.
+    fn pixels(&self, plans: &[f64]) -> Vec<Vec<f64>> {
+        let mut raw = plans.to_vec();
+        self.normalization.target.invert(&mut raw);
+        raw.iter_mut().for_each(|v| *v = v.clamp(0.0, WORKSPACE));
+        raw.chunks(self.train.raw.dim).map(<[f64]>::to_vec).collect()
+    }
+
+    fn rows(&self, split: Split) -> &SplitRows {
+        match split {
+            Split::Train => &self.train,
+            Split::Val => &self.val,
+            Split::Test => &self.test,
+        }
+    }
+}
+
+impl Task for Pusht {
+    fn training(&self) -> &TargetSet {
+        &self.train.normalized
+    }
+
+    fn validation(&self) -> &TargetSet {
+        &self.val.normalized
+    }
+
+    fn split(&self, split: Split) -> Result<Option<&SplitRows>, TrainError> {
+        Ok(Some(self.rows(split)))
+    }
+
+    fn normalization(&self) -> Option<&Normalization> {
+        Some(&self.normalization)
+    }
+
+    fn decode(&self, plans: &[f64], _split: Split) -> Result<Vec<Vec<f64>>, TrainError> {
+        Ok(self.pixels(plans))
+    }
+
+    fn metrics(&self, samples: &Samples) -> Result<TaskMetrics, TrainError> {
+        let Some(split) = samples.split else { return Ok(TaskMetrics::default()) };
+        let rows = self.rows(split);
+        Ok(TaskMetrics {
+            action_mse: Some(plan_mse(samples.decoded.iter().map(Vec::as_slice), &rows.raw)),
+            action_mse_normalized: Some(plan_mse(samples.points.iter().map(Vec::as_slice), &rows.normalized)),
+            ..TaskMetrics::default()
+        })
+    }
+
+    fn summary(&self) -> serde_json::Value {
+        let split = |rows: &SplitRows, dropped: usize| {
+            serde_json::json!({"episodes": rows.episodes, "samples": rows.raw.len(),
+                               "complete_horizons": rows.raw.len(), "dropped_horizons": dropped})
+        };
+        serde_json::json!({
+            "data_root": self.root.display().to_string(),
+            "splits": {
+                "train": split(&self.train, self.dropped[0]),
+                "val": split(&self.val, self.dropped[1]),
+                "test": split(&self.test, self.dropped[2]),
+            },
+            "normalization": {
+                "rule": "x̂ = 2(x − min)/(max − min) − 1 per feature, min/max over the training split; \
+                         the 8 horizon steps share the pusher's x and y; cos θ and sin θ are kept as they are",
+                "target": self.normalization.target,
+                "condition": self.normalization.condition,
+            },
+        })
+    }
+
+    fn decode_observed(&self, plans: &[f64], _raw_conditions: &[f64]) -> Result<Vec<Vec<f64>>, TrainError> {
+        Ok(self.pixels(plans))
+    }
+
+    fn plan_view(&self) -> PlanView {
+        PlanView::Waypoints
+    }
+}

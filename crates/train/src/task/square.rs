@@ -1,0 +1,327 @@
+//! robomimic Square (Appendix H): 64 absolute-goal tokens `(u, vec(M), g)` relative to the
+//! anchor's grip-site pose, each rotation block on SO(3), conditioned on two successive
+//! observations; decoded to absolute OSC_POSE commands and scored by the integrated score.
+
+use std::path::{Path, PathBuf};
+
+use msfm_data::robomimic::{self, Anchor, RobomimicFile, TOKEN_DIM, decode_token, site_anchor};
+use msfm_data::{MinMax, Normalization, TargetSet};
+use msfm_flow::LossWeights;
+use msfm_geometry::RotationBlocks;
+use serde::{Deserialize, Serialize};
+
+use super::{ExperimentGeometry, PlanView, SplitRows, Task, TaskMetrics, TaskSection};
+use crate::config::{ExperimentConfig, GeometrySection, SampleSection, Split, invalid, nonzero, positive};
+use crate::error::TrainError;
+use crate::policy::{Samples, Summary};
+use crate::score::integrated_score;
+
+/// `[data] kind = "square"`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SquareSection {
+    /// Where datasets live (default `../shared/data` when it exists, else `data/`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub root: Option<PathBuf>,
+    /// The HDF5 file, relative to the data root unless absolute.
+    #[serde(default = "default_path")]
+    pub path: PathBuf,
+    /// Tokens per horizon.
+    #[serde(default = "default_horizon")]
+    pub horizon: usize,
+    /// The observation keys and widths, concatenated in this order.
+    #[serde(default = "robomimic::square_obs_keys")]
+    pub obs_keys: Vec<(String, usize)>,
+    /// The translation scale `σ_p` in metres (absent: the training-data rule,
+    /// `msfm_data::robomimic::sigma_p_rule`; the paper's value is 0.106773).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sigma_p: Option<f64>,
+    /// The filter key under `mask/` of the training demos.
+    #[serde(default = "default_train_mask")]
+    pub train_mask: String,
+    /// The filter key of the validation demos.
+    #[serde(default = "default_val_mask")]
+    pub val_mask: String,
+}
+
+fn default_path() -> PathBuf {
+    "robomimic/square_ph_low_dim.hdf5".into()
+}
+fn default_horizon() -> usize {
+    8
+}
+fn default_train_mask() -> String {
+    "train".into()
+}
+fn default_val_mask() -> String {
+    "valid".into()
+}
+
+impl SquareSection {
+    fn file(&self) -> PathBuf {
+        if self.path.is_absolute() { self.path.clone() } else { self.root.clone().unwrap_or_else(msfm_data::default_root).join(&self.path) }
+    }
+
+    fn check(&self, sample: &SampleSection) -> Result<(), TrainError> {
+        nonzero("data.horizon", self.horizon)?;
+        if let Some(sigma) = self.sigma_p {
+            positive("data.sigma_p", sigma)?;
+        }
+        if self.obs_keys.is_empty() || self.obs_keys.iter().any(|(k, w)| k.is_empty() || *w == 0) {
+            return Err(invalid("data.obs_keys", format!("{:?}", self.obs_keys), "needs at least one [name, width] pair, widths >= 1"));
+        }
+        if sample.split == Split::Test {
+            return Err(invalid("sample.split", "test", "square_ph has no test partition (train/valid masks only); use \"val\""));
+        }
+        Ok(())
+    }
+}
+
+impl TaskSection for SquareSection {
+    fn state_dim(&self) -> usize {
+        self.horizon * TOKEN_DIM
+    }
+
+    fn cond_dim(&self) -> usize {
+        2 * self.obs_keys.iter().map(|(_, w)| w).sum::<usize>()
+    }
+
+    fn root(&self) -> Option<&Path> {
+        self.root.as_deref()
+    }
+
+    fn validate(&self, config: &ExperimentConfig) -> Result<(), TrainError> {
+        self.check(&config.sample)
+    }
+
+    fn load(&self, config: &ExperimentConfig) -> Result<Box<dyn Task>, TrainError> {
+        Ok(Box::new(Square::load(self, config.train.score_actions)?))
+    }
+}
+
+/// Loss weights of one token `(u, vec(M), g)`: equal position, rotation and gripper weights,
+/// rotation-matrix errors times the canonical ½ (Appendix H).
+pub const TOKEN_LOSS_WEIGHTS: [f64; TOKEN_DIM] = [1.0, 1.0, 1.0, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 1.0];
+
+/// Where the rotation block starts within a token `(u, vec(M), g)`.
+const ROTATION_OFFSET: usize = 3;
+
+/// The token samples of the train and valid masks, their anchors, `σ_p` and the observation
+/// normalisation.
+pub struct Square {
+    section: SquareSection,
+    train: SplitRows,
+    val: SplitRows,
+    train_anchors: Vec<Anchor>,
+    val_anchors: Vec<Anchor>,
+    normalization: Normalization,
+    sigma_p: f64,
+    /// Leading tokens decoded and scored (the ones a rollout executes).
+    actions: usize,
+}
+
+impl Square {
+    /// Token samples of the train and valid masks; `σ_p` from the config or the training rule.
+    /// Tokens are already scaled, so only the observations are normalised.
+    fn load(section: &SquareSection, actions: usize) -> Result<Self, TrainError> {
+        let file = RobomimicFile::open(&section.file(), &section.obs_keys)?;
+        let train = file.masked(&section.train_mask)?;
+        let val = file.masked(&section.val_mask)?;
+        let sigma_p = section.sigma_p.unwrap_or_else(|| robomimic::sigma_p_rule(&train, section.horizon));
+        if !(sigma_p > 0.0 && sigma_p.is_finite()) {
+            return Err(invalid(
+                "data.sigma_p",
+                sigma_p,
+                "the training rule gave no positive translation scale (goals never leave their anchors); set data.sigma_p",
+            ));
+        }
+        let train_samples = robomimic::token_samples(&train, section.horizon, sigma_p);
+        let token_features: Vec<usize> = (0..TOKEN_DIM).collect();
+        let normalization = Normalization {
+            target: MinMax::fit(&[], TOKEN_DIM, &token_features, "data (tokens)")?,
+            condition: MinMax::fit(&train_samples.set.conditions, section.cond_dim(), &[], "data (observations)")?,
+        };
+        let rows = |demos: usize, samples: robomimic::TokenSamples| {
+            let mut normalized = samples.set.clone();
+            normalization.condition.apply(&mut normalized.conditions);
+            (SplitRows { normalized, raw: samples.set, episodes: demos }, samples.anchors)
+        };
+        let (val, val_anchors) = rows(val.len(), robomimic::token_samples(&val, section.horizon, sigma_p));
+        let (train, train_anchors) = rows(train.len(), train_samples);
+        Ok(Self { section: section.clone(), train, val, train_anchors, val_anchors, normalization, sigma_p, actions })
+    }
+
+    fn rows(&self, split: Split) -> Result<(&SplitRows, &[Anchor]), TrainError> {
+        match split {
+            Split::Train => Ok((&self.train, &self.train_anchors)),
+            Split::Val => Ok((&self.val, &self.val_anchors)),
+            Split::Test => Err(invalid("split", "test", "this dataset has no test partition; use val")),
+        }
+    }
+
+    /// The leading tokens of each plan against its anchor, as absolute OSC_POSE commands
+    /// `[p, axis-angle, g]` after one final projection.
+    fn commands<'a>(&self, plans: &[f64], anchors: impl Iterator<Item = &'a Anchor>) -> Result<Vec<Vec<f64>>, TrainError> {
+        let mut decoded = Vec::new();
+        for (plan, anchor) in plans.chunks(self.train.raw.dim).zip(anchors) {
+            let mut commands = Vec::with_capacity(self.actions * 7);
+            for token in plan.chunks(TOKEN_DIM).take(self.actions) {
+                commands.extend(decode_token(token, anchor, self.sigma_p)?.command());
+            }
+            decoded.push(commands);
+        }
+        Ok(decoded)
+    }
+
+    /// Where key `name` starts within one observation, if the layout has it with `width`.
+    fn offset_of(&self, name: &str, width: usize) -> Result<usize, TrainError> {
+        let mut offset = 0;
+        for (key, w) in &self.section.obs_keys {
+            if key == name && *w == width {
+                return Ok(offset);
+            }
+            offset += w;
+        }
+        Err(invalid("data.obs_keys", name, &format!("planning from observations needs {name} ({width} values) in the observation")))
+    }
+}
+
+impl Task for Square {
+    fn training(&self) -> &TargetSet {
+        &self.train.normalized
+    }
+
+    fn validation(&self) -> &TargetSet {
+        &self.val.normalized
+    }
+
+    fn split(&self, split: Split) -> Result<Option<&SplitRows>, TrainError> {
+        Ok(Some(self.rows(split)?.0))
+    }
+
+    fn normalization(&self) -> Option<&Normalization> {
+        Some(&self.normalization)
+    }
+
+    fn geometry(&self, section: &GeometrySection, _cache_dir: Option<&Path>) -> Result<(ExperimentGeometry, f64), TrainError> {
+        match section {
+            GeometrySection::RotationBlocks(_) => {
+                Ok((ExperimentGeometry::Rotations(RotationBlocks::tokens(self.section.horizon, TOKEN_DIM, ROTATION_OFFSET)?), 0.0))
+            }
+            GeometrySection::AffineProxies(_) => {
+                Err(invalid("geometry.kind", "affine_proxies", "square tokens lie on known SO(3) blocks; use rotation_blocks"))
+            }
+        }
+    }
+
+    /// [`TOKEN_LOSS_WEIGHTS`] on valid tokens, nothing on padding.
+    fn loss_weights(&self, source: &TargetSet, index: &[usize]) -> LossWeights {
+        let mask: Vec<bool> = index.iter().flat_map(|&i| source.row_mask(i).to_vec()).collect();
+        LossWeights::tokens(index.len(), &mask, &TOKEN_LOSS_WEIGHTS)
+    }
+
+    fn decode(&self, plans: &[f64], split: Split) -> Result<Vec<Vec<f64>>, TrainError> {
+        self.commands(plans, self.rows(split)?.1.iter())
+    }
+
+    fn metrics(&self, samples: &Samples) -> Result<TaskMetrics, TrainError> {
+        let Some(split) = samples.split else { return Ok(TaskMetrics::default()) };
+        let plans: Vec<f64> = samples.points.concat();
+        let rows: Vec<usize> = (0..samples.points.len()).collect();
+        let score = integrated_score(&plans, &self.rows(split)?.0.raw, &rows, self.actions)?;
+        Ok(TaskMetrics { integrated_score: Some(score), ..TaskMetrics::default() })
+    }
+
+    fn score(&self, plans: &[f64], truth: &TargetSet, rows: &[usize]) -> Result<f64, TrainError> {
+        integrated_score(plans, truth, rows, self.actions)
+    }
+
+    fn summary(&self) -> serde_json::Value {
+        let split = |rows: &SplitRows| {
+            let valid = rows.raw.mask.iter().filter(|&&m| m).count();
+            serde_json::json!({"episodes": rows.episodes, "samples": rows.raw.len(),
+                               "valid_tokens": valid, "padded_tokens": rows.raw.mask.len() - valid})
+        };
+        let mut offset = 0;
+        let layout: Vec<serde_json::Value> = self
+            .section
+            .obs_keys
+            .iter()
+            .map(|(key, width)| {
+                offset += width;
+                serde_json::json!({"key": key, "width": width, "offset": offset - width})
+            })
+            .collect();
+        serde_json::json!({
+            "data_root": self.section.root.clone().unwrap_or_else(msfm_data::default_root).display().to_string(),
+            "splits": {"train": split(&self.train), "val": split(&self.val)},
+            "file": self.section.file().display().to_string(),
+            "sigma_p": {
+                "value": self.sigma_p,
+                "source": if self.section.sigma_p.is_some() { "data.sigma_p" } else {
+                    "training rule: RMS over valid training tokens and axes of R_aᵀ(p_h − p_a)"
+                },
+            },
+            "observation": {
+                "dim": offset, "layout": layout,
+                "condition": "[o_{k−1}, o_k] (the first step repeats itself), min–max normalised on the training demos; \
+                              constant features centred",
+            },
+            "tokens": {
+                "horizon": self.section.horizon,
+                "layout": "(R_aᵀ(p_h − p_a)/σ_p, vec(R_aᵀR_h) row-major, g_h)",
+                "train": token_statistics(&self.train.raw),
+                "val": token_statistics(&self.val.raw),
+            },
+        })
+    }
+
+    /// Each plan's anchor is the grip-site pose of its current observation `o_k`, the second
+    /// half of the raw condition `[o_{k−1}, o_k]`.
+    fn decode_observed(&self, plans: &[f64], raw_conditions: &[f64]) -> Result<Vec<Vec<f64>>, TrainError> {
+        let (pos, quat) = (self.offset_of("robot0_eef_pos", 3)?, self.offset_of("robot0_eef_quat", 4)?);
+        let width = self.train.raw.cond_dim;
+        let anchors: Vec<Anchor> = raw_conditions
+            .chunks(width)
+            .map(|c| {
+                let current = &c[width / 2..];
+                site_anchor(&current[pos..pos + 3], std::array::from_fn(|k| current[quat + k]))
+            })
+            .collect();
+        self.commands(plans, anchors.iter())
+    }
+
+    fn plan_view(&self) -> PlanView {
+        PlanView::Commands
+    }
+}
+
+/// Statistics of valid tokens: translation (σ_p units), rotation angle of `M` from the
+/// identity (rad), and the share of closing gripper commands.
+fn token_statistics(rows: &TargetSet) -> serde_json::Value {
+    let (mut squares, mut largest, mut angles, mut closed, mut count) = ([0.0; 3], 0.0f64, Vec::new(), 0usize, 0usize);
+    let per_row = rows.mask.len() / rows.len().max(1);
+    for i in 0..rows.len() {
+        for (j, token) in rows.target(i).chunks(TOKEN_DIM).enumerate() {
+            if !rows.mask[i * per_row + j] {
+                continue;
+            }
+            for axis in 0..3 {
+                squares[axis] += token[axis] * token[axis];
+                largest = largest.max(token[axis].abs());
+            }
+            let m = msfm_geometry::so3::from_row_major(&token[3..12]);
+            angles.push(msfm_geometry::so3::geodesic_angle(&msfm_geometry::so3::Mat3::identity(), &m));
+            closed += usize::from(token[12] > 0.0);
+            count += 1;
+        }
+    }
+    let angle = Summary::of(&angles);
+    serde_json::json!({
+        "valid_tokens": count,
+        "translation_rms": squares.map(|s| (s / count.max(1) as f64).sqrt()),
+        "translation_max_abs": largest,
+        "rotation_angle_rad": {"mean": angle.mean, "median": angle.median, "max": angle.max},
+        "gripper_closed_share": closed as f64 / count.max(1) as f64,
+    })
+}
