@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use msfm_train::{Method, Policy, Summary, Which, read_json, write_atomic};
+use msfm_train::{Method, Policy, Summary, Which, read_json, read_jsonl, write_atomic};
 use serde::{Deserialize, Serialize};
 
 use crate::environment::{Environment, NativePushT};
@@ -161,14 +161,7 @@ pub fn protocol_name(init: InitMapping, disturb: bool, which: Which) -> String {
 
 /// Reads one evaluation's episode records; errors name the file and line.
 pub fn read_episodes(path: &Path) -> Result<Vec<EpisodeRecord>, EvalError> {
-    let text = std::fs::read_to_string(path).map_err(|e| EvalError::io(path, e))?;
-    text.lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(i, l)| {
-            serde_json::from_str(l).map_err(|e| EvalError::Format { path: path.to_path_buf(), message: format!("line {}: {e}", i + 1) })
-        })
-        .collect()
+    Ok(read_jsonl(path)?)
 }
 
 /// Runs the evaluation, writes `<run>/eval/<name>.jsonl` (one line per episode) and

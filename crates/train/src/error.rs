@@ -36,6 +36,14 @@ pub enum TrainError {
         /// The OS message.
         message: String,
     },
+    /// A run file (metrics, samples, evaluations) is not what its type says.
+    #[error("{}: {message}", path.display())]
+    RunFile {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong (the line, for JSON Lines).
+        message: String,
+    },
     /// A checkpoint is missing or unreadable.
     #[error("checkpoint {}: {message}", path.display())]
     Checkpoint {

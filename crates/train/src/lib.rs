@@ -25,7 +25,7 @@ pub use config::*;
 pub use error::TrainError;
 pub use experiment::{Experiment, Prior};
 pub use export::{Exported, export_run, load_safetensors, save_safetensors};
-pub use metrics::{MetricsLog, MetricsRecord, RecordSplit, nullable, read_json, write_atomic};
+pub use metrics::{MetricsLog, MetricsRecord, RecordSplit, nullable, read_json, read_jsonl, write_atomic};
 pub use network::{Planner, VelocityNet};
 pub use optim::{clip_global_norm, learning_rate, update_ema};
 pub use policy::{Evaluation, Policy, Samples, Summary};

@@ -122,15 +122,7 @@ impl MetricsLog {
 
     /// Every record of the log at `path`; a malformed line is an error naming its number.
     pub fn read(path: &Path) -> Result<Vec<MetricsRecord>, TrainError> {
-        let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
-        text.lines()
-            .enumerate()
-            .filter(|(_, line)| !line.trim().is_empty())
-            .map(|(i, line)| {
-                serde_json::from_str(line)
-                    .map_err(|e| TrainError::Checkpoint { path: path.to_path_buf(), message: format!("line {}: {e}", i + 1) })
-            })
-            .collect()
+        read_jsonl(path)
     }
 }
 
@@ -147,7 +139,21 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
 /// Reads a JSON run file into its type; errors name the file.
 pub fn read_json<T: DeserializeOwned>(path: &Path) -> Result<T, TrainError> {
     let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
-    serde_json::from_str(&text).map_err(|e| TrainError::Checkpoint { path: path.to_path_buf(), message: e.to_string() })
+    serde_json::from_str(&text).map_err(|e| TrainError::RunFile { path: path.to_path_buf(), message: e.to_string() })
+}
+
+/// Reads a JSON Lines run file, one value of `T` per non-empty line; errors name the file and
+/// the line.
+pub fn read_jsonl<T: DeserializeOwned>(path: &Path) -> Result<Vec<T>, TrainError> {
+    let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, line)| !line.trim().is_empty())
+        .map(|(i, line)| {
+            serde_json::from_str(line)
+                .map_err(|e| TrainError::RunFile { path: path.to_path_buf(), message: format!("line {}: {e}", i + 1) })
+        })
+        .collect()
 }
 
 /// Readers for run-file numbers that may be NaN: JSON has no NaN, so serde_json writes `null`
