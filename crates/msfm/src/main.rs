@@ -311,7 +311,7 @@ fn run(cli: Cli) -> Result<()> {
                     if !path.exists() {
                         bail!("--resume {}: no config.toml there, so it is not a run directory", dir.display());
                     }
-                    (ExperimentConfig::load(&path, &[])?, dir, true)
+                    (ExperimentConfig::load_resolved(&path)?, dir, true)
                 }
                 None => {
                     let path = config.context("--config is required")?;

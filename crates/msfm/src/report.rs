@@ -54,7 +54,7 @@ pub fn write(run: &Path, baseline: Option<&Path>) -> Result<()> {
     log_lines(&figures.join("losses.png"), "Losses", "step", &series)?;
 
     let samples = Samples::read(&run.join("samples-best.json"))?;
-    let config = ExperimentConfig::load(&run.join("config.toml"), &[])?;
+    let config = ExperimentConfig::load_resolved(&run.join("config.toml"))?;
     let experiment = Experiment::build(&config, Some(run))?;
     match experiment.task.plan_view() {
         PlanView::Points => {

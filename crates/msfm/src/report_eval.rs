@@ -111,6 +111,6 @@ pub fn write(run: &Path, baseline: Option<&Path>, figures: &Path) -> Result<()> 
 
 /// FM or MSFM, from the run's resolved config.
 fn label(run: &Path) -> Result<String> {
-    let config = ExperimentConfig::load(&run.join("config.toml"), &[])?;
+    let config = ExperimentConfig::load_resolved(&run.join("config.toml"))?;
     Ok(format!("{:?}", config.experiment.method).to_uppercase())
 }

@@ -533,12 +533,25 @@ impl ExperimentConfig {
     /// Reads `path`, applies `overrides` (`key.path=value`, the value in TOML syntax or a bare
     /// string) and validates the result.
     pub fn load(path: &Path, overrides: &[String]) -> Result<Self, TrainError> {
-        let text = std::fs::read_to_string(path).map_err(|e| TrainError::Io { path: path.to_path_buf(), message: e.to_string() })?;
-        let mut table: toml::Table =
-            toml::from_str(&text).map_err(|e| TrainError::Parse { path: path.to_path_buf(), message: e.to_string() })?;
+        let mut table = read_table(path)?;
         for item in overrides {
             apply_override(&mut table, item)?;
         }
+        Self::from_table(path, table)
+    }
+
+    /// Reads the resolved config a run saved (`<run>/config.toml` or a checkpoint's). Runs made
+    /// before the sections were split by kind saved every kind's keys; when the file does not
+    /// load as it is, the keys that writer added for the other kinds are dropped and it is read
+    /// again (the first error stands if that does not help).
+    pub fn load_resolved(path: &Path) -> Result<Self, TrainError> {
+        Self::load(path, &[]).or_else(|first| {
+            let mut table = read_table(path)?;
+            if drop_legacy_keys(&mut table) { Self::from_table(path, table).map_err(|_| first) } else { Err(first) }
+        })
+    }
+
+    fn from_table(path: &Path, mut table: toml::Table) -> Result<Self, TrainError> {
         if let Some(geometry) = table.get_mut("geometry").and_then(toml::Value::as_table_mut) {
             geometry.entry("kind").or_insert_with(|| "affine_proxies".into());
         }
@@ -684,6 +697,53 @@ impl ExperimentConfig {
     }
 }
 
+fn read_table(path: &Path) -> Result<toml::Table, TrainError> {
+    let text = std::fs::read_to_string(path).map_err(|e| TrainError::Io { path: path.to_path_buf(), message: e.to_string() })?;
+    toml::from_str(&text).map_err(|e| TrainError::Parse { path: path.to_path_buf(), message: e.to_string() })
+}
+
+/// The keys the resolved-config writer before the per-kind sections saved for the other kinds:
+/// `(section, kind, keys)`.
+const LEGACY_KEYS: [(&str, &str, &[&str]); 6] = [
+    (
+        "data",
+        "ellipse",
+        &[
+            "root",
+            "horizon",
+            "split",
+            "split_file",
+            "val_episodes",
+            "test_episodes",
+            "split_seed",
+            "path",
+            "obs_keys",
+            "sigma_p",
+            "train_mask",
+            "val_mask",
+        ],
+    ),
+    ("data", "pusht", &["count", "phi_start", "phi_end", "path", "obs_keys", "sigma_p", "train_mask", "val_mask"]),
+    ("data", "square", &["count", "phi_start", "phi_end", "split", "split_file", "val_episodes", "test_episodes", "split_seed"]),
+    ("prior", "uniform", &["std"]),
+    ("prior", "gaussian", &["low", "high"]),
+    ("geometry", "rotation_blocks", &["neighbours", "rank", "energy", "selector", "action_weight"]),
+];
+
+/// Drops [`LEGACY_KEYS`] from their sections; whether anything was dropped.
+fn drop_legacy_keys(table: &mut toml::Table) -> bool {
+    let mut dropped = false;
+    for (section, kind, keys) in LEGACY_KEYS {
+        let Some(entry) = table.get_mut(section).and_then(toml::Value::as_table_mut) else { continue };
+        if entry.get("kind").and_then(toml::Value::as_str) == Some(kind) {
+            for key in keys {
+                dropped |= entry.remove(*key).is_some();
+            }
+        }
+    }
+    dropped
+}
+
 /// Sets `a.b.c = value` in a TOML table, creating tables on the way.
 fn apply_override(table: &mut toml::Table, item: &str) -> Result<(), TrainError> {
     let (key, raw) = item.split_once('=').ok_or_else(|| invalid("--set", item, "expected key.path=value"))?;
@@ -814,5 +874,21 @@ delta = 1e-6
             let err = load(set).unwrap_err().to_string();
             assert!(err.contains(needle), "{set}: {err}");
         }
+    }
+
+    #[test]
+    fn resolved_configs_of_older_runs_still_load() {
+        // What the writer before the per-kind sections saved for the MINIMAL run.
+        let legacy = MINIMAL
+            .replace("kind = \"ellipse\"", "kind = \"ellipse\"\nhorizon = 8\nsplit = \"file\"\nsplit_file = \"pusht/split_episodes.json\"\nval_episodes = 0\nobs_keys = [[\"object\", 14]]\ntrain_mask = \"train\"")
+            .replace("high = [3.0, 2.0]", "high = [3.0, 2.0]\nstd = 1.0");
+        let (_d, path) = write(&legacy);
+        let err = ExperimentConfig::load(&path, &[]).unwrap_err().to_string();
+        assert!(err.contains("horizon"), "{err}");
+        let (_d2, current) = write(MINIMAL);
+        assert_eq!(ExperimentConfig::load_resolved(&path).unwrap(), ExperimentConfig::load(&current, &[]).unwrap());
+        // Anything else still fails with the first error.
+        let (_d3, broken) = write(&legacy.replace("lr = 0.003", "lr = -1.0"));
+        assert!(ExperimentConfig::load_resolved(&broken).unwrap_err().to_string().contains("horizon"));
     }
 }

@@ -115,7 +115,7 @@ pub struct Exported {
 /// `ema.safetensors`).
 pub fn export_run(run_dir: &Path, which: Which, out_dir: &Path, device: &Device) -> Result<Exported, TrainError> {
     let config_path = checkpoint::checkpoint_dir(run_dir, which).join("config.toml");
-    let config = ExperimentConfig::load(&config_path, &[])?;
+    let config = ExperimentConfig::load_resolved(&config_path)?;
     let experiment = Experiment::build(&config, Some(run_dir))?;
     let template = experiment.init_network(device, config.experiment.seed)?;
     let loaded = checkpoint::load(run_dir, which, template, None)?;

@@ -144,7 +144,7 @@ impl Policy {
     /// Loads `which` checkpoint of the run in `run_dir` onto `device`.
     pub fn load(run_dir: &Path, which: Which, device: &Device) -> Result<Self, TrainError> {
         let config_path = checkpoint::checkpoint_dir(run_dir, which).join("config.toml");
-        let config = ExperimentConfig::load(&config_path, &[])?;
+        let config = ExperimentConfig::load_resolved(&config_path)?;
         let experiment = Experiment::build(&config, Some(run_dir))?;
         if let Some(normalization) = experiment.task.normalization() {
             // Sampling must decode with the normalisation the network was trained under.
