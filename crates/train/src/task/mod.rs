@@ -128,8 +128,7 @@ pub trait Task: Send + Sync {
     }
 
     /// How the squared errors of rows `index` of `source` are weighted in the losses.
-    fn loss_weights(&self, source: &TargetSet, index: &[usize]) -> LossWeights {
-        let _ = source;
+    fn loss_weights(&self, _source: &TargetSet, index: &[usize]) -> LossWeights {
         LossWeights::mean(index.len())
     }
 
@@ -142,8 +141,7 @@ pub trait Task: Send + Sync {
 
     /// The integrated score of `plans` (one per entry of `rows`) against rows of `truth`, which
     /// `train.select = "integrated_score"` selects checkpoints by.
-    fn score(&self, plans: &[f64], truth: &TargetSet, rows: &[usize]) -> Result<f64, TrainError> {
-        let _ = (plans, truth, rows);
+    fn score(&self, _plans: &[f64], _truth: &TargetSet, _rows: &[usize]) -> Result<f64, TrainError> {
         Err(invalid("train.select", "integrated_score", "this task defines no integrated score"))
     }
 

@@ -58,8 +58,12 @@ fn default_val_mask() -> String {
 }
 
 impl SquareSection {
+    fn data_root(&self) -> PathBuf {
+        self.root.clone().unwrap_or_else(msfm_data::default_root)
+    }
+
     fn file(&self) -> PathBuf {
-        if self.path.is_absolute() { self.path.clone() } else { self.root.clone().unwrap_or_else(msfm_data::default_root).join(&self.path) }
+        if self.path.is_absolute() { self.path.clone() } else { self.data_root().join(&self.path) }
     }
 
     fn check(&self, sample: &SampleSection) -> Result<(), TrainError> {
@@ -253,7 +257,7 @@ impl Task for Square {
             })
             .collect();
         serde_json::json!({
-            "data_root": self.section.root.clone().unwrap_or_else(msfm_data::default_root).display().to_string(),
+            "data_root": self.section.data_root().display().to_string(),
             "splits": {"train": split(&self.train), "val": split(&self.val)},
             "file": self.section.file().display().to_string(),
             "sigma_p": {
