@@ -116,13 +116,6 @@ pub struct Evaluation {
     pub sampling_seconds: Option<f64>,
 }
 
-impl Evaluation {
-    /// Reads an evaluation (`metrics.json`) back; errors name the file.
-    pub fn read(path: &Path) -> Result<Self, TrainError> {
-        crate::metrics::read_json(path)
-    }
-}
-
 impl Samples {
     /// Reads samples (`samples-<checkpoint>.json`) back; errors name the file.
     pub fn read(path: &Path) -> Result<Self, TrainError> {
@@ -174,11 +167,6 @@ impl Policy {
     pub fn default_solver(&self) -> Result<Solver, TrainError> {
         let s = &self.experiment.config.sample;
         self.solver(s.steps, s.method, s.delta)
-    }
-
-    /// The training step of the loaded checkpoint.
-    pub fn checkpoint_step(&self) -> usize {
-        self.state.step
     }
 
     /// Draws `count` sources with `seed` and integrates them; keeps `keep` trajectories. For

@@ -259,7 +259,9 @@ pub struct Trainer {
     run_dir: PathBuf,
     device: Device,
     autodiff: Device,
-    model: VelocityNet,
+    /// The live weights; taken only for the optimizer's update, so that no second reference
+    /// keeps it from updating the parameter tensors in place.
+    model: Option<VelocityNet>,
     ema: Option<VelocityNet>,
     optim: ModuleOptimizer,
     rng: ChaCha8Rng,
@@ -360,7 +362,7 @@ impl Trainer {
             run_dir: run_dir.to_path_buf(),
             device: device.clone(),
             autodiff,
-            model,
+            model: Some(model),
             ema,
             optim,
             rng,
@@ -377,14 +379,13 @@ impl Trainer {
         })
     }
 
+    fn live(&self) -> &VelocityNet {
+        self.model.as_ref().expect("the weights are back after every update")
+    }
+
     /// The loop's state: step, selection, stopping.
     pub fn state(&self) -> &TrainerState {
         &self.state
-    }
-
-    /// The run's experiment.
-    pub fn experiment(&self) -> &Experiment {
-        &self.exp
     }
 
     /// Whether the run has reached its last step or stopped early.
@@ -400,21 +401,24 @@ impl Trainer {
         let indices = &mut self.indices;
         let batch =
             draw_batch(exp, self.selection.as_ref(), exp.training(), indices.rows_at(step), &mut self.rng, |r| indices.at(step, r))?;
-        let loss = batch_loss(exp, &self.model, &batch, &self.autodiff);
+        // Nothing between this and the end of the update can fail, so the weights always come back.
+        let model = self.model.take().expect("the weights are back after every update");
+        let loss = batch_loss(exp, &model, &batch, &self.autodiff);
         let detached = loss.clone().detach().inner();
         self.window.loss = Some(match self.window.loss.take() {
             Some(w) => w + detached,
             None => detached,
         });
-        let mut grads = GradientsParams::from_grads(loss.backward(), &self.model);
+        let mut grads = GradientsParams::from_grads(loss.backward(), &model);
         if train_cfg.grad_clip > 0.0 {
-            self.window.grad += clip_global_norm(&self.model, &mut grads, train_cfg.grad_clip);
+            self.window.grad += clip_global_norm(&model, &mut grads, train_cfg.grad_clip);
         }
         let lr = learning_rate(train_cfg, exp.config.optimizer.lr, step);
-        self.model = self.optim.step(lr, self.model.clone(), grads);
+        let model = self.optim.step(lr, model, grads);
         if let Some(e) = self.ema.take() {
-            self.ema = Some(update_ema(e, &self.model, train_cfg.ema_decay, step));
+            self.ema = Some(update_ema(e, &model, train_cfg.ema_decay, step));
         }
+        self.model = Some(model);
         self.state.step += 1;
         self.window.normal += batch.normal;
         self.window.steps += 1;
@@ -469,7 +473,7 @@ impl Trainer {
     pub fn validate(&mut self) -> Result<MetricsRecord, TrainError> {
         let exp = &self.exp;
         let train_cfg = &exp.config.train;
-        let eval_net = self.ema.clone().unwrap_or_else(|| self.model.valid());
+        let eval_net = self.ema.clone().unwrap_or_else(|| self.live().valid());
         let velocity = batch_loss(exp, &eval_net, &self.validation, &self.device).into_scalar::<f64>();
         let mut record = MetricsRecord::new(self.state.step, RecordSplit::Val);
         match exp.config.experiment.method {
@@ -507,7 +511,7 @@ impl Trainer {
 
     fn save_last(&mut self) -> Result<(), TrainError> {
         self.state.rng_word_pos = self.rng.get_word_pos().to_string();
-        checkpoint::save(&self.run_dir, Which::Last, &self.model, self.ema.as_ref(), Some(&self.optim), &self.state, &self.run_files)?;
+        checkpoint::save(&self.run_dir, Which::Last, self.live(), self.ema.as_ref(), Some(&self.optim), &self.state, &self.run_files)?;
         self.saved_at = self.state.step;
         Ok(())
     }
