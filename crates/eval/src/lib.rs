@@ -15,5 +15,5 @@ mod stats;
 
 pub use environment::{Environment, NativePushT, Outcome, Reset};
 pub use error::EvalError;
-pub use rollout::{EpisodeRecord, EpisodeSpec, Moved, Rollout, rollout};
+pub use rollout::{EpisodeRecord, EpisodeSpec, Moved, Rollout, plan_seed, plan_sources, rollout};
 pub use stats::{mean_interval, wilson};

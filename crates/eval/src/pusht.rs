@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use msfm_train::{Method, Policy, Summary, Which, read_json, read_jsonl, write_atomic};
+use msfm_train::{Deployed, Method, Summary, Which, read_json, read_jsonl, write_atomic};
 use serde::{Deserialize, Serialize};
 
 use crate::environment::{Environment, NativePushT};
@@ -89,6 +89,8 @@ pub struct EvalRequest {
     pub disturb: bool,
     /// Step limit (default: the protocol's).
     pub max_steps: Option<usize>,
+    /// The protocol file (default: `pusht/eval_protocol.json` under the config's data root).
+    pub protocol: Option<PathBuf>,
 }
 
 /// Success counts with their interval.
@@ -166,9 +168,9 @@ pub fn read_episodes(path: &Path) -> Result<Vec<EpisodeRecord>, EvalError> {
 
 /// Runs the evaluation, writes `<run>/eval/<name>.jsonl` (one line per episode) and
 /// `<name>.json` (the totals), and returns the totals.
-pub fn evaluate(policy: &Policy, request: &EvalRequest) -> Result<EvalTotals, EvalError> {
-    let config = &policy.experiment.config;
-    let width = policy.experiment.training().cond_dim;
+pub fn evaluate(policy: &Deployed, request: &EvalRequest) -> Result<EvalTotals, EvalError> {
+    let config = &policy.config;
+    let width = policy.cond_dim();
     if width != msfm_data::pusht::COND_DIM {
         return Err(EvalError::invalid(
             "--run",
@@ -180,7 +182,7 @@ pub fn evaluate(policy: &Policy, request: &EvalRequest) -> Result<EvalTotals, Ev
             ),
         ));
     }
-    let protocol_path = Protocol::path(&config.data.data_root());
+    let protocol_path = request.protocol.clone().unwrap_or_else(|| Protocol::path(&config.data.data_root()));
     let protocol = Protocol::read(&protocol_path)?;
     if request.seeds.end > protocol.seeds.len() || request.seeds.is_empty() {
         return Err(EvalError::invalid(

@@ -5,7 +5,7 @@
 use std::time::Instant;
 
 use msfm_flow::Solver;
-use msfm_train::{Policy, Summary};
+use msfm_train::{Deployed, Prior, Summary};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -76,21 +76,32 @@ pub struct Rollout {
     pub planning_seconds: f64,
 }
 
-/// Seeds the planner's noise per episode apart from everything else, identically for FM and
-/// MSFM so paired episodes see the same draws.
+/// Keeps the planner's noise apart from every other seeded stream.
 const NOISE_SEED_SALT: u64 = 0x9e3b_c10c_ed10_0b5e;
+
+/// The seed of the sources of episode `episode_seed`'s plan after `step` actions:
+/// `SALT ⊕ (episode_seed · 2³² + step)`. Each plan's noise depends on nothing else, so FM and
+/// MSFM episodes are paired, and a client driving another simulator through `msfm serve`
+/// (whose `/act` draws a plan's sources from its `seed`) replays the same draws.
+pub fn plan_seed(episode_seed: u64, step: usize) -> u64 {
+    NOISE_SEED_SALT ^ ((episode_seed << 32) | step as u64)
+}
+
+/// The sources of one plan: `prior` drawn once from ChaCha8 seeded with `seed`, as `/act` does.
+pub fn plan_sources(prior: &Prior, seed: u64) -> Vec<f64> {
+    prior.sample(&mut ChaCha8Rng::seed_from_u64(seed), 1)
+}
 
 struct Running {
     env: Box<dyn Environment>,
     spec: EpisodeSpec,
-    rng: ChaCha8Rng,
     record: EpisodeRecord,
     done: bool,
 }
 
 /// Runs one episode per spec, each in its own environment, for at most `max_steps` actions.
 pub fn rollout(
-    policy: &Policy,
+    policy: &Deployed,
     solver: &Solver,
     environments: Vec<Box<dyn Environment>>,
     specs: &[EpisodeSpec],
@@ -116,10 +127,9 @@ pub fn rollout(
             actions: Vec::new(),
             disturbances: Vec::new(),
         };
-        let rng = ChaCha8Rng::seed_from_u64(spec.seed ^ NOISE_SEED_SALT);
-        episodes.push(Running { env, spec: spec.clone(), rng, record, done: false });
+        episodes.push(Running { env, spec: spec.clone(), record, done: false });
     }
-    let prior = &policy.experiment.prior;
+    let prior = &policy.prior;
     let start = Instant::now();
     let (mut plans, mut planning_seconds) = (0usize, 0.0);
     for step in 0..max_steps {
@@ -137,7 +147,7 @@ pub fn rollout(
         let mut x0 = Vec::new();
         for &i in &active {
             conditions.extend(episodes[i].env.observe()?);
-            x0.extend(prior.sample(&mut episodes[i].rng, 1));
+            x0.extend(plan_sources(prior, plan_seed(episodes[i].spec.seed, step)));
         }
         let planned = Instant::now();
         let (decoded, off_manifold) = policy.plan(&conditions, x0, solver)?;

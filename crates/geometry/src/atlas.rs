@@ -236,9 +236,8 @@ impl AffineProxyAtlas {
         })
     }
 
-    /// Writes the atlas (anchors, conditions, ranks, bases) to `path` through a temporary file.
-    pub fn save(&self, path: &Path, fingerprint: u64) -> Result<(), GeometryError> {
-        let cache_error = |e: std::io::Error| GeometryError::Cache { path: path.to_path_buf(), message: e.to_string() };
+    /// The atlas (anchors, conditions, ranks, bases) as bytes, headed by `fingerprint`.
+    pub fn to_bytes(&self, fingerprint: u64) -> Vec<u8> {
         let mut bytes = Vec::with_capacity(8 * (8 + self.anchors.len() + self.conditions.len() + self.bases.len()));
         bytes.extend_from_slice(CACHE_MAGIC);
         let header = [fingerprint, self.dim as u64, self.cond_dim as u64, self.action_weight.to_bits(), self.len() as u64];
@@ -248,8 +247,14 @@ impl AffineProxyAtlas {
         for v in self.anchors.iter().chain(&self.conditions).chain(&self.bases) {
             bytes.extend_from_slice(&v.to_le_bytes());
         }
+        bytes
+    }
+
+    /// Writes the atlas to `path` through a temporary file.
+    pub fn save(&self, path: &Path, fingerprint: u64) -> Result<(), GeometryError> {
+        let cache_error = |e: std::io::Error| GeometryError::Cache { path: path.to_path_buf(), message: e.to_string() };
         let tmp = path.with_extension("tmp");
-        std::fs::write(&tmp, &bytes).map_err(cache_error)?;
+        std::fs::write(&tmp, self.to_bytes(fingerprint)).map_err(cache_error)?;
         std::fs::rename(&tmp, path).map_err(cache_error)
     }
 
@@ -257,6 +262,13 @@ impl AffineProxyAtlas {
     /// written for another fingerprint (the caller rebuilds).
     pub fn load(path: &Path, fingerprint: u64) -> Result<Option<Self>, GeometryError> {
         let Ok(bytes) = std::fs::read(path) else { return Ok(None) };
+        let (atlas, written_for) = Self::from_bytes(&bytes, path)?;
+        Ok((written_for == fingerprint).then_some(atlas))
+    }
+
+    /// Parses [`AffineProxyAtlas::to_bytes`]; returns the atlas and the fingerprint it was written
+    /// with. `path` names the source in errors.
+    pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<(Self, u64), GeometryError> {
         let corrupt = |what: &str| GeometryError::Cache { path: path.to_path_buf(), message: format!("corrupt: {what}") };
         let body = bytes.strip_prefix(CACHE_MAGIC.as_slice()).ok_or_else(|| corrupt("magic"))?;
         if body.len() % 8 != 0 {
@@ -264,17 +276,22 @@ impl AffineProxyAtlas {
         }
         let mut words = body.chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")));
         let mut next = || words.next().ok_or_else(|| corrupt("truncated"));
-        if next()? != fingerprint {
-            return Ok(None);
-        }
+        let fingerprint = next()?;
         let (dim, cond_dim) = (next()? as usize, next()? as usize);
         let action_weight = f64::from_bits(next()?);
         let count = next()? as usize;
         let ranks = (0..count).map(|_| next().map(|r| r as usize)).collect::<Result<Vec<_>, _>>()?;
+        if ranks.iter().any(|&r| r > dim) {
+            return Err(corrupt("rank above the dimension"));
+        }
         let mut floats = |len: usize| (0..len).map(|_| next().map(f64::from_bits)).collect::<Result<Vec<_>, _>>();
-        let anchors = floats(count * dim)?;
-        let conditions = floats(count * cond_dim)?;
-        let bases = floats(ranks.iter().sum::<usize>() * dim)?;
+        let size = |a: usize, b: usize| a.checked_mul(b).ok_or_else(|| corrupt("sizes"));
+        let anchors = floats(size(count, dim)?)?;
+        let conditions = floats(size(count, cond_dim)?)?;
+        let bases = floats(size(ranks.iter().sum::<usize>(), dim)?)?;
+        if next().is_ok() {
+            return Err(corrupt("trailing bytes"));
+        }
         let mut atlas = Self {
             dim,
             cond_dim,
@@ -290,7 +307,7 @@ impl AffineProxyAtlas {
         };
         atlas.index_keys();
         atlas.finish();
-        Ok(Some(atlas))
+        Ok((atlas, fingerprint))
     }
 
     /// Action dimension `n`.
@@ -691,6 +708,9 @@ mod tests {
         let bytes = std::fs::read(&path).unwrap();
         std::fs::write(&path, &bytes[..bytes.len() - 12]).unwrap();
         assert!(AffineProxyAtlas::load(&path, print).unwrap_err().to_string().contains("atlas.bin"));
+        let longer = [bytes.as_slice(), &[0; 8]].concat();
+        assert!(AffineProxyAtlas::from_bytes(&longer, &path).unwrap_err().to_string().contains("trailing"));
+        assert_eq!(AffineProxyAtlas::from_bytes(&bytes, &path).unwrap().1, print);
     }
 
     #[test]

@@ -23,7 +23,7 @@ fn measure(config: &ExperimentConfig, device: &Device, name: &str) -> Result<Fig
     let train_seconds = start.elapsed().as_secs_f64();
     let policy = Policy::load(&dir, Which::Best, device)?;
     let s = &config.sample;
-    let solver = policy.solver(s.steps, s.method, s.delta)?;
+    let solver = policy.deployed.solver(s.steps, s.method, s.delta)?;
     let start = Instant::now();
     policy.sample(s.count, s.seed, &solver, 0, None)?;
     let sample_seconds = start.elapsed().as_secs_f64();

@@ -4,7 +4,7 @@
 use anyhow::Result;
 use burn::tensor::Device;
 use msfm_eval::pusht::{EvalRequest, InitMapping, evaluate};
-use msfm_train::Policy;
+use msfm_train::{Deployed, existing_dir};
 
 /// Which reset mapping the initial states come from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -27,7 +27,8 @@ impl From<InitArg> for InitMapping {
 
 /// Runs the evaluation and prints its totals.
 pub fn run(request: EvalRequest, device: &Device) -> Result<()> {
-    let policy = Policy::load(&request.run, request.which, device)?;
+    // The checkpoint alone: the native simulator needs no training data.
+    let policy = Deployed::open(&existing_dir(&request.run, request.which), device)?;
     let totals = evaluate(&policy, &request)?;
     println!("{}", serde_json::to_string_pretty(&totals)?);
     Ok(())

@@ -12,13 +12,16 @@ use burn::tensor::Device;
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use msfm_eval::pusht::EvalRequest;
-use msfm_train::{Experiment, ExperimentConfig, Policy, Split, TrainObserver, Which, export_run, train, write_atomic};
+use msfm_train::{
+    Experiment, ExperimentConfig, Policy, Split, TrainObserver, Which, existing_dir, export_bundle, export_run, train, write_atomic,
+};
 
 mod bench;
 mod bench_unet;
 mod eval;
 mod report;
 mod report_eval;
+mod serve;
 mod sim;
 
 #[derive(Parser)]
@@ -67,6 +70,9 @@ impl From<SplitArg> for Split {
 enum WeightFormat {
     /// safetensors, one file for the model and one for the EMA.
     Safetensors,
+    /// A self-contained policy directory (`msfm serve --bundle`, `Deployed::open`): config,
+    /// evaluation weights, normalisation, atlas, manifest.
+    Bundle,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
@@ -77,6 +83,8 @@ enum BenchTarget {
     Unet,
     /// Push-T simulator actions per second (open-loop replay of the demonstrations).
     Sim,
+    /// `msfm serve` under concurrent loopback clients (`--run`, `--clients`, `--requests`).
+    Serve,
 }
 
 impl From<CheckpointKind> for Which {
@@ -165,7 +173,7 @@ enum Command {
         /// Weight format.
         #[arg(long, value_enum, default_value = "safetensors")]
         format: WeightFormat,
-        /// Output directory (default `<run>/export/<checkpoint>`).
+        /// Output directory (default `<run>/export/<checkpoint>`, or `<run>/export/<checkpoint>-bundle`).
         #[arg(long)]
         out: Option<PathBuf>,
     },
@@ -173,6 +181,31 @@ enum Command {
     Eval {
         #[command(subcommand)]
         command: EvalCommand,
+    },
+    /// Serve a policy over HTTP/JSON: `GET /health`, `GET /info`, `POST /act`.
+    Serve {
+        /// The run directory (its `--checkpoint` is served).
+        #[arg(long, required_unless_present = "bundle", conflicts_with = "bundle")]
+        run: Option<PathBuf>,
+        /// Which checkpoint of `--run`.
+        #[arg(long, value_enum, default_value = "best")]
+        checkpoint: CheckpointKind,
+        /// A bundle directory (`msfm export --format bundle`) instead of a run.
+        #[arg(long)]
+        bundle: Option<PathBuf>,
+        /// Where to listen; port 0 picks a free one (the address is printed). Loopback unless
+        /// told otherwise.
+        #[arg(long, default_value = "127.0.0.1:8000")]
+        addr: std::net::SocketAddr,
+        /// Require `Authorization: Bearer <token>` on `/act` (default: `$MSFM_TOKEN` if set).
+        #[arg(long)]
+        token: Option<String>,
+        /// The most observations per request, and plans per batch.
+        #[arg(long, default_value_t = 256)]
+        max_batch: usize,
+        /// Compute device.
+        #[arg(long, value_enum)]
+        device: Option<DeviceKind>,
     },
     /// The Push-T simulator.
     Sim {
@@ -199,6 +232,15 @@ enum Command {
         /// The config to measure.
         #[arg(long, default_value = "configs/ellipse_msfm.toml")]
         config: PathBuf,
+        /// Serve: the run whose best checkpoint is served.
+        #[arg(long)]
+        run: Option<PathBuf>,
+        /// Serve: concurrent clients.
+        #[arg(long, default_value_t = 50)]
+        clients: usize,
+        /// Serve: requests in all.
+        #[arg(long, default_value_t = 1000)]
+        requests: usize,
     },
 }
 
@@ -227,6 +269,9 @@ enum EvalCommand {
         /// Compute device.
         #[arg(long, value_enum)]
         device: Option<DeviceKind>,
+        /// The protocol file (default: `pusht/eval_protocol.json` under the run's data root).
+        #[arg(long)]
+        protocol: Option<PathBuf>,
     },
 }
 
@@ -347,9 +392,9 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Sim { command: SimCommand::Replay { episodes, verbose, root } } => sim::run(root, &episodes, verbose),
-        Command::Eval { command: EvalCommand::Pusht { run, checkpoint, seeds, init, disturb, max_steps, device: kind } } => {
+        Command::Eval { command: EvalCommand::Pusht { run, checkpoint, seeds, init, disturb, max_steps, device: kind, protocol } } => {
             let seeds = sim::parse_range("--seeds", &seeds, usize::MAX)?;
-            let request = EvalRequest { run, which: Which::from(checkpoint), seeds, init: init.into(), disturb, max_steps };
+            let request = EvalRequest { run, which: Which::from(checkpoint), seeds, init: init.into(), disturb, max_steps, protocol };
             eval::run(request, &device(kind)?)
         }
         Command::Inspect { config, overrides } => {
@@ -359,10 +404,18 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Report { run, baseline } => report::write(&run, baseline.as_deref()),
-        Command::Export { run, checkpoint, format: WeightFormat::Safetensors, out } => {
+        Command::Export { run, checkpoint, format, out } => {
             let which = Which::from(checkpoint);
-            let out = out.unwrap_or_else(|| run.join("export").join(format!("{checkpoint:?}").to_lowercase()));
-            let exported = export_run(&run, which, &out, &device(None)?)?;
+            let exported = match format {
+                WeightFormat::Safetensors => {
+                    let out = out.unwrap_or_else(|| run.join("export").join(which.name()));
+                    serde_json::to_value(export_run(&run, which, &out, &device(None)?)?)?
+                }
+                WeightFormat::Bundle => {
+                    let out = out.unwrap_or_else(|| run.join("export").join(format!("{}-bundle", which.name())));
+                    serde_json::to_value(export_bundle(&existing_dir(&run, which), &out)?)?
+                }
+            };
             println!("{}", serde_json::to_string_pretty(&exported)?);
             Ok(())
         }
@@ -375,6 +428,20 @@ fn run(cli: Cli) -> Result<()> {
             bench_unet::run(reps, only)
         }
         Command::Bench { target: BenchTarget::Sim, reps, .. } => sim::bench(reps),
+        Command::Bench { target: BenchTarget::Serve, run, clients, requests, device: kind, .. } => {
+            let run = run.context("bench serve needs --run <RUN_DIR>")?;
+            serve::bench(&existing_dir(&run, Which::Best), clients, requests, &device(kind)?)
+        }
+        Command::Serve { run, checkpoint, bundle, addr, token, max_batch, device: kind } => {
+            let dir = match (bundle, run) {
+                (Some(bundle), _) => bundle,
+                (None, Some(run)) => existing_dir(&run, Which::from(checkpoint)),
+                (None, None) => bail!("give --run <RUN_DIR> or --bundle <DIR>"),
+            };
+            let token = token.or_else(|| std::env::var("MSFM_TOKEN").ok()).filter(|t| !t.is_empty());
+            let options = msfm_serve::ServeOptions { addr, token, max_batch, ..Default::default() };
+            serve::run(&dir, &options, &device(kind)?)
+        }
     }
 }
 
@@ -392,8 +459,8 @@ struct SampleRequest {
 fn sample_and_write(run_dir: &Path, which: Which, request: SampleRequest, device: &Device, final_evaluation: bool) -> Result<String> {
     let SampleRequest { n, seed, split, steps } = request;
     let policy = Policy::load(run_dir, which, device)?;
-    let s = policy.experiment.config.sample.clone();
-    let solver = policy.solver(steps.unwrap_or(s.steps), s.method, s.delta)?;
+    let s = policy.deployed.config.sample.clone();
+    let solver = policy.deployed.solver(steps.unwrap_or(s.steps), s.method, s.delta)?;
     let start = Instant::now();
     let samples = policy.sample(n.unwrap_or(s.count), seed.unwrap_or(s.seed), &solver, s.trajectories, split)?;
     let seconds = start.elapsed().as_secs_f64();

@@ -85,8 +85,34 @@ fn msfm_plans_stay_on_so3_while_fm_plans_do_not() {
         }
     }
 
-    // square_ph has no test partition.
+    // Served: the 11 low-dim keys (and the previous observation) in, four absolute OSC_POSE
+    // goals out, on SO(3) to the solver's precision.
     let run_s = msfm_run.display().to_string();
+    let (mut server, addr, _log) = common::serve(&workspace(), &["--run", &run_s, "--addr", "127.0.0.1:0"]);
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let info = runtime.block_on(msfm_serve::send(addr, "GET", "/info", &[], b"")).unwrap().json();
+    assert_eq!(info["observation"].as_array().unwrap().len(), 11);
+    assert_eq!((info["previous_observation"].as_bool(), info["horizon"].as_u64()), (Some(true), Some(64)));
+    assert_eq!(
+        (info["actions"]["width"].as_u64(), info["actions"]["count"].as_u64(), info["actions"]["execute"].as_u64()),
+        (Some(7), Some(4), Some(4))
+    );
+    let keys: Vec<msfm_train::ObservationKey> = info["observation"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|k| msfm_train::ObservationKey { key: k["key"].as_str().unwrap().into(), width: k["width"].as_u64().unwrap() as usize })
+        .collect();
+    let reply = runtime.block_on(msfm_serve::send(addr, "POST", "/act", &[], &msfm_serve::probe_body(&keys))).unwrap();
+    assert_eq!(reply.status, 200, "{}", String::from_utf8_lossy(&reply.body));
+    let reply = reply.json();
+    assert_eq!(reply["actions"].as_array().unwrap().len(), 4);
+    assert!(reply["actions"].as_array().unwrap().iter().all(|a| a.as_array().unwrap().len() == 7));
+    assert!(reply["off_manifold"].as_f64().unwrap() < 1e-3, "{reply}");
+    server.kill().unwrap();
+    server.wait().unwrap();
+
+    // square_ph has no test partition.
     let out = msfm(&["sample", "--run", &run_s, "--split", "test"]);
     assert_eq!(out.status.code(), Some(2));
     assert!(stderr(&out).contains("no test partition"), "{}", stderr(&out));

@@ -1,6 +1,7 @@
 //! Checkpoints: `checkpoints/{best,last}/` each holding the model, the EMA, the optimizer state,
 //! the trainer state (step, RNG position, selection and stopping bookkeeping) and the resolved
-//! config. A checkpoint directory is written whole under a temporary name and swapped in by
+//! config. Each is also a policy bundle (`bundle.rs`): its manifest lists what planning needs.
+//! A checkpoint directory is written whole under a temporary name and swapped in by
 //! renames, so a crash leaves either the old or the new checkpoint, never a mix.
 
 use std::path::{Path, PathBuf};
@@ -9,6 +10,7 @@ use burn::module::Module;
 use burn::optim::ModuleOptimizer;
 use serde::{Deserialize, Serialize};
 
+use crate::bundle::{BundleFiles, MANIFEST_FILE, STATE_FILE};
 use crate::error::TrainError;
 use crate::network::VelocityNet;
 
@@ -57,17 +59,27 @@ fn backup_dir(run_dir: &Path, which: Which) -> PathBuf {
     run_dir.join("checkpoints").join(format!(".{}.old", which.name()))
 }
 
-/// Writes a checkpoint atomically, with `files` (name, contents: the resolved config, the
-/// normalisation) beside the weights. `ema` is saved as `ema.bpk` when present; the optimizer only
-/// when given (the best checkpoint is for evaluation and omits it).
-pub fn save(
+/// Where `which` checkpoint of a run is now: its directory, or the backup an interrupted swap
+/// left.
+pub fn existing_dir(run_dir: &Path, which: Which) -> PathBuf {
+    let dir = checkpoint_dir(run_dir, which);
+    if !dir.exists() && backup_dir(run_dir, which).exists() { backup_dir(run_dir, which) } else { dir }
+}
+
+/// Writes a checkpoint atomically, with the run's bundle files (the resolved config, the
+/// normalisation, the atlas) and their manifest beside the weights. `ema` is saved as `ema.bpk`
+/// when present and is then the evaluation weights; the optimizer only when given (the best
+/// checkpoint is for evaluation and omits it). `epoch` is the epoch `state.step` completes.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn save(
     run_dir: &Path,
     which: Which,
     model: &VelocityNet,
     ema: Option<&VelocityNet>,
     optimizer: Option<&ModuleOptimizer>,
     state: &TrainerState,
-    files: &[(&str, String)],
+    bundle: &BundleFiles,
+    epoch: Option<usize>,
 ) -> Result<(), TrainError> {
     let root = run_dir.join("checkpoints");
     std::fs::create_dir_all(&root).map_err(|e| TrainError::io(&root, e))?;
@@ -88,10 +100,8 @@ pub fn save(
         optimizer.save(&path).map_err(|e| record_err(&path, &e))?;
     }
     let state_json = serde_json::to_string_pretty(state).unwrap_or_default();
-    std::fs::write(tmp.join("state.json"), state_json).map_err(|e| TrainError::io(tmp.join("state.json"), e))?;
-    for (name, contents) in files {
-        std::fs::write(tmp.join(name), contents).map_err(|e| TrainError::io(tmp.join(name), e))?;
-    }
+    std::fs::write(tmp.join(STATE_FILE), state_json).map_err(|e| TrainError::io(tmp.join(STATE_FILE), e))?;
+    bundle.write(&tmp, if ema.is_some() { "ema.bpk" } else { "model.bpk" }, state.step, epoch)?;
     let dir = checkpoint_dir(run_dir, which);
     let backup = backup_dir(run_dir, which);
     if dir.exists() {
@@ -105,6 +115,27 @@ pub fn save(
         std::fs::remove_dir_all(&backup).map_err(|e| TrainError::io(&backup, e))?;
     }
     Ok(())
+}
+
+/// Makes a checkpoint written before bundles one: writes the run's bundle files and a manifest
+/// into it (the manifest last, so an interrupted upgrade is redone). `epoch_of` gives the
+/// epoch a step completes. Checkpoints that have a manifest, or do not exist, are left alone.
+pub(crate) fn upgrade(
+    run_dir: &Path,
+    which: Which,
+    bundle: &BundleFiles,
+    epoch_of: impl Fn(usize) -> Option<usize>,
+) -> Result<(), TrainError> {
+    let dir = checkpoint_dir(run_dir, which);
+    if !dir.join(STATE_FILE).exists() || dir.join(MANIFEST_FILE).exists() {
+        return Ok(());
+    }
+    let state_path = dir.join(STATE_FILE);
+    let text = std::fs::read_to_string(&state_path).map_err(|e| TrainError::io(&state_path, e))?;
+    let state: TrainerState =
+        serde_json::from_str(&text).map_err(|e| TrainError::Checkpoint { path: state_path.clone(), message: e.to_string() })?;
+    let weights = if dir.join("ema.bpk").exists() { "ema.bpk" } else { "model.bpk" };
+    bundle.write(&dir, weights, state.step, epoch_of(state.step))
 }
 
 /// A checkpoint read back from disk.
@@ -122,18 +153,15 @@ pub struct Loaded {
 /// Loads a checkpoint into freshly initialised modules (`template` gives the architecture, on
 /// the device the weights should live on). Falls back to the backup left by an interrupted swap.
 pub fn load(run_dir: &Path, which: Which, template: VelocityNet, optimizer: Option<ModuleOptimizer>) -> Result<Loaded, TrainError> {
-    let mut dir = checkpoint_dir(run_dir, which);
-    if !dir.exists() && backup_dir(run_dir, which).exists() {
-        dir = backup_dir(run_dir, which);
-    }
-    if !dir.join("state.json").exists() {
+    let dir = existing_dir(run_dir, which);
+    if !dir.join(STATE_FILE).exists() {
         return Err(TrainError::Checkpoint {
             path: dir,
             message: "no checkpoint here (was the run started with this run directory?)".into(),
         });
     }
     let bad = |path: PathBuf, e: &dyn std::fmt::Debug| TrainError::Checkpoint { path, message: format!("{e:?}") };
-    let state_path = dir.join("state.json");
+    let state_path = dir.join(STATE_FILE);
     let text = std::fs::read_to_string(&state_path).map_err(|e| TrainError::io(&state_path, e))?;
     let state: TrainerState = serde_json::from_str(&text).map_err(|e| bad(state_path.clone(), &e))?;
     let model_path = dir.join("model.bpk");

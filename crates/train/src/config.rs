@@ -245,6 +245,21 @@ pub struct UnetSection {
 const UNET_REQUIRED: [&str; 9] =
     ["horizon", "widths", "kernel", "groups", "activation", "blocks_per_level", "mid_blocks", "time_dim", "time_hidden"];
 
+impl ModelSection {
+    /// The same network with every field spelled out and no preset, so a checkpoint's config
+    /// builds its network without today's presets.
+    pub fn expanded(&self, state_dim: usize, cond_dim: usize) -> Result<Self, TrainError> {
+        let Self::Unet(unet) = self else { return Ok(self.clone()) };
+        let config = unet.unet_config(state_dim, cond_dim)?;
+        let mut fields =
+            toml::Table::try_from(&config).map_err(|e| invalid("model", "", &format!("cannot expand the U-Net config: {e}")))?;
+        for key in ["input_channels", "output_channels", "cond_dim"] {
+            fields.remove(key);
+        }
+        Ok(Self::Unet(UnetSection { preset: None, channels: Some(config.input_channels), fields }))
+    }
+}
+
 impl UnetSection {
     /// The U-Net this section describes for a `state_dim`-dimensional state and a
     /// `cond_dim`-dimensional raw condition; errors name the `model.*` key.
@@ -843,6 +858,26 @@ delta = 1e-6
         let err =
             model(r#"{kind = "unet", preset = "pusht", channels = 2, horizon = 1, widths = [16], bogus = 1}"#).unwrap_err().to_string();
         assert!(err.contains("bogus"), "{err}");
+    }
+
+    #[test]
+    fn expanded_unet_sections_name_every_field_and_build_the_same_network() {
+        let (_d, path) = write(MINIMAL);
+        for m in [
+            r#"{kind = "unet", preset = "square", channels = 2, horizon = 1, widths = [8], groups = 4}"#,
+            r#"{kind = "unet", preset = "pusht", channels = 2, horizon = 1, widths = [16]}"#,
+            r#"{kind = "unet", preset = "pusht", channels = 2, horizon = 1, widths = [16], cond_embed = 0}"#,
+        ] {
+            let mut c = ExperimentConfig::load(&path, &[format!("model={m}")]).unwrap();
+            let ModelSection::Unet(original) = c.model.clone() else { panic!("a U-Net section") };
+            c.model = c.model.expanded(2, 0).unwrap();
+            let ModelSection::Unet(expanded) = &c.model else { panic!("still a U-Net") };
+            assert_eq!(expanded.preset, None);
+            let as_table = |u: &UnetSection| toml::Table::try_from(u.unet_config(2, 0).unwrap()).unwrap();
+            assert_eq!(as_table(expanded), as_table(&original), "{m}");
+            let (_d2, again) = write(&c.to_toml());
+            assert_eq!(ExperimentConfig::load(&again, &[]).unwrap(), c, "{m}");
+        }
     }
 
     #[test]

@@ -37,6 +37,14 @@ pub enum Prior {
 }
 
 impl Prior {
+    /// The source distribution `config.prior` describes.
+    pub fn of(config: &ExperimentConfig) -> Self {
+        match &config.prior {
+            PriorSection::Uniform(u) => Self::Uniform { low: u.low.clone(), high: u.high.clone() },
+            PriorSection::Gaussian(g) => Self::Gaussian { dim: config.data.state_dim(), std: g.std },
+        }
+    }
+
     /// `rows` draws, flattened.
     pub fn sample(&self, rng: &mut ChaCha8Rng, rows: usize) -> Vec<f64> {
         match self {
@@ -78,10 +86,7 @@ impl Experiment {
     pub fn build(config: &ExperimentConfig, cache_dir: Option<&Path>) -> Result<Self, TrainError> {
         let task = config.data.section().load(config)?;
         let (geometry, atlas_seconds) = task.geometry(&config.geometry, cache_dir)?;
-        let prior = match &config.prior {
-            PriorSection::Uniform(u) => Prior::Uniform { low: u.low.clone(), high: u.high.clone() },
-            PriorSection::Gaussian(g) => Prior::Gaussian { dim: task.training().dim, std: g.std },
-        };
+        let prior = Prior::of(config);
         let schedule = ContractionSchedule::new(config.schedule.alpha0, config.schedule.beta)?;
         Ok(Self { config: config.clone(), task, geometry, atlas_seconds, prior, schedule, path: config.path.kind })
     }
@@ -147,12 +152,8 @@ impl Experiment {
         device: &Device,
         observe: impl FnMut(usize, f64, &[f64]),
     ) -> Result<Vec<f64>, TrainError> {
-        let n = self.dim();
-        let rows = x0.len() / n;
-        let cond_tensor = conditions.as_ref().map(|c| matrix(c, rows, self.training().cond_dim, device));
-        let planner = network.planner(n, cond_tensor, device);
-        let field = self.config.experiment.method.field(planner, self.geometry.as_dyn(), self.schedule, conditions);
-        Ok(solver.integrate(field.as_ref(), x0, observe)?)
+        let flow = Flow { config: &self.config, network, geometry: &self.geometry, schedule: self.schedule, device };
+        flow.integrate(x0, conditions, solver, observe)
     }
 
     /// The training rows (normalised for demonstration data).
@@ -170,27 +171,59 @@ impl Experiment {
         self.training().dim
     }
 
-    /// The network the config describes, initialised from `seed` on `device` with every
-    /// parameter drawn at once (see [`init_seeded`]).
+    /// The network the config describes, initialised from `seed` on `device` (see
+    /// [`init_network`]).
     pub fn init_network(&self, device: &Device, seed: u64) -> Result<VelocityNet, TrainError> {
-        match &self.config.model {
-            ModelSection::Mlp(m) => {
-                let config = MlpConfig::new(self.dim())
-                    .with_cond_dim(self.training().cond_dim)
-                    .with_hidden(m.hidden.clone())
-                    .with_activation(m.activation);
-                let net = init_seeded(device, seed, |d| Ok::<_, TrainError>(config.init(d)))?;
-                Ok(VelocityNet::Mlp(net))
-            }
-            ModelSection::Unet(u) => {
-                let config = u.unet_config(self.dim(), self.training().cond_dim)?;
-                let net = init_seeded(device, seed, |d| config.init(d)).map_err(|e| TrainError::Config {
-                    key: "model".into(),
-                    value: String::new(),
-                    reason: e.to_string(),
-                })?;
-                Ok(VelocityNet::Unet(net))
-            }
+        init_network(&self.config, device, seed)
+    }
+}
+
+/// What integrating plans needs: the method's field over a network, a geometry and a schedule.
+pub(crate) struct Flow<'a> {
+    pub config: &'a ExperimentConfig,
+    pub network: &'a VelocityNet,
+    pub geometry: &'a ExperimentGeometry,
+    pub schedule: ContractionSchedule,
+    pub device: &'a Device,
+}
+
+impl Flow<'_> {
+    /// Integrates plans from the sources `x0`, each row with its (normalised) condition;
+    /// `observe` sees every solver state.
+    pub fn integrate(
+        &self,
+        x0: Vec<f64>,
+        conditions: Option<Vec<f64>>,
+        solver: &Solver,
+        observe: impl FnMut(usize, f64, &[f64]),
+    ) -> Result<Vec<f64>, TrainError> {
+        let n = self.config.data.state_dim();
+        let rows = x0.len() / n;
+        let cond_tensor = conditions.as_ref().map(|c| matrix(c, rows, self.config.data.cond_dim(), self.device));
+        let planner = self.network.planner(n, cond_tensor, self.device);
+        let field = self.config.experiment.method.field(planner, self.geometry.as_dyn(), self.schedule, conditions);
+        Ok(solver.integrate(field.as_ref(), x0, observe)?)
+    }
+}
+
+/// The network `config` describes, initialised from `seed` on `device` with every parameter
+/// drawn at once (see [`init_seeded`]).
+pub fn init_network(config: &ExperimentConfig, device: &Device, seed: u64) -> Result<VelocityNet, TrainError> {
+    let (state_dim, cond_dim) = (config.data.state_dim(), config.data.cond_dim());
+    match &config.model {
+        ModelSection::Mlp(m) => {
+            let mlp = MlpConfig::new(state_dim).with_cond_dim(cond_dim).with_hidden(m.hidden.clone()).with_activation(m.activation);
+            let net = init_seeded(device, seed, |d| Ok::<_, TrainError>(mlp.init(d)))?;
+            Ok(VelocityNet::Mlp(net))
+        }
+        ModelSection::Unet(u) => {
+            let unet = u.unet_config(state_dim, cond_dim)?;
+            let net = init_seeded(device, seed, |d| unet.init(d)).map_err(|e| TrainError::Config {
+                key: "model".into(),
+                value: String::new(),
+                reason: e.to_string(),
+            })?;
+            Ok(VelocityNet::Unet(net))
         }
     }
 }

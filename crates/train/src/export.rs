@@ -12,10 +12,11 @@ use burn::store::{BurnToPyTorchAdapter, ModuleSnapshot, PyTorchToBurnAdapter, Sa
 use burn::tensor::Device;
 use serde::Serialize;
 
+use crate::bundle::CONFIG_FILE;
 use crate::checkpoint::{self, Which};
 use crate::config::ExperimentConfig;
 use crate::error::TrainError;
-use crate::experiment::Experiment;
+use crate::experiment::init_network;
 use crate::network::VelocityNet;
 
 /// Burn field names where a PyTorch `Sequential` numbers its children (the activation between
@@ -114,10 +115,9 @@ pub struct Exported {
 /// Exports `which` checkpoint of `run_dir` into `out_dir` as `model.safetensors` (and
 /// `ema.safetensors`).
 pub fn export_run(run_dir: &Path, which: Which, out_dir: &Path, device: &Device) -> Result<Exported, TrainError> {
-    let config_path = checkpoint::checkpoint_dir(run_dir, which).join("config.toml");
+    let config_path = checkpoint::existing_dir(run_dir, which).join(CONFIG_FILE);
     let config = ExperimentConfig::load_resolved(&config_path)?;
-    let experiment = Experiment::build(&config, Some(run_dir))?;
-    let template = experiment.init_network(device, config.experiment.seed)?;
+    let template = init_network(&config, device, config.experiment.seed)?;
     let loaded = checkpoint::load(run_dir, which, template, None)?;
     std::fs::create_dir_all(out_dir).map_err(|e| TrainError::io(out_dir, e))?;
     let toml = config.to_toml();

@@ -5,7 +5,11 @@
 //! Everything that differs between datasets sits behind the [`Task`] trait (`task/`): a new
 //! task is a [`TaskSection`] for its `[data]` keys (one variant of [`DataSection`]) and a
 //! [`Task`] implementation; the [`Trainer`] and the [`Policy`] never look at the data kind.
+//!
+//! Every checkpoint is a self-contained policy bundle ([`Manifest`]): [`Deployed`] plans from
+//! one with no data at hand, through the task's [`Deployment`] (observation in, commands out).
 
+mod bundle;
 mod checkpoint;
 mod config;
 mod error;
@@ -20,15 +24,18 @@ mod selection;
 pub mod task;
 mod trainer;
 
-pub use checkpoint::{TrainerState, Which, checkpoint_dir};
+pub use bundle::{BUNDLE_FORMAT, CONFIG_FILE, Deployed, ExportedBundle, FileDigest, MANIFEST_FILE, Manifest, STATE_FILE, export_bundle};
+pub use checkpoint::{TrainerState, Which, checkpoint_dir, existing_dir};
 pub use config::*;
 pub use error::TrainError;
-pub use experiment::{Experiment, Prior};
+pub use experiment::{Experiment, Prior, init_network};
 pub use export::{Exported, export_run, load_safetensors, save_safetensors};
 pub use metrics::{MetricsLog, MetricsRecord, RecordSplit, nullable, read_json, read_jsonl, write_atomic};
 pub use network::{Planner, VelocityNet};
 pub use optim::{clip_global_norm, learning_rate, update_ema};
 pub use policy::{Evaluation, Policy, Samples, Summary};
 pub use score::{ScoreSet, integrated_score, token_score};
-pub use task::{ATLAS_CACHE, ExperimentGeometry, PlanView, SplitRows, Task, TaskMetrics, TaskSection};
+pub use task::{
+    ATLAS_CACHE, ActionFormat, Deployment, ExperimentGeometry, ObservationKey, PlanView, SplitRows, Task, TaskMetrics, TaskSection,
+};
 pub use trainer::{NORMALIZATION_FILE, Quiet, StepReport, TrainObserver, TrainOutcome, Trainer, selection_metric, train};

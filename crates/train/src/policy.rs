@@ -3,19 +3,17 @@
 
 use std::path::Path;
 
-use burn::module::Module;
 use burn::tensor::Device;
-use msfm_flow::{Solver, StepRule};
+use msfm_flow::Solver;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::checkpoint::{self, TrainerState, Which};
-use crate::config::{BatchOrder, ExperimentConfig, Method, Split};
+use crate::bundle::Deployed;
+use crate::checkpoint::{self, Which};
+use crate::config::{Method, Split};
 use crate::error::TrainError;
-use crate::experiment::Experiment;
-use crate::network::VelocityNet;
-use crate::task::ExperimentGeometry;
+use crate::task::{ExperimentGeometry, Task};
 use crate::trainer::NORMALIZATION_FILE;
 
 /// Generated samples with what the figures need.
@@ -123,60 +121,39 @@ impl Samples {
     }
 }
 
-/// A checkpoint ready to sample.
+/// A checkpoint with the data it was trained on: samples for a split's conditions and measures
+/// them against the demonstrations. Planning alone needs only the checkpoint ([`Deployed`]).
 pub struct Policy {
-    /// The run's experiment.
-    pub experiment: Experiment,
-    network: VelocityNet,
-    state: TrainerState,
+    /// The checkpoint as a self-contained policy.
+    pub deployed: Deployed,
+    task: Box<dyn Task>,
     which: Which,
-    device: Device,
 }
 
 impl Policy {
-    /// Loads `which` checkpoint of the run in `run_dir` onto `device`.
+    /// Loads `which` checkpoint of the run in `run_dir` onto `device`, and its data.
     pub fn load(run_dir: &Path, which: Which, device: &Device) -> Result<Self, TrainError> {
-        let config_path = checkpoint::checkpoint_dir(run_dir, which).join("config.toml");
-        let config = ExperimentConfig::load_resolved(&config_path)?;
-        let experiment = Experiment::build(&config, Some(run_dir))?;
-        if let Some(normalization) = experiment.task.normalization() {
-            // Sampling must decode with the normalisation the network was trained under.
-            let path = checkpoint::checkpoint_dir(run_dir, which).join(NORMALIZATION_FILE);
-            let saved: msfm_data::Normalization = crate::metrics::read_json(&path)?;
-            if &saved != normalization {
-                return Err(TrainError::Checkpoint {
-                    path,
-                    message: "differs from the normalisation of the data now under the data root: the data changed since training".into(),
-                });
-            }
+        let dir = checkpoint::existing_dir(run_dir, which);
+        let deployed = Deployed::open(&dir, device)?;
+        let task = deployed.config.data.section().load(&deployed.config)?;
+        if task.normalization() != deployed.normalization.as_ref() {
+            // Sampling must measure with the normalisation the network was trained under.
+            return Err(TrainError::Checkpoint {
+                path: dir.join(NORMALIZATION_FILE),
+                message: "differs from the normalisation of the data now under the data root: the data changed since training".into(),
+            });
         }
-        let template = experiment.init_network(device, config.experiment.seed)?;
-        let loaded = checkpoint::load(run_dir, which, template, None)?;
-        // The best checkpoint stores the evaluation weights as its model; `last` keeps the EMA
-        // beside the live weights.
-        let network = loaded.ema.unwrap_or(loaded.model).valid();
-        Ok(Self { experiment, network, state: loaded.state, which, device: device.clone() })
-    }
-
-    /// The solver the method prescribes (see [`Experiment::solver`]).
-    pub fn solver(&self, steps: usize, rule: StepRule, delta: f64) -> Result<Solver, TrainError> {
-        self.experiment.solver(steps, rule, delta)
-    }
-
-    /// The config's own sampler (`[sample]`).
-    pub fn default_solver(&self) -> Result<Solver, TrainError> {
-        let s = &self.experiment.config.sample;
-        self.solver(s.steps, s.method, s.delta)
+        Ok(Self { deployed, task, which })
     }
 
     /// Draws `count` sources with `seed` and integrates them; keeps `keep` trajectories. For
     /// conditioned data the plans are for the first `count` horizons of `sample.split`, each
     /// with its own observed condition (the default split, unless `split` overrides it).
     pub fn sample(&self, count: usize, seed: u64, solver: &Solver, keep: usize, split: Option<Split>) -> Result<Samples, TrainError> {
-        let exp = &self.experiment;
-        let n = exp.dim();
-        let split = split.unwrap_or(exp.config.sample.split);
-        let (count, conditions, split) = match exp.task.split(split)? {
+        let deployed = &self.deployed;
+        let n = deployed.dim();
+        let split = split.unwrap_or(deployed.config.sample.split);
+        let (count, conditions, split) = match self.task.split(split)? {
             Some(rows) => {
                 let rows = &rows.normalized;
                 let count = count.min(rows.len());
@@ -185,51 +162,31 @@ impl Policy {
             None => (count, None, None),
         };
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let x0 = exp.prior.sample(&mut rng, count);
+        let x0 = deployed.prior.sample(&mut rng, count);
         let keep = keep.min(count);
         let mut trajectories = vec![Vec::new(); keep];
-        let end = exp.plan(&self.network, x0, conditions.clone(), solver, &self.device, |_, _, x| {
+        let end = deployed.integrate(x0, conditions.clone(), solver, |_, _, x| {
             for (k, traj) in trajectories.iter_mut().enumerate() {
                 traj.push(x[k * n..(k + 1) * n].to_vec());
             }
         })?;
-        let off_proxy = exp.geometry.as_dyn().distances(&end, conditions.as_deref())?;
-        let rotation_deviation = match &exp.geometry {
+        let off_proxy = deployed.geometry.as_dyn().distances(&end, conditions.as_deref())?;
+        let rotation_deviation = match &deployed.geometry {
             ExperimentGeometry::Rotations(blocks) => blocks.block_deviations(&end)?,
             ExperimentGeometry::Proxies(_) => Vec::new(),
         };
         let decoded = match split {
-            Some(split) => exp.task.decode(&end, split)?,
+            Some(split) => self.task.decode(&end, split)?,
             None => Vec::new(),
         };
         Ok(Samples { points: end.chunks(n).map(<[f64]>::to_vec).collect(), trajectories, off_proxy, split, decoded, rotation_deviation })
     }
 
-    /// The closed-loop planner: one plan per row of raw (unnormalised) `conditions` from the
-    /// sources `x0`, with the method's sampler. Returns the plans decoded by the task (Push-T:
-    /// pixels, clipped to the workspace; Square: absolute OSC_POSE commands against each row's
-    /// current grip-site pose) and each plan's terminal off-manifold error.
-    pub fn plan(&self, conditions: &[f64], x0: Vec<f64>, solver: &Solver) -> Result<(Vec<Vec<f64>>, Vec<f64>), TrainError> {
-        let exp = &self.experiment;
-        let (n, width) = (exp.dim(), exp.training().cond_dim);
-        let rows = x0.len() / n;
-        if x0.len() != rows * n || conditions.len() != rows * width {
-            return Err(TrainError::Config {
-                key: "observation".into(),
-                value: format!("{} condition values for {rows} plans", conditions.len()),
-                reason: format!("this policy plans from {width} condition values per plan"),
-            });
-        }
-        let normalized = (width > 0).then(|| exp.task.normalize_conditions(conditions));
-        let end = exp.plan(&self.network, x0, normalized.clone(), solver, &self.device, |_, _, _| {})?;
-        let off_manifold = exp.geometry.as_dyn().distances(&end, normalized.as_deref())?;
-        Ok((exp.task.decode_observed(&end, conditions)?, off_manifold))
-    }
-
     /// Geometric metrics of `samples`.
     pub fn evaluate(&self, samples: &Samples, solver: &Solver) -> Result<Evaluation, TrainError> {
-        let exp = &self.experiment;
-        let training = exp.training();
+        let config = &self.deployed.config;
+        let state = &self.deployed.state;
+        let training = self.task.training();
         let nearest: Vec<f64> = samples
             .points
             .iter()
@@ -240,15 +197,14 @@ impl Policy {
                     .sqrt()
             })
             .collect();
-        let task = exp.task.metrics(samples)?;
+        let task = self.task.metrics(samples)?;
         Ok(Evaluation {
-            method: exp.config.experiment.method,
+            method: config.experiment.method,
             checkpoint: self.which.name().into(),
-            checkpoint_step: self.state.step,
-            checkpoint_epoch: (exp.config.train.batches == BatchOrder::Epochs)
-                .then(|| self.state.step / training.len().div_ceil(exp.config.train.batch_size)),
-            select_metric: self.state.select_metric.clone(),
-            select_value: self.state.best_metric,
+            checkpoint_step: state.step,
+            checkpoint_epoch: self.deployed.manifest.epoch,
+            select_metric: state.select_metric.clone(),
+            select_value: state.best_metric,
             samples: samples.points.len(),
             off_proxy: Summary::of(&samples.off_proxy),
             nearest_data_mean: nearest.iter().sum::<f64>() / nearest.len().max(1) as f64,

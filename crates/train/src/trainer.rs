@@ -16,6 +16,7 @@ use rand::seq::SliceRandom;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use crate::bundle::BundleFiles;
 use crate::checkpoint::{self, TrainerState, Which};
 use crate::config::{BatchOrder, ExperimentConfig, Method, Selection};
 use crate::error::TrainError;
@@ -161,6 +162,11 @@ impl BatchIndices {
         self.rows.div_ceil(self.batch)
     }
 
+    /// With epoch batches, the epoch `step` updates complete.
+    fn epoch_of(&self, step: usize) -> Option<usize> {
+        (self.order == BatchOrder::Epochs).then(|| step / self.steps_per_epoch())
+    }
+
     /// Rows in the batch of `step`.
     fn rows_at(&self, step: usize) -> usize {
         match self.order {
@@ -271,7 +277,7 @@ pub struct Trainer {
     validation: Batch,
     score_set: Option<ScoreSet>,
     indices: BatchIndices,
-    run_files: Vec<(&'static str, String)>,
+    bundle: BundleFiles,
     window: Window,
     summary: String,
     saved_at: usize,
@@ -293,7 +299,6 @@ impl Trainer {
     fn open(config: &ExperimentConfig, run_dir: &Path, device: &Device, resume: bool) -> Result<Self, TrainError> {
         let autodiff = device.clone().autodiff();
         let train_cfg = &config.train;
-        let config_toml = config.to_toml();
         std::fs::create_dir_all(run_dir).map_err(|e| TrainError::io(run_dir, e))?;
         if !resume && run_dir.join("checkpoints").exists() {
             return Err(TrainError::Checkpoint {
@@ -301,14 +306,13 @@ impl Trainer {
                 message: "already holds a run; resume it with --resume or choose another --run-dir".into(),
             });
         }
-        write_atomic(&run_dir.join("config.toml"), config_toml.as_bytes())?;
+        write_atomic(&run_dir.join("config.toml"), config.to_toml().as_bytes())?;
         let exp = Experiment::build(config, Some(run_dir))?;
-        let mut run_files = vec![("config.toml", config_toml)];
         if let Some(normalization) = exp.task.normalization() {
             let json = serde_json::to_string_pretty(normalization).unwrap_or_default();
             write_atomic(&run_dir.join(NORMALIZATION_FILE), json.as_bytes())?;
-            run_files.push((NORMALIZATION_FILE, json));
         }
+        let bundle = BundleFiles::of(config, exp.task.as_ref(), &exp.geometry, run_dir)?;
 
         let mut model = exp.init_network(&autodiff, config.experiment.seed)?;
         let mut ema = (train_cfg.ema_decay > 0.0).then(|| model.valid());
@@ -356,6 +360,11 @@ impl Trainer {
             seed: config.experiment.seed,
             epoch: None,
         };
+        if resume {
+            for which in [Which::Best, Which::Last] {
+                checkpoint::upgrade(run_dir, which, &bundle, |step| indices.epoch_of(step))?;
+            }
+        }
         let saved_at = state.step;
         Ok(Self {
             exp,
@@ -372,7 +381,7 @@ impl Trainer {
             validation,
             score_set,
             indices,
-            run_files,
+            bundle,
             window: Window::default(),
             summary: String::new(),
             saved_at,
@@ -491,16 +500,15 @@ impl Trainer {
             }
             None => velocity,
         };
-        if train_cfg.batches == BatchOrder::Epochs {
-            record.epoch = Some(self.state.step / self.indices.steps_per_epoch());
-        }
+        record.epoch = self.indices.epoch_of(self.state.step);
         self.log.record(&record)?;
         let state = &mut self.state;
         if state.best_metric.is_none_or(|best| value < best) {
             state.best_metric = Some(value);
             state.best_step = state.step;
             state.rng_word_pos = self.rng.get_word_pos().to_string();
-            checkpoint::save(&self.run_dir, Which::Best, &eval_net, None, None, state, &self.run_files)?;
+            let epoch = self.indices.epoch_of(state.step);
+            checkpoint::save(&self.run_dir, Which::Best, &eval_net, None, None, state, &self.bundle, epoch)?;
         }
         if train_cfg.patience_steps > 0 && state.step - state.best_step >= train_cfg.patience_steps {
             state.stopped_early = true;
@@ -511,7 +519,8 @@ impl Trainer {
 
     fn save_last(&mut self) -> Result<(), TrainError> {
         self.state.rng_word_pos = self.rng.get_word_pos().to_string();
-        checkpoint::save(&self.run_dir, Which::Last, self.live(), self.ema.as_ref(), Some(&self.optim), &self.state, &self.run_files)?;
+        let epoch = self.indices.epoch_of(self.state.step);
+        checkpoint::save(&self.run_dir, Which::Last, self.live(), self.ema.as_ref(), Some(&self.optim), &self.state, &self.bundle, epoch)?;
         self.saved_at = self.state.step;
         Ok(())
     }

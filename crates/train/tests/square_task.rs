@@ -4,7 +4,15 @@
 
 use std::path::Path;
 
-use msfm_train::{Experiment, ExperimentConfig, Split};
+use msfm_train::{Deployment, Experiment, ExperimentConfig, Split};
+
+/// The task's deployment, as a checkpoint would build it: from the resolved config and the
+/// training normalisation, with no data.
+fn deployment(experiment: &Experiment) -> Result<Box<dyn Deployment>, msfm_train::TrainError> {
+    let mut config = experiment.config.clone();
+    config.data = experiment.task.resolved(&config.data);
+    config.data.section().deployment(&config, experiment.task.normalization())
+}
 
 /// The sim fixture under the shared data root beside the checkout (tests run in the crate's
 /// directory, so the default root would not find it).
@@ -24,7 +32,8 @@ fn observed_anchors_decode_like_the_dataset_anchors() {
     let plans = rows.normalized.targets[..count * rows.normalized.dim].to_vec();
     let conditions = &rows.raw.conditions[..count * rows.raw.cond_dim];
     let by_dataset = task.decode(&plans, Split::Val).unwrap();
-    let by_observation = task.decode_observed(&plans, conditions).unwrap();
+    let deployed = deployment(&experiment).unwrap();
+    let by_observation = deployed.decode_observed(&plans, conditions).unwrap();
     assert_eq!(by_dataset.len(), count);
     assert_eq!(by_observation.len(), count);
     for (a, b) in by_dataset.iter().zip(&by_observation) {
@@ -34,15 +43,13 @@ fn observed_anchors_decode_like_the_dataset_anchors() {
         }
     }
     // The network sees the training normalisation of the same conditions.
-    let normalized = task.normalize_conditions(conditions);
+    let normalized = deployed.normalize_conditions(conditions);
     assert_eq!(normalized, rows.normalized.conditions[..count * rows.normalized.cond_dim]);
 
     // Without the end-effector keys there is no anchor to decode against.
     let keys = "data.obs_keys=[[\"object\", 14], [\"robot0_joint_pos\", 7]]";
     let config = ExperimentConfig::load(&path, &[fixture(), vec![keys.into()]].concat()).unwrap();
     let experiment = Experiment::build(&config, None).unwrap();
-    let rows = experiment.task.split(Split::Val).unwrap().unwrap();
-    let plans = rows.normalized.targets[..rows.normalized.dim].to_vec();
-    let err = experiment.task.decode_observed(&plans, &rows.raw.conditions[..rows.raw.cond_dim]).unwrap_err().to_string();
+    let err = deployment(&experiment).err().expect("no anchor to decode against").to_string();
     assert!(err.contains("robot0_eef_pos"), "{err}");
 }

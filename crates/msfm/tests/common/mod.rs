@@ -3,8 +3,10 @@
 
 #![allow(dead_code)] // each test binary uses its own subset
 
+use std::io::{BufRead, BufReader};
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::{Child, ChildStderr, Command, Output, Stdio};
 
 use serde_json::Value;
 
@@ -52,4 +54,25 @@ pub fn train(run: &Path, name: &str, overrides: &[&str]) -> Value {
     let out = msfm(&args);
     assert!(out.status.success(), "{}", stderr(&out));
     json(&run.join("metrics.json"))
+}
+
+/// `msfm serve` in `cwd`, and the address it printed.
+pub fn serve(cwd: &Path, args: &[&str]) -> (Child, SocketAddr, BufReader<ChildStderr>) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_msfm"))
+        .arg("serve")
+        .args(args)
+        .current_dir(cwd)
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("msfm serve starts");
+    let mut lines = BufReader::new(child.stderr.take().unwrap());
+    let mut line = String::new();
+    while lines.read_line(&mut line).unwrap() > 0 {
+        if let Some(addr) = line.split("http://").nth(1) {
+            let addr = addr.split_whitespace().next().unwrap().parse().unwrap();
+            return (child, addr, lines);
+        }
+        line.clear();
+    }
+    panic!("msfm serve printed no address: {line}");
 }

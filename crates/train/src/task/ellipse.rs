@@ -1,10 +1,10 @@
 //! The ellipse of Appendix E: an unconditioned arc, validated on its own training points, and
 //! measured by the analytic residual of the ellipse it lies on.
 
-use msfm_data::{EllipseConfig, TargetSet};
+use msfm_data::{EllipseConfig, Normalization, TargetSet};
 use msfm_geometry::ellipse_residual;
 
-use super::{PlanView, SplitRows, Task, TaskMetrics, TaskSection};
+use super::{ActionFormat, Deployment, ObservationKey, PlanView, SplitRows, Task, TaskMetrics, TaskSection};
 use crate::config::{ExperimentConfig, Split};
 use crate::error::TrainError;
 use crate::policy::Samples;
@@ -24,6 +24,35 @@ impl TaskSection for EllipseConfig {
 
     fn load(&self, _config: &ExperimentConfig) -> Result<Box<dyn Task>, TrainError> {
         Ok(Box::new(Ellipse { points: self.generate()? }))
+    }
+
+    fn deployment(&self, _config: &ExperimentConfig, _normalization: Option<&Normalization>) -> Result<Box<dyn Deployment>, TrainError> {
+        Ok(Box::new(EllipseDeployment))
+    }
+}
+
+/// The ellipse plans unconditioned points: nothing to observe, a plan is its point.
+struct EllipseDeployment;
+
+impl Deployment for EllipseDeployment {
+    fn observation(&self) -> Vec<ObservationKey> {
+        Vec::new()
+    }
+
+    fn condition(&self, _current: &[f64], _previous: Option<&[f64]>) -> Vec<f64> {
+        Vec::new()
+    }
+
+    fn normalize_conditions(&self, raw: &[f64]) -> Vec<f64> {
+        raw.to_vec()
+    }
+
+    fn decode_observed(&self, plans: &[f64], _raw_conditions: &[f64]) -> Result<Vec<Vec<f64>>, TrainError> {
+        Ok(plans.chunks(2).map(<[f64]>::to_vec).collect())
+    }
+
+    fn actions(&self) -> ActionFormat {
+        ActionFormat { width: 2, count: 1, execute: 1, layout: "a point [z1, z2] of the ellipse (z1/2)² + z2² = 1".into() }
     }
 }
 
@@ -57,10 +86,6 @@ impl Task for Ellipse {
 
     fn summary(&self) -> serde_json::Value {
         serde_json::json!({})
-    }
-
-    fn decode_observed(&self, plans: &[f64], _raw_conditions: &[f64]) -> Result<Vec<Vec<f64>>, TrainError> {
-        Ok(plans.chunks(self.points.dim).map(<[f64]>::to_vec).collect())
     }
 
     fn plan_view(&self) -> PlanView {

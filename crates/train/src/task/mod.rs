@@ -17,8 +17,9 @@ use std::sync::Arc;
 use msfm_data::{Normalization, TargetSet};
 use msfm_flow::LossWeights;
 use msfm_geometry::{AffineProxyAtlas, AtlasConfig, Geometry, ProxyGeometry, RankRule, RotationBlocks};
+use serde::Serialize;
 
-use crate::config::{ExperimentConfig, GeometrySection, ProxySection, Split, invalid};
+use crate::config::{DataSection, ExperimentConfig, GeometrySection, ProxySection, Split, invalid};
 use crate::error::TrainError;
 use crate::policy::Samples;
 
@@ -28,6 +29,10 @@ pub trait TaskSection {
     fn state_dim(&self) -> usize;
     /// Condition dimension (0: unconditioned).
     fn cond_dim(&self) -> usize;
+    /// Steps a plan spans (1: a single state).
+    fn horizon(&self) -> usize {
+        1
+    }
     /// The data root this section names, if any.
     fn root(&self) -> Option<&Path> {
         None
@@ -36,6 +41,63 @@ pub trait TaskSection {
     fn validate(&self, config: &ExperimentConfig) -> Result<(), TrainError>;
     /// Reads the data and builds the task.
     fn load(&self, config: &ExperimentConfig) -> Result<Box<dyn Task>, TrainError>;
+    /// Planning for raw observations from the config and the saved normalisation alone, with no
+    /// data: what a deployed policy runs.
+    fn deployment(&self, config: &ExperimentConfig, normalization: Option<&Normalization>) -> Result<Box<dyn Deployment>, TrainError>;
+    /// The known SO(3) blocks of the task's states, for `geometry.kind = "rotation_blocks"`.
+    fn rotation_blocks(&self) -> Result<RotationBlocks, TrainError> {
+        Err(invalid("geometry.kind", "rotation_blocks", "this task has no rotation blocks; use affine_proxies"))
+    }
+}
+
+/// One entry of the observation a client sends.
+#[derive(Clone, Debug, Serialize, PartialEq, Eq)]
+pub struct ObservationKey {
+    /// Its name (gym-pusht: `state`; robomimic: the low-dim key).
+    pub key: String,
+    /// Values it holds.
+    pub width: usize,
+}
+
+/// What each plan decodes to, for a client.
+#[derive(Clone, Debug, Serialize, PartialEq, Eq)]
+pub struct ActionFormat {
+    /// Values per action.
+    pub width: usize,
+    /// Actions per plan.
+    pub count: usize,
+    /// Actions a client executes before it plans again.
+    pub execute: usize,
+    /// What the values of one action are.
+    pub layout: String,
+}
+
+/// A task's interface to the world, with no dataset behind it: the observation a client sends,
+/// the condition the network sees, and the commands a plan decodes to. Built by
+/// [`TaskSection::deployment`] from what a checkpoint carries.
+pub trait Deployment: Send + Sync {
+    /// The observation's keys and widths, in the order [`Deployment::condition`] reads them.
+    fn observation(&self) -> Vec<ObservationKey>;
+
+    /// Whether the condition also reads the previous observation.
+    fn uses_previous(&self) -> bool {
+        false
+    }
+
+    /// The raw condition of one plan from the observation (its keys concatenated in order) and,
+    /// when [`Deployment::uses_previous`], the previous one (`None`: the first step, which
+    /// repeats the current observation).
+    fn condition(&self, current: &[f64], previous: Option<&[f64]>) -> Vec<f64>;
+
+    /// Raw conditions (`rows × cond_dim`) as the network sees them.
+    fn normalize_conditions(&self, raw: &[f64]) -> Vec<f64>;
+
+    /// Plans (normalised, one per row of `raw_conditions`) decoded to commands against the raw
+    /// conditions they were planned from.
+    fn decode_observed(&self, plans: &[f64], raw_conditions: &[f64]) -> Result<Vec<Vec<f64>>, TrainError>;
+
+    /// What the decoded commands are.
+    fn actions(&self) -> ActionFormat;
 }
 
 /// One split of a demonstration dataset: normalised rows for the flow, raw rows for scoring.
@@ -148,18 +210,11 @@ pub trait Task: Send + Sync {
     /// What `msfm inspect` shows of the data, splits and normalisation.
     fn summary(&self) -> serde_json::Value;
 
-    /// Closed loop: raw observed conditions (`rows × cond_dim`) as the network sees them.
-    fn normalize_conditions(&self, raw: &[f64]) -> Vec<f64> {
-        let mut normalized = raw.to_vec();
-        if let Some(n) = self.normalization() {
-            n.condition.apply(&mut normalized);
-        }
-        normalized
+    /// The `[data]` section with everything it left to the data filled in from the data, so a
+    /// checkpoint's config plans without the data (Square: `σ_p`).
+    fn resolved(&self, data: &DataSection) -> DataSection {
+        data.clone()
     }
-
-    /// Closed loop: plans (normalised, one per row of `raw_conditions`) decoded to commands
-    /// against the raw conditions they were planned from.
-    fn decode_observed(&self, plans: &[f64], raw_conditions: &[f64]) -> Result<Vec<Vec<f64>>, TrainError>;
 
     /// How `msfm report` draws the samples.
     fn plan_view(&self) -> PlanView;

@@ -7,8 +7,8 @@ use std::path::{Path, PathBuf};
 use msfm_data::{EpisodeSplit, MinMax, Normalization, PushtReplay, TargetSet, pusht};
 use serde::{Deserialize, Serialize};
 
-use super::{PlanView, SplitRows, Task, TaskMetrics, TaskSection, plan_mse};
-use crate::config::{ExperimentConfig, Split, nonzero};
+use super::{ActionFormat, Deployment, ObservationKey, PlanView, SplitRows, Task, TaskMetrics, TaskSection, plan_mse};
+use crate::config::{ExperimentConfig, Split, invalid, nonzero};
 use crate::error::TrainError;
 use crate::policy::Samples;
 
@@ -74,6 +74,10 @@ impl TaskSection for PushtSection {
         pusht::COND_DIM
     }
 
+    fn horizon(&self) -> usize {
+        self.horizon
+    }
+
     fn root(&self) -> Option<&Path> {
         self.root.as_deref()
     }
@@ -90,6 +94,59 @@ impl TaskSection for PushtSection {
     fn load(&self, _config: &ExperimentConfig) -> Result<Box<dyn Task>, TrainError> {
         Ok(Box::new(Pusht::load(self)?))
     }
+
+    fn deployment(&self, _config: &ExperimentConfig, normalization: Option<&Normalization>) -> Result<Box<dyn Deployment>, TrainError> {
+        let normalization = normalization
+            .ok_or_else(|| invalid("normalization", "(absent)", "a Push-T policy decodes with the normalisation it was trained under"))?;
+        Ok(Box::new(PushtDeployment { normalization: normalization.clone(), horizon: self.horizon }))
+    }
+}
+
+/// Push-T for a client: gym-pusht's state vector in, absolute pusher targets in pixels out.
+struct PushtDeployment {
+    normalization: Normalization,
+    horizon: usize,
+}
+
+impl PushtDeployment {
+    /// Normalised plans in pixels, clipped to the workspace.
+    fn pixels(&self, plans: &[f64]) -> Vec<Vec<f64>> {
+        let mut raw = plans.to_vec();
+        self.normalization.target.invert(&mut raw);
+        raw.iter_mut().for_each(|v| *v = v.clamp(0.0, WORKSPACE));
+        raw.chunks(self.horizon * pusht::ACTION_DIM).map(<[f64]>::to_vec).collect()
+    }
+}
+
+impl Deployment for PushtDeployment {
+    fn observation(&self) -> Vec<ObservationKey> {
+        vec![ObservationKey { key: "state".into(), width: pusht::STATE_DIM }]
+    }
+
+    /// `[agent x, agent y, block x, block y, block angle]` → `[p_a, p_b, cos θ, sin θ]`.
+    fn condition(&self, current: &[f64], _previous: Option<&[f64]>) -> Vec<f64> {
+        pusht::condition_of(std::array::from_fn(|k| current[k])).to_vec()
+    }
+
+    fn normalize_conditions(&self, raw: &[f64]) -> Vec<f64> {
+        let mut normalized = raw.to_vec();
+        self.normalization.condition.apply(&mut normalized);
+        normalized
+    }
+
+    fn decode_observed(&self, plans: &[f64], _raw_conditions: &[f64]) -> Result<Vec<Vec<f64>>, TrainError> {
+        Ok(self.pixels(plans))
+    }
+
+    fn actions(&self) -> ActionFormat {
+        ActionFormat {
+            width: pusht::ACTION_DIM,
+            count: self.horizon,
+            // The receding-horizon protocol of `msfm eval pusht`: execute the first, replan.
+            execute: 1,
+            layout: "absolute pusher target [x, y] in pixels, clipped to [0, 512]²".into(),
+        }
+    }
 }
 
 /// Side of the Push-T workspace in pixels: decoded targets are clipped to `[0, 512]`.
@@ -103,7 +160,7 @@ pub struct Pusht {
     test: SplitRows,
     /// Incomplete horizons dropped at episode ends, per split (train, val, test).
     dropped: [usize; 3],
-    normalization: Normalization,
+    deployment: PushtDeployment,
 }
 
 impl Pusht {
@@ -132,15 +189,8 @@ impl Pusht {
         let (val, val_dropped) = rows(&split.val, replay.horizons(&split.val, section.horizon));
         let (test, test_dropped) = rows(&split.test, replay.horizons(&split.test, section.horizon));
         let (train, train_dropped) = rows(&split.train, train);
-        Ok(Self { root, train, val, test, dropped: [train_dropped, val_dropped, test_dropped], normalization })
-    }
-
-    /// Normalised plans in pixels, clipped to the workspace.
-    fn pixels(&self, plans: &[f64]) -> Vec<Vec<f64>> {
-        let mut raw = plans.to_vec();
-        self.normalization.target.invert(&mut raw);
-        raw.iter_mut().for_each(|v| *v = v.clamp(0.0, WORKSPACE));
-        raw.chunks(self.train.raw.dim).map(<[f64]>::to_vec).collect()
+        let deployment = PushtDeployment { normalization, horizon: section.horizon };
+        Ok(Self { root, train, val, test, dropped: [train_dropped, val_dropped, test_dropped], deployment })
     }
 
     fn rows(&self, split: Split) -> &SplitRows {
@@ -166,11 +216,11 @@ impl Task for Pusht {
     }
 
     fn normalization(&self) -> Option<&Normalization> {
-        Some(&self.normalization)
+        Some(&self.deployment.normalization)
     }
 
     fn decode(&self, plans: &[f64], _split: Split) -> Result<Vec<Vec<f64>>, TrainError> {
-        Ok(self.pixels(plans))
+        Ok(self.deployment.pixels(plans))
     }
 
     fn metrics(&self, samples: &Samples) -> Result<TaskMetrics, TrainError> {
@@ -198,14 +248,10 @@ impl Task for Pusht {
             "normalization": {
                 "rule": "x̂ = 2(x − min)/(max − min) − 1 per feature, min/max over the training split; \
                          the 8 horizon steps share the pusher's x and y; cos θ and sin θ are kept as they are",
-                "target": self.normalization.target,
-                "condition": self.normalization.condition,
+                "target": self.deployment.normalization.target,
+                "condition": self.deployment.normalization.condition,
             },
         })
-    }
-
-    fn decode_observed(&self, plans: &[f64], _raw_conditions: &[f64]) -> Result<Vec<Vec<f64>>, TrainError> {
-        Ok(self.pixels(plans))
     }
 
     fn plan_view(&self) -> PlanView {

@@ -10,8 +10,8 @@ use msfm_flow::LossWeights;
 use msfm_geometry::RotationBlocks;
 use serde::{Deserialize, Serialize};
 
-use super::{ExperimentGeometry, PlanView, SplitRows, Task, TaskMetrics, TaskSection};
-use crate::config::{ExperimentConfig, GeometrySection, SampleSection, Split, invalid, nonzero, positive};
+use super::{ActionFormat, Deployment, ExperimentGeometry, ObservationKey, PlanView, SplitRows, Task, TaskMetrics, TaskSection};
+use crate::config::{DataSection, ExperimentConfig, GeometrySection, SampleSection, Split, invalid, nonzero, positive};
 use crate::error::TrainError;
 use crate::policy::{Samples, Summary};
 use crate::score::integrated_score;
@@ -66,6 +66,18 @@ impl SquareSection {
         if self.path.is_absolute() { self.path.clone() } else { self.data_root().join(&self.path) }
     }
 
+    /// Where key `name` starts within one observation, if the layout has it with `width`.
+    fn offset_of(&self, name: &str, width: usize) -> Result<usize, TrainError> {
+        let mut offset = 0;
+        for (key, w) in &self.obs_keys {
+            if key == name && *w == width {
+                return Ok(offset);
+            }
+            offset += w;
+        }
+        Err(invalid("data.obs_keys", name, &format!("planning from observations needs {name} ({width} values) in the observation")))
+    }
+
     fn check(&self, sample: &SampleSection) -> Result<(), TrainError> {
         nonzero("data.horizon", self.horizon)?;
         if let Some(sigma) = self.sigma_p {
@@ -90,6 +102,10 @@ impl TaskSection for SquareSection {
         2 * self.obs_keys.iter().map(|(_, w)| w).sum::<usize>()
     }
 
+    fn horizon(&self) -> usize {
+        self.horizon
+    }
+
     fn root(&self) -> Option<&Path> {
         self.root.as_deref()
     }
@@ -100,6 +116,107 @@ impl TaskSection for SquareSection {
 
     fn load(&self, config: &ExperimentConfig) -> Result<Box<dyn Task>, TrainError> {
         Ok(Box::new(Square::load(self, config.train.score_actions)?))
+    }
+
+    fn deployment(&self, config: &ExperimentConfig, normalization: Option<&Normalization>) -> Result<Box<dyn Deployment>, TrainError> {
+        let normalization = normalization
+            .ok_or_else(|| invalid("normalization", "(absent)", "a Square policy normalises observations as it was trained"))?;
+        let sigma_p = self.sigma_p.ok_or_else(|| {
+            invalid("data.sigma_p", "(absent)", "a deployed Square policy needs the σ_p it was trained with (checkpoints write it)")
+        })?;
+        Ok(Box::new(SquareDeployment {
+            decoder: TokenDecoder { sigma_p, actions: config.train.score_actions, dim: self.state_dim() },
+            normalization: normalization.clone(),
+            pos: self.offset_of("robot0_eef_pos", 3)?,
+            quat: self.offset_of("robot0_eef_quat", 4)?,
+            obs_keys: self.obs_keys.clone(),
+        }))
+    }
+
+    fn rotation_blocks(&self) -> Result<RotationBlocks, TrainError> {
+        Ok(RotationBlocks::tokens(self.horizon, TOKEN_DIM, ROTATION_OFFSET)?)
+    }
+}
+
+/// Decodes the leading tokens of each plan against its anchor.
+struct TokenDecoder {
+    sigma_p: f64,
+    /// Leading tokens decoded (the ones a rollout executes).
+    actions: usize,
+    /// Values per plan.
+    dim: usize,
+}
+
+impl TokenDecoder {
+    /// The leading tokens of each plan against its anchor, as absolute OSC_POSE commands
+    /// `[p, axis-angle, g]` after one final projection.
+    fn commands<'a>(&self, plans: &[f64], anchors: impl Iterator<Item = &'a Anchor>) -> Result<Vec<Vec<f64>>, TrainError> {
+        let mut decoded = Vec::new();
+        for (plan, anchor) in plans.chunks(self.dim).zip(anchors) {
+            let mut commands = Vec::with_capacity(self.actions * 7);
+            for token in plan.chunks(TOKEN_DIM).take(self.actions) {
+                commands.extend(decode_token(token, anchor, self.sigma_p)?.command());
+            }
+            decoded.push(commands);
+        }
+        Ok(decoded)
+    }
+}
+
+/// Square for a client: the low-dim observation (and the previous one) in, absolute OSC_POSE
+/// commands against the current grip-site pose out.
+struct SquareDeployment {
+    decoder: TokenDecoder,
+    normalization: Normalization,
+    obs_keys: Vec<(String, usize)>,
+    /// Where `robot0_eef_pos` and `robot0_eef_quat` start within one observation.
+    pos: usize,
+    quat: usize,
+}
+
+impl Deployment for SquareDeployment {
+    fn observation(&self) -> Vec<ObservationKey> {
+        self.obs_keys.iter().map(|(key, width)| ObservationKey { key: key.clone(), width: *width }).collect()
+    }
+
+    fn uses_previous(&self) -> bool {
+        true
+    }
+
+    /// `[o_{k−1}, o_k]`.
+    fn condition(&self, current: &[f64], previous: Option<&[f64]>) -> Vec<f64> {
+        [previous.unwrap_or(current), current].concat()
+    }
+
+    fn normalize_conditions(&self, raw: &[f64]) -> Vec<f64> {
+        let mut normalized = raw.to_vec();
+        self.normalization.condition.apply(&mut normalized);
+        normalized
+    }
+
+    /// Each plan's anchor is the grip-site pose of its current observation `o_k`, the second
+    /// half of the raw condition `[o_{k−1}, o_k]`.
+    fn decode_observed(&self, plans: &[f64], raw_conditions: &[f64]) -> Result<Vec<Vec<f64>>, TrainError> {
+        let width = 2 * self.obs_keys.iter().map(|(_, w)| w).sum::<usize>();
+        let anchors: Vec<Anchor> = raw_conditions
+            .chunks(width)
+            .map(|c| {
+                let current = &c[width / 2..];
+                site_anchor(&current[self.pos..self.pos + 3], std::array::from_fn(|k| current[self.quat + k]))
+            })
+            .collect();
+        self.decoder.commands(plans, anchors.iter())
+    }
+
+    fn actions(&self) -> ActionFormat {
+        ActionFormat {
+            width: 7,
+            count: self.decoder.actions,
+            execute: self.decoder.actions,
+            layout: "absolute world-frame OSC_POSE goal [x, y, z, rx, ry, rz, g]: grip-site position (m), axis-angle of its \
+                     orientation, gripper in [-1, 1] (+1 closes)"
+                .into(),
+        }
     }
 }
 
@@ -119,9 +236,7 @@ pub struct Square {
     train_anchors: Vec<Anchor>,
     val_anchors: Vec<Anchor>,
     normalization: Normalization,
-    sigma_p: f64,
-    /// Leading tokens decoded and scored (the ones a rollout executes).
-    actions: usize,
+    decoder: TokenDecoder,
 }
 
 impl Square {
@@ -152,7 +267,8 @@ impl Square {
         };
         let (val, val_anchors) = rows(val.len(), robomimic::token_samples(&val, section.horizon, sigma_p));
         let (train, train_anchors) = rows(train.len(), train_samples);
-        Ok(Self { section: section.clone(), train, val, train_anchors, val_anchors, normalization, sigma_p, actions })
+        let decoder = TokenDecoder { sigma_p, actions, dim: section.state_dim() };
+        Ok(Self { section: section.clone(), train, val, train_anchors, val_anchors, normalization, decoder })
     }
 
     fn rows(&self, split: Split) -> Result<(&SplitRows, &[Anchor]), TrainError> {
@@ -161,32 +277,6 @@ impl Square {
             Split::Val => Ok((&self.val, &self.val_anchors)),
             Split::Test => Err(invalid("split", "test", "this dataset has no test partition; use val")),
         }
-    }
-
-    /// The leading tokens of each plan against its anchor, as absolute OSC_POSE commands
-    /// `[p, axis-angle, g]` after one final projection.
-    fn commands<'a>(&self, plans: &[f64], anchors: impl Iterator<Item = &'a Anchor>) -> Result<Vec<Vec<f64>>, TrainError> {
-        let mut decoded = Vec::new();
-        for (plan, anchor) in plans.chunks(self.train.raw.dim).zip(anchors) {
-            let mut commands = Vec::with_capacity(self.actions * 7);
-            for token in plan.chunks(TOKEN_DIM).take(self.actions) {
-                commands.extend(decode_token(token, anchor, self.sigma_p)?.command());
-            }
-            decoded.push(commands);
-        }
-        Ok(decoded)
-    }
-
-    /// Where key `name` starts within one observation, if the layout has it with `width`.
-    fn offset_of(&self, name: &str, width: usize) -> Result<usize, TrainError> {
-        let mut offset = 0;
-        for (key, w) in &self.section.obs_keys {
-            if key == name && *w == width {
-                return Ok(offset);
-            }
-            offset += w;
-        }
-        Err(invalid("data.obs_keys", name, &format!("planning from observations needs {name} ({width} values) in the observation")))
     }
 }
 
@@ -209,9 +299,7 @@ impl Task for Square {
 
     fn geometry(&self, section: &GeometrySection, _cache_dir: Option<&Path>) -> Result<(ExperimentGeometry, f64), TrainError> {
         match section {
-            GeometrySection::RotationBlocks(_) => {
-                Ok((ExperimentGeometry::Rotations(RotationBlocks::tokens(self.section.horizon, TOKEN_DIM, ROTATION_OFFSET)?), 0.0))
-            }
+            GeometrySection::RotationBlocks(_) => Ok((ExperimentGeometry::Rotations(self.section.rotation_blocks()?), 0.0)),
             GeometrySection::AffineProxies(_) => {
                 Err(invalid("geometry.kind", "affine_proxies", "square tokens lie on known SO(3) blocks; use rotation_blocks"))
             }
@@ -225,19 +313,19 @@ impl Task for Square {
     }
 
     fn decode(&self, plans: &[f64], split: Split) -> Result<Vec<Vec<f64>>, TrainError> {
-        self.commands(plans, self.rows(split)?.1.iter())
+        self.decoder.commands(plans, self.rows(split)?.1.iter())
     }
 
     fn metrics(&self, samples: &Samples) -> Result<TaskMetrics, TrainError> {
         let Some(split) = samples.split else { return Ok(TaskMetrics::default()) };
         let plans: Vec<f64> = samples.points.concat();
         let rows: Vec<usize> = (0..samples.points.len()).collect();
-        let score = integrated_score(&plans, &self.rows(split)?.0.raw, &rows, self.actions)?;
+        let score = integrated_score(&plans, &self.rows(split)?.0.raw, &rows, self.decoder.actions)?;
         Ok(TaskMetrics { integrated_score: Some(score), ..TaskMetrics::default() })
     }
 
     fn score(&self, plans: &[f64], truth: &TargetSet, rows: &[usize]) -> Result<f64, TrainError> {
-        integrated_score(plans, truth, rows, self.actions)
+        integrated_score(plans, truth, rows, self.decoder.actions)
     }
 
     fn summary(&self) -> serde_json::Value {
@@ -261,7 +349,7 @@ impl Task for Square {
             "splits": {"train": split(&self.train), "val": split(&self.val)},
             "file": self.section.file().display().to_string(),
             "sigma_p": {
-                "value": self.sigma_p,
+                "value": self.decoder.sigma_p,
                 "source": if self.section.sigma_p.is_some() { "data.sigma_p" } else {
                     "training rule: RMS over valid training tokens and axes of R_aᵀ(p_h − p_a)"
                 },
@@ -280,19 +368,11 @@ impl Task for Square {
         })
     }
 
-    /// Each plan's anchor is the grip-site pose of its current observation `o_k`, the second
-    /// half of the raw condition `[o_{k−1}, o_k]`.
-    fn decode_observed(&self, plans: &[f64], raw_conditions: &[f64]) -> Result<Vec<Vec<f64>>, TrainError> {
-        let (pos, quat) = (self.offset_of("robot0_eef_pos", 3)?, self.offset_of("robot0_eef_quat", 4)?);
-        let width = self.train.raw.cond_dim;
-        let anchors: Vec<Anchor> = raw_conditions
-            .chunks(width)
-            .map(|c| {
-                let current = &c[width / 2..];
-                site_anchor(&current[pos..pos + 3], std::array::from_fn(|k| current[quat + k]))
-            })
-            .collect();
-        self.commands(plans, anchors.iter())
+    fn resolved(&self, data: &DataSection) -> DataSection {
+        match data {
+            DataSection::Square(section) => DataSection::Square(SquareSection { sigma_p: Some(self.decoder.sigma_p), ..section.clone() }),
+            other => other.clone(),
+        }
     }
 
     fn plan_view(&self) -> PlanView {

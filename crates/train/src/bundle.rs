@@ -1,0 +1,350 @@
+//! Self-contained policies. A bundle is a directory with everything planning needs and no
+//! training data: the resolved config (the network spelled out field by field, data-derived
+//! constants such as Square's `σ_p` filled in), the evaluation weights, the normalisation, the
+//! proxy atlas and the trainer state, under `manifest.json`, which names the format version
+//! and the size and SHA-256 of every file. Every checkpoint directory is a bundle;
+//! [`export_bundle`] copies one out of a run.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use burn::module::Module;
+use burn::tensor::Device;
+use msfm_data::Normalization;
+use msfm_flow::{ContractionSchedule, Solver, StepRule};
+use msfm_geometry::{AffineProxyAtlas, ProxyGeometry};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::checkpoint::TrainerState;
+use crate::config::{ExperimentConfig, GeometrySection};
+use crate::error::TrainError;
+use crate::experiment::{Flow, Prior, init_network};
+use crate::metrics::{read_json, write_atomic};
+use crate::network::VelocityNet;
+use crate::task::{ATLAS_CACHE, Deployment, ExperimentGeometry, Task};
+use crate::trainer::NORMALIZATION_FILE;
+
+/// The bundle layout this msfm writes and reads.
+pub const BUNDLE_FORMAT: &str = "msfm-policy/1";
+/// The manifest's file name.
+pub const MANIFEST_FILE: &str = "manifest.json";
+/// The resolved config's file name.
+pub const CONFIG_FILE: &str = "config.toml";
+/// The trainer state's file name.
+pub const STATE_FILE: &str = "state.json";
+
+/// Size and SHA-256 of one file of a bundle.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Eq)]
+pub struct FileDigest {
+    /// Length in bytes.
+    pub bytes: u64,
+    /// Lowercase hex SHA-256 of the contents.
+    pub sha256: String,
+}
+
+impl FileDigest {
+    fn of(bytes: &[u8]) -> Self {
+        Self { bytes: bytes.len() as u64, sha256: hex(&Sha256::digest(bytes)) }
+    }
+}
+
+/// `manifest.json`: what a bundle holds and how to check it.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    /// [`BUNDLE_FORMAT`].
+    pub format: String,
+    /// The msfm version that wrote it.
+    pub msfm_version: String,
+    /// The file of evaluation weights (the EMA when the run keeps one).
+    pub weights: String,
+    /// Training step of those weights.
+    pub step: usize,
+    /// With epoch batches: the epoch that step completes.
+    pub epoch: Option<usize>,
+    /// Every file planning reads, by name.
+    pub files: BTreeMap<String, FileDigest>,
+}
+
+impl Manifest {
+    /// Digests `names` (files of `dir`) into a manifest for the `weights` file.
+    fn of(dir: &Path, weights: &str, step: usize, epoch: Option<usize>, names: &[&str]) -> Result<Self, TrainError> {
+        let mut files = BTreeMap::new();
+        for name in names {
+            let path = dir.join(name);
+            let bytes = std::fs::read(&path).map_err(|e| TrainError::io(&path, e))?;
+            files.insert((*name).to_string(), FileDigest::of(&bytes));
+        }
+        Ok(Self {
+            format: BUNDLE_FORMAT.into(),
+            msfm_version: env!("CARGO_PKG_VERSION").into(),
+            weights: weights.into(),
+            step,
+            epoch,
+            files,
+        })
+    }
+
+    /// One SHA-256 over every file's name and digest: the identity of the policy.
+    pub fn fingerprint(&self) -> String {
+        let mut hasher = Sha256::new();
+        for (name, digest) in &self.files {
+            hasher.update(format!("{name} {} {}\n", digest.bytes, digest.sha256));
+        }
+        hex(&hasher.finalize())
+    }
+
+    /// Reads `dir/manifest.json` and checks its format and every file it lists; errors name the
+    /// file at fault.
+    pub fn verify(dir: &Path) -> Result<Self, TrainError> {
+        let path = dir.join(MANIFEST_FILE);
+        if !path.exists() {
+            return Err(TrainError::Checkpoint {
+                path,
+                message: "no manifest: not a policy bundle (checkpoints of msfm before 0.1 have none; `msfm train --resume` rewrites them)"
+                    .into(),
+            });
+        }
+        let manifest: Self = read_json(&path)?;
+        if manifest.format != BUNDLE_FORMAT {
+            return Err(TrainError::Checkpoint {
+                path,
+                message: format!("format = {:?}: this msfm reads {BUNDLE_FORMAT:?}", manifest.format),
+            });
+        }
+        for required in [CONFIG_FILE, STATE_FILE, manifest.weights.as_str()] {
+            if !manifest.files.contains_key(required) {
+                return Err(TrainError::Checkpoint { path: path.clone(), message: format!("files does not list {required}") });
+            }
+        }
+        for (name, expected) in &manifest.files {
+            let file = dir.join(name);
+            let bytes = std::fs::read(&file).map_err(|e| TrainError::io(&file, e))?;
+            let found = FileDigest::of(&bytes);
+            if &found != expected {
+                return Err(TrainError::Checkpoint {
+                    path: file,
+                    message: format!(
+                        "content fingerprint mismatch: the manifest says {} bytes with SHA-256 {}, the file has {} bytes with {}",
+                        expected.bytes, expected.sha256, found.bytes, found.sha256
+                    ),
+                });
+            }
+        }
+        Ok(manifest)
+    }
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// The files a bundle holds beside its weights and state, made once per run: the config with
+/// every data-derived value resolved and the network expanded, the normalisation, the atlas.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct BundleFiles {
+    /// (file name, contents).
+    pub files: Vec<(&'static str, Vec<u8>)>,
+}
+
+impl BundleFiles {
+    /// The bundle files of a run of `config` on `task` with `geometry`; the atlas bytes are the
+    /// run directory's cache file.
+    pub fn of(config: &ExperimentConfig, task: &dyn Task, geometry: &ExperimentGeometry, run_dir: &Path) -> Result<Self, TrainError> {
+        let mut resolved = config.clone();
+        resolved.data = task.resolved(&config.data);
+        resolved.model = config.model.expanded(config.data.state_dim(), config.data.cond_dim())?;
+        let mut files = vec![(CONFIG_FILE, resolved.to_toml().into_bytes())];
+        if let Some(normalization) = task.normalization() {
+            files.push((NORMALIZATION_FILE, serde_json::to_string_pretty(normalization).unwrap_or_default().into_bytes()));
+        }
+        if let ExperimentGeometry::Proxies(_) = geometry {
+            let path = run_dir.join(ATLAS_CACHE);
+            files.push((ATLAS_CACHE, std::fs::read(&path).map_err(|e| TrainError::io(&path, e))?));
+        }
+        Ok(Self { files })
+    }
+
+    /// Writes the files into `dir` and the manifest over them, `weights` and the state.
+    pub fn write(&self, dir: &Path, weights: &str, step: usize, epoch: Option<usize>) -> Result<(), TrainError> {
+        for (name, contents) in &self.files {
+            std::fs::write(dir.join(name), contents).map_err(|e| TrainError::io(dir.join(name), e))?;
+        }
+        let names: Vec<&str> = self.files.iter().map(|(n, _)| *n).chain([STATE_FILE, weights]).collect();
+        let manifest = Manifest::of(dir, weights, step, epoch, &names)?;
+        let text = serde_json::to_string_pretty(&manifest).unwrap_or_default();
+        std::fs::write(dir.join(MANIFEST_FILE), text).map_err(|e| TrainError::io(dir.join(MANIFEST_FILE), e))
+    }
+}
+
+/// A policy loaded from a bundle alone: plans for raw observations with no data at hand.
+pub struct Deployed {
+    /// The resolved config the bundle carries.
+    pub config: ExperimentConfig,
+    /// The manifest it was checked against.
+    pub manifest: Manifest,
+    /// The trainer state at the saved step (selection metric and value).
+    pub state: TrainerState,
+    /// MSFM's geometry (FM is measured against it too).
+    pub geometry: ExperimentGeometry,
+    /// `p₀`.
+    pub prior: Prior,
+    /// `α`, `q⊥`.
+    pub schedule: ContractionSchedule,
+    /// Observations in, commands out.
+    pub deployment: Box<dyn Deployment>,
+    /// The normalisation it was trained under, for demonstration data.
+    pub normalization: Option<Normalization>,
+    network: VelocityNet,
+    device: Device,
+}
+
+impl Deployed {
+    /// Loads the bundle in `dir` (a checkpoint directory or an exported bundle) onto `device`,
+    /// after checking its manifest.
+    pub fn open(dir: &Path, device: &Device) -> Result<Self, TrainError> {
+        let manifest = Manifest::verify(dir)?;
+        let config = ExperimentConfig::load_resolved(&dir.join(CONFIG_FILE))?;
+        let state: TrainerState = read_json(&dir.join(STATE_FILE))?;
+        let normalization: Option<Normalization> =
+            if manifest.files.contains_key(NORMALIZATION_FILE) { Some(read_json(&dir.join(NORMALIZATION_FILE))?) } else { None };
+        let section = config.data.section();
+        let deployment = section.deployment(&config, normalization.as_ref())?;
+        let geometry = match &config.geometry {
+            GeometrySection::AffineProxies(proxies) => {
+                let path = dir.join(ATLAS_CACHE);
+                if !manifest.files.contains_key(ATLAS_CACHE) {
+                    return Err(TrainError::Checkpoint { path, message: "affine-proxy geometry, but the manifest lists no atlas".into() });
+                }
+                let bytes = std::fs::read(&path).map_err(|e| TrainError::io(&path, e))?;
+                let (atlas, _) = AffineProxyAtlas::from_bytes(&bytes, &path)?;
+                if atlas.dim() != config.data.state_dim() || atlas.cond_dim() != config.data.cond_dim() {
+                    return Err(TrainError::Checkpoint {
+                        path,
+                        message: format!(
+                            "atlas of {}-d states and {}-d conditions for a config of {} and {}",
+                            atlas.dim(),
+                            atlas.cond_dim(),
+                            config.data.state_dim(),
+                            config.data.cond_dim()
+                        ),
+                    });
+                }
+                ExperimentGeometry::Proxies(ProxyGeometry { atlas: Arc::new(atlas), selector: proxies.selector })
+            }
+            GeometrySection::RotationBlocks(_) => ExperimentGeometry::Rotations(section.rotation_blocks()?),
+        };
+        let weights = dir.join(&manifest.weights);
+        let template = init_network(&config, device, config.experiment.seed)?;
+        let network =
+            template.try_load_file(&weights).map_err(|e| TrainError::Checkpoint { path: weights.clone(), message: format!("{e:?}") })?;
+        let schedule = ContractionSchedule::new(config.schedule.alpha0, config.schedule.beta)?;
+        Ok(Self {
+            prior: Prior::of(&config),
+            config,
+            manifest,
+            state,
+            geometry,
+            schedule,
+            deployment,
+            normalization,
+            network,
+            device: device.clone(),
+        })
+    }
+
+    /// State dimension `n`.
+    pub fn dim(&self) -> usize {
+        self.config.data.state_dim()
+    }
+
+    /// Condition values per plan (0: unconditioned).
+    pub fn cond_dim(&self) -> usize {
+        self.config.data.cond_dim()
+    }
+
+    /// The solver the method prescribes: MSFM in log time to `1 − δ`, FM uniformly in `t`.
+    pub fn solver(&self, steps: usize, rule: StepRule, delta: f64) -> Result<Solver, TrainError> {
+        Ok(Solver::new(rule, steps, self.config.experiment.method.time_grid(delta))?)
+    }
+
+    /// The config's own sampler (`[sample]`).
+    pub fn default_solver(&self) -> Result<Solver, TrainError> {
+        let s = &self.config.sample;
+        self.solver(s.steps, s.method, s.delta)
+    }
+
+    /// Integrates plans from the sources `x0`, each row with its normalised condition;
+    /// `observe` sees every solver state.
+    pub fn integrate(
+        &self,
+        x0: Vec<f64>,
+        conditions: Option<Vec<f64>>,
+        solver: &Solver,
+        observe: impl FnMut(usize, f64, &[f64]),
+    ) -> Result<Vec<f64>, TrainError> {
+        let flow =
+            Flow { config: &self.config, network: &self.network, geometry: &self.geometry, schedule: self.schedule, device: &self.device };
+        flow.integrate(x0, conditions, solver, observe)
+    }
+
+    /// The closed-loop planner: one plan per row of raw (unnormalised) `conditions` from the
+    /// sources `x0`. Returns the plans decoded by the task (Push-T: pixels, clipped to the
+    /// workspace; Square: absolute OSC_POSE commands against each row's current grip-site
+    /// pose) and each plan's terminal off-manifold error (the off-proxy error, or the
+    /// rotation blocks' largest pre-projection deviation).
+    pub fn plan(&self, conditions: &[f64], x0: Vec<f64>, solver: &Solver) -> Result<(Vec<Vec<f64>>, Vec<f64>), TrainError> {
+        let (n, width) = (self.dim(), self.cond_dim());
+        let rows = x0.len() / n;
+        if x0.len() != rows * n || conditions.len() != rows * width {
+            return Err(TrainError::Config {
+                key: "observation".into(),
+                value: format!("{} condition values for {rows} plans", conditions.len()),
+                reason: format!("this policy plans from {width} condition values per plan"),
+            });
+        }
+        let normalized = (width > 0).then(|| self.deployment.normalize_conditions(conditions));
+        let end = self.integrate(x0, normalized.clone(), solver, |_, _, _| {})?;
+        let off_manifold = self.geometry.as_dyn().distances(&end, normalized.as_deref())?;
+        Ok((self.deployment.decode_observed(&end, conditions)?, off_manifold))
+    }
+}
+
+/// What [`export_bundle`] wrote.
+#[derive(Clone, Debug, Serialize)]
+pub struct ExportedBundle {
+    /// The bundle directory.
+    pub dir: PathBuf,
+    /// Its manifest's fingerprint.
+    pub fingerprint: String,
+    /// The files it holds, with their sizes.
+    pub files: BTreeMap<String, u64>,
+}
+
+/// Copies the bundle in the checkpoint directory `checkpoint` (only the files its manifest
+/// lists, after checking them) to `out`, written under a temporary name and renamed into place.
+pub fn export_bundle(checkpoint: &Path, out: &Path) -> Result<ExportedBundle, TrainError> {
+    let manifest = Manifest::verify(checkpoint)?;
+    if out.exists() {
+        return Err(TrainError::Io { path: out.to_path_buf(), message: "already exists; choose another --out or remove it".into() });
+    }
+    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = out.with_file_name(format!(".{name}.tmp"));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
+    for file in manifest.files.keys() {
+        std::fs::copy(checkpoint.join(file), tmp.join(file)).map_err(|e| TrainError::io(checkpoint.join(file), e))?;
+    }
+    let text = serde_json::to_string_pretty(&manifest).unwrap_or_default();
+    write_atomic(&tmp.join(MANIFEST_FILE), text.as_bytes())?;
+    std::fs::rename(&tmp, out).map_err(|e| TrainError::io(out, e))?;
+    Ok(ExportedBundle {
+        dir: out.to_path_buf(),
+        fingerprint: manifest.fingerprint(),
+        files: manifest.files.iter().map(|(n, d)| (n.clone(), d.bytes)).collect(),
+    })
+}
