@@ -241,6 +241,10 @@ enum Command {
         /// Serve: requests in all.
         #[arg(long, default_value_t = 1000)]
         requests: usize,
+        /// Serve: the `/act` body every request sends (default: a unit vector per observation
+        /// key; a real observation measures what a deployment sees).
+        #[arg(long)]
+        body: Option<PathBuf>,
     },
 }
 
@@ -428,9 +432,9 @@ fn run(cli: Cli) -> Result<()> {
             bench_unet::run(reps, only)
         }
         Command::Bench { target: BenchTarget::Sim, reps, .. } => sim::bench(reps),
-        Command::Bench { target: BenchTarget::Serve, run, clients, requests, device: kind, .. } => {
+        Command::Bench { target: BenchTarget::Serve, run, clients, requests, body, device: kind, .. } => {
             let run = run.context("bench serve needs --run <RUN_DIR>")?;
-            serve::bench(&existing_dir(&run, Which::Best), clients, requests, &device(kind)?)
+            serve::bench(&existing_dir(&run, Which::Best), clients, requests, body.as_deref(), &device(kind)?)
         }
         Command::Serve { run, checkpoint, bundle, addr, token, max_batch, device: kind } => {
             let dir = match (bundle, run) {

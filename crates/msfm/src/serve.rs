@@ -2,7 +2,7 @@
 
 use std::path::Path;
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 use msfm_serve::{ServeOptions, Server, load, probe_body, shutdown_signal};
 use msfm_train::Deployed;
@@ -29,15 +29,19 @@ pub fn run(dir: &Path, options: &ServeOptions, device: &Device) -> Result<()> {
     })
 }
 
-/// Serves the bundle in `dir` on a free loopback port and loads it: one client alone (the
-/// baseline), then `clients` concurrent ones, `requests` each run; prints JSON.
-pub fn bench(dir: &Path, clients: usize, requests: usize, device: &Device) -> Result<()> {
+/// Serves the bundle in `dir` on a free loopback port and loads it with `body` (or a probe):
+/// one client alone (the baseline), then `clients` concurrent ones, `requests` each run; prints
+/// JSON.
+pub fn bench(dir: &Path, clients: usize, requests: usize, body: Option<&Path>, device: &Device) -> Result<()> {
     if clients == 0 || requests == 0 {
         bail!("--clients and --requests must be at least 1");
     }
     let policy = Deployed::open(dir, device)?;
     let solver = policy.default_solver()?;
-    let body = probe_body(&policy.deployment.observation());
+    let body = match body {
+        Some(path) => std::fs::read(path).with_context(|| format!("--body {}", path.display()))?,
+        None => probe_body(&policy.deployment.observation()),
+    };
     let options = ServeOptions { addr: ([127, 0, 0, 1], 0).into(), ..Default::default() };
     runtime()?.block_on(async {
         let server = Server::bind(policy, solver, &dir.display().to_string(), &options).await?;
@@ -47,11 +51,12 @@ pub fn bench(dir: &Path, clients: usize, requests: usize, device: &Device) -> Re
             let _ = stopped.await;
         }));
         let alone = load(addr, 1, requests, body.clone(), None).await;
-        let together = load(addr, clients, requests, body, None).await;
+        let together = load(addr, clients, requests, body.clone(), None).await;
         let _ = stop.send(());
         let _ = serving.await;
         let report = serde_json::json!({
             "policy": dir.display().to_string(),
+            "body": String::from_utf8_lossy(&body),
             "one_client": alone,
             "concurrent": together,
             "throughput_ratio": together.requests_per_second / alone.requests_per_second,

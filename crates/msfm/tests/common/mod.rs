@@ -74,5 +74,7 @@ pub fn serve(cwd: &Path, args: &[&str]) -> (Child, SocketAddr, BufReader<ChildSt
         }
         line.clear();
     }
-    panic!("msfm serve printed no address: {line}");
+    let _ = child.kill();
+    let status = child.wait();
+    panic!("msfm serve printed no address ({status:?})");
 }
