@@ -69,9 +69,17 @@ pub struct Manifest {
 }
 
 impl Manifest {
-    /// Digests `names` (files of `dir`) into a manifest for the `weights` file.
-    fn of(dir: &Path, weights: &str, step: usize, epoch: Option<usize>, names: &[&str]) -> Result<Self, TrainError> {
-        let mut files = BTreeMap::new();
+    /// A manifest for the `weights` file over the `known` digests and those of `names` (files
+    /// of `dir`, read and digested here).
+    fn of(
+        dir: &Path,
+        weights: &str,
+        step: usize,
+        epoch: Option<usize>,
+        known: BTreeMap<String, FileDigest>,
+        names: &[&str],
+    ) -> Result<Self, TrainError> {
+        let mut files = known;
         for name in names {
             let path = dir.join(name);
             let bytes = std::fs::read(&path).map_err(|e| TrainError::io(&path, e))?;
@@ -143,10 +151,12 @@ fn hex(bytes: &[u8]) -> String {
 
 /// The files a bundle holds beside its weights and state, made once per run: the config with
 /// every data-derived value resolved and the network expanded, the normalisation, the atlas.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug)]
 pub(crate) struct BundleFiles {
     /// (file name, contents).
     pub files: Vec<(&'static str, Vec<u8>)>,
+    /// Their digests, computed once: the atlas alone is megabytes, and every save lists it.
+    digests: BTreeMap<String, FileDigest>,
 }
 
 impl BundleFiles {
@@ -164,7 +174,8 @@ impl BundleFiles {
             let path = run_dir.join(ATLAS_CACHE);
             files.push((ATLAS_CACHE, std::fs::read(&path).map_err(|e| TrainError::io(&path, e))?));
         }
-        Ok(Self { files })
+        let digests = files.iter().map(|(name, bytes)| ((*name).to_string(), FileDigest::of(bytes))).collect();
+        Ok(Self { files, digests })
     }
 
     /// Writes the files into `dir` and the manifest over them, `weights` and the state.
@@ -172,8 +183,7 @@ impl BundleFiles {
         for (name, contents) in &self.files {
             std::fs::write(dir.join(name), contents).map_err(|e| TrainError::io(dir.join(name), e))?;
         }
-        let names: Vec<&str> = self.files.iter().map(|(n, _)| *n).chain([STATE_FILE, weights]).collect();
-        let manifest = Manifest::of(dir, weights, step, epoch, &names)?;
+        let manifest = Manifest::of(dir, weights, step, epoch, self.digests.clone(), &[STATE_FILE, weights])?;
         let text = serde_json::to_string_pretty(&manifest).unwrap_or_default();
         std::fs::write(dir.join(MANIFEST_FILE), text).map_err(|e| TrainError::io(dir.join(MANIFEST_FILE), e))
     }
