@@ -18,72 +18,16 @@ import math
 import os
 import sys
 import time
-import urllib.error
-import urllib.request
 
 import gymnasium as gym
 import gym_pusht  # noqa: F401  (registers gym_pusht/PushT-v0)
 import numpy as np
 
-NOISE_SEED_SALT = 0x9E3B_C10C_ED10_0B5E
-MASK64 = (1 << 64) - 1
+from msfm_client import Server, new_record, parse_range, plan_seed, write_results
+
 INNER = (7.0, 504.0)
 SUCCESS_REWARD = 0.95
 INIT_KEYS = {"legacy": "init_legacy_randomstate", "gym0.1.8": "init_gym_pusht_0.1.8"}
-
-
-def plan_seed(episode_seed, step):
-    """msfm_eval::plan_seed: the seed of episode `episode_seed`'s plan after `step` actions."""
-    return NOISE_SEED_SALT ^ (((episode_seed << 32) | step) & MASK64)
-
-
-def parse_range(text):
-    a, sep, b = text.partition("..")
-    try:
-        start, end = (int(a), int(b)) if sep else (int(a), int(a) + 1)
-    except ValueError:
-        raise SystemExit(f"--seeds {text!r}: expected a..b (end excluded) or one number")
-    if end <= start:
-        raise SystemExit(f"--seeds {text!r}: empty range")
-    return range(start, end)
-
-
-class Server:
-    def __init__(self, url, token):
-        self.url = url.rstrip("/")
-        self.headers = {"Content-Type": "application/json"}
-        if token:
-            self.headers["Authorization"] = f"Bearer {token}"
-
-    def call(self, method, path, body=None):
-        data = None if body is None else json.dumps(body).encode()
-        request = urllib.request.Request(self.url + path, data=data, method=method, headers=self.headers)
-        try:
-            with urllib.request.urlopen(request, timeout=600) as response:
-                return json.loads(response.read())
-        except urllib.error.HTTPError as e:
-            detail = e.read().decode(errors="replace")
-            raise SystemExit(f"{method} {self.url}{path}: HTTP {e.code}: {detail}")
-        except urllib.error.URLError as e:
-            raise SystemExit(f"{method} {self.url}{path}: {e.reason}")
-
-
-def summary(values):
-    if not values:
-        return {"mean": None, "median": None, "max": None}
-    ordered = sorted(values)
-    n = len(ordered)
-    median = ordered[n // 2] if n % 2 else 0.5 * (ordered[n // 2 - 1] + ordered[n // 2])
-    return {"mean": sum(ordered) / n, "median": median, "max": ordered[-1]}
-
-
-def wilson(k, n, z=1.959963984540054):
-    if n == 0:
-        return [0.0, 1.0]
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return [max(0.0, centre - half), min(1.0, centre + half)]
 
 
 class Episode:
@@ -105,11 +49,8 @@ class Episode:
         angle = abs((state[4] - pose[4] + math.pi) % (2 * math.pi) - math.pi)
         if error > 1e-6 or angle > 1e-9:
             raise SystemExit(f"seed {self.seed}: gym-pusht starts at {state}, the protocol says {pose}")
-        self.record = {
-            "seed": self.seed, "success": False, "steps_to_success": None, "steps": 0, "max_reward": 0.0,
-            "max_coverage": 0.0, "final_coverage": self.env._get_coverage(), "off_proxy": None,
-            "off_proxy_per_plan": [], "init_state": list(pose), "actions": [], "disturbances": [],
-        }
+        self.record = new_record(self.seed, pose, self.env._get_coverage())
+        self.record["max_coverage"] = 0.0
         self.done = False
 
     def state(self):
@@ -144,13 +85,6 @@ class Episode:
         if r["max_reward"] >= SUCCESS_REWARD and r["steps_to_success"] is None:
             r["steps_to_success"] = r["steps"]
         self.done = bool(terminated)
-
-
-def write_atomic(path, text):
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 def main():
@@ -201,31 +135,13 @@ def main():
             e.act(plan["actions"][0], plan["off_manifold"])
     seconds = time.monotonic() - start
 
-    records = []
-    for e in episodes:
-        r = e.record
-        r["success"] = r["steps_to_success"] is not None
-        r["off_proxy"] = summary(r["off_proxy_per_plan"])
-        records.append(r)
     name = f"gympusht-{args.init}-{'disturbed' if args.disturb else 'nominal'}-{args.checkpoint}"
-    out = os.path.join(args.run, "eval")
-    os.makedirs(out, exist_ok=True)
-    episodes_file = os.path.join(out, name + ".jsonl")
-    write_atomic(episodes_file, "".join(json.dumps(r) + "\n" for r in records))
-    n, k = len(records), sum(r["success"] for r in records)
-    mean = lambda key: sum(r[key] for r in records) / n  # noqa: E731
-    totals = {
+    totals = write_results(args.run, name, [e.record for e in episodes], {
         "run": args.run, "method": info["method"], "checkpoint": args.checkpoint, "init": args.init,
-        "disturbed": args.disturb, "episodes": n, "max_steps": max_steps,
-        "success": {"count": k, "rate": k / n, "wilson95": wilson(k, n)},
-        "mean_max_reward": mean("max_reward"), "mean_final_coverage": mean("final_coverage"),
-        "mean_max_coverage": mean("max_coverage"),
-        "steps_to_success": summary([r["steps_to_success"] for r in records if r["success"]]),
-        "off_proxy_per_plan": summary([v for r in records for v in r["off_proxy_per_plan"]]),
+        "disturbed": args.disturb, "max_steps": max_steps,
         "sampler": {"steps": info["solver"]["steps"], "method": info["solver"]["rule"], "grid": info["solver"]["grid"]},
-        "plans": plans, "seconds": seconds, "planning_seconds": planning, "episodes_file": episodes_file,
-    }
-    write_atomic(os.path.join(out, name + ".json"), json.dumps(totals, indent=1))
+        "plans": plans, "seconds": seconds, "planning_seconds": planning,
+    })
     print(json.dumps(totals, indent=1))
 
 

@@ -1,16 +1,35 @@
 #!/usr/bin/env bash
-# Makes clients/.venv with the pinned simulator clients' requirements. Idempotent: a venv whose
-# requirements stamp matches is kept.
+# Makes one venv per simulator client, clients/.venv/<name>, from the pinned
+# clients/requirements/<name>.txt (gym-pusht and robosuite need different numpy majors, so they
+# cannot share one). Every file is a complete pip freeze, installed with --no-deps so that
+# nothing is resolved. Idempotent: a venv whose requirements stamp matches is kept.
+# `setup.sh pusht` or `setup.sh robosuite` makes only that one.
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
-venv="${MSFM_CLIENT_VENV:-$here/.venv}"
-stamp="$venv/.requirements.sha256"
-want="$(sha256sum "$here/requirements.txt" | cut -d' ' -f1)"
-if [[ -f "$stamp" && "$(cat "$stamp")" == "$want" ]]; then
-  echo "clients: $venv is up to date"
-  exit 0
+venvs="${MSFM_CLIENT_VENVS:-$here/.venv}"
+names=("$@")
+if [[ ${#names[@]} -eq 0 ]]; then
+  names=()
+  for file in "$here"/requirements/*.txt; do
+    names+=("$(basename "$file" .txt)")
+  done
 fi
-python3 -m venv "$venv"
-"$venv/bin/pip" install --quiet --disable-pip-version-check -r "$here/requirements.txt"
-echo "$want" > "$stamp"
-echo "clients: made $venv"
+for name in "${names[@]}"; do
+  requirements="$here/requirements/$name.txt"
+  if [[ ! -f "$requirements" ]]; then
+    echo "clients: no $requirements (clients are: $(ls "$here/requirements" | sed 's/\.txt$//' | tr '\n' ' '))" >&2
+    exit 2
+  fi
+  venv="$venvs/$name"
+  stamp="$venv/.requirements.sha256"
+  want="$(sha256sum "$requirements" | cut -d' ' -f1)"
+  if [[ -f "$stamp" && "$(cat "$stamp")" == "$want" ]]; then
+    echo "clients: $venv is up to date"
+    continue
+  fi
+  rm -rf "$venv"
+  python3 -m venv "$venv"
+  "$venv/bin/pip" install --quiet --disable-pip-version-check --no-deps -r "$requirements"
+  echo "$want" > "$stamp"
+  echo "clients: made $venv"
+done

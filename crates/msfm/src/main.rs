@@ -13,7 +13,8 @@ use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use msfm_eval::pusht::EvalRequest;
 use msfm_train::{
-    Experiment, ExperimentConfig, Policy, Split, TrainObserver, Which, existing_dir, export_bundle, export_run, train, write_atomic,
+    DataSection, Experiment, ExperimentConfig, Policy, Split, TrainObserver, Which, existing_dir, export_bundle, export_run, train,
+    write_atomic,
 };
 
 mod bench;
@@ -151,6 +152,10 @@ enum Command {
         /// Override a config value (repeatable).
         #[arg(long = "set", value_name = "KEY=VALUE")]
         overrides: Vec<String>,
+        /// Square: print this demo's reconstructed absolute OSC_POSE commands instead (what
+        /// `clients/robosuite_square.py --replay` executes).
+        #[arg(long)]
+        demo: Option<String>,
     },
     /// Draw the run's figures as PNG: losses, trajectories or plans, terminal errors, and the
     /// closed-loop results beside a baseline run.
@@ -401,7 +406,19 @@ fn run(cli: Cli) -> Result<()> {
             let request = EvalRequest { run, which: Which::from(checkpoint), seeds, init: init.into(), disturb, max_steps, protocol };
             eval::run(request, &device(kind)?)
         }
-        Command::Inspect { config, overrides } => {
+        Command::Inspect { config: path, overrides, demo: Some(demo) } => {
+            let config = ExperimentConfig::load(&path, &overrides)?;
+            let DataSection::Square(square) = &config.data else {
+                bail!(
+                    "{}: --demo needs a Square config (data.kind = \"square\"), this one has data.kind = {}",
+                    path.display(),
+                    config.data.kind()
+                );
+            };
+            println!("{}", serde_json::to_string(&square.demo_goals(&demo)?)?);
+            Ok(())
+        }
+        Command::Inspect { config, overrides, demo: None } => {
             let config = ExperimentConfig::load(&config, &overrides)?;
             let experiment = Experiment::build(&config, None)?;
             println!("{}", serde_json::to_string_pretty(&experiment.summary())?);

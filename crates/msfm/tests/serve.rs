@@ -6,7 +6,7 @@
 mod common;
 
 use std::io::BufRead;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Output};
 
 use common::{json, msfm, serve, stderr, workspace};
@@ -26,10 +26,6 @@ fn msfm_in(cwd: &Path, args: &[&str]) -> Output {
 
 fn episodes(path: &Path) -> Vec<Value> {
     std::fs::read_to_string(path).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect()
-}
-
-fn python() -> PathBuf {
-    std::env::var_os("MSFM_CLIENT_PYTHON").map(PathBuf::from).unwrap_or_else(|| workspace().join("clients/.venv/bin/python"))
 }
 
 #[test]
@@ -153,8 +149,7 @@ fn a_served_bundle_plans_what_the_native_evaluation_planned() {
     assert!(largest > 1, "24 concurrent requests were planned one at a time");
 
     // The Python gym-pusht client runs the same protocol through the server.
-    let python = python();
-    assert!(python.exists(), "{}: run clients/setup.sh (or set MSFM_CLIENT_PYTHON)", python.display());
+    let python = common::client_python("pusht");
     let url = format!("http://{addr}");
     let client = Command::new(&python)
         .arg(workspace().join("clients/pusht_gym.py"))

@@ -5,6 +5,7 @@
 mod common;
 
 use std::path::Path;
+use std::process::Command;
 
 use common::{json, msfm, records, stderr, workspace};
 use serde_json::Value;
@@ -109,8 +110,33 @@ fn msfm_plans_stay_on_so3_while_fm_plans_do_not() {
     assert_eq!(reply["actions"].as_array().unwrap().len(), 4);
     assert!(reply["actions"].as_array().unwrap().iter().all(|a| a.as_array().unwrap().len() == 7));
     assert!(reply["off_manifold"].as_f64().unwrap() < 1e-3, "{reply}");
+
+    // One short robosuite episode through the server: two plans of four absolute goals.
+    let client = Command::new(common::client_python("robosuite"))
+        .arg(workspace().join("clients/robosuite_square.py"))
+        .args(["--url", &format!("http://{addr}"), "--run", &run_s, "--seeds", "1000", "--max-steps", "8"])
+        .args(["--hdf5", &workspace().join("../shared/data/robomimic/square_ph_sim_fixture.hdf5").display().to_string()])
+        .output()
+        .unwrap();
     server.kill().unwrap();
     server.wait().unwrap();
+    assert!(client.status.success(), "{}", stderr(&client));
+    let totals = json(&msfm_run.join("eval/robosuite-square-best.json"));
+    assert_eq!((totals["episodes"].as_u64(), totals["plans"].as_u64(), totals["execute"].as_u64()), (Some(1), Some(2), Some(4)));
+    assert_eq!((totals["method"].as_str(), totals["robosuite"].as_str()), (Some("msfm"), Some("1.4.1")));
+    let episode: Value =
+        serde_json::from_str(&std::fs::read_to_string(msfm_run.join("eval/robosuite-square-best.jsonl")).unwrap()).unwrap();
+    assert_eq!((episode["seed"].as_u64(), episode["steps"].as_u64()), (Some(1000), Some(8)));
+    assert_eq!(episode["init_state"].as_array().unwrap().len(), 45, "the flattened MuJoCo state [time, qpos, qvel]");
+    let executed = episode["actions"].as_array().unwrap();
+    assert!(executed.len() == 8 && executed.iter().all(|a| a.as_array().unwrap().len() == 7));
+    let off: Vec<f64> = episode["off_proxy_per_plan"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    assert!(off.len() == 2 && off.iter().all(|v| *v < 1e-3), "{off:?}");
+    let progress = episode["max_coverage"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&progress) && episode["success"] == (progress == 1.0), "{episode}");
+    let out = msfm(&["report", "--run", &run_s]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(msfm_run.join("figures/eval_robosuite-square-best_success.png").exists());
 
     // square_ph has no test partition.
     let out = msfm(&["sample", "--run", &run_s, "--split", "test"]);
@@ -151,4 +177,28 @@ fn inspect_reports_demos_horizons_sigma_and_the_observation_layout() {
     let out = msfm(&["inspect", "--config", &config("msfm"), "--set", SIM_FIXTURE, "--set", "data.train_mask=\"90_percent\""]);
     assert_eq!(out.status.code(), Some(2));
     assert!(stderr(&out).contains("90_percent"), "{}", stderr(&out));
+}
+
+/// The frames of the decoded goals are the controller's: a demonstration's absolute goals,
+/// reconstructed from its delta actions, replayed from its reset seed through the robosuite
+/// client's absolute OSC_POSE env, place the nut as the demonstration did.
+#[test]
+fn a_demonstrations_absolute_goals_succeed_in_robosuite_as_the_demo_did() {
+    let out = msfm(&["inspect", "--config", &config("msfm_cpu"), "--demo", "demo_118"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let dir = tempfile::tempdir().unwrap();
+    let goals = dir.path().join("demo_118.json");
+    std::fs::write(&goals, &out.stdout).unwrap();
+    let client = Command::new(common::client_python("robosuite"))
+        .arg(workspace().join("clients/robosuite_square.py"))
+        .args(["--replay", &goals.display().to_string()])
+        .output()
+        .unwrap();
+    assert!(client.status.success(), "{}\n{}", String::from_utf8_lossy(&client.stdout), stderr(&client));
+    let result: Value = serde_json::from_slice(&client.stdout).unwrap();
+    assert_eq!((result["seed"].as_u64(), result["demo_steps"].as_u64()), (Some(119), Some(120)), "{result}");
+    // The dataset's reset rule gives the demo's first observation, all 11 keys (float32 poses).
+    assert!(result["reset_observation_error"].as_f64().unwrap() < 1e-6, "{result}");
+    let (ours, demo) = (result["steps_to_success"].as_i64().unwrap(), result["demo_steps_to_success"].as_i64().unwrap());
+    assert!((ours - demo).abs() <= 3, "replayed goals succeed at step {ours}, the demo at {demo}");
 }

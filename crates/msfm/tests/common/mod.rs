@@ -78,3 +78,12 @@ pub fn serve(cwd: &Path, args: &[&str]) -> (Child, SocketAddr, BufReader<ChildSt
     let status = child.wait();
     panic!("msfm serve printed no address ({status:?})");
 }
+
+/// The interpreter of client venv `name`, made by `clients/setup.sh` (under
+/// `$MSFM_CLIENT_VENVS`, default `clients/.venv`).
+pub fn client_python(name: &str) -> PathBuf {
+    let venvs = std::env::var_os("MSFM_CLIENT_VENVS").map(PathBuf::from).unwrap_or_else(|| workspace().join("clients/.venv"));
+    let python = venvs.join(name).join("bin/python");
+    assert!(python.exists(), "{}: run clients/setup.sh {name} (or set MSFM_CLIENT_VENVS)", python.display());
+    python
+}

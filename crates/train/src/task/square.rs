@@ -66,6 +66,24 @@ impl SquareSection {
         if self.path.is_absolute() { self.path.clone() } else { self.data_root().join(&self.path) }
     }
 
+    /// The absolute OSC_POSE commands a demo's delta actions set, one per step
+    /// (`msfm_data::robomimic::absolute_goals`): what a closed-loop client replays to prove that
+    /// its frames and controller agree with the data's.
+    pub fn demo_goals(&self, demo: &str) -> Result<DemoGoals, TrainError> {
+        let file = RobomimicFile::open(&self.file(), &self.obs_keys)?;
+        let Some(found) = file.demos.iter().find(|d| d.name == demo) else {
+            let names = file.demos.iter().map(|d| d.name.as_str()).take(5).collect::<Vec<_>>().join(", ");
+            return Err(invalid("--demo", demo, &format!("{} has no such demo (it has {names}, …)", file.path.display())));
+        };
+        Ok(DemoGoals {
+            // Absolute, so that a client started elsewhere finds the file and its .meta.json.
+            file: std::fs::canonicalize(&file.path).unwrap_or_else(|_| file.path.clone()),
+            demo: demo.to_string(),
+            env_args: file.env_args.clone(),
+            commands: robomimic::absolute_goals(found).iter().map(robomimic::Goal::command).collect(),
+        })
+    }
+
     /// Where key `name` starts within one observation, if the layout has it with `width`.
     fn offset_of(&self, name: &str, width: usize) -> Result<usize, TrainError> {
         let mut offset = 0;
@@ -91,6 +109,19 @@ impl SquareSection {
         }
         Ok(())
     }
+}
+
+/// A demo's reconstructed absolute commands, as `msfm inspect --demo` prints them.
+#[derive(Clone, Debug, Serialize)]
+pub struct DemoGoals {
+    /// The HDF5 file.
+    pub file: PathBuf,
+    /// The demo's group name.
+    pub demo: String,
+    /// The file's `data/env_args`.
+    pub env_args: serde_json::Value,
+    /// `[x, y, z, rx, ry, rz, g]` per step: grip-site position, axis-angle, gripper.
+    pub commands: Vec<[f64; 7]>,
 }
 
 impl TaskSection for SquareSection {
