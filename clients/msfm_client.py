@@ -84,6 +84,24 @@ def write_atomic(path, text):
     os.replace(tmp, path)
 
 
+def result_name(base, seeds, full_seeds, max_steps, full_steps):
+    """`base`, with `-seeds<a>-<b>` and `-steps<n>` when an evaluation covers only part of the
+    protocol (msfm's rule), so a partial run never takes the full one's name."""
+    name = base
+    if (seeds.start, seeds.stop) != (full_seeds.start, full_seeds.stop):
+        name += f"-seeds{seeds.start}-{seeds.stop}"
+    if max_steps != full_steps:
+        name += f"-steps{max_steps}"
+    return name
+
+
+def refuse_overwrite(run, name, force):
+    """Exits when `<run>/eval/<name>.json` holds an earlier result and `force` is not set."""
+    path = os.path.join(run, "eval", name + ".json")
+    if os.path.exists(path) and not force:
+        raise SystemExit(f"{path} holds an earlier evaluation with these parameters; pass --force to replace it")
+
+
 def write_results(run, name, records, totals):
     """`<run>/eval/<name>.jsonl` (one line per episode) and `<name>.json` (the totals, with the
     success count and its Wilson interval, and the means every evaluation reports); returns

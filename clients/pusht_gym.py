@@ -9,7 +9,9 @@ exactly as the native evaluation does. Each plan's sources are seeded with msfm'
 difference between their episodes is a difference between the simulators.
 
 Writes `<run>/eval/gympusht-<init>-<disturbed|nominal>-<checkpoint>.jsonl` (one line per
-episode) and `.json` (the totals), in the schema of `msfm eval pusht`, so `msfm report` draws them.
+episode) and `.json` (the totals), in the schema of `msfm eval pusht`, so `msfm report` draws them;
+named like `msfm eval pusht`'s (a part of the protocol adds `-seeds<a>-<b>` / `-steps<n>`), and an
+earlier result is replaced only with `--force`.
 """
 
 import argparse
@@ -23,7 +25,7 @@ import gymnasium as gym
 import gym_pusht  # noqa: F401  (registers gym_pusht/PushT-v0)
 import numpy as np
 
-from msfm_client import Server, new_record, parse_range, plan_seed, write_results
+from msfm_client import Server, new_record, parse_range, plan_seed, refuse_overwrite, result_name, write_results
 
 INNER = (7.0, 504.0)
 SUCCESS_REWARD = 0.95
@@ -99,6 +101,7 @@ def main():
     parser.add_argument("--protocol", default=os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "pusht",
                                                            "eval_protocol.json"), help="eval_protocol.json")
     parser.add_argument("--token", default=os.environ.get("MSFM_TOKEN"), help="bearer token (default $MSFM_TOKEN)")
+    parser.add_argument("--force", action="store_true", help="replace an earlier result with the same parameters")
     args = parser.parse_args()
 
     try:
@@ -110,6 +113,9 @@ def main():
     if seeds.stop > len(protocol["seeds"]):
         raise SystemExit(f"--seeds {args.seeds}: {args.protocol} has seeds 0..{len(protocol['seeds'])}")
     max_steps = args.max_steps if args.max_steps is not None else protocol["max_steps"]
+    base = f"gympusht-{args.init}-{'disturbed' if args.disturb else 'nominal'}-{args.checkpoint}"
+    name = result_name(base, seeds, range(len(protocol["seeds"])), max_steps, protocol["max_steps"])
+    refuse_overwrite(args.run, name, args.force)
     server = Server(args.url, args.token)
     info = server.call("GET", "/info")
     if info["observation"] != [{"key": "state", "width": 5}] or info["actions"]["width"] != 2:
@@ -135,7 +141,6 @@ def main():
             e.act(plan["actions"][0], plan["off_manifold"])
     seconds = time.monotonic() - start
 
-    name = f"gympusht-{args.init}-{'disturbed' if args.disturb else 'nominal'}-{args.checkpoint}"
     totals = write_results(args.run, name, [e.record for e in episodes], {
         "run": args.run, "method": info["method"], "checkpoint": args.checkpoint, "init": args.init,
         "disturbed": args.disturb, "max_steps": max_steps,

@@ -16,7 +16,9 @@ Coverage and reward in the records are the task's progress: robosuite's shaped N
 reward (reach ≤ 0.1, grasp 0.35, lift ≤ 0.5, hover ≤ 0.7), 1 on success.
 
 Writes `<run>/eval/robosuite-square-<checkpoint>.jsonl` (one line per episode) and `.json` (the
-totals with the Wilson 95 % interval), in `msfm eval`'s schema, so `msfm report` draws them.
+totals with the Wilson 95 % interval), in `msfm eval`'s schema, so `msfm report` draws them; a
+part of the protocol adds `-seeds<a>-<b>` / `-steps<n>`, and an earlier result is replaced only
+with `--force`.
 
 `--replay FILE` instead executes a demonstration's reconstructed absolute goals
 (`msfm inspect --demo NAME`) from the demo's reset seed, with no server: the proof that the
@@ -32,7 +34,11 @@ import time
 import numpy as np
 import robosuite
 
-from msfm_client import Server, new_record, parse_range, plan_seed, write_results
+from msfm_client import Server, new_record, parse_range, plan_seed, refuse_overwrite, result_name, write_results
+
+# The protocol: 50 reset seeds no demonstration starts from, 400 steps at most.
+PROTOCOL_SEEDS = range(1000, 1050)
+PROTOCOL_STEPS = 400
 
 # robomimic's name for robosuite's object observable.
 OBS_NAMES = {"object": "object-state"}
@@ -162,10 +168,11 @@ def main():
     parser.add_argument("--run", help="the run directory whose eval/ receives the results")
     parser.add_argument("--checkpoint", default="best", help="the checkpoint name in the file names")
     parser.add_argument("--seeds", default="1000..1050", help="reset seeds a..b (end excluded); the demos use 0..201")
-    parser.add_argument("--max-steps", type=int, default=400, help="env steps per episode at most")
+    parser.add_argument("--max-steps", type=int, default=PROTOCOL_STEPS, help="env steps per episode at most")
     parser.add_argument("--hdf5", default=default_hdf5(), help="the dataset whose env_args build the env")
     parser.add_argument("--replay", help="execute these demo commands (msfm inspect --demo) instead of a policy")
     parser.add_argument("--token", default=os.environ.get("MSFM_TOKEN"), help="bearer token (default $MSFM_TOKEN)")
+    parser.add_argument("--force", action="store_true", help="replace an earlier result with the same parameters")
     args = parser.parse_args()
     if args.replay:
         return replay(args)
@@ -174,6 +181,8 @@ def main():
     if args.max_steps < 1:
         raise SystemExit(f"--max-steps {args.max_steps}: need at least one step")
     seeds = parse_range(args.seeds)
+    name = result_name(f"robosuite-square-{args.checkpoint}", seeds, PROTOCOL_SEEDS, args.max_steps, PROTOCOL_STEPS)
+    refuse_overwrite(args.run, name, args.force)
 
     server = Server(args.url, args.token)
     info = server.call("GET", "/info")
@@ -210,7 +219,7 @@ def main():
             print(f"step {step + 1}: {solved}/{len(episodes)} solved, {planning:.0f} s planning", file=sys.stderr)
     seconds = time.monotonic() - start
 
-    totals = write_results(args.run, f"robosuite-square-{args.checkpoint}", [e.record for e in episodes], {
+    totals = write_results(args.run, name, [e.record for e in episodes], {
         "run": args.run, "method": info["method"], "checkpoint": args.checkpoint, "env": env_args["env_name"],
         "robosuite": robosuite.__version__, "controller": "OSC_POSE absolute (control_delta = false)",
         "seeds": [seeds.start, seeds.stop], "max_steps": args.max_steps, "execute": actions["execute"],

@@ -76,7 +76,7 @@ fn experiment(name: &str) -> Result<(), String> {
         "pusht" => {
             train_both("pusht", "")?;
             for method in ["fm", "msfm"] {
-                msfm(&["eval", "pusht", "--run", &format!("runs/pusht_{method}"), "--disturb"])?;
+                msfm(&["eval", "pusht", "--run", &format!("runs/pusht_{method}"), "--disturb", "--force"])?;
             }
             msfm(&["report", "--run", "runs/pusht_msfm", "--baseline", "runs/pusht_fm"])
         }

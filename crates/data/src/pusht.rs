@@ -98,7 +98,7 @@ impl PushtReplay {
         if !path.is_dir() {
             return Err(DataError::Io {
                 path: path.to_path_buf(),
-                message: "no such directory (download pusht.zip and unpack it under the data root, see data/README.md)".into(),
+                message: "no such directory (download pusht.zip and unpack it under the data root, see data/README.md; point at another data root with data.root or $MSFM_DATA)".into(),
             });
         }
         let state_shape = check_header(path, "data/state", "<f4", &[STATE_DIM as u64])?;

@@ -205,7 +205,7 @@ impl RobomimicFile {
         if !path.is_file() {
             return Err(DataError::Io {
                 path: path.to_path_buf(),
-                message: "no such file (put square_ph_low_dim.hdf5 under <data root>/robomimic/, see data/README.md)".into(),
+                message: "no such file (put the HDF5 file under <data root>/robomimic/, see data/README.md; point at another data root with data.root or $MSFM_DATA)".into(),
             });
         }
         let h5 = |e: hdf5_pure::Error| format_error(path, e.to_string());
@@ -274,6 +274,10 @@ impl RobomimicFile {
                 return Err(format_error(path, format!("{at}: shape {shape:?}, expected {expected}")));
             }
             let values = dataset.read_f64().map_err(|e| format_error(path, format!("{at}: {e}")))?;
+            // A damaged file can declare one shape and store fewer values.
+            if (shape[0] as usize).checked_mul(width) != Some(values.len()) {
+                return Err(format_error(path, format!("{at}: shape {shape:?} does not match the {} values the file holds", values.len())));
+            }
             if let Some(i) = values.iter().position(|v| !v.is_finite()) {
                 return Err(format_error(path, format!("{at}: non-finite value at row {}, column {}", i / width, i % width)));
             }

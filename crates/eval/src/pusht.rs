@@ -91,6 +91,8 @@ pub struct EvalRequest {
     pub max_steps: Option<usize>,
     /// The protocol file (default: `pusht/eval_protocol.json` under the config's data root).
     pub protocol: Option<PathBuf>,
+    /// Replace an earlier evaluation with the same parameters.
+    pub force: bool,
 }
 
 /// Success counts with their interval.
@@ -156,9 +158,25 @@ pub struct EvalTotals {
     pub episodes_file: String,
 }
 
-/// The name of an evaluation's files: `pusht-<init>-<disturbed|nominal>-<checkpoint>`.
-pub fn protocol_name(init: InitMapping, disturb: bool, which: Which) -> String {
-    format!("pusht-{}-{}-{}", init.name(), if disturb { "disturbed" } else { "nominal" }, which.name())
+/// The name of an evaluation's files: `pusht-<init>-<disturbed|nominal>-<checkpoint>` for the
+/// whole protocol, with `-seeds<a>-<b>` and `-steps<n>` appended when a run evaluates a part
+/// of it, so a partial evaluation never takes the name of a full one.
+pub fn protocol_name(
+    init: InitMapping,
+    disturb: bool,
+    which: Which,
+    seeds: &std::ops::Range<usize>,
+    max_steps: usize,
+    protocol: &Protocol,
+) -> String {
+    let mut name = format!("pusht-{}-{}-{}", init.name(), if disturb { "disturbed" } else { "nominal" }, which.name());
+    if *seeds != (0..protocol.seeds.len()) {
+        name.push_str(&format!("-seeds{}-{}", seeds.start, seeds.end));
+    }
+    if max_steps != protocol.max_steps {
+        name.push_str(&format!("-steps{max_steps}"));
+    }
+    name
 }
 
 /// Reads one evaluation's episode records; errors name the file and line.
@@ -192,6 +210,16 @@ pub fn evaluate(policy: &Deployed, request: &EvalRequest) -> Result<EvalTotals, 
         ));
     }
     let max_steps = request.max_steps.unwrap_or(protocol.max_steps);
+    let name = protocol_name(request.init, request.disturb, request.which, &request.seeds, max_steps, &protocol);
+    let dir = request.run.join("eval");
+    let totals_file = dir.join(format!("{name}.json"));
+    if totals_file.exists() && !request.force {
+        return Err(EvalError::invalid(
+            "--force",
+            "absent",
+            format!("{} holds an earlier evaluation with these parameters; pass --force to replace it", totals_file.display()),
+        ));
+    }
     let solver = policy.default_solver()?;
     let specs: Vec<EpisodeSpec> = protocol.seeds[request.seeds.clone()]
         .iter()
@@ -213,8 +241,6 @@ pub fn evaluate(policy: &Deployed, request: &EvalRequest) -> Result<EvalTotals, 
         specs.iter().map(|s| Box::new(NativePushT::new(std::array::from_fn(|k| s.init[k]))) as Box<dyn Environment>).collect();
     let done = rollout(policy, &solver, environments, &specs, max_steps)?;
 
-    let name = protocol_name(request.init, request.disturb, request.which);
-    let dir = request.run.join("eval");
     std::fs::create_dir_all(&dir).map_err(|e| EvalError::io(&dir, e))?;
     let mut lines = String::new();
     for episode in &done.episodes {

@@ -194,7 +194,7 @@ pub fn fidelity(root: &Path, episodes: std::ops::Range<usize>, verbose: bool) ->
     let (mut replays, mut actions_run) = (Vec::new(), 0usize);
     for demo in demonstrations(&data, episodes) {
         actions_run += demo.actions.len();
-        replays.push((demo.episode, replay(demo.init, &demo.actions, &demo.recorded)));
+        replays.push((demo.episode, replay(demo.init, &demo.actions, &demo.recorded, &[])));
     }
     let seconds = start.elapsed().as_secs_f64();
     let lookup = |e: usize| reference.iter().find(|r| r.episode == e);
@@ -218,7 +218,7 @@ pub fn fidelity(root: &Path, episodes: std::ops::Range<usize>, verbose: bool) ->
     let golden = if golden_path.exists() {
         let trajectories = read_trajectories(&golden_path)?;
         let forced: Vec<f64> = trajectories.iter().filter_map(teacher_forced_errors).flatten().collect();
-        let open: Vec<EpisodeReplay> = trajectories.iter().map(|t| replay(t.init_state, &t.actions, &t.states)).collect();
+        let open: Vec<EpisodeReplay> = trajectories.iter().map(|t| replay(t.init_state, &t.actions, &t.states, &t.disturbances)).collect();
         Some(GoldenTotals {
             file: golden_path.display().to_string(),
             episodes: trajectories.len(),

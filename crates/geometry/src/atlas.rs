@@ -540,18 +540,22 @@ fn nearest_neighbours(index: &KeyIndex, anchors_as_keys: &[f64], k: usize) -> Ve
         .enumerate()
         .flat_map_iter(|(chunk, block)| {
             let d = index.distances(block);
-            (0..d.ncols())
-                .map(|b| {
-                    let me = chunk * CHUNK + b;
-                    let column = d.column(b);
-                    let mut order: Vec<usize> = (0..count).filter(|&i| i != me).collect();
-                    let cmp = |x: &usize, y: &usize| column[*x].total_cmp(&column[*y]).then(x.cmp(y));
-                    order.select_nth_unstable_by(k - 1, cmp);
-                    order.truncate(k);
-                    order.sort_by(cmp);
-                    order
-                })
-                .collect::<Vec<_>>()
+            // One candidate buffer per block; each query keeps only its k neighbours (a
+            // truncated buffer would keep all N slots of capacity: N² indices in all).
+            let mut order: Vec<usize> = Vec::with_capacity(count);
+            let mut lists = Vec::with_capacity(d.ncols());
+            for b in 0..d.ncols() {
+                let me = chunk * CHUNK + b;
+                let column = d.column(b);
+                order.clear();
+                order.extend((0..count).filter(|&i| i != me));
+                let cmp = |x: &usize, y: &usize| column[*x].total_cmp(&column[*y]).then(x.cmp(y));
+                order.select_nth_unstable_by(k - 1, cmp);
+                let mut nearest = order[..k].to_vec();
+                nearest.sort_by(cmp);
+                lists.push(nearest);
+            }
+            lists
         })
         .collect()
 }

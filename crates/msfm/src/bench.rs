@@ -1,6 +1,7 @@
 //! `msfm bench`: training steps/s and samples/s of a config on flex and ndarray, with ndarray's
 //! figures as ratios to flex measured in the same process.
 
+use crate::emit;
 use std::path::Path;
 use std::time::Instant;
 
@@ -58,8 +59,8 @@ pub fn run(config_path: &Path, steps: usize, samples: usize) -> Result<()> {
             "sampling_throughput": ndarray.samples_per_second / flex.samples_per_second,
         },
     });
-    println!("{}", serde_json::to_string_pretty(&report)?);
-    println!("{}", serde_json::to_string_pretty(&atlas_benchmark()?)?);
+    emit(serde_json::to_string_pretty(&report)?)?;
+    emit(serde_json::to_string_pretty(&atlas_benchmark()?)?)?;
     Ok(())
 }
 

@@ -3,6 +3,7 @@
 //! evaluations, through the sampler the policies use) at batch 1 and 50. Medians of repeated
 //! runs after a warm-up; ndarray is reported as a ratio to flex measured in the same process.
 
+use crate::emit;
 use std::time::Instant;
 
 use anyhow::Result;
@@ -132,6 +133,6 @@ pub fn run(reps: usize, only: Option<(String, Device)>) -> Result<()> {
         "threads": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
         "presets": presets,
     });
-    println!("{}", serde_json::to_string_pretty(&report)?);
+    emit(serde_json::to_string_pretty(&report)?)?;
     Ok(())
 }

@@ -1,6 +1,7 @@
 //! `msfm eval pusht`: the flags of a closed-loop evaluation in the native simulator (the loop,
 //! the protocol and its statistics live in `msfm_eval`).
 
+use crate::emit;
 use anyhow::Result;
 use burn::tensor::Device;
 use msfm_eval::pusht::{EvalRequest, InitMapping, evaluate};
@@ -30,6 +31,6 @@ pub fn run(request: EvalRequest, device: &Device) -> Result<()> {
     // The checkpoint alone: the native simulator needs no training data.
     let policy = Deployed::open(&existing_dir(&request.run, request.which), device)?;
     let totals = evaluate(&policy, &request)?;
-    println!("{}", serde_json::to_string_pretty(&totals)?);
+    emit(serde_json::to_string_pretty(&totals)?)?;
     Ok(())
 }

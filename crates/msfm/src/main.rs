@@ -13,9 +13,18 @@ use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use msfm_eval::pusht::EvalRequest;
 use msfm_train::{
-    DataSection, Experiment, ExperimentConfig, Policy, Split, TrainObserver, Which, existing_dir, export_bundle, export_run, train,
+    DataSection, Experiment, ExperimentConfig, Policy, Split, TrainObserver, Which, existing_dir, export_bundle, export_run, memory, train,
     write_atomic,
 };
+
+/// `eprintln!` that never panics: a message stderr cannot take (closed, full) is dropped, and
+/// the exit code still tells the outcome.
+macro_rules! say {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stderr(), $($arg)*);
+    }};
+}
 
 mod bench;
 mod bench_unet;
@@ -117,8 +126,12 @@ enum Command {
         #[arg(long, value_enum)]
         device: Option<DeviceKind>,
         /// Pause after this many updates, leaving a checkpoint to `--resume` from.
-        #[arg(long)]
+        #[arg(long, value_parser = at_least_one)]
         until_step: Option<usize>,
+        /// Refuse a config whose estimated peak memory exceeds this (e.g. `8G`; default: the
+        /// memory the system has available).
+        #[arg(long, value_parser = memory::parse_bytes)]
+        max_memory: Option<u64>,
     },
     /// Sample from a trained run and print its geometric metrics.
     Sample {
@@ -129,7 +142,7 @@ enum Command {
         #[arg(long, value_enum, default_value = "best")]
         checkpoint: CheckpointKind,
         /// Number of samples (default: the config's `sample.count`).
-        #[arg(long)]
+        #[arg(long, value_parser = at_least_one)]
         n: Option<usize>,
         /// Seed of the source draws (default: the config's `sample.seed`).
         #[arg(long)]
@@ -141,8 +154,12 @@ enum Command {
         #[arg(long, value_enum)]
         split: Option<SplitArg>,
         /// Solver steps (default: the config's `sample.steps`).
-        #[arg(long)]
+        #[arg(long, value_parser = at_least_one)]
         steps: Option<usize>,
+        /// Refuse a sample count whose estimated memory exceeds this (e.g. `8G`; default: the
+        /// memory the system has available).
+        #[arg(long, value_parser = memory::parse_bytes)]
+        max_memory: Option<u64>,
     },
     /// Print what a config will train on, as JSON: splits, normalisation, atlas statistics.
     Inspect {
@@ -206,7 +223,7 @@ enum Command {
         #[arg(long)]
         token: Option<String>,
         /// The most observations per request, and plans per batch.
-        #[arg(long, default_value_t = 256)]
+        #[arg(long, value_parser = at_least_one, default_value_t = 256)]
         max_batch: usize,
         /// Compute device.
         #[arg(long, value_enum)]
@@ -223,16 +240,16 @@ enum Command {
         #[arg(value_enum, default_value = "ellipse")]
         target: BenchTarget,
         /// U-Net and sim: timed repetitions per figure (the median is reported).
-        #[arg(long, default_value_t = 10)]
+        #[arg(long, value_parser = at_least_one, default_value_t = 10)]
         reps: usize,
         /// U-Net: measure only this backend (default: flex and ndarray, with ratios).
         #[arg(long, value_enum)]
         device: Option<DeviceKind>,
         /// Training steps per measurement.
-        #[arg(long, default_value_t = 200)]
+        #[arg(long, value_parser = at_least_one, default_value_t = 200)]
         steps: usize,
         /// Samples per sampling measurement.
-        #[arg(long, default_value_t = 700)]
+        #[arg(long, value_parser = at_least_one, default_value_t = 700)]
         samples: usize,
         /// The config to measure.
         #[arg(long, default_value = "configs/ellipse_msfm.toml")]
@@ -241,10 +258,10 @@ enum Command {
         #[arg(long)]
         run: Option<PathBuf>,
         /// Serve: concurrent clients.
-        #[arg(long, default_value_t = 50)]
+        #[arg(long, value_parser = at_least_one, default_value_t = 50)]
         clients: usize,
         /// Serve: requests in all.
-        #[arg(long, default_value_t = 1000)]
+        #[arg(long, value_parser = at_least_one, default_value_t = 1000)]
         requests: usize,
         /// Serve: the `/act` body every request sends (default: a unit vector per observation
         /// key; a real observation measures what a deployment sees).
@@ -273,7 +290,7 @@ enum EvalCommand {
         #[arg(long)]
         disturb: bool,
         /// Step limit (default: the protocol's 1,000).
-        #[arg(long)]
+        #[arg(long, value_parser = at_least_one)]
         max_steps: Option<usize>,
         /// Compute device.
         #[arg(long, value_enum)]
@@ -281,6 +298,9 @@ enum EvalCommand {
         /// The protocol file (default: `pusht/eval_protocol.json` under the run's data root).
         #[arg(long)]
         protocol: Option<PathBuf>,
+        /// Replace an earlier evaluation with the same parameters.
+        #[arg(long)]
+        force: bool,
     },
 }
 
@@ -303,10 +323,33 @@ enum SimCommand {
 fn main() -> ExitCode {
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
+        // The reader of stdout has gone (`msfm inspect … | head`): it has what it wanted.
+        Err(e) if e.downcast_ref::<std::io::Error>().is_some_and(|e| e.kind() == std::io::ErrorKind::BrokenPipe) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            say!("error: {e:#}");
             ExitCode::from(2)
         }
+    }
+}
+
+/// Prints `text` and a newline on stdout, flushed. A closed pipe surfaces as a `BrokenPipe`
+/// error that `main` ends on quietly; any other failure (a full disk) is an error.
+pub(crate) fn emit(text: impl std::fmt::Display) -> Result<()> {
+    use std::io::Write as _;
+    let mut out = std::io::stdout().lock();
+    let written = writeln!(out, "{text}").and_then(|()| out.flush());
+    match written {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Err(e.into()),
+        other => other.context("writing to stdout"),
+    }
+}
+
+/// A count flag: zero would do nothing (or divide by it), so it is refused at parse time.
+fn at_least_one(text: &str) -> Result<usize, String> {
+    match text.parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(e) => Err(e.to_string()),
     }
 }
 
@@ -357,7 +400,7 @@ fn progress_bar() -> Bar {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Train { config, overrides, resume, run_dir, device: kind, until_step } => {
+        Command::Train { config, overrides, resume, run_dir, device: kind, until_step, max_memory } => {
             let device = device(kind)?;
             let (config, run_dir, resuming) = match resume {
                 Some(dir) => {
@@ -374,10 +417,11 @@ fn run(cli: Cli) -> Result<()> {
                     (config, dir, false)
                 }
             };
+            memory::check(&config, max_memory)?;
             let mut bar = progress_bar();
             let outcome = train(&config, &run_dir, &device, resuming, until_step, &mut bar)?;
             bar.0.finish_and_clear();
-            eprintln!(
+            say!(
                 "trained {} steps{}; selected step {} ({} = {:.6})",
                 outcome.steps,
                 if outcome.stopped_early { " (stopped early)" } else { "" },
@@ -386,24 +430,27 @@ fn run(cli: Cli) -> Result<()> {
                 outcome.best_metric
             );
             if !outcome.finished {
-                eprintln!("paused; continue with: msfm train --resume {}", run_dir.display());
+                say!("paused; continue with: msfm train --resume {}", run_dir.display());
                 return Ok(());
             }
             let evaluation = sample_and_write(&run_dir, Which::Best, SampleRequest::default(), &device, true)?;
-            println!("{evaluation}");
+            emit(&evaluation)?;
             Ok(())
         }
-        Command::Sample { run, checkpoint, n, seed, device: kind, split, steps } => {
+        Command::Sample { run, checkpoint, n, seed, device: kind, split, steps, max_memory } => {
             let which = Which::from(checkpoint);
-            let request = SampleRequest { n, seed, split: split.map(Split::from), steps };
+            let request = SampleRequest { n, seed, split: split.map(Split::from), steps, max_memory };
             let evaluation = sample_and_write(&run, which, request, &device(kind)?, false)?;
-            println!("{evaluation}");
+            emit(&evaluation)?;
             Ok(())
         }
         Command::Sim { command: SimCommand::Replay { episodes, verbose, root } } => sim::run(root, &episodes, verbose),
-        Command::Eval { command: EvalCommand::Pusht { run, checkpoint, seeds, init, disturb, max_steps, device: kind, protocol } } => {
+        Command::Eval {
+            command: EvalCommand::Pusht { run, checkpoint, seeds, init, disturb, max_steps, device: kind, protocol, force },
+        } => {
             let seeds = sim::parse_range("--seeds", &seeds, usize::MAX)?;
-            let request = EvalRequest { run, which: Which::from(checkpoint), seeds, init: init.into(), disturb, max_steps, protocol };
+            let request =
+                EvalRequest { run, which: Which::from(checkpoint), seeds, init: init.into(), disturb, max_steps, protocol, force };
             eval::run(request, &device(kind)?)
         }
         Command::Inspect { config: path, overrides, demo: Some(demo) } => {
@@ -415,13 +462,17 @@ fn run(cli: Cli) -> Result<()> {
                     config.data.kind()
                 );
             };
-            println!("{}", serde_json::to_string(&square.demo_goals(&demo)?)?);
+            emit(serde_json::to_string(&square.demo_goals(&demo)?)?)?;
             Ok(())
         }
         Command::Inspect { config, overrides, demo: None } => {
             let config = ExperimentConfig::load(&config, &overrides)?;
+            memory::check(&config, None)?;
             let experiment = Experiment::build(&config, None)?;
-            println!("{}", serde_json::to_string_pretty(&experiment.summary())?);
+            let mut summary = experiment.summary();
+            let needs = memory::estimate(&config)?;
+            summary["memory_estimate_bytes"] = needs.iter().map(|n| (n.key.to_string(), serde_json::json!(n.bytes))).collect();
+            emit(serde_json::to_string_pretty(&summary)?)?;
             Ok(())
         }
         Command::Report { run, baseline } => report::write(&run, baseline.as_deref()),
@@ -437,14 +488,11 @@ fn run(cli: Cli) -> Result<()> {
                     serde_json::to_value(export_bundle(&existing_dir(&run, which), &out)?)?
                 }
             };
-            println!("{}", serde_json::to_string_pretty(&exported)?);
+            emit(serde_json::to_string_pretty(&exported)?)?;
             Ok(())
         }
         Command::Bench { target: BenchTarget::Ellipse, steps, samples, config, .. } => bench::run(&config, steps, samples),
         Command::Bench { target: BenchTarget::Unet, reps, device: kind, .. } => {
-            if reps == 0 {
-                bail!("--reps 0: need at least one timed repetition");
-            }
             let only = kind.map(|k| device(Some(k)).map(|d| (format!("{k:?}").to_lowercase(), d))).transpose()?;
             bench_unet::run(reps, only)
         }
@@ -473,14 +521,21 @@ struct SampleRequest {
     seed: Option<u64>,
     split: Option<Split>,
     steps: Option<usize>,
+    max_memory: Option<u64>,
 }
 
 /// Samples a checkpoint, writes `samples-<which>.json` (and `metrics.json` for the final
 /// evaluation) atomically, and returns the evaluation as pretty JSON.
 fn sample_and_write(run_dir: &Path, which: Which, request: SampleRequest, device: &Device, final_evaluation: bool) -> Result<String> {
-    let SampleRequest { n, seed, split, steps } = request;
+    let SampleRequest { n, seed, split, steps, max_memory } = request;
     let policy = Policy::load(run_dir, which, device)?;
     let s = policy.deployed.config.sample.clone();
+    let mut planned = policy.deployed.config.clone();
+    (planned.sample.count, planned.sample.steps) = (n.unwrap_or(s.count), steps.unwrap_or(s.steps));
+    memory::check_needs(
+        &memory::estimate(&planned)?.into_iter().filter(|need| need.key == "sample.count").collect::<Vec<_>>(),
+        max_memory,
+    )?;
     let solver = policy.deployed.solver(steps.unwrap_or(s.steps), s.method, s.delta)?;
     let start = Instant::now();
     let samples = policy.sample(n.unwrap_or(s.count), seed.unwrap_or(s.seed), &solver, s.trajectories, split)?;
@@ -488,9 +543,20 @@ fn sample_and_write(run_dir: &Path, which: Which, request: SampleRequest, device
     let mut evaluation = policy.evaluate(&samples, &solver)?;
     evaluation.sampling_seconds = Some(seconds);
     let text = serde_json::to_string_pretty(&evaluation)?;
-    write_atomic(&run_dir.join(format!("samples-{}.json", which.name())), serde_json::to_string(&samples)?.as_bytes())?;
+    // Training's own evaluation is `samples-<which>.json`; any other is named by everything
+    // that determines it, so it never replaces a different one.
+    let name = if final_evaluation {
+        format!("samples-{}.json", which.name())
+    } else {
+        let split = format!("{:?}", split.unwrap_or(s.split)).to_lowercase();
+        let (n, steps, seed) = (n.unwrap_or(s.count), steps.unwrap_or(s.steps), seed.unwrap_or(s.seed));
+        format!("samples-{}-step{}-{split}-n{n}-steps{steps}-seed{seed}.json", which.name(), policy.deployed.state.step)
+    };
+    write_atomic(&run_dir.join(&name), serde_json::to_string(&samples)?.as_bytes())?;
     if final_evaluation {
         write_atomic(&run_dir.join("metrics.json"), text.as_bytes())?;
+    } else {
+        say!("samples written to {}", run_dir.join(&name).display());
     }
     Ok(text)
 }

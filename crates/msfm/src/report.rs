@@ -84,6 +84,6 @@ pub fn write(run: &Path, baseline: Option<&Path>) -> Result<()> {
         log10_histogram(&figures.join("rotation_deviation.png"), title, "log10 deviation", &samples.rotation_deviation, 30)?;
     }
     crate::report_eval::write(run, baseline, &figures)?;
-    eprintln!("figures written to {}", figures.display());
+    say!("figures written to {}", figures.display());
     Ok(())
 }

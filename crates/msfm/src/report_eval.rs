@@ -79,7 +79,7 @@ pub fn write(run: &Path, baseline: Option<&Path>, figures: &Path) -> Result<()> 
         };
         let strips: Vec<Vec<Frame>> = episodes.iter().map(|rows| rows.get(pick).map_or_else(Vec::new, |e| frames(e, 1, 128))).collect();
         if strips.iter().any(Vec::is_empty) {
-            eprintln!("{name}: the episode files hold no Push-T states to re-simulate; no episode frames");
+            say!("{name}: the episode files hold no Push-T states to re-simulate; no episode frames");
             continue;
         }
         let longest = strips.iter().map(Vec::len).max().unwrap_or(1);
@@ -100,7 +100,7 @@ pub fn write(run: &Path, baseline: Option<&Path>, figures: &Path) -> Result<()> 
                 write_gif(&figures.join(format!("eval_{name}_episode_{method}.gif")), &every, 10)?;
             }
         }
-        eprintln!(
+        say!(
             "{name}: episode seed {} drawn (rows: {})",
             episodes[0][pick].seed,
             runs.iter().map(|r| r.0.as_str()).collect::<Vec<_>>().join(", ")

@@ -1,5 +1,6 @@
 //! `msfm serve` and `msfm bench serve`: load a bundle, run the server on a tokio runtime.
 
+use crate::emit;
 use std::path::Path;
 
 use anyhow::{Context, Result, bail};
@@ -22,9 +23,9 @@ pub fn run(dir: &Path, options: &ServeOptions, device: &Device) -> Result<()> {
         let server = Server::bind(policy, solver, &dir.display().to_string(), options).await?;
         let addr = server.local_addr()?;
         let auth = if options.token.is_some() { " (POST /act needs the bearer token)" } else { "" };
-        eprintln!("msfm serve: {} on http://{addr}{auth}", dir.display());
+        say!("msfm serve: {} on http://{addr}{auth}", dir.display());
         server.run(shutdown_signal()).await?;
-        eprintln!("msfm serve: stopped");
+        say!("msfm serve: stopped");
         Ok(())
     })
 }
@@ -61,7 +62,7 @@ pub fn bench(dir: &Path, clients: usize, requests: usize, body: Option<&Path>, d
             "concurrent": together,
             "throughput_ratio": together.requests_per_second / alone.requests_per_second,
         });
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        emit(serde_json::to_string_pretty(&report)?)?;
         if alone.errors + together.errors > 0 {
             bail!("{} requests failed", alone.errors + together.errors);
         }

@@ -1,6 +1,7 @@
 //! `msfm sim replay` and `msfm bench sim`: the simulator's fidelity figures (computed by
 //! `msfm_eval::replay`) and its speed.
 
+use crate::emit;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -34,7 +35,7 @@ pub fn run(root: Option<PathBuf>, episodes: &str, verbose: bool) -> Result<()> {
     let root = root.unwrap_or_else(msfm_data::default_root);
     let range = parse_range("--episodes", episodes, usize::MAX)?;
     let report = fidelity(&root, range, verbose)?;
-    println!("{}", serde_json::to_string_pretty(&report)?);
+    emit(serde_json::to_string_pretty(&report)?)?;
     Ok(())
 }
 
@@ -50,7 +51,7 @@ pub fn bench(reps: usize) -> Result<()> {
             let start = Instant::now();
             let mut checksum = 0.0;
             for demo in &episodes {
-                checksum += replay(demo.init, &demo.actions, &[]).final_coverage;
+                checksum += replay(demo.init, &demo.actions, &[], &[]).final_coverage;
             }
             std::hint::black_box(checksum);
             actions as f64 / start.elapsed().as_secs_f64()
@@ -67,6 +68,6 @@ pub fn bench(reps: usize) -> Result<()> {
         "substeps_per_second": median * msfm_sim::SUBSTEPS as f64,
         "over_the_20000_target": median / 20_000.0,
     });
-    println!("{}", serde_json::to_string_pretty(&report)?);
+    emit(serde_json::to_string_pretty(&report)?)?;
     Ok(())
 }

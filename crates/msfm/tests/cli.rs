@@ -80,7 +80,12 @@ fn training_writes_metrics_and_checkpoints() {
     assert!(out.status.success(), "{}", stderr(&out));
     let printed: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(printed["samples"], 7);
-    assert_eq!(json(&run.join("samples-last.json"))["points"].as_array().unwrap().len(), 7);
+    // Named by what determines it, beside (not over) what training wrote.
+    let step = json(&run.join("checkpoints/last/state.json"))["step"].as_u64().unwrap();
+    let written = stderr(&out).lines().find_map(|l| l.strip_prefix("samples written to ")).map(str::to_string).unwrap();
+    assert!(written.contains(&format!("samples-last-step{step}-")) && written.contains("-n7-"), "{written}");
+    assert_eq!(json(Path::new(&written))["points"].as_array().unwrap().len(), 7);
+    assert!(run.join("samples-best.json").exists(), "training's own samples stay");
 
     // A finished run is never overwritten by accident.
     let again = short_run(&run, "msfm");

@@ -60,7 +60,9 @@ fn short_fm_and_msfm_runs_learn_and_msfm_plans_stay_on_their_proxies() {
     assert!(out.status.success(), "{}", stderr(&out));
     let printed: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!((printed["split"].as_str(), printed["samples"].as_u64()), (Some("val"), Some(40)));
-    let decoded = &json(&msfm_run.join("samples-best.json"))["decoded"];
+    let written = stderr(&out).lines().find_map(|l| l.strip_prefix("samples written to ")).map(str::to_string).unwrap();
+    assert!(written.ends_with("-val-n40-steps20-seed0.json"), "{written}");
+    let decoded = &json(Path::new(&written))["decoded"];
     let plans = decoded.as_array().unwrap();
     assert_eq!(plans.len(), 40);
     assert!(plans.iter().flat_map(|p| p.as_array().unwrap()).all(|v| (0.0..=512.0).contains(&v.as_f64().unwrap())));
@@ -83,7 +85,7 @@ fn short_fm_and_msfm_runs_learn_and_msfm_plans_stay_on_their_proxies() {
     let msfm_errors = msfm_eval["off_proxy_per_plan"]["mean"].as_f64().unwrap();
     let fm_errors = fm_eval["off_proxy_per_plan"]["mean"].as_f64().unwrap();
     assert!(msfm_errors < 1e-3 && fm_errors > 10.0 * msfm_errors, "executed plans off their proxies: FM {fm_errors}, MSFM {msfm_errors}");
-    let rows = std::fs::read_to_string(msfm_run.join("eval/pusht-legacy-disturbed-best.jsonl")).unwrap();
+    let rows = std::fs::read_to_string(msfm_run.join("eval/pusht-legacy-disturbed-best-seeds0-3-steps32.jsonl")).unwrap();
     let rows: Vec<Value> = rows.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     assert_eq!(rows.len(), 3);
     for row in &rows {
@@ -96,7 +98,7 @@ fn short_fm_and_msfm_runs_learn_and_msfm_plans_stay_on_their_proxies() {
     let out = msfm(&["report", "--run", &msfm_run.display().to_string(), "--baseline", &fm_run.display().to_string()]);
     assert!(out.status.success(), "{}", stderr(&out));
     for figure in ["success.png", "reward.png", "episode.png", "episode_FM.gif", "episode_MSFM.gif"] {
-        assert!(msfm_run.join(format!("figures/eval_pusht-legacy-disturbed-best_{figure}")).exists(), "{figure}");
+        assert!(msfm_run.join(format!("figures/eval_pusht-legacy-disturbed-best-seeds0-3-steps32_{figure}")).exists(), "{figure}");
     }
     let out = msfm(&["eval", "pusht", "--run", &msfm_run.display().to_string(), "--seeds", "40..60"]);
     assert_eq!(out.status.code(), Some(2));

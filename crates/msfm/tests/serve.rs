@@ -37,7 +37,8 @@ fn a_served_bundle_plans_what_the_native_evaluation_planned() {
     let eval_args = ["eval", "pusht", "--run", &run_s, "--seeds", "0..3", "--max-steps", "12"];
     let out = msfm(&eval_args);
     assert!(out.status.success(), "{}", stderr(&out));
-    let native_file = run.join("eval/pusht-legacy-nominal-best.jsonl");
+    // Named by its parameters: a part of the protocol never takes the full protocol's name.
+    let native_file = run.join("eval/pusht-legacy-nominal-best-seeds0-3-steps12.jsonl");
     let native = episodes(&native_file);
 
     // The bundle and the checkpoint plan without the data: evaluation from a directory with
@@ -58,13 +59,14 @@ fn a_served_bundle_plans_what_the_native_evaluation_planned() {
     let mut moved = eval_args.to_vec();
     let protocol_s = protocol.display().to_string();
     moved.extend(["--protocol", &protocol_s]);
+    // The totals are still there: replacing them needs --force.
+    let out = msfm_in(&elsewhere, &moved);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("--force"), "{}", stderr(&out));
+    moved.push("--force");
     let out = msfm_in(&elsewhere, &moved);
     assert!(out.status.success(), "{}", stderr(&out));
     assert_eq!(episodes(&native_file), native);
-    // Sampling for the test split needs the split itself: refused, naming the missing data.
-    let out = msfm_in(&elsewhere, &["sample", "--run", &run_s]);
-    assert_eq!(out.status.code(), Some(2));
-    assert!(stderr(&out).contains("pusht_cchi_v7_replay.zarr"), "{}", stderr(&out));
 
     // A changed byte is caught by the manifest, naming the file.
     let tampered = dir.path().join("tampered");
@@ -157,8 +159,8 @@ fn a_served_bundle_plans_what_the_native_evaluation_planned() {
         .output()
         .expect("the client runs");
     assert!(client.status.success(), "{}", stderr(&client));
-    let gym = episodes(&run.join("eval/gympusht-legacy-nominal-best.jsonl"));
-    let totals = json(&run.join("eval/gympusht-legacy-nominal-best.json"));
+    let gym = episodes(&run.join("eval/gympusht-legacy-nominal-best-seeds0-3-steps12.jsonl"));
+    let totals = json(&run.join("eval/gympusht-legacy-nominal-best-seeds0-3-steps12.json"));
     assert_eq!((totals["episodes"].as_u64(), totals["max_steps"].as_u64()), (Some(3), Some(12)));
     for (g, n) in gym.iter().zip(&native) {
         assert_eq!(g["seed"], n["seed"]);
@@ -170,7 +172,7 @@ fn a_served_bundle_plans_what_the_native_evaluation_planned() {
     }
     let out = msfm(&["report", "--run", &run_s]);
     assert!(out.status.success(), "{}", stderr(&out));
-    assert!(run.join("figures/eval_gympusht-legacy-nominal-best_success.png").exists());
+    assert!(run.join("figures/eval_gympusht-legacy-nominal-best-seeds0-3-steps12_success.png").exists());
 
     // SIGTERM drains and stops; every request left one log line.
     Command::new("kill").args(["-TERM", &server.id().to_string()]).status().unwrap();

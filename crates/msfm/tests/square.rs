@@ -121,11 +121,12 @@ fn msfm_plans_stay_on_so3_while_fm_plans_do_not() {
     server.kill().unwrap();
     server.wait().unwrap();
     assert!(client.status.success(), "{}", stderr(&client));
-    let totals = json(&msfm_run.join("eval/robosuite-square-best.json"));
+    let totals = json(&msfm_run.join("eval/robosuite-square-best-seeds1000-1001-steps8.json"));
     assert_eq!((totals["episodes"].as_u64(), totals["plans"].as_u64(), totals["execute"].as_u64()), (Some(1), Some(2), Some(4)));
     assert_eq!((totals["method"].as_str(), totals["robosuite"].as_str()), (Some("msfm"), Some("1.4.1")));
     let episode: Value =
-        serde_json::from_str(&std::fs::read_to_string(msfm_run.join("eval/robosuite-square-best.jsonl")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(msfm_run.join("eval/robosuite-square-best-seeds1000-1001-steps8.jsonl")).unwrap())
+            .unwrap();
     assert_eq!((episode["seed"].as_u64(), episode["steps"].as_u64()), (Some(1000), Some(8)));
     assert_eq!(episode["init_state"].as_array().unwrap().len(), 45, "the flattened MuJoCo state [time, qpos, qvel]");
     let executed = episode["actions"].as_array().unwrap();
@@ -136,7 +137,7 @@ fn msfm_plans_stay_on_so3_while_fm_plans_do_not() {
     assert!((0.0..=1.0).contains(&progress) && episode["success"] == (progress == 1.0), "{episode}");
     let out = msfm(&["report", "--run", &run_s]);
     assert!(out.status.success(), "{}", stderr(&out));
-    assert!(msfm_run.join("figures/eval_robosuite-square-best_success.png").exists());
+    assert!(msfm_run.join("figures/eval_robosuite-square-best-seeds1000-1001-steps8_success.png").exists());
 
     // square_ph has no test partition.
     let out = msfm(&["sample", "--run", &run_s, "--split", "test"]);

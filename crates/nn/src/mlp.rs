@@ -32,6 +32,21 @@ pub struct Mlp {
 }
 
 impl MlpConfig {
+    /// Floats one sample's forward pass keeps alive (every layer's input, pre-activation and
+    /// output), for memory estimates.
+    pub fn activation_floats(&self) -> usize {
+        let input = self.state_dim + self.cond_dim + 1;
+        input + self.hidden.iter().map(|h| 2 * h).sum::<usize>() + self.state_dim
+    }
+
+    /// Floats one sample's inference pass holds at its peak: the widest layer's input and
+    /// output.
+    pub fn inference_floats(&self) -> usize {
+        let widths: Vec<usize> =
+            std::iter::once(self.state_dim + self.cond_dim + 1).chain(self.hidden.iter().copied()).chain([self.state_dim]).collect();
+        widths.windows(2).map(|w| w[0] + 2 * w[1]).max().unwrap_or(0)
+    }
+
     /// Builds the network on `device`.
     pub fn init(&self, device: &Device) -> Mlp {
         let mut widths = vec![self.state_dim + 1 + self.cond_dim];

@@ -74,6 +74,57 @@ impl TemporalUnetConfig {
         self.time_dim + self.cond_embed.unwrap_or(self.cond_dim) + self.film_extra_dims
     }
 
+    /// Floats one sample's forward pass keeps alive, layer by layer, for memory estimates:
+    /// per convolution its gathered taps (`k·C_in` per step), its output, the normalised and
+    /// activated copies and the FiLM-modulated one; the skip concatenations and resampling
+    /// outputs. Autodiff holds about these for the backward pass and makes gradients of the
+    /// same size.
+    pub fn activation_floats(&self) -> usize {
+        let k = self.kernel;
+        let conv = |c_in: usize, c_out: usize, length: usize| length * (k * c_in + 4 * c_out);
+        let block = |c_in: usize, c_out: usize, length: usize| {
+            conv(c_in, c_out, length) + conv(c_out, c_out, length) + length * (c_out + if c_in == c_out { 0 } else { c_in + c_out })
+        };
+        let levels = self.widths.len();
+        let length = |i: usize| self.horizon >> i;
+        let mut total = 0;
+        let mut previous = self.input_channels;
+        for (i, &w) in self.widths.iter().enumerate() {
+            total += (0..self.blocks_per_level).map(|j| block(if j == 0 { previous } else { w }, w, length(i))).sum::<usize>();
+            if i + 1 < levels {
+                total += length(i) * 3 * w + length(i + 1) * w;
+            }
+            previous = w;
+        }
+        let deepest = self.widths[levels - 1];
+        total += self.mid_blocks * block(deepest, deepest, length(levels - 1));
+        for i in (1..levels).rev() {
+            let (w, target) = (self.widths[i], self.widths[i - 1]);
+            total += length(i) * 2 * w;
+            total += (0..self.blocks_per_level).map(|j| block(if j == 0 { 2 * w } else { target }, target, length(i))).sum::<usize>();
+            total += length(i - 1) * (4 * target + target);
+        }
+        total + self.horizon * (k * self.widths[0] + self.output_channels) + 4 * self.film_dim() + 2 * self.time_hidden
+    }
+
+    /// Floats one sample's inference pass holds at its peak, for memory estimates: without
+    /// autodiff a layer's inputs are freed as it finishes, so the peak is the largest
+    /// convolution (taps, output and its normalised and activated copies) beside the encoder
+    /// outputs the skip connections keep.
+    pub fn inference_floats(&self) -> usize {
+        let levels = self.widths.len();
+        let mut previous = self.input_channels;
+        let (mut largest, mut skips) = (0, 0);
+        for (i, &w) in self.widths.iter().enumerate() {
+            let length = self.horizon >> i;
+            largest =
+                largest.max(length * (self.kernel * previous.max(w).max(if i + 1 < levels { 2 * self.widths[i + 1] } else { w }) + 4 * w));
+            skips += length * w;
+            previous = w;
+        }
+        largest + skips
+    }
+
     /// Checks every constraint the layers impose, naming the field at fault.
     pub fn validate(&self) -> Result<(), NnError> {
         let positive = [

@@ -66,12 +66,15 @@ pub fn log_lines(path: &Path, title: &str, x_label: &str, series: &[(String, Vec
     let root = BitMapBackend::new(path, (900, 560)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let (x0, x1) = padded(x0, x1);
+    // At most 30 decades below the largest value: a diverged or degenerate run spanning
+    // hundreds of decades would otherwise make an axis of thousands of ticks.
+    let (y_low, y_high) = ((y0 * 0.8).max(y1 * 1e-30), (y1 * 1.25).min(f64::MAX));
     let mut chart = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 22))
         .margin(12)
         .x_label_area_size(40)
         .y_label_area_size(70)
-        .build_cartesian_2d(x0..x1, (y0 * 0.8..y1 * 1.25).log_scale())
+        .build_cartesian_2d(x0..x1, (y_low..y_high).log_scale())
         .map_err(|e| err(&e))?;
     // Log-axis ticks such as 0.1·3 print as 0.30000000000000004 by default.
     chart
@@ -84,7 +87,7 @@ pub fn log_lines(path: &Path, title: &str, x_label: &str, series: &[(String, Vec
     for (k, (name, s)) in series.iter().enumerate() {
         let color = PALETTE[k % PALETTE.len()];
         chart
-            .draw_series(LineSeries::new(s.iter().copied().filter(|(_, y)| *y > 0.0), color.stroke_width(2)))
+            .draw_series(LineSeries::new(s.iter().copied().filter(|(_, y)| *y > 0.0 && y.is_finite()), color.stroke_width(2)))
             .map_err(|e| err(&e))?
             .label(name.as_str())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
@@ -224,4 +227,18 @@ pub fn bars(path: &Path, title: &str, y_label: &str, top: f64, bars: &[Bar]) -> 
         }
     }
     root.present().map_err(|e| err(&e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn losses_spanning_hundreds_of_decades_and_infinities_still_draw() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("losses.png");
+        let series = vec![("diverged".to_string(), vec![(0.0, 1e-300), (1.0, 1e300), (2.0, f64::INFINITY), (3.0, f64::MAX), (4.0, 0.5)])];
+        log_lines(&path, "extreme", "step", &series).unwrap();
+        assert!(std::fs::read(&path).unwrap().starts_with(b"\x89PNG"));
+    }
 }

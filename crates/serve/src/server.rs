@@ -2,6 +2,7 @@
 //! tokens on `/act`, and a graceful stop that lets requests in flight finish.
 
 use std::future::Future;
+use std::io::Write as _;
 use std::net::SocketAddr;
 use std::sync::{Arc, mpsc};
 use std::time::Instant;
@@ -186,6 +187,8 @@ async fn log_request(request: Request, next: Next) -> Response {
     let start = Instant::now();
     let response = next.run(request).await;
     let batch = response.extensions().get::<BatchSize>().map_or(String::new(), |b| format!(" batch={}", b.0));
-    eprintln!("{method} {path} {} {:.2}ms{batch}", response.status().as_u16(), 1e3 * start.elapsed().as_secs_f64());
+    // The request log never takes the server down: a line stderr cannot take is dropped.
+    let _ =
+        writeln!(std::io::stderr(), "{method} {path} {} {:.2}ms{batch}", response.status().as_u16(), 1e3 * start.elapsed().as_secs_f64());
     response
 }

@@ -5,6 +5,7 @@
 use serde::Serialize;
 
 use crate::pusht::{PushT, State};
+use crate::trajectory::Teleport;
 
 /// What replaying one episode gives.
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -32,9 +33,10 @@ fn angle_difference(a: f64, b: f64) -> f64 {
     if d > std::f64::consts::PI { d - tau } else { d }
 }
 
-/// Replays `actions` from `init`; `recorded[t]` is the state recorded after action `t` (it may
-/// be shorter than `actions`: a dataset does not store the state after its last action).
-pub fn replay(init: State, actions: &[[f64; 2]], recorded: &[State]) -> EpisodeReplay {
+/// Replays `actions` from `init`, moving the block where `teleports` say; `recorded[t]` is the
+/// state recorded after action `t` (it may be shorter than `actions`: a dataset does not store
+/// the state after its last action).
+pub fn replay(init: State, actions: &[[f64; 2]], recorded: &[State], teleports: &[Teleport]) -> EpisodeReplay {
     let mut env = PushT::new(init);
     let mut out = EpisodeReplay {
         steps: actions.len(),
@@ -46,6 +48,9 @@ pub fn replay(init: State, actions: &[[f64; 2]], recorded: &[State]) -> EpisodeR
         max_reward: 0.0,
     };
     for (t, &action) in actions.iter().enumerate() {
+        for d in teleports.iter().filter(|d| d.step == t) {
+            env.place_block(d.block_xy);
+        }
         let step = env.step(action);
         out.final_coverage = step.coverage;
         out.max_coverage = out.max_coverage.max(step.coverage);
@@ -76,10 +81,30 @@ mod tests {
         let actions: Vec<[f64; 2]> = (0..30).map(|t| [200.0 + 3.0 * t as f64, 260.0 + 2.0 * t as f64]).collect();
         let mut env = PushT::new(init);
         let recorded: Vec<State> = actions.iter().map(|&a| env.step(a).state).collect();
-        let out = replay(init, &actions, &recorded);
+        let out = replay(init, &actions, &recorded, &[]);
         assert_eq!((out.max_block_error, out.max_agent_error, out.max_angle_error), (0.0, 0.0, 0.0));
         assert!(out.max_coverage >= out.final_coverage && out.max_reward <= 1.0);
-        let moved = replay([200.0, 200.0, 256.0, 301.0, 0.3], &actions, &recorded);
+        let moved = replay([200.0, 200.0, 256.0, 301.0, 0.3], &actions, &recorded, &[]);
         assert!(moved.max_block_error >= 1.0 - 1e-9, "a shifted start shows: {moved:?}");
+    }
+
+    #[test]
+    fn teleports_are_replayed_where_they_happened() {
+        let init = [200.0, 200.0, 256.0, 300.0, 0.3];
+        let actions: Vec<[f64; 2]> = (0..20).map(|t| [100.0 + t as f64, 100.0]).collect();
+        let teleport = Teleport { step: 8, block_xy: [300.0, 350.0], theta: None };
+        let mut env = PushT::new(init);
+        let recorded: Vec<State> = actions
+            .iter()
+            .enumerate()
+            .map(|(t, &a)| {
+                if t == teleport.step {
+                    env.place_block(teleport.block_xy);
+                }
+                env.step(a).state
+            })
+            .collect();
+        assert_eq!(replay(init, &actions, &recorded, &[teleport]).max_block_error, 0.0);
+        assert!(replay(init, &actions, &recorded, &[]).max_block_error > 50.0, "ignoring it shows");
     }
 }

@@ -22,6 +22,22 @@ pub struct Trajectory {
     /// The velocities after each action, when recorded.
     #[serde(default)]
     pub vels: Option<Vec<Velocities>>,
+    /// Block teleports made during the episode, applied at the same steps on replay.
+    #[serde(default)]
+    pub disturbances: Vec<Teleport>,
+}
+
+/// `{"step": k, "block_xy": [x, y]}`: after `k` actions and before action `k` the block origin
+/// was moved to `(x, y)` (already clipped) and brought to rest.
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
+pub struct Teleport {
+    /// Actions executed before it.
+    pub step: usize,
+    /// Where the block origin went.
+    pub block_xy: [f64; 2],
+    /// A new block angle, which this reader refuses rather than drop (no file here has one).
+    #[serde(default)]
+    pub theta: Option<f64>,
 }
 
 /// Reads a `pusht-traj/1` file; blank lines and `#` comments are skipped.
@@ -40,6 +56,13 @@ pub fn read_trajectories(path: &Path) -> Result<Vec<Trajectory>, SimError> {
         if trajectory.vels.as_ref().is_some_and(|v| v.len() != trajectory.actions.len()) {
             return Err(format("vels must have one row per action".into()));
         }
+        if let Some((k, d)) =
+            trajectory.disturbances.iter().enumerate().find(|(_, d)| d.theta.is_some() || d.step >= trajectory.actions.len())
+        {
+            let why =
+                if d.theta.is_some() { "rotating disturbances are not applied by this simulator" } else { "comes after the last action" };
+            return Err(format(format!("disturbances[{k}] (step {}): {why}", d.step)));
+        }
         out.push(trajectory);
     }
     Ok(out)
@@ -55,6 +78,9 @@ pub fn teacher_forced_errors(trajectory: &Trajectory) -> Option<Vec<f64>> {
     for (t, &action) in trajectory.actions.iter().enumerate() {
         if t > 0 {
             env.set_state(trajectory.states[t - 1], vels[t - 1]);
+        }
+        for d in trajectory.disturbances.iter().filter(|d| d.step == t) {
+            env.place_block(d.block_xy);
         }
         let (s, want) = (env.step(action).state, trajectory.states[t]);
         errors.push(((s[2] - want[2]).powi(2) + (s[3] - want[3]).powi(2)).sqrt());

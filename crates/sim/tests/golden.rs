@@ -14,7 +14,7 @@ fn open_loop_replay_follows_the_reference_to_a_micropixel() {
     let episodes = read_trajectories(&golden()).unwrap();
     assert_eq!(episodes.len(), 10);
     for episode in &episodes {
-        let out = replay(episode.init_state, &episode.actions, &episode.states);
+        let out = replay(episode.init_state, &episode.actions, &episode.states, &episode.disturbances);
         eprintln!("{}: max block error {:e} px, angle {:e} rad", episode.id, out.max_block_error, out.max_angle_error);
         assert!(out.max_block_error < 1e-5 && out.max_angle_error < 1e-7, "{}: {out:?}", episode.id);
     }

@@ -157,6 +157,8 @@ pub(crate) struct BundleFiles {
     pub files: Vec<(&'static str, Vec<u8>)>,
     /// Their digests, computed once: the atlas alone is megabytes, and every save lists it.
     digests: BTreeMap<String, FileDigest>,
+    /// The resolved config, as `config.toml` holds it.
+    resolved: ExperimentConfig,
 }
 
 impl BundleFiles {
@@ -175,19 +177,66 @@ impl BundleFiles {
             files.push((ATLAS_CACHE, std::fs::read(&path).map_err(|e| TrainError::io(&path, e))?));
         }
         let digests = files.iter().map(|(name, bytes)| ((*name).to_string(), FileDigest::of(bytes))).collect();
-        Ok(Self { files, digests })
+        Ok(Self { files, digests, resolved })
     }
 
-    /// Writes the files into `dir` and the manifest over them, `weights` and the state.
+    /// Writes the files into `dir` and the manifest over them, the state and every weight file
+    /// there (the evaluation `weights`, and in `last` the live weights and the optimizer, so a
+    /// resume checks what it continues from).
     pub fn write(&self, dir: &Path, weights: &str, step: usize, epoch: Option<usize>) -> Result<(), TrainError> {
         for (name, contents) in &self.files {
             std::fs::write(dir.join(name), contents).map_err(|e| TrainError::io(dir.join(name), e))?;
         }
-        let manifest = Manifest::of(dir, weights, step, epoch, self.digests.clone(), &[STATE_FILE, weights])?;
+        let mut names = vec![STATE_FILE, weights];
+        names.extend(WEIGHT_FILES.iter().filter(|name| **name != weights && dir.join(name).is_file()));
+        let manifest = Manifest::of(dir, weights, step, epoch, self.digests.clone(), &names)?;
         let text = serde_json::to_string_pretty(&manifest).unwrap_or_default();
         std::fs::write(dir.join(MANIFEST_FILE), text).map_err(|e| TrainError::io(dir.join(MANIFEST_FILE), e))
     }
+
+    /// Checks that the checkpoint in `dir` belongs to this run: the same method, data, geometry,
+    /// paths, prior and network (the training schedule may change, to extend a run), and the same
+    /// data fingerprint (normalisation and atlas digests). The error names what differs.
+    pub fn check_same_run(&self, dir: &Path, manifest: &Manifest) -> Result<(), TrainError> {
+        let theirs = ExperimentConfig::load_resolved(&dir.join(CONFIG_FILE))?;
+        let ours = &self.resolved;
+        let unrooted = |c: &ExperimentConfig| c.data.with_root(None);
+        let differs = [
+            ("experiment.method", theirs.experiment.method != ours.experiment.method),
+            ("data", unrooted(&theirs) != unrooted(ours)),
+            ("geometry", theirs.geometry != ours.geometry),
+            ("path", theirs.path != ours.path),
+            ("prior", theirs.prior != ours.prior),
+            ("model", theirs.model != ours.model),
+        ];
+        if let Some((section, _)) = differs.iter().find(|(_, d)| *d) {
+            return Err(TrainError::Checkpoint {
+                path: dir.join(CONFIG_FILE),
+                message: format!(
+                    "written by another run: its [{section}] differs from this run's config (method {:?} there, {:?} here)",
+                    theirs.experiment.method, ours.experiment.method
+                ),
+            });
+        }
+        for name in [NORMALIZATION_FILE, ATLAS_CACHE] {
+            if let (Some(theirs), Some(ours)) = (manifest.files.get(name), self.digests.get(name))
+                && theirs != ours
+            {
+                return Err(TrainError::Checkpoint {
+                    path: dir.join(name),
+                    message: format!(
+                        "written for other data: its {name} has SHA-256 {}, this run's data gives {}",
+                        theirs.sha256, ours.sha256
+                    ),
+                });
+            }
+        }
+        Ok(())
+    }
 }
+
+/// The weight files a checkpoint can hold.
+const WEIGHT_FILES: [&str; 3] = ["model.bpk", "ema.bpk", "optimizer.bpk"];
 
 /// A policy loaded from a bundle alone: plans for raw observations with no data at hand.
 pub struct Deployed {

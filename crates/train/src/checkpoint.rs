@@ -50,26 +50,38 @@ pub struct TrainerState {
     pub select_metric: String,
 }
 
-/// Path of a run's checkpoint directory.
+/// Path of a run's checkpoint: `checkpoints/<best|last>`, a symbolic link to the version
+/// directory `checkpoints/<name>.<step>` that holds the files.
 pub fn checkpoint_dir(run_dir: &Path, which: Which) -> PathBuf {
     run_dir.join("checkpoints").join(which.name())
 }
 
-fn backup_dir(run_dir: &Path, which: Which) -> PathBuf {
+/// Where runs written before versioned checkpoints left one mid-swap.
+fn legacy_backup_dir(run_dir: &Path, which: Which) -> PathBuf {
     run_dir.join("checkpoints").join(format!(".{}.old", which.name()))
 }
 
-/// Where `which` checkpoint of a run is now: its directory, or the backup an interrupted swap
-/// left.
+/// The version directory `which` points at now, resolved once: a reader that takes every file
+/// from it sees one whole checkpoint, even while training moves the link to a newer one (the
+/// version before stays on disk until the next save). Falls back to the backup an interrupted
+/// swap of the older layout left.
 pub fn existing_dir(run_dir: &Path, which: Which) -> PathBuf {
     let dir = checkpoint_dir(run_dir, which);
-    if !dir.exists() && backup_dir(run_dir, which).exists() { backup_dir(run_dir, which) } else { dir }
+    if let Ok(resolved) = std::fs::canonicalize(&dir) {
+        return resolved;
+    }
+    let backup = legacy_backup_dir(run_dir, which);
+    if backup.exists() { backup } else { dir }
 }
 
 /// Writes a checkpoint atomically, with the run's bundle files (the resolved config, the
 /// normalisation, the atlas) and their manifest beside the weights. `ema` is saved as `ema.bpk`
 /// when present and is then the evaluation weights; the optimizer only when given (the best
 /// checkpoint is for evaluation and omits it). `epoch` is the epoch `state.step` completes.
+///
+/// The files go to a temporary directory, which becomes the version `<name>.<step>`; then the
+/// link `<name>` is replaced by one to it in a single rename, so a reader finds the old or the
+/// new checkpoint and never neither. Versions older than the one before are removed.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn save(
     run_dir: &Path,
@@ -84,9 +96,7 @@ pub(crate) fn save(
     let root = run_dir.join("checkpoints");
     std::fs::create_dir_all(&root).map_err(|e| TrainError::io(&root, e))?;
     let tmp = root.join(format!(".{}.tmp", which.name()));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
-    }
+    remove_if_present(&tmp)?;
     std::fs::create_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
     let record_err = |path: &Path, e: &dyn std::fmt::Debug| TrainError::Checkpoint { path: path.to_path_buf(), message: format!("{e:?}") };
     let model_path = tmp.join("model.bpk");
@@ -102,19 +112,46 @@ pub(crate) fn save(
     let state_json = serde_json::to_string_pretty(state).unwrap_or_default();
     std::fs::write(tmp.join(STATE_FILE), state_json).map_err(|e| TrainError::io(tmp.join(STATE_FILE), e))?;
     bundle.write(&tmp, if ema.is_some() { "ema.bpk" } else { "model.bpk" }, state.step, epoch)?;
-    let dir = checkpoint_dir(run_dir, which);
-    let backup = backup_dir(run_dir, which);
-    if dir.exists() {
-        if backup.exists() {
-            std::fs::remove_dir_all(&backup).map_err(|e| TrainError::io(&backup, e))?;
+
+    let version = format!("{}.{:08}", which.name(), state.step);
+    let version_dir = root.join(&version);
+    remove_if_present(&version_dir)?;
+    std::fs::rename(&tmp, &version_dir).map_err(|e| TrainError::io(&version_dir, e))?;
+    let link = checkpoint_dir(run_dir, which);
+    let previous = std::fs::read_link(&link).ok().and_then(|target| target.file_name().map(|n| n.to_string_lossy().into_owned()));
+    if previous.is_none() && link.is_dir() {
+        // The older layout kept the files in `<name>` itself: make it a version first.
+        let migrated = root.join(format!("{}.legacy", which.name()));
+        remove_if_present(&migrated)?;
+        std::fs::rename(&link, &migrated).map_err(|e| TrainError::io(&link, e))?;
+    }
+    let new_link = root.join(format!(".{}.link", which.name()));
+    let _ = std::fs::remove_file(&new_link);
+    std::os::unix::fs::symlink(&version, &new_link).map_err(|e| TrainError::io(&new_link, e))?;
+    std::fs::rename(&new_link, &link).map_err(|e| TrainError::io(&link, e))?;
+
+    // Keep the version just replaced for readers still inside it; older ones go.
+    let prefix = format!("{}.", which.name());
+    let entries = std::fs::read_dir(&root).map_err(|e| TrainError::io(&root, e))?;
+    for entry in entries.filter_map(Result::ok) {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if name.starts_with(&prefix) && name != version && Some(&name) != previous.as_ref() {
+            remove_if_present(&entry.path())?;
         }
-        std::fs::rename(&dir, &backup).map_err(|e| TrainError::io(&dir, e))?;
     }
-    std::fs::rename(&tmp, &dir).map_err(|e| TrainError::io(&dir, e))?;
-    if backup.exists() {
-        std::fs::remove_dir_all(&backup).map_err(|e| TrainError::io(&backup, e))?;
+    remove_if_present(&legacy_backup_dir(run_dir, which))
+}
+
+fn remove_if_present(dir: &Path) -> Result<(), TrainError> {
+    match std::fs::remove_dir_all(dir) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(TrainError::io(dir, e)),
+        _ => Ok(()),
     }
-    Ok(())
+}
+
+/// Whether the run has a whole `which` checkpoint (a version appears only once complete).
+pub(crate) fn is_complete(run_dir: &Path, which: Which) -> bool {
+    existing_dir(run_dir, which).join(STATE_FILE).is_file()
 }
 
 /// Makes a checkpoint written before bundles one: writes the run's bundle files and a manifest

@@ -79,9 +79,25 @@ impl DataSection {
         }
     }
 
-    /// The data root: `root` if set, else `../shared/data` when it exists, else `data/`.
+    /// The data root: `root` if set, else [`msfm_data::default_root`].
     pub fn data_root(&self) -> PathBuf {
         self.section().root().map_or_else(msfm_data::default_root, Path::to_path_buf)
+    }
+
+    /// The section with its data root written in, as a run records it, so that a resumed or
+    /// sampled run reads the files it trained on whatever `$MSFM_DATA` or the current
+    /// directory say later. The ellipse reads no files.
+    pub fn with_recorded_root(&self) -> Self {
+        self.with_root(Some(self.data_root()))
+    }
+
+    /// The section with `root` as its data root (none: the default).
+    pub fn with_root(&self, root: Option<PathBuf>) -> Self {
+        match self {
+            Self::Ellipse(_) => self.clone(),
+            Self::Pusht(p) => Self::Pusht(PushtSection { root, ..p.clone() }),
+            Self::Square(q) => Self::Square(SquareSection { root, ..q.clone() }),
+        }
     }
 
     /// State dimension `n` of the dataset.
@@ -583,8 +599,10 @@ impl ExperimentConfig {
 
     /// Checks every value; the error names the key, the value and the rule.
     pub fn validate(&self) -> Result<(), TrainError> {
-        if self.experiment.name.is_empty() || !self.experiment.name.chars().all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c)) {
-            return Err(invalid("experiment.name", &self.experiment.name, "use letters, digits, '_', '-' or '.'"));
+        // A leading '.' would allow `..`, a directory outside `runs/`, or a hidden one.
+        let name = &self.experiment.name;
+        if name.is_empty() || name.starts_with('.') || !name.chars().all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c)) {
+            return Err(invalid("experiment.name", name, "use letters, digits, '_', '-' or '.', not starting with '.'"));
         }
         let dim = self.data.state_dim();
         match &self.prior {
@@ -695,6 +713,14 @@ impl ExperimentConfig {
             (Some(r), None) => {
                 if r == 0 || r > dim {
                     return Err(invalid("geometry.rank", r, "must be between 1 and the state dimension"));
+                }
+                // Centred on their mean, k points span at most k − 1 directions.
+                if g.neighbours <= r {
+                    return Err(invalid(
+                        "geometry.neighbours",
+                        g.neighbours,
+                        &format!("a rank-{r} proxy needs at least {} neighbours", r + 1),
+                    ));
                 }
             }
             (None, Some(e)) => {
@@ -835,6 +861,14 @@ delta = 1e-6
         assert!(err.contains("bogus"), "{err}");
         let err = ExperimentConfig::load(&path, &["optimizer.lr=-1".into()]).unwrap_err().to_string();
         assert!(err.contains("optimizer.lr") && err.contains("-1"), "{err}");
+        // Names cannot leave `runs/`; a plane needs more neighbours than its rank.
+        for name in ["..", "../x", ".hidden", "a/b", "/abs"] {
+            let err = ExperimentConfig::load(&path, &[format!("experiment.name=\"{name}\"")]).unwrap_err().to_string();
+            assert!(err.contains("experiment.name"), "{name}: {err}");
+        }
+        assert!(ExperimentConfig::load(&path, &["experiment.name=\"v1.2_x-y\"".into()]).is_ok());
+        let err = ExperimentConfig::load(&path, &["geometry.neighbours=1".into()]).unwrap_err().to_string();
+        assert!(err.contains("geometry.neighbours") && err.contains("at least 2"), "{err}");
     }
 
     #[test]

@@ -12,7 +12,7 @@ use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
-use crate::config::{ExperimentConfig, GeometrySection, ModelSection, PriorSection};
+use crate::config::{ExperimentConfig, GeometrySection, ModelSection, PriorSection, invalid};
 use crate::error::TrainError;
 use crate::network::VelocityNet;
 use crate::task::{ExperimentGeometry, Task};
@@ -85,6 +85,12 @@ impl Experiment {
     /// and written there otherwise.
     pub fn build(config: &ExperimentConfig, cache_dir: Option<&Path>) -> Result<Self, TrainError> {
         let task = config.data.section().load(config)?;
+        // Empty demos or masks can leave a split with nothing to draw from.
+        for (split, rows) in [("training", task.training().len()), ("validation", task.validation().len())] {
+            if rows == 0 {
+                return Err(invalid("data", config.data.kind(), &format!("the {split} split holds no samples (empty episodes or demos?)")));
+            }
+        }
         let (geometry, atlas_seconds) = task.geometry(&config.geometry, cache_dir)?;
         let prior = Prior::of(config);
         let schedule = ContractionSchedule::new(config.schedule.alpha0, config.schedule.beta)?;

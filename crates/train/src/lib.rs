@@ -15,6 +15,7 @@ mod config;
 mod error;
 mod experiment;
 mod export;
+pub mod memory;
 mod metrics;
 mod network;
 mod optim;

@@ -117,7 +117,8 @@ impl MetricsLog {
     pub fn record(&self, record: &MetricsRecord) -> Result<(), TrainError> {
         let line = serde_json::to_string(record).map_err(|e| TrainError::io(&self.path, e))?;
         let mut file = std::fs::OpenOptions::new().append(true).create(true).open(&self.path).map_err(|e| TrainError::io(&self.path, e))?;
-        writeln!(file, "{line}").map_err(|e| TrainError::io(&self.path, e))
+        // One write of the whole line: a kill cannot leave half of it behind.
+        file.write_all(format!("{line}\n").as_bytes()).map_err(|e| TrainError::io(&self.path, e))
     }
 
     /// Every record of the log at `path`; a malformed line is an error naming its number.

@@ -16,7 +16,7 @@ use rand::seq::SliceRandom;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::bundle::BundleFiles;
+use crate::bundle::{BundleFiles, MANIFEST_FILE, Manifest};
 use crate::checkpoint::{self, TrainerState, Which};
 use crate::config::{BatchOrder, ExperimentConfig, Method, Selection};
 use crate::error::TrainError;
@@ -281,6 +281,8 @@ pub struct Trainer {
     window: Window,
     summary: String,
     saved_at: usize,
+    /// Held while this trainer owns the run directory.
+    _lock: std::fs::File,
 }
 
 impl Trainer {
@@ -297,14 +299,23 @@ impl Trainer {
     }
 
     fn open(config: &ExperimentConfig, run_dir: &Path, device: &Device, resume: bool) -> Result<Self, TrainError> {
+        let config = &ExperimentConfig { data: config.data.with_recorded_root(), ..config.clone() };
         let autodiff = device.clone().autodiff();
         let train_cfg = &config.train;
         std::fs::create_dir_all(run_dir).map_err(|e| TrainError::io(run_dir, e))?;
-        if !resume && run_dir.join("checkpoints").exists() {
-            return Err(TrainError::Checkpoint {
-                path: run_dir.to_path_buf(),
-                message: "already holds a run; resume it with --resume or choose another --run-dir".into(),
-            });
+        let lock = lock_run(run_dir)?;
+        if !resume {
+            if checkpoint::is_complete(run_dir, Which::Last) {
+                return Err(TrainError::Checkpoint {
+                    path: run_dir.to_path_buf(),
+                    message: "already holds a run; resume it with --resume or choose another --run-dir".into(),
+                });
+            }
+            // A start that stopped before its first checkpoint left nothing to continue.
+            let partial = run_dir.join("checkpoints");
+            if partial.exists() {
+                std::fs::remove_dir_all(&partial).map_err(|e| TrainError::io(&partial, e))?;
+            }
         }
         write_atomic(&run_dir.join("config.toml"), config.to_toml().as_bytes())?;
         let exp = Experiment::build(config, Some(run_dir))?;
@@ -327,6 +338,13 @@ impl Trainer {
             select_metric: selection_metric(config).into(),
         };
         if resume {
+            let last = checkpoint::existing_dir(run_dir, Which::Last);
+            // Checkpoints written before manifests are upgraded below; every other one is
+            // checked byte for byte and against this run before anything continues from it.
+            if last.join(MANIFEST_FILE).exists() {
+                let manifest = Manifest::verify(&last)?;
+                bundle.check_same_run(&last, &manifest)?;
+            }
             let loaded = checkpoint::load(run_dir, Which::Last, model.clone(), Some(optim.clone()))?;
             model = loaded.model;
             ema = loaded.ema.or(ema);
@@ -385,6 +403,7 @@ impl Trainer {
             window: Window::default(),
             summary: String::new(),
             saved_at,
+            _lock: lock,
         })
     }
 
@@ -563,6 +582,10 @@ impl Trainer {
 
 /// Trains `config` in `run_dir` on `device`: a fresh [`Trainer::start`] or, with `resume`,
 /// [`Trainer::resume`], run to the end or paused after `until_step` updates.
+///
+/// A run resumed before its first checkpoint starts over. A fresh run that fails before its
+/// first checkpoint (bad data, divergence) removes the directory it made, so the next start
+/// is not blocked by it.
 pub fn train(
     config: &ExperimentConfig,
     run_dir: &Path,
@@ -571,8 +594,28 @@ pub fn train(
     until_step: Option<usize>,
     observer: &mut dyn TrainObserver,
 ) -> Result<TrainOutcome, TrainError> {
-    let mut trainer = if resume { Trainer::resume(config, run_dir, device)? } else { Trainer::start(config, run_dir, device)? };
-    trainer.run(until_step, observer)
+    let created = !run_dir.exists();
+    let resume = resume && checkpoint::is_complete(run_dir, Which::Last);
+    let outcome = if resume { Trainer::resume(config, run_dir, device) } else { Trainer::start(config, run_dir, device) }
+        .and_then(|mut trainer| trainer.run(until_step, observer));
+    if outcome.is_err() && created && !checkpoint::is_complete(run_dir, Which::Last) {
+        let _ = std::fs::remove_dir_all(run_dir);
+    }
+    outcome
+}
+
+/// Locks `run_dir/.lock` for the caller's lifetime; a second writer is refused.
+fn lock_run(run_dir: &Path) -> Result<std::fs::File, TrainError> {
+    let path = run_dir.join(".lock");
+    let file = std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&path).map_err(|e| TrainError::io(&path, e))?;
+    match file.try_lock() {
+        Ok(()) => Ok(file),
+        Err(std::fs::TryLockError::WouldBlock) => Err(TrainError::Checkpoint {
+            path,
+            message: "another msfm train owns this run directory (its lock is held); wait for it or choose another --run-dir".into(),
+        }),
+        Err(std::fs::TryLockError::Error(e)) => Err(TrainError::io(&path, e)),
+    }
 }
 
 #[cfg(test)]

@@ -48,7 +48,11 @@ fn stepping_the_trainer_equals_one_training_call() {
     let written: Vec<_> = reports.iter().flat_map(|r| r.train.iter().chain(&r.val).cloned()).collect();
     assert_eq!(written, metrics(&stepped));
 
-    // A fresh trainer refuses the finished run; resuming it finds nothing left to do.
+    // While a trainer owns the run no other may open it; then a fresh trainer refuses the
+    // finished run, and resuming it finds nothing left to do.
+    let locked = Trainer::resume(&config, &stepped, &device).err().map(|e| e.to_string()).unwrap_or_default();
+    assert!(locked.contains("another msfm train"), "{locked}");
+    drop(trainer);
     assert!(Trainer::start(&config, &stepped, &device).is_err());
     assert!(Trainer::resume(&config, &stepped, &device).unwrap().done());
 }
