@@ -118,12 +118,13 @@ pub(crate) fn save(
     remove_if_present(&version_dir)?;
     std::fs::rename(&tmp, &version_dir).map_err(|e| TrainError::io(&version_dir, e))?;
     let link = checkpoint_dir(run_dir, which);
-    let previous = std::fs::read_link(&link).ok().and_then(|target| target.file_name().map(|n| n.to_string_lossy().into_owned()));
+    let mut previous = std::fs::read_link(&link).ok().and_then(|target| target.file_name().map(|n| n.to_string_lossy().into_owned()));
     if previous.is_none() && link.is_dir() {
-        // The older layout kept the files in `<name>` itself: make it a version first.
-        let migrated = root.join(format!("{}.legacy", which.name()));
-        remove_if_present(&migrated)?;
-        std::fs::rename(&link, &migrated).map_err(|e| TrainError::io(&link, e))?;
+        // The older layout kept the files in `<name>` itself: it becomes the version before.
+        let migrated = format!("{}.legacy", which.name());
+        remove_if_present(&root.join(&migrated))?;
+        std::fs::rename(&link, root.join(&migrated)).map_err(|e| TrainError::io(&link, e))?;
+        previous = Some(migrated);
     }
     let new_link = root.join(format!(".{}.link", which.name()));
     let _ = std::fs::remove_file(&new_link);
