@@ -130,7 +130,7 @@ pub fn run(reps: usize, only: Option<(String, Device)>) -> Result<()> {
         "plan": {"solver": "rk4", "steps": PLAN_STEPS, "network_evaluations": PLAN_STEPS * 4},
         "repetitions": reps,
         "statistic": "median milliseconds after one warm-up run",
-        "threads": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+        "threads": rayon::current_num_threads(),
         "presets": presets,
     });
     emit(serde_json::to_string_pretty(&report)?)?;

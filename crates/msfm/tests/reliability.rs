@@ -184,7 +184,11 @@ fn damaged_data_and_closed_or_full_streams_end_with_a_clear_exit() {
     assert!(stderr(&out).contains("No space left"), "{}", stderr(&out));
 
     // Counts of zero are refused by name.
-    for args in [vec!["bench", "sim", "--reps", "0"], vec!["train", "--config", &config("ellipse_msfm.toml"), "--until-step", "0"]] {
+    for args in [
+        vec!["bench", "sim", "--reps", "0"],
+        vec!["train", "--config", &config("ellipse_msfm.toml"), "--until-step", "0"],
+        vec!["--threads", "0", "inspect", "--config", &config("ellipse_msfm.toml")],
+    ] {
         let out = msfm(&args);
         assert_eq!(out.status.code(), Some(2), "{args:?}");
         assert!(stderr(&out).contains("at least 1"), "{args:?}: {}", stderr(&out));

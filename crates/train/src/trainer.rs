@@ -567,6 +567,7 @@ impl Trainer {
             "steps_this_call": steps,
             "seconds": seconds,
             "steps_per_second": steps as f64 / seconds,
+            "threads": rayon::current_num_threads(),
         });
         write_atomic(&self.run_dir.join("timing.json"), timing.to_string().as_bytes())?;
         Ok(TrainOutcome {
