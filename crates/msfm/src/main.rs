@@ -38,8 +38,8 @@ mod sim;
 #[command(name = "msfm", version, about = "Manifold-stable flow matching: train, sample, report, bench")]
 struct Cli {
     /// Worker threads of the CPU backends and the atlas search (default: every core rayon
-    /// sees). Two runs side by side on a 2-core machine should take 1 each: more threads than
-    /// cores make every parallel kernel wait for a descheduled worker.
+    /// sees). Two jobs side by side on a 2-core machine should take 1 each, so that their
+    /// workers do not compete for the same cores.
     #[arg(long, global = true, env = "MSFM_THREADS", value_parser = at_least_one)]
     threads: Option<usize>,
     #[command(subcommand)]
@@ -326,15 +326,7 @@ enum SimCommand {
 }
 
 fn main() -> ExitCode {
-    let cli = Cli::parse();
-    if let Some(threads) = cli.threads {
-        // Before any kernel runs, so the global pool is this one and not rayon's default.
-        if let Err(e) = rayon::ThreadPoolBuilder::new().num_threads(threads).build_global() {
-            say!("error: --threads {threads}: {e}");
-            return ExitCode::from(2);
-        }
-    }
-    match run(cli) {
+    match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         // The reader of stdout has gone (`msfm inspect … | head`): it has what it wanted.
         Err(e) if e.downcast_ref::<std::io::Error>().is_some_and(|e| e.kind() == std::io::ErrorKind::BrokenPipe) => ExitCode::SUCCESS,
@@ -412,6 +404,10 @@ fn progress_bar() -> Bar {
 }
 
 fn run(cli: Cli) -> Result<()> {
+    if let Some(threads) = cli.threads {
+        // Before any kernel runs, so the global pool is this one and not rayon's default.
+        rayon::ThreadPoolBuilder::new().num_threads(threads).build_global().with_context(|| format!("--threads {threads}"))?;
+    }
     match cli.command {
         Command::Train { config, overrides, resume, run_dir, device: kind, until_step, max_memory } => {
             let device = device(kind)?;
