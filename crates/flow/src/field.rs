@@ -7,7 +7,7 @@
 //! instead of decaying to `δ‖r₀‖` (measured in this crate's tests before the state moved to f64).
 
 use burn::tensor::Tensor;
-use msfm_geometry::Geometry;
+use msfm_geometry::{Geometry, PlanGeometry};
 use serde::{Deserialize, Serialize};
 
 use crate::error::FlowError;
@@ -41,11 +41,11 @@ impl Method {
         geometry: &'g dyn Geometry,
         schedule: ContractionSchedule,
         conditions: Option<Vec<f64>>,
-    ) -> Box<dyn VelocityField + 'g> {
-        match self {
-            Self::Msfm => Box::new(ManifoldStableField::new(network, geometry, schedule, conditions)),
+    ) -> Result<Box<dyn VelocityField + 'g>, FlowError> {
+        Ok(match self {
+            Self::Msfm => Box::new(ManifoldStableField::new(network, geometry, schedule, conditions)?),
             Self::Fm => Box::new(FlowMatchingField::new(network)),
-        }
+        })
     }
 }
 
@@ -105,19 +105,24 @@ impl<N: Network> VelocityField for FlowMatchingField<N> {
 /// The MSFM field over a geometry, with the frame evaluated at the current state.
 pub struct ManifoldStableField<'g, N> {
     network: N,
-    geometry: &'g dyn Geometry,
+    geometry: Box<dyn PlanGeometry + 'g>,
     schedule: ContractionSchedule,
-    conditions: Option<Vec<f64>>,
 }
 
 impl<'g, N: Network> ManifoldStableField<'g, N> {
-    /// `conditions` (rows × width) are the fixed observations the geometry's selector may use.
-    pub fn new(network: N, geometry: &'g dyn Geometry, schedule: ContractionSchedule, conditions: Option<Vec<f64>>) -> Self {
-        Self { network, geometry, schedule, conditions }
+    /// `conditions` (rows × width) are the fixed observations the geometry's selector may use;
+    /// they hold for the whole plan, so the geometry prepares them once (see [`Geometry::plan`]).
+    pub fn new(
+        network: N,
+        geometry: &'g dyn Geometry,
+        schedule: ContractionSchedule,
+        conditions: Option<Vec<f64>>,
+    ) -> Result<Self, FlowError> {
+        Ok(Self { network, geometry: geometry.plan(conditions)?, schedule })
     }
 
     fn eval(&self, t: f64, x: &[f64], c: f64, a: f64) -> Result<Vec<f64>, FlowError> {
-        Ok(self.geometry.velocity(x, self.conditions.as_deref(), &self.network.evaluate(x, t)?, c, a)?)
+        Ok(self.geometry.velocity(x, &self.network.evaluate(x, t)?, c, a)?)
     }
 }
 

@@ -129,7 +129,7 @@ fn fixed_proxy_residual_contracts_as_theorem_2() {
     let geometry = ProxyGeometry { atlas: std::sync::Arc::new(fixed), selector: Selector::NearestAnchor };
     let schedule = ContractionSchedule::new(0.5, 1.0).unwrap();
     let x0 = values(32 * 2, 7).iter().map(|v| v * 3.0).collect::<Vec<_>>();
-    let field = ManifoldStableField::new(random_network(2, 11, 2.0, &device), &geometry, schedule, None);
+    let field = ManifoldStableField::new(random_network(2, 11, 2.0, &device), &geometry, schedule, None).unwrap();
     let delta = 1e-6;
     let states = sample(&field, &x0, 40);
     let residual = |x: &[f64]| geometry.frames(x, None).unwrap().residual_norms();
@@ -147,7 +147,7 @@ fn switching_proxies_still_converge_as_theorem_3() {
     let geometry = ProxyGeometry { atlas: std::sync::Arc::new(ellipse_atlas(80, 1)), selector: Selector::MinResidual };
     let schedule = ContractionSchedule::new(0.0, 1.0).unwrap();
     let x0 = values(64 * 2, 21).iter().map(|v| v * 2.5).collect::<Vec<_>>();
-    let field = ManifoldStableField::new(random_network(2, 5, 0.5, &device), &geometry, schedule, None);
+    let field = ManifoldStableField::new(random_network(2, 5, 0.5, &device), &geometry, schedule, None).unwrap();
     // The theorem is about the continuous flow: a fine grid keeps RK4's stages on one proxy
     // for most steps.
     let states = sample(&field, &x0, 2000);
@@ -182,7 +182,7 @@ fn rotation_blocks_converge_to_so3_as_theorem_1() {
             row[d] += 1.0;
         }
     }
-    let field = ManifoldStableField::new(random_network(n, 41, 2.0, &device), &geometry, schedule, None);
+    let field = ManifoldStableField::new(random_network(n, 41, 2.0, &device), &geometry, schedule, None).unwrap();
     let states = sample(&field, &x0, 200);
     let distance = |x: &[f64]| geometry.frames(x, None).unwrap().residual_norms();
     let (start, end) = (distance(&states[0]), distance(states.last().unwrap()));

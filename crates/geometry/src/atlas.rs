@@ -11,7 +11,8 @@ use nalgebra::{DMatrix, DVector, SymmetricEigen};
 use rayon::prelude::*;
 
 use crate::error::GeometryError;
-use crate::frames::{Frames, Geometry};
+use crate::frames::{FixedConditions, Frames, Geometry, PlanGeometry};
+use crate::plan::JointPlan;
 
 /// How many tangent directions each proxy keeps.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -363,6 +364,16 @@ impl AffineProxyAtlas {
         }
     }
 
+    /// Condition `c_i` of anchor `i` (empty without conditions).
+    pub(crate) fn condition(&self, i: usize) -> &[f64] {
+        &self.conditions[i * self.cond_dim..(i + 1) * self.cond_dim]
+    }
+
+    /// Weight `w` of the action term in the joint distance.
+    pub(crate) fn action_weight(&self) -> f64 {
+        self.action_weight
+    }
+
     /// Normal residual `r_i(x) = Q_i(x − x_i*)`.
     pub fn residual(&self, i: usize, x: &[f64]) -> Vec<f64> {
         let diff: Vec<f64> = x.iter().zip(self.anchor(i)).map(|(a, b)| a - b).collect();
@@ -590,6 +601,16 @@ impl Geometry for ProxyGeometry {
     fn frames(&self, points: &[f64], conditions: Option<&[f64]>) -> Result<Frames, GeometryError> {
         let indices = self.atlas.select(points, conditions, self.selector)?;
         Ok(self.frames_at(points, &indices))
+    }
+
+    fn plan(&self, conditions: Option<Vec<f64>>) -> Result<Box<dyn PlanGeometry + '_>, GeometryError> {
+        if self.selector != Selector::Joint || self.atlas.cond_dim() == 0 {
+            return Ok(Box::new(FixedConditions { geometry: self, conditions }));
+        }
+        let Some(conditions) = conditions else {
+            return Err(GeometryError::Shape { what: "query conditions", expected: self.atlas.cond_dim(), got: 0 });
+        };
+        Ok(Box::new(JointPlan::new(self, conditions)?))
     }
 }
 

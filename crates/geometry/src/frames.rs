@@ -103,6 +103,31 @@ pub trait Geometry: Send + Sync {
     fn normal_mismatch(&self, points: &[f64], conditions: Option<&[f64]>, u: &[f64], alpha: &[f64]) -> Result<Vec<f64>, GeometryError> {
         Ok(self.frames(points, conditions)?.normal_mismatch(u, alpha))
     }
+
+    /// The geometry of one plan, whose rows keep their observed `conditions` through every
+    /// field evaluation: a selector that uses them does the work that depends on the
+    /// conditions alone here, once, instead of at each evaluation.
+    fn plan(&self, conditions: Option<Vec<f64>>) -> Result<Box<dyn PlanGeometry + '_>, GeometryError> {
+        Ok(Box::new(FixedConditions { geometry: self, conditions }))
+    }
+}
+
+/// A geometry with each row's condition fixed (see [`Geometry::plan`]).
+pub trait PlanGeometry: Send + Sync {
+    /// `v = c·P(x)w − a·r(x)` for each row, as [`Geometry::velocity`].
+    fn velocity(&self, points: &[f64], w: &[f64], c: f64, a: f64) -> Result<Vec<f64>, GeometryError>;
+}
+
+/// A plan of a geometry with nothing to precompute: every evaluation is a stateless one.
+pub(crate) struct FixedConditions<'a, G: ?Sized> {
+    pub(crate) geometry: &'a G,
+    pub(crate) conditions: Option<Vec<f64>>,
+}
+
+impl<G: Geometry + ?Sized> PlanGeometry for FixedConditions<'_, G> {
+    fn velocity(&self, points: &[f64], w: &[f64], c: f64, a: f64) -> Result<Vec<f64>, GeometryError> {
+        self.geometry.velocity(points, self.conditions.as_deref(), w, c, a)
+    }
 }
 
 /// A known manifold made of SO(3) blocks: rows of dimension `n` in which each listed offset starts

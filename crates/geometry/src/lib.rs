@@ -8,9 +8,10 @@ mod atlas;
 mod ellipse;
 mod error;
 mod frames;
+mod plan;
 pub mod so3;
 
 pub use atlas::{AffineProxyAtlas, AtlasConfig, ProxyGeometry, RankRule, RankStatistics, Selector};
 pub use ellipse::{ellipse_point, ellipse_residual};
 pub use error::GeometryError;
-pub use frames::{Frames, Geometry, RotationBlocks};
+pub use frames::{Frames, Geometry, PlanGeometry, RotationBlocks};

@@ -7,8 +7,11 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use burn::tensor::Device;
-use msfm_geometry::{AffineProxyAtlas, AtlasConfig, RankRule, Selector};
-use msfm_train::{ExperimentConfig, Policy, Quiet, Which, train};
+use msfm_geometry::{AffineProxyAtlas, AtlasConfig, Geometry, ProxyGeometry, RankRule, Selector};
+use msfm_train::{ExperimentConfig, Policy, Quiet, Which, read_json, train, write_atomic};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
 
 struct Figures {
     steps_per_second: f64,
@@ -19,9 +22,10 @@ struct Figures {
 fn measure(config: &ExperimentConfig, device: &Device, name: &str) -> Result<Figures> {
     let dir = std::env::temp_dir().join(format!("msfm-bench-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let start = Instant::now();
     train(config, &dir, device, false, None, &mut Quiet)?;
-    let train_seconds = start.elapsed().as_secs_f64();
+    // The trainer's own clock covers the update loop only, not data loading or the atlas build.
+    let timing: serde_json::Value = read_json(&dir.join("timing.json"))?;
+    let steps_per_second = timing["steps_per_second"].as_f64().context("timing.json: steps_per_second")?;
     let policy = Policy::load(&dir, Which::Best, device)?;
     let s = &config.sample;
     let solver = policy.deployed.solver(s.steps, s.method, s.delta)?;
@@ -30,38 +34,87 @@ fn measure(config: &ExperimentConfig, device: &Device, name: &str) -> Result<Fig
     let sample_seconds = start.elapsed().as_secs_f64();
     let evaluations = solver.steps * solver.method.evaluations();
     std::fs::remove_dir_all(&dir).with_context(|| format!("{}: cannot remove", dir.display()))?;
-    Ok(Figures {
-        steps_per_second: config.train.steps as f64 / train_seconds,
-        samples_per_second: s.count as f64 / sample_seconds,
-        evaluations,
-    })
+    Ok(Figures { steps_per_second, samples_per_second: s.count as f64 / sample_seconds, evaluations })
 }
 
-/// Runs the benchmark and prints JSON.
-pub fn run(config_path: &Path, steps: usize, samples: usize) -> Result<()> {
+fn figures_json(f: &Figures) -> serde_json::Value {
+    serde_json::json!({"train_steps_per_second": f.steps_per_second, "samples_per_second": f.samples_per_second})
+}
+
+/// Trains and samples the config on `only` (a named device) or on flex and ndarray; the atlas
+/// at Push-T scale after it. Returns the report.
+pub fn run(config_path: &Path, steps: usize, samples: usize, only: Option<(String, Device)>) -> Result<serde_json::Value> {
     let config = ExperimentConfig::load(
         config_path,
         &[format!("train.steps={steps}"), format!("train.val_every={steps}"), format!("sample.count={samples}")],
     )?;
-    let flex = measure(&config, &Device::flex(), "flex")?;
-    #[allow(deprecated)]
-    let ndarray = measure(&config, &Device::ndarray(), "ndarray")?;
-    let report = serde_json::json!({
+    let mut report = serde_json::json!({
         "config": config_path.display().to_string(),
         "train_steps": steps,
         "batch_size": config.train.batch_size,
         "samples": samples,
-        "field_evaluations_per_sample": flex.evaluations,
-        "flex": {"train_steps_per_second": flex.steps_per_second, "samples_per_second": flex.samples_per_second},
-        "ndarray": {"train_steps_per_second": ndarray.steps_per_second, "samples_per_second": ndarray.samples_per_second},
-        "ndarray_over_flex": {
-            "train_throughput": ndarray.steps_per_second / flex.steps_per_second,
-            "sampling_throughput": ndarray.samples_per_second / flex.samples_per_second,
-        },
     });
-    emit(serde_json::to_string_pretty(&report)?)?;
-    emit(serde_json::to_string_pretty(&atlas_benchmark()?)?)?;
-    Ok(())
+    let evaluations = match &only {
+        Some((name, device)) => {
+            let figures = measure(&config, device, name)?;
+            report[name.as_str()] = figures_json(&figures);
+            figures.evaluations
+        }
+        None => {
+            let flex = measure(&config, &Device::flex(), "flex")?;
+            #[allow(deprecated)]
+            let ndarray = measure(&config, &Device::ndarray(), "ndarray")?;
+            report["flex"] = figures_json(&flex);
+            report["ndarray"] = figures_json(&ndarray);
+            report["ndarray_over_flex"] = serde_json::json!({
+                "train_throughput": ndarray.steps_per_second / flex.steps_per_second,
+                "sampling_throughput": ndarray.samples_per_second / flex.samples_per_second,
+            });
+            flex.evaluations
+        }
+    };
+    report["field_evaluations_per_sample"] = evaluations.into();
+    report["atlas_at_pusht_scale"] = atlas_benchmark()?;
+    Ok(report)
+}
+
+/// Prints `report` and writes it to `json` (atomically); with a `baseline` report (an earlier
+/// `--json` file), first adds the ratio now / before of every figure the two share.
+pub fn publish(mut report: serde_json::Value, json: Option<&Path>, baseline: Option<(&Path, serde_json::Value)>) -> Result<()> {
+    if let Some((path, before)) = baseline {
+        let mut ratios = serde_json::Map::new();
+        shared_ratios(&before, &report, String::new(), &mut ratios);
+        report["against_baseline"] = serde_json::json!({"file": path.display().to_string(), "now_over_before": ratios});
+    }
+    let text = serde_json::to_string_pretty(&report)?;
+    if let Some(path) = json {
+        write_atomic(path, format!("{text}\n").as_bytes()).with_context(|| format!("--json {}", path.display()))?;
+    }
+    emit(text)
+}
+
+/// `now / before` for every number at the same path (`a.b.c`) in both reports.
+fn shared_ratios(before: &serde_json::Value, now: &serde_json::Value, path: String, out: &mut serde_json::Map<String, serde_json::Value>) {
+    use serde_json::Value;
+    match (before, now) {
+        (Value::Object(b), Value::Object(n)) => {
+            for (key, value) in n {
+                if let Some(old) = b.get(key) {
+                    let child = if path.is_empty() { key.clone() } else { format!("{path}.{key}") };
+                    shared_ratios(old, value, child, out);
+                }
+            }
+        }
+        // Equal integers are settings (batch sizes, counts), not measurements.
+        (Value::Number(b), Value::Number(n)) if !(b.is_u64() && b == n) => {
+            if let (Some(b), Some(n)) = (b.as_f64(), n.as_f64())
+                && b != 0.0
+            {
+                out.insert(path, (n / b).into());
+            }
+        }
+        _ => {}
+    }
 }
 
 /// Algorithm 1 and batched selection at Push-T scale: 20,000 anchors with 16-d actions and 6-d
@@ -90,10 +143,46 @@ fn atlas_benchmark() -> Result<serde_json::Value> {
         timings.insert(name.into(), (start.elapsed().as_secs_f64() * 1e3).into());
     }
     let ranks = atlas.rank_statistics();
+    let in_plan = joint_velocity_in_a_plan(atlas, &queries, &query_conditions)?;
     Ok(serde_json::json!({
         "atlas": {"anchors": count, "action_dim": dim, "cond_dim": cond_dim, "neighbours": 64, "energy": 0.95},
         "build_seconds": build_seconds,
         "rank_median": ranks.median,
         "select_256_queries_ms": timings,
+        "joint_velocity_256_rows_ms": in_plan,
     }))
+}
+
+/// The MSFM field's geometry under the joint selector for 256 rows, once per evaluation as
+/// before plans (every call a full search) and within a plan ([`Geometry::plan`]: the condition
+/// term once, then pruned searches), at states on the data and at Gaussian noise (`t = 0`).
+fn joint_velocity_in_a_plan(atlas: AffineProxyAtlas, near: &[f64], conditions: &[f64]) -> Result<serde_json::Value> {
+    let geometry = ProxyGeometry { atlas: std::sync::Arc::new(atlas), selector: Selector::Joint };
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let noise: Vec<f64> = (0..near.len()).map(|_| StandardNormal.sample(&mut rng)).collect();
+    let w = vec![0.1; near.len()];
+    let ms = |start: Instant| start.elapsed().as_secs_f64() * 1e3;
+    let mut figures = serde_json::Map::new();
+    for (name, x) in [("on_the_data", near), ("gaussian_noise", noise.as_slice())] {
+        let start = Instant::now();
+        let stateless = geometry.velocity(x, Some(conditions), &w, 1.0, 1.0)?;
+        let every_call = ms(start);
+        let start = Instant::now();
+        let plan = geometry.plan(Some(conditions.to_vec()))?;
+        let prepare = ms(start);
+        let start = Instant::now();
+        let first = plan.velocity(x, &w, 1.0, 1.0)?;
+        let first_ms = ms(start);
+        let start = Instant::now();
+        plan.velocity(x, &w, 1.0, 1.0)?;
+        let repeat_ms = ms(start);
+        if first != stateless {
+            anyhow::bail!("the plan's joint selection differs from the full search at {name}");
+        }
+        figures.insert(
+            name.into(),
+            serde_json::json!({"full_search": every_call, "plan_prepare": prepare, "in_plan_first": first_ms, "in_plan_repeat": repeat_ms}),
+        );
+    }
+    Ok(figures.into())
 }

@@ -3,7 +3,6 @@
 //! evaluations, through the sampler the policies use) at batch 1 and 50. Medians of repeated
 //! runs after a warm-up; ndarray is reported as a ratio to flex measured in the same process.
 
-use crate::emit;
 use std::time::Instant;
 
 use anyhow::Result;
@@ -49,6 +48,9 @@ fn time_ms(reps: usize, mut run: impl FnMut() -> Result<()>) -> Result<f64> {
 
 struct Figures {
     train_step_ms: f64,
+    /// The process's resident high-water mark once the training steps ran (it only grows, so
+    /// a later preset's figure includes the earlier ones' peak when that was larger).
+    peak_resident_bytes: Option<u64>,
     plan_ms: Vec<f64>,
 }
 
@@ -71,6 +73,7 @@ fn measure(config: &TemporalUnetConfig, device: &Device, reps: usize) -> Result<
         model = optim.step(1e-4, model.clone(), grads);
         Ok(())
     })?;
+    let peak_resident_bytes = msfm_train::memory::resident().map(|r| r.peak);
 
     // Planning: the policy sampler (host f64 state, RK4 in t), condition encoded once per plan.
     let net = model.valid();
@@ -86,17 +89,17 @@ fn measure(config: &TemporalUnetConfig, device: &Device, reps: usize) -> Result<
             Ok(())
         })?);
     }
-    Ok(Figures { train_step_ms, plan_ms })
+    Ok(Figures { train_step_ms, peak_resident_bytes, plan_ms })
 }
 
 fn figures_json(f: &Figures) -> serde_json::Value {
     let plans: serde_json::Map<_, _> =
         PLAN_BATCHES.iter().zip(&f.plan_ms).map(|(b, ms)| (format!("batch_{b}"), serde_json::Value::from(*ms))).collect();
-    serde_json::json!({"train_step_ms": f.train_step_ms, "plan_ms": plans})
+    serde_json::json!({"train_step_ms": f.train_step_ms, "peak_resident_bytes_after_training": f.peak_resident_bytes, "plan_ms": plans})
 }
 
-/// Runs the benchmark on `only` (a named device) or on flex and ndarray, and prints JSON.
-pub fn run(reps: usize, only: Option<(String, Device)>) -> Result<()> {
+/// Runs the benchmark on `only` (a named device) or on flex and ndarray; returns the report.
+pub fn run(reps: usize, only: Option<(String, Device)>) -> Result<serde_json::Value> {
     let mut presets = serde_json::Map::new();
     for (name, config) in [("pusht", TemporalUnetConfig::pusht()), ("square", TemporalUnetConfig::square())] {
         let counts = config.init(&Device::flex())?.parameter_counts();
@@ -133,6 +136,5 @@ pub fn run(reps: usize, only: Option<(String, Device)>) -> Result<()> {
         "threads": rayon::current_num_threads(),
         "presets": presets,
     });
-    emit(serde_json::to_string_pretty(&report)?)?;
-    Ok(())
+    Ok(report)
 }

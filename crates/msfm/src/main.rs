@@ -13,8 +13,8 @@ use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use msfm_eval::pusht::EvalRequest;
 use msfm_train::{
-    DataSection, Experiment, ExperimentConfig, Policy, Split, TrainObserver, Which, existing_dir, export_bundle, export_run, memory, train,
-    write_atomic,
+    DataSection, Experiment, ExperimentConfig, Policy, Split, TrainObserver, Which, existing_dir, export_bundle, export_run, memory,
+    read_json, train, write_atomic,
 };
 
 /// `eprintln!` that never panics: a message stderr cannot take (closed, full) is dropped, and
@@ -247,7 +247,8 @@ enum Command {
         /// U-Net and sim: timed repetitions per figure (the median is reported).
         #[arg(long, value_parser = at_least_one, default_value_t = 10)]
         reps: usize,
-        /// U-Net: measure only this backend (default: flex and ndarray, with ratios).
+        /// U-Net and ellipse/config: measure only this backend (default: flex and ndarray,
+        /// with ratios); serve: the backend.
         #[arg(long, value_enum)]
         device: Option<DeviceKind>,
         /// Training steps per measurement.
@@ -272,6 +273,12 @@ enum Command {
         /// key; a real observation measures what a deployment sees).
         #[arg(long)]
         body: Option<PathBuf>,
+        /// Also write the report to this file, for a later `--baseline`.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// An earlier `--json` report: adds the ratio now / before of every figure both share.
+        #[arg(long)]
+        baseline: Option<PathBuf>,
     },
 }
 
@@ -500,15 +507,27 @@ fn run(cli: Cli) -> Result<()> {
             emit(serde_json::to_string_pretty(&exported)?)?;
             Ok(())
         }
-        Command::Bench { target: BenchTarget::Ellipse, steps, samples, config, .. } => bench::run(&config, steps, samples),
-        Command::Bench { target: BenchTarget::Unet, reps, device: kind, .. } => {
-            let only = kind.map(|k| device(Some(k)).map(|d| (format!("{k:?}").to_lowercase(), d))).transpose()?;
-            bench_unet::run(reps, only)
-        }
-        Command::Bench { target: BenchTarget::Sim, reps, .. } => sim::bench(reps),
-        Command::Bench { target: BenchTarget::Serve, run, clients, requests, body, device: kind, .. } => {
-            let run = run.context("bench serve needs --run <RUN_DIR>")?;
-            serve::bench(&existing_dir(&run, Which::Best), clients, requests, body.as_deref(), &device(kind)?)
+        Command::Bench { target, reps, device: kind, steps, samples, config, run, clients, requests, body, json, baseline } => {
+            // Read before measuring, so a bad file fails in a second rather than after the run.
+            let baseline = baseline
+                .map(|path| read_json::<serde_json::Value>(&path).map(|before| (path, before)).with_context(|| "--baseline".to_string()))
+                .transpose()?;
+            let only = || kind.map(|k| device(Some(k)).map(|d| (format!("{k:?}").to_lowercase(), d))).transpose();
+            let report = match target {
+                BenchTarget::Ellipse => bench::run(&config, steps, samples, only()?)?,
+                BenchTarget::Unet => bench_unet::run(reps, only()?)?,
+                BenchTarget::Sim => sim::bench(reps)?,
+                BenchTarget::Serve => {
+                    let run = run.context("bench serve needs --run <RUN_DIR>")?;
+                    serve::bench(&existing_dir(&run, Which::Best), clients, requests, body.as_deref(), &device(kind)?)?
+                }
+            };
+            let failed = report["failed_requests"].as_u64().unwrap_or(0);
+            bench::publish(report, json.as_deref(), baseline.as_ref().map(|(p, v)| (p.as_path(), v.clone())))?;
+            if failed > 0 {
+                bail!("{failed} requests failed");
+            }
+            Ok(())
         }
         Command::Serve { run, checkpoint, bundle, addr, token, max_batch, device: kind } => {
             let dir = match (bundle, run) {

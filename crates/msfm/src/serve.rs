@@ -1,6 +1,5 @@
 //! `msfm serve` and `msfm bench serve`: load a bundle, run the server on a tokio runtime.
 
-use crate::emit;
 use std::path::Path;
 
 use anyhow::{Context, Result, bail};
@@ -33,7 +32,7 @@ pub fn run(dir: &Path, options: &ServeOptions, device: &Device) -> Result<()> {
 /// Serves the bundle in `dir` on a free loopback port and loads it with `body` (or a probe):
 /// one client alone (the baseline), then `clients` concurrent ones, `requests` each run; prints
 /// JSON.
-pub fn bench(dir: &Path, clients: usize, requests: usize, body: Option<&Path>, device: &Device) -> Result<()> {
+pub fn bench(dir: &Path, clients: usize, requests: usize, body: Option<&Path>, device: &Device) -> Result<serde_json::Value> {
     if clients == 0 || requests == 0 {
         bail!("--clients and --requests must be at least 1");
     }
@@ -61,11 +60,8 @@ pub fn bench(dir: &Path, clients: usize, requests: usize, body: Option<&Path>, d
             "one_client": alone,
             "concurrent": together,
             "throughput_ratio": together.requests_per_second / alone.requests_per_second,
+            "failed_requests": alone.errors + together.errors,
         });
-        emit(serde_json::to_string_pretty(&report)?)?;
-        if alone.errors + together.errors > 0 {
-            bail!("{} requests failed", alone.errors + together.errors);
-        }
-        Ok(())
+        Ok(report)
     })
 }

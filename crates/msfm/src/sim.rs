@@ -40,8 +40,8 @@ pub fn run(root: Option<PathBuf>, episodes: &str, verbose: bool) -> Result<()> {
 }
 
 /// `msfm bench sim`: open-loop replay of every demonstration, `reps` times on one thread;
-/// prints actions (and substeps) per second, the median over repetitions.
-pub fn bench(reps: usize) -> Result<()> {
+/// reports actions (and substeps) per second, the median over repetitions.
+pub fn bench(reps: usize) -> Result<serde_json::Value> {
     let root = msfm_data::default_root();
     let data = PushtReplay::open(&msfm_data::pusht::replay_path(&root))?;
     let episodes = demonstrations(&data, 0..data.episodes());
@@ -68,6 +68,5 @@ pub fn bench(reps: usize) -> Result<()> {
         "substeps_per_second": median * msfm_sim::SUBSTEPS as f64,
         "over_the_20000_target": median / 20_000.0,
     });
-    emit(serde_json::to_string_pretty(&report)?)?;
-    Ok(())
+    Ok(report)
 }

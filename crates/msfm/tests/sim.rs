@@ -32,3 +32,31 @@ fn replaying_the_demonstrations_reproduces_the_reference() {
         assert!(stderr(&out).contains("--episodes"), "{}", stderr(&out));
     }
 }
+
+#[test]
+fn a_bench_report_is_written_and_compared_with_its_baseline() {
+    let dir = tempfile::tempdir().unwrap();
+    let before = dir.path().join("before.json");
+    let out = msfm(&["bench", "sim", "--reps", "1", "--json", before.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let printed: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let written: Value = serde_json::from_str(&std::fs::read_to_string(&before).unwrap()).unwrap();
+    assert_eq!(printed, written);
+
+    let out = msfm(&["bench", "sim", "--reps", "1", "--baseline", before.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let ratios = &report["against_baseline"]["now_over_before"];
+    assert!(ratios["actions_per_second"].as_f64().unwrap() > 0.0, "{ratios}");
+    // Settings both runs share are not ratios of measurements.
+    assert!(ratios.get("episodes").is_none() && ratios.get("repetitions").is_none(), "{ratios}");
+
+    let broken = dir.path().join("broken.json");
+    std::fs::write(&broken, "{ not json").unwrap();
+    let out = msfm(&["bench", "sim", "--reps", "1", "--baseline", broken.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("broken.json") && stderr(&out).contains("--baseline"), "{}", stderr(&out));
+    let out = msfm(&["bench", "sim", "--reps", "1", "--json", dir.path().join("absent/x.json").to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("--json"), "{}", stderr(&out));
+}

@@ -86,10 +86,29 @@ pub fn budget(limit: Option<u64>) -> Option<(u64, &'static str)> {
 }
 
 fn available_bytes() -> Option<u64> {
-    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    kib_field(&std::fs::read_to_string("/proc/meminfo").ok()?, "MemAvailable:")
+}
+
+/// A `Name:  1234 kB` line of a `/proc` file, in bytes.
+fn kib_field(text: &str, name: &str) -> Option<u64> {
+    let line = text.lines().find(|l| l.starts_with(name))?;
     let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kib * 1024)
+}
+
+/// This process's resident memory now and at its peak so far, in bytes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+pub struct Resident {
+    /// `VmRSS`.
+    pub now: u64,
+    /// `VmHWM`, the high-water mark.
+    pub peak: u64,
+}
+
+/// [`Resident`] from `/proc/self/status`; `None` where the kernel does not report it.
+pub fn resident() -> Option<Resident> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    Some(Resident { now: kib_field(&status, "VmRSS:")?, peak: kib_field(&status, "VmHWM:")? })
 }
 
 /// Refuses `config` when its largest phase would not fit the budget, naming the key that sets

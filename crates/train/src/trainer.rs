@@ -21,6 +21,7 @@ use crate::checkpoint::{self, TrainerState, Which};
 use crate::config::{BatchOrder, ExperimentConfig, Method, Selection};
 use crate::error::TrainError;
 use crate::experiment::Experiment;
+use crate::memory;
 use crate::metrics::{MetricsLog, MetricsRecord, RecordSplit, write_atomic};
 use crate::network::VelocityNet;
 use crate::optim::{clip_global_norm, learning_rate, update_ema};
@@ -552,8 +553,14 @@ impl Trainer {
         // Wall time of this call (a resumed run starts counting again).
         let started = std::time::Instant::now();
         let first_step = self.state.step;
+        // Resident memory after each validation: a leak shows as growth from one to the next.
+        let mut resident_at_validation = Vec::new();
         while self.state.step < stop_at && !self.state.stopped_early {
-            self.step()?;
+            if self.step()?.val.is_some()
+                && let Some(resident) = memory::resident()
+            {
+                resident_at_validation.push((self.state.step, resident.now));
+            }
             observer.step(self.state.step, total, &self.summary);
         }
         if self.saved_at != self.state.step {
@@ -568,6 +575,8 @@ impl Trainer {
             "seconds": seconds,
             "steps_per_second": steps as f64 / seconds,
             "threads": rayon::current_num_threads(),
+            "peak_resident_bytes": memory::resident().map(|r| r.peak),
+            "resident_bytes_at_validation": resident_at_validation,
         });
         write_atomic(&self.run_dir.join("timing.json"), timing.to_string().as_bytes())?;
         Ok(TrainOutcome {
