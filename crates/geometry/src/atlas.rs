@@ -12,7 +12,7 @@ use rayon::prelude::*;
 
 use crate::error::GeometryError;
 use crate::frames::{FixedConditions, Frames, Geometry, PlanGeometry};
-use crate::plan::JointPlan;
+use crate::plan::{ActionSketch, JointPlan};
 
 /// How many tangent directions each proxy keeps.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -77,6 +77,8 @@ pub struct AffineProxyAtlas {
     /// Distance indexes for the selectors, built once so selection is matrix products only.
     action_index: KeyIndex,
     joint_index: KeyIndex,
+    /// The anchors' principal frame, whose bound prunes a plan's far-from-data searches.
+    sketch: ActionSketch,
 }
 
 /// Keys (`N × width`, one key per row) with their squared norms, for `‖q‖² − 2q·k + ‖k‖²`.
@@ -187,6 +189,7 @@ impl AffineProxyAtlas {
             projectors: Vec::new(),
             action_index: KeyIndex::default(),
             joint_index: KeyIndex::default(),
+            sketch: ActionSketch::default(),
         };
         let joint = atlas.index_keys();
         let neighbours = nearest_neighbours(&atlas.joint_index, &joint, config.neighbours);
@@ -209,6 +212,7 @@ impl AffineProxyAtlas {
             self.anchors.clone()
         };
         self.joint_index = KeyIndex::new(&joint, self.dim + self.cond_dim);
+        self.sketch = ActionSketch::new(&self.anchors, self.dim);
         joint
     }
 
@@ -305,6 +309,7 @@ impl AffineProxyAtlas {
             projectors: Vec::new(),
             action_index: KeyIndex::default(),
             joint_index: KeyIndex::default(),
+            sketch: ActionSketch::default(),
         };
         atlas.index_keys();
         atlas.finish();
@@ -372,6 +377,11 @@ impl AffineProxyAtlas {
     /// Weight `w` of the action term in the joint distance.
     pub(crate) fn action_weight(&self) -> f64 {
         self.action_weight
+    }
+
+    /// The anchors' principal frame (see [`ActionSketch`]).
+    pub(crate) fn sketch(&self) -> &ActionSketch {
+        &self.sketch
     }
 
     /// Normal residual `r_i(x) = Q_i(x − x_i*)`.
@@ -610,7 +620,7 @@ impl Geometry for ProxyGeometry {
         let Some(conditions) = conditions else {
             return Err(GeometryError::Shape { what: "query conditions", expected: self.atlas.cond_dim(), got: 0 });
         };
-        Ok(Box::new(JointPlan::new(self, conditions)?))
+        Ok(Box::new(JointPlan::new(self, &conditions)?))
     }
 }
 
