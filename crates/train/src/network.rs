@@ -5,6 +5,7 @@ use burn::tensor::{Device, Tensor};
 use msfm_flow::tensor::{matrix, to_host};
 use msfm_flow::{FlowError, Network};
 use msfm_nn::{InferenceKernels, Mlp, TemporalUnet};
+use rayon::prelude::*;
 
 /// `w_θ(x, t, c)`.
 // One network per run, so the U-Net's size costs nothing unboxed (and Burn's Module derive
@@ -63,15 +64,68 @@ pub struct Planner<'a> {
     device: Device,
 }
 
-impl Network for Planner<'_> {
-    fn evaluate(&self, x: &[f64], t: f64) -> Result<Vec<f64>, FlowError> {
-        let rows = x.len() / self.dim;
+/// Rows per network call when a plan's batch is split across threads. Fixed, not derived from
+/// the thread count, so that the same batch gives the same bits however many threads run it.
+const ROWS_PER_CALL: usize = 25;
+
+impl Planner<'_> {
+    /// `w_θ` for the rows `start..start + rows` of the plan.
+    fn evaluate_rows(&self, x: &[f64], t: f64, start: usize, rows: usize) -> Result<Vec<f64>, FlowError> {
         let x = matrix(x, rows, self.dim, &self.device);
         let time = Tensor::<2>::full([rows, 1], t, &self.device);
+        let total = self.cond.as_ref().map_or(rows, |c| c.dims()[0]);
+        let cond = self.cond.clone().map(|c| if rows == total { c } else { c.narrow(0, start, rows) });
         let w = match (self.net, &self.kernels) {
-            (VelocityNet::Unet(u), Some(k)) => u.forward_rows_prepared(x, time, self.cond.clone(), k),
-            (net, _) => net.forward(x, time, self.cond.clone()),
+            (VelocityNet::Unet(u), Some(k)) => u.forward_rows_prepared(x, time, cond, k),
+            (net, _) => net.forward(x, time, cond),
         };
         to_host(w)
+    }
+}
+
+impl Network for Planner<'_> {
+    /// Batches of more than [`ROWS_PER_CALL`] rows run as independent calls on the thread pool:
+    /// a batch-50 plan's small operations leave Flex's own threads mostly idle (a closed-loop
+    /// run keeps one core busy), whole calls side by side do not.
+    fn evaluate(&self, x: &[f64], t: f64) -> Result<Vec<f64>, FlowError> {
+        let rows = x.len() / self.dim;
+        if rows <= ROWS_PER_CALL {
+            return self.evaluate_rows(x, t, 0, rows);
+        }
+        let parts: Vec<Vec<f64>> = x
+            .par_chunks(ROWS_PER_CALL * self.dim)
+            .enumerate()
+            .map(|(i, chunk)| self.evaluate_rows(chunk, t, i * ROWS_PER_CALL, chunk.len() / self.dim))
+            .collect::<Result<_, _>>()?;
+        Ok(parts.concat())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use msfm_nn::{TemporalUnetConfig, init_seeded};
+
+    #[test]
+    fn a_split_batch_plans_what_the_whole_batch_does() {
+        #[allow(deprecated)]
+        let device = if std::env::var("MSFM_DEVICE").as_deref() == Ok("ndarray") { Device::ndarray() } else { Device::flex() };
+        let config = TemporalUnetConfig::pusht();
+        let net = VelocityNet::Unet(init_seeded(&device, 4, |d| config.init(d)).unwrap());
+        let (rows, n, c) = (2 * ROWS_PER_CALL + 3, config.input_channels * config.horizon, config.cond_dim);
+        let x: Vec<f64> = (0..rows * n).map(|i| ((i * 37 % 101) as f64 / 50.0) - 1.0).collect();
+        let cond: Vec<f64> = (0..rows * c).map(|i| ((i * 13 % 29) as f64 / 14.0) - 1.0).collect();
+        let planner = net.planner(n, Some(matrix(&cond, rows, c, &device)), &device);
+        let split = planner.evaluate(&x, 0.3).unwrap();
+        let whole = to_host(net.forward(
+            matrix(&x, rows, n, &device),
+            Tensor::<2>::full([rows, 1], 0.3, &device),
+            Some(net.encode_condition(matrix(&cond, rows, c, &device))),
+        ))
+        .unwrap();
+        assert_eq!(split.len(), whole.len());
+        for (a, b) in split.iter().zip(&whole) {
+            assert!((a - b).abs() < 1e-4 * (1.0 + b.abs()), "{a} against {b}");
+        }
     }
 }
