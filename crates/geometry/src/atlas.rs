@@ -7,7 +7,7 @@
 
 use std::path::Path;
 
-use nalgebra::{DMatrix, DVector, SymmetricEigen};
+use nalgebra::{DMatrix, SymmetricEigen};
 use rayon::prelude::*;
 
 use crate::error::GeometryError;
@@ -512,11 +512,7 @@ impl AffineProxyAtlas {
         let n = self.dim;
         let anchor = self.anchor(i);
         let diffs = DMatrix::from_fn(n, neighbours.len(), |r, c| self.anchor(neighbours[c])[r] - anchor[r]);
-        let gram = &diffs * diffs.transpose();
-        let eigen = SymmetricEigen::new(gram);
-        let mut order: Vec<usize> = (0..n).collect();
-        order.sort_by(|&a, &b| eigen.eigenvalues[b].total_cmp(&eigen.eigenvalues[a]));
-        let energies: Vec<f64> = order.iter().map(|&k| eigen.eigenvalues[k].max(0.0)).collect();
+        let (energies, directions) = leading_directions(&diffs);
         let kept = match rank {
             RankRule::Fixed(d) => d,
             RankRule::Energy(share) => {
@@ -531,15 +527,20 @@ impl AffineProxyAtlas {
                 d
             }
         };
-        let basis = order[..kept]
-            .iter()
-            .flat_map(|&k| {
-                let v: DVector<f64> = eigen.eigenvectors.column(k).into_owned();
-                v.iter().copied().collect::<Vec<_>>()
-            })
-            .collect();
-        (kept, basis)
+        (kept, directions[..kept * n].to_vec())
     }
+}
+
+/// The left singular vectors of `columns` (`n × m`), from the eigenvectors of `columns·columnsᵀ`:
+/// the squared singular values in decreasing order (negative rounding clamped to 0) and the
+/// directions in that order, `n` values each, concatenated.
+pub(crate) fn leading_directions(columns: &DMatrix<f64>) -> (Vec<f64>, Vec<f64>) {
+    let eigen = SymmetricEigen::new(columns * columns.transpose());
+    let mut order: Vec<usize> = (0..columns.nrows()).collect();
+    order.sort_by(|&a, &b| eigen.eigenvalues[b].total_cmp(&eigen.eigenvalues[a]));
+    let energies = order.iter().map(|&k| eigen.eigenvalues[k].max(0.0)).collect();
+    let directions = order.iter().flat_map(|&k| eigen.eigenvectors.column(k).iter().copied().collect::<Vec<_>>()).collect();
+    (energies, directions)
 }
 
 fn joint_keys(actions: &[f64], dim: usize, conditions: &[f64], cond_dim: usize, weight: f64) -> Vec<f64> {

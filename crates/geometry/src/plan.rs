@@ -10,10 +10,10 @@
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use nalgebra::{DMatrix, SymmetricEigen};
+use nalgebra::DMatrix;
 use rayon::prelude::*;
 
-use crate::atlas::{AffineProxyAtlas, ProxyGeometry};
+use crate::atlas::{AffineProxyAtlas, ProxyGeometry, leading_directions};
 use crate::error::GeometryError;
 use crate::frames::PlanGeometry;
 
@@ -126,6 +126,8 @@ const SKETCH_RANK: usize = 4;
 #[derive(Clone, Debug, Default)]
 pub(crate) struct ActionSketch {
     mean: Vec<f64>,
+    /// `r`, the number of directions.
+    rank: usize,
     /// `r` rows of `n`: the principal directions.
     directions: Vec<f64>,
     /// `N × r` coordinates `p_i`.
@@ -146,23 +148,16 @@ impl ActionSketch {
             mean.iter_mut().zip(a).for_each(|(m, v)| *m += v / count as f64);
         }
         let centred = DMatrix::from_fn(dim, count, |r, c| anchors[c * dim + r] - mean[r]);
-        let eigen = SymmetricEigen::new(&centred * centred.transpose());
-        let mut order: Vec<usize> = (0..dim).collect();
-        order.sort_by(|&a, &b| eigen.eigenvalues[b].total_cmp(&eigen.eigenvalues[a]));
         let rank = SKETCH_RANK.min(dim);
-        let directions: Vec<f64> =
-            order[..rank].iter().flat_map(|&k| eigen.eigenvectors.column(k).iter().copied().collect::<Vec<_>>()).collect();
-        let mut sketch = Self { mean, directions, coordinates: Vec::with_capacity(count * rank), rest: Vec::with_capacity(count) };
+        let (_, mut directions) = leading_directions(&centred);
+        directions.truncate(rank * dim);
+        let mut sketch = Self { mean, rank, directions, coordinates: Vec::with_capacity(count * rank), rest: Vec::with_capacity(count) };
         for a in anchors.chunks(dim) {
             let (p, rho) = sketch.project(a);
             sketch.coordinates.extend(p);
             sketch.rest.push(rho);
         }
         sketch
-    }
-
-    fn rank(&self) -> usize {
-        self.directions.len() / self.mean.len().max(1)
     }
 
     /// `(p(x), ρ(x))`; the rest is formed as a vector, not as `‖x − μ‖² − ‖p‖²`, which would
@@ -179,7 +174,7 @@ impl ActionSketch {
 
     /// `(p_i, ρ_i)` of key `i`.
     fn key(&self, i: usize) -> (&[f64], f64) {
-        let r = self.rank();
+        let r = self.rank;
         (&self.coordinates[i * r..(i + 1) * r], self.rest[i])
     }
 }

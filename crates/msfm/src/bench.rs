@@ -80,10 +80,10 @@ pub fn run(config_path: &Path, steps: usize, samples: usize, only: Option<(Strin
 
 /// Prints `report` and writes it to `json` (atomically); with a `baseline` report (an earlier
 /// `--json` file), first adds the ratio now / before of every figure the two share.
-pub fn publish(mut report: serde_json::Value, json: Option<&Path>, baseline: Option<(&Path, serde_json::Value)>) -> Result<()> {
+pub fn publish(mut report: serde_json::Value, json: Option<&Path>, baseline: Option<(&Path, &serde_json::Value)>) -> Result<()> {
     if let Some((path, before)) = baseline {
         let mut ratios = serde_json::Map::new();
-        shared_ratios(&before, &report, String::new(), &mut ratios);
+        shared_ratios(before, &report, String::new(), &mut ratios);
         report["against_baseline"] = serde_json::json!({"file": path.display().to_string(), "now_over_before": ratios});
     }
     let text = serde_json::to_string_pretty(&report)?;

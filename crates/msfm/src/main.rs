@@ -523,7 +523,7 @@ fn run(cli: Cli) -> Result<()> {
                 }
             };
             let failed = report["failed_requests"].as_u64().unwrap_or(0);
-            bench::publish(report, json.as_deref(), baseline.as_ref().map(|(p, v)| (p.as_path(), v.clone())))?;
+            bench::publish(report, json.as_deref(), baseline.as_ref().map(|(p, v)| (p.as_path(), v)))?;
             if failed > 0 {
                 bail!("{failed} requests failed");
             }

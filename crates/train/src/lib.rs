@@ -40,3 +40,11 @@ pub use task::{
     ATLAS_CACHE, ActionFormat, Deployment, ExperimentGeometry, ObservationKey, PlanView, SplitRows, Task, TaskMetrics, TaskSection,
 };
 pub use trainer::{NORMALIZATION_FILE, Quiet, StepReport, TrainObserver, TrainOutcome, Trainer, selection_metric, train};
+
+/// The backend under test: `MSFM_DEVICE=ndarray` selects ndarray, anything else flex (CI runs
+/// the suite on both).
+#[cfg(test)]
+pub(crate) fn test_device() -> burn::tensor::Device {
+    #[allow(deprecated)]
+    if std::env::var("MSFM_DEVICE").as_deref() == Ok("ndarray") { burn::tensor::Device::ndarray() } else { burn::tensor::Device::flex() }
+}

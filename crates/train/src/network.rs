@@ -108,8 +108,7 @@ mod tests {
 
     #[test]
     fn a_split_batch_plans_what_the_whole_batch_does() {
-        #[allow(deprecated)]
-        let device = if std::env::var("MSFM_DEVICE").as_deref() == Ok("ndarray") { Device::ndarray() } else { Device::flex() };
+        let device = crate::test_device();
         let config = TemporalUnetConfig::pusht();
         let net = VelocityNet::Unet(init_seeded(&device, 4, |d| config.init(d)).unwrap());
         let (rows, n, c) = (2 * ROWS_PER_CALL + 3, config.input_channels * config.horizon, config.cond_dim);

@@ -55,8 +55,7 @@ mod tests {
 
     #[test]
     fn the_device_search_finds_the_host_argmin() {
-        #[allow(deprecated)]
-        let device = if std::env::var("MSFM_DEVICE").as_deref() == Ok("ndarray") { Device::ndarray() } else { Device::flex() };
+        let device = crate::test_device();
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let (count, dim, cond_dim) = (500, 6, 3);
         let anchors: Vec<f64> = (0..count * dim).map(|_| rng.random_range(-1.0..1.0)).collect();
