@@ -26,7 +26,7 @@ use crate::metrics::{MetricsLog, MetricsRecord, RecordSplit, write_atomic};
 use crate::network::VelocityNet;
 use crate::optim::{clip_global_norm, learning_rate, update_ema};
 use crate::score::ScoreSet;
-use crate::selection::DeviceSelection;
+use crate::selection::TrainingSearch;
 use crate::task::ExperimentGeometry;
 
 /// The normalisation fitted on the training split, saved in the run and in every checkpoint.
@@ -91,7 +91,7 @@ struct Batch {
 /// times, all from `rng` in that order.
 fn draw_batch(
     exp: &Experiment,
-    selection: Option<&(DeviceSelection, Device)>,
+    selection: Option<&(TrainingSearch, Device)>,
     source: &TargetSet,
     rows: usize,
     rng: &mut ChaCha8Rng,
@@ -274,7 +274,7 @@ pub struct Trainer {
     rng: ChaCha8Rng,
     state: TrainerState,
     log: MetricsLog,
-    selection: Option<(DeviceSelection, Device)>,
+    selection: Option<(TrainingSearch, Device)>,
     validation: Batch,
     score_set: Option<ScoreSet>,
     indices: BatchIndices,
@@ -364,7 +364,7 @@ impl Trainer {
 
         let mut val_rng = ChaCha8Rng::seed_from_u64(config.experiment.seed ^ VALIDATION_SEED_SALT);
         let selection = match (config.experiment.method, &exp.geometry) {
-            (Method::Msfm, ExperimentGeometry::Proxies(proxies)) => DeviceSelection::new(proxies, device).map(|s| (s, device.clone())),
+            (Method::Msfm, ExperimentGeometry::Proxies(proxies)) => TrainingSearch::new(proxies, device).map(|s| (s, device.clone())),
             _ => None,
         };
         let val_rows = exp.validation_rows();
