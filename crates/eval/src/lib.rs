@@ -16,4 +16,4 @@ mod stats;
 pub use environment::{Environment, NativePushT, Outcome, Reset};
 pub use error::EvalError;
 pub use rollout::{EpisodeRecord, EpisodeSpec, Moved, Rollout, plan_seed, plan_sources, rollout};
-pub use stats::{mean_interval, wilson};
+pub use stats::{mean_interval, student_t_975, wilson};

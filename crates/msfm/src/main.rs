@@ -33,6 +33,7 @@ mod report;
 mod report_eval;
 mod serve;
 mod sim;
+mod study;
 
 #[derive(Parser)]
 #[command(name = "msfm", version, about = "Manifold-stable flow matching: train, sample, report, bench")]
@@ -62,6 +63,15 @@ enum DeviceKind {
 enum CheckpointKind {
     Best,
     Last,
+}
+
+/// Which simulator a study's runs are evaluated in.
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+enum ClosedLoopArg {
+    /// Sampled-plan figures only.
+    None,
+    /// The native Push-T simulator (`msfm eval pusht`).
+    Pusht,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
@@ -135,6 +145,50 @@ enum Command {
         until_step: Option<usize>,
         /// Refuse a config whose estimated peak memory exceeds this (e.g. `8G`; default: the
         /// memory the system has available).
+        #[arg(long, value_parser = memory::parse_bytes)]
+        max_memory: Option<u64>,
+    },
+    /// Train one config over several seeds, evaluate every run (sampled plans, and closed loop
+    /// with `--closed-loop pusht`), and write a table of means with 95 % intervals across seeds
+    /// and the pooled Wilson interval; rerun the same command to resume a stopped study.
+    Study {
+        /// The experiment config (TOML).
+        #[arg(long)]
+        config: PathBuf,
+        /// Override a config value for every seed (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        overrides: Vec<String>,
+        /// Training seeds (`experiment.seed`): `a..b` (end excluded) or a comma list.
+        #[arg(long, default_value = "0..3")]
+        seeds: String,
+        /// Study directory, one run per seed in `seed<k>/` (default `runs/study-<experiment.name>`).
+        #[arg(long)]
+        dir: Option<PathBuf>,
+        /// Closed-loop evaluation of each run.
+        #[arg(long, value_enum, default_value = "none")]
+        closed_loop: ClosedLoopArg,
+        /// Checkpoints evaluated closed loop.
+        #[arg(long, value_enum, value_delimiter = ',', default_value = "best,last")]
+        checkpoints: Vec<CheckpointKind>,
+        /// Protocol seeds of the closed-loop episodes, `a..b` (end excluded).
+        #[arg(long, default_value = "0..50")]
+        episodes: String,
+        /// Initial-state mapping.
+        #[arg(long, value_enum, default_value = "legacy")]
+        init: eval::InitArg,
+        /// Apply the protocol's ten block translations per episode.
+        #[arg(long)]
+        disturb: bool,
+        /// Step limit per episode (default: the protocol's 1,000).
+        #[arg(long, value_parser = at_least_one)]
+        max_steps: Option<usize>,
+        /// The protocol file (default: `pusht/eval_protocol.json` under the data root).
+        #[arg(long)]
+        protocol: Option<PathBuf>,
+        /// Compute device (default: `$MSFM_DEVICE`, else flex).
+        #[arg(long, value_enum)]
+        device: Option<DeviceKind>,
+        /// Refuse a config whose estimated peak memory exceeds this (e.g. `8G`).
         #[arg(long, value_parser = memory::parse_bytes)]
         max_memory: Option<u64>,
     },
@@ -365,6 +419,21 @@ fn at_least_one(text: &str) -> Result<usize, String> {
     }
 }
 
+/// `--seeds` of a study: `a..b` (end excluded) or a comma list, each seed once.
+fn parse_seeds(text: &str) -> Result<Vec<u64>> {
+    let seeds: Vec<u64> = if text.contains("..") {
+        sim::parse_range("--seeds", text, usize::MAX)?.map(|s| s as u64).collect()
+    } else {
+        text.split(',')
+            .map(|s| s.trim().parse::<u64>().with_context(|| format!("--seeds {text:?}: {s:?} is not a seed")))
+            .collect::<Result<_>>()?
+    };
+    if let Some(repeated) = seeds.iter().enumerate().find_map(|(i, s)| seeds[..i].contains(s).then_some(s)) {
+        bail!("--seeds {text:?}: seed {repeated} appears twice");
+    }
+    Ok(seeds)
+}
+
 /// The device for `kind`, falling back to `$MSFM_DEVICE` and then flex.
 pub(crate) fn device(kind: Option<DeviceKind>) -> Result<Device> {
     let kind = match kind {
@@ -452,6 +521,38 @@ fn run(cli: Cli) -> Result<()> {
             let evaluation = sample_and_write(&run_dir, Which::Best, SampleRequest::default(), &device, true)?;
             emit(&evaluation)?;
             Ok(())
+        }
+        Command::Study {
+            config,
+            overrides,
+            seeds,
+            dir,
+            closed_loop,
+            checkpoints,
+            episodes,
+            init,
+            disturb,
+            max_steps,
+            protocol,
+            device: kind,
+            max_memory,
+        } => {
+            let closed_loop = match closed_loop {
+                ClosedLoopArg::None => None,
+                ClosedLoopArg::Pusht => Some(study::ClosedLoop {
+                    checkpoints: checkpoints.into_iter().map(Which::from).collect(),
+                    episodes: sim::parse_range("--episodes", &episodes, usize::MAX)?,
+                    init: init.into(),
+                    disturb,
+                    max_steps,
+                    protocol,
+                }),
+            };
+            let request = study::StudyRequest { config, overrides, seeds: parse_seeds(&seeds)?, dir, closed_loop, max_memory };
+            let mut bar = progress_bar();
+            let done = study::run(&request, &device(kind)?, &mut bar);
+            bar.0.finish_and_clear();
+            done
         }
         Command::Sample { run, checkpoint, n, seed, device: kind, split, steps, max_memory } => {
             let which = Which::from(checkpoint);
@@ -544,7 +645,7 @@ fn run(cli: Cli) -> Result<()> {
 
 /// What `msfm sample` may override of the config's `[sample]`.
 #[derive(Default)]
-struct SampleRequest {
+pub(crate) struct SampleRequest {
     n: Option<usize>,
     seed: Option<u64>,
     split: Option<Split>,
@@ -554,7 +655,13 @@ struct SampleRequest {
 
 /// Samples a checkpoint, writes `samples-<which>.json` (and `metrics.json` for the final
 /// evaluation) atomically, and returns the evaluation as pretty JSON.
-fn sample_and_write(run_dir: &Path, which: Which, request: SampleRequest, device: &Device, final_evaluation: bool) -> Result<String> {
+pub(crate) fn sample_and_write(
+    run_dir: &Path,
+    which: Which,
+    request: SampleRequest,
+    device: &Device,
+    final_evaluation: bool,
+) -> Result<String> {
     let SampleRequest { n, seed, split, steps, max_memory } = request;
     let policy = Policy::load(run_dir, which, device)?;
     let s = policy.deployed.config.sample.clone();

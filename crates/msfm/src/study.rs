@@ -1,0 +1,287 @@
+//! `msfm study`: one config trained over several seeds, each run evaluated (its sampled plans
+//! and, for Push-T, closed loop for each chosen checkpoint), and one table of the means with
+//! 95 % intervals across seeds and the pooled Wilson interval over every episode.
+//!
+//! Resumable by construction: each seed is an ordinary run directory (`seed<k>/`), resumed from
+//! its last checkpoint when it did not finish, and an evaluation that already has its file is
+//! read rather than run again. A rerun of the same command after a stopped session therefore
+//! continues where it stopped; a changed config for an existing run is refused.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use burn::tensor::Device;
+use msfm_eval::pusht::{EvalRequest, EvalTotals, InitMapping, Protocol, evaluate, protocol_name};
+use msfm_eval::{mean_interval, wilson};
+use msfm_train::{Deployed, ExperimentConfig, TrainObserver, Which, existing_dir, memory, read_json, train, write_atomic};
+use serde::Serialize;
+use serde_json::Value;
+
+use crate::{SampleRequest, emit};
+
+/// The closed-loop part of a study.
+#[derive(Clone, Debug)]
+pub struct ClosedLoop {
+    /// Checkpoints to evaluate in each run.
+    pub checkpoints: Vec<Which>,
+    /// Protocol seeds (episodes).
+    pub episodes: std::ops::Range<usize>,
+    pub init: InitMapping,
+    pub disturb: bool,
+    pub max_steps: Option<usize>,
+    /// The protocol file (default: under the config's data root).
+    pub protocol: Option<PathBuf>,
+}
+
+/// What `msfm study` was asked for.
+pub struct StudyRequest {
+    pub config: PathBuf,
+    pub overrides: Vec<String>,
+    pub seeds: Vec<u64>,
+    pub dir: Option<PathBuf>,
+    pub closed_loop: Option<ClosedLoop>,
+    pub max_memory: Option<u64>,
+}
+
+/// The figures of the runs' sampled-plan evaluations (`metrics.json`) that the table carries,
+/// as JSON pointers; an absent or null figure (the ellipse has no action error) is left out.
+const SAMPLE_FIGURES: [(&str, &str); 8] = [
+    ("selected_epoch", "/checkpoint_epoch"),
+    ("off_proxy_mean", "/off_proxy/mean"),
+    ("off_proxy_median", "/off_proxy/median"),
+    ("nearest_data_mean", "/nearest_data_mean"),
+    ("analytic_residual_mean", "/analytic_residual_mean"),
+    ("action_mse_normalized", "/action_mse_normalized"),
+    ("integrated_score", "/integrated_score"),
+    ("rotation_deviation", "/rotation_deviation"),
+];
+
+/// A sampled-plan figure across seeds.
+#[derive(Debug, Serialize)]
+struct SampleFigure {
+    figure: &'static str,
+    #[serde(flatten)]
+    across: AcrossSeeds,
+}
+
+/// One figure across seeds.
+#[derive(Debug, Serialize)]
+struct AcrossSeeds {
+    mean: f64,
+    /// Student-t 95 % interval of the mean over seeds (zero width for one seed).
+    ci95: [f64; 2],
+    /// Per seed, in the study's seed order.
+    values: Vec<f64>,
+}
+
+impl AcrossSeeds {
+    fn of(values: Vec<f64>) -> Self {
+        let (mean, (low, high)) = mean_interval(&values);
+        Self { mean, ci95: [low, high], values }
+    }
+}
+
+/// One checkpoint's closed-loop figures across seeds.
+#[derive(Debug, Serialize)]
+struct ClosedLoopSummary {
+    checkpoint: String,
+    success_rate: AcrossSeeds,
+    mean_max_reward: AcrossSeeds,
+    mean_final_coverage: AcrossSeeds,
+    /// Every episode of every seed as one sample.
+    pooled: Pooled,
+    /// The evaluation file of each seed.
+    files: Vec<String>,
+}
+
+#[derive(Debug, Serialize)]
+struct Pooled {
+    successes: usize,
+    episodes: usize,
+    rate: f64,
+    wilson95: [f64; 2],
+}
+
+#[derive(Debug, Serialize)]
+struct StudyReport {
+    config: String,
+    overrides: Vec<String>,
+    method: String,
+    seeds: Vec<u64>,
+    runs: Vec<String>,
+    /// The selected checkpoint's sampled-plan figures.
+    samples: Vec<SampleFigure>,
+    closed_loop: Vec<ClosedLoopSummary>,
+}
+
+/// Trains and evaluates every seed (resuming whatever is there), then writes `study.json` and
+/// `study.md` in the study directory and prints the JSON.
+pub fn run(request: &StudyRequest, device: &Device, observer: &mut dyn TrainObserver) -> Result<()> {
+    if request.seeds.is_empty() {
+        bail!("--seeds: a study needs at least one seed");
+    }
+    let base = ExperimentConfig::load(&request.config, &request.overrides)?;
+    let dir = request.dir.clone().unwrap_or_else(|| Path::new("runs").join(format!("study-{}", base.experiment.name)));
+    let mut runs = Vec::new();
+    for &seed in &request.seeds {
+        let run_dir = dir.join(format!("seed{seed}"));
+        let mut overrides = request.overrides.clone();
+        overrides.push(format!("experiment.seed={seed}"));
+        let config = ExperimentConfig::load(&request.config, &overrides)?;
+        train_seed(&config, &run_dir, runs.first(), device, request.max_memory, observer)?;
+        runs.push(run_dir);
+    }
+    let samples = SAMPLE_FIGURES
+        .iter()
+        .filter_map(|&(name, pointer)| {
+            let values: Vec<f64> =
+                runs.iter().filter_map(|run| read_json::<Value>(&run.join("metrics.json")).ok()?.pointer(pointer)?.as_f64()).collect();
+            (values.len() == runs.len()).then(|| SampleFigure { figure: name, across: AcrossSeeds::of(values) })
+        })
+        .collect();
+    let closed_loop = match &request.closed_loop {
+        Some(spec) => spec.checkpoints.iter().map(|&which| closed_loop_across(&runs, which, spec, device)).collect::<Result<_>>()?,
+        None => Vec::new(),
+    };
+    let report = StudyReport {
+        config: request.config.display().to_string(),
+        overrides: request.overrides.clone(),
+        method: format!("{:?}", base.experiment.method).to_lowercase(),
+        seeds: request.seeds.clone(),
+        runs: runs.iter().map(|r| r.display().to_string()).collect(),
+        samples,
+        closed_loop,
+    };
+    let text = serde_json::to_string_pretty(&report)?;
+    write_atomic(&dir.join("study.json"), text.as_bytes())?;
+    write_atomic(&dir.join("study.md"), markdown(&report).as_bytes())?;
+    emit(text)
+}
+
+/// Trains one seed's run to the end unless it finished before (its `metrics.json`, written
+/// after the final evaluation, is there), resuming a partial one. A new run reuses the first
+/// run's atlas cache, which depends on the data and geometry only.
+fn train_seed(
+    config: &ExperimentConfig,
+    run_dir: &Path,
+    first_run: Option<&PathBuf>,
+    device: &Device,
+    max_memory: Option<u64>,
+    observer: &mut dyn TrainObserver,
+) -> Result<()> {
+    let saved = run_dir.join("config.toml");
+    if saved.exists() {
+        let recorded = ExperimentConfig { data: config.data.with_recorded_root(), ..config.clone() };
+        if ExperimentConfig::load_resolved(&saved)? != recorded {
+            bail!(
+                "{}: this run was trained with a different config than the study's now (changed --set or config file); \
+                 use another --dir or restore the config",
+                saved.display()
+            );
+        }
+    }
+    if run_dir.join("metrics.json").exists() {
+        say!("{}: finished before, reusing it", run_dir.display());
+        return Ok(());
+    }
+    memory::check(config, max_memory)?;
+    if let Some(first) = first_run
+        && !run_dir.join("atlas.bin").exists()
+        && first.join("atlas.bin").exists()
+    {
+        std::fs::create_dir_all(run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+        std::fs::copy(first.join("atlas.bin"), run_dir.join("atlas.bin"))
+            .with_context(|| format!("copying the atlas into {}", run_dir.display()))?;
+    }
+    say!("{}: training (seed {})", run_dir.display(), config.experiment.seed);
+    let outcome = train(config, run_dir, device, true, None, observer)?;
+    if !outcome.finished {
+        bail!("{}: training stopped before its last step", run_dir.display());
+    }
+    crate::sample_and_write(run_dir, Which::Best, SampleRequest::default(), device, true)?;
+    Ok(())
+}
+
+/// One checkpoint's closed-loop evaluation in every run (read from its file when it exists).
+fn closed_loop_across(runs: &[PathBuf], which: Which, spec: &ClosedLoop, device: &Device) -> Result<ClosedLoopSummary> {
+    let mut totals = Vec::new();
+    for run in runs {
+        let config = ExperimentConfig::load_resolved(&run.join("config.toml"))?;
+        let protocol_path = spec.protocol.clone().unwrap_or_else(|| Protocol::path(&config.data.data_root()));
+        let protocol = Protocol::read(&protocol_path)?;
+        let max_steps = spec.max_steps.unwrap_or(protocol.max_steps);
+        let name = protocol_name(spec.init, spec.disturb, which, &spec.episodes, max_steps, &protocol);
+        let file = run.join("eval").join(format!("{name}.json"));
+        let run_totals: EvalTotals = if file.exists() {
+            read_json(&file)?
+        } else {
+            say!("{}: closed loop, {} checkpoint", run.display(), which.name());
+            let policy = Deployed::open(&existing_dir(run, which), device)?;
+            let request = EvalRequest {
+                run: run.clone(),
+                which,
+                seeds: spec.episodes.clone(),
+                init: spec.init,
+                disturb: spec.disturb,
+                max_steps: spec.max_steps,
+                protocol: spec.protocol.clone(),
+                force: false,
+            };
+            evaluate(&policy, &request)?
+        };
+        totals.push((file, run_totals));
+    }
+    let across = |figure: fn(&EvalTotals) -> f64| AcrossSeeds::of(totals.iter().map(|(_, t)| figure(t)).collect());
+    let (successes, episodes) = totals.iter().fold((0, 0), |(k, n), (_, t)| (k + t.success.count, n + t.episodes));
+    let (low, high) = wilson(successes, episodes);
+    Ok(ClosedLoopSummary {
+        checkpoint: which.name().into(),
+        success_rate: across(|t| t.success.rate),
+        mean_max_reward: across(|t| t.mean_max_reward),
+        mean_final_coverage: across(|t| t.mean_final_coverage),
+        pooled: Pooled { successes, episodes, rate: successes as f64 / episodes.max(1) as f64, wilson95: [low, high] },
+        files: totals.iter().map(|(f, _)| f.display().to_string()).collect(),
+    })
+}
+
+/// The study as a Markdown table: one row per figure, mean [interval] and the per-seed values.
+fn markdown(report: &StudyReport) -> String {
+    let seeds: Vec<String> = report.seeds.iter().map(|s| format!("seed {s}")).collect();
+    let mut text = format!(
+        "# Study: {} ({}), seeds {:?}\n\n`{}`{}\n\n| figure | mean [95 % interval] | {} |\n|---|---|{}\n",
+        report.config,
+        report.method,
+        report.seeds,
+        report.config,
+        report.overrides.iter().map(|o| format!(" `--set {o}`")).collect::<String>(),
+        seeds.join(" | "),
+        "---|".repeat(seeds.len())
+    );
+    let mut row = |name: &str, figure: &AcrossSeeds| {
+        let values: Vec<String> = figure.values.iter().map(|v| format!("{v:.4e}")).collect();
+        text.push_str(&format!(
+            "| {name} | {:.4e} [{:.4e}, {:.4e}] | {} |\n",
+            figure.mean,
+            figure.ci95[0],
+            figure.ci95[1],
+            values.join(" | ")
+        ));
+    };
+    for sample in &report.samples {
+        row(sample.figure, &sample.across);
+    }
+    for summary in &report.closed_loop {
+        let c = &summary.checkpoint;
+        row(&format!("{c}: success rate"), &summary.success_rate);
+        row(&format!("{c}: mean max reward"), &summary.mean_max_reward);
+        row(&format!("{c}: mean final coverage"), &summary.mean_final_coverage);
+    }
+    for summary in &report.closed_loop {
+        let p = &summary.pooled;
+        text.push_str(&format!(
+            "\n{} checkpoint, pooled: {}/{} episodes succeed ({:.3}, Wilson 95 % [{:.3}, {:.3}])\n",
+            summary.checkpoint, p.successes, p.episodes, p.rate, p.wilson95[0], p.wilson95[1]
+        ));
+    }
+    text
+}

@@ -1,0 +1,120 @@
+//! `msfm study` on a tiny Push-T config: two seeds trained, sampled and evaluated closed loop,
+//! the table checked against the files each run left, a rerun that trains nothing, and the
+//! refusals.
+
+mod common;
+
+use std::path::Path;
+
+use common::{config, json, msfm, stderr};
+use serde_json::Value;
+
+/// Two short seeds: 30 updates, 16 test plans, two disturbed episodes of 8 steps per checkpoint.
+fn study(dir: &Path, extra: &[&str]) -> std::process::Output {
+    let (cfg, dir) = (config("pusht_msfm.toml"), dir.display().to_string());
+    let mut args = vec![
+        "study",
+        "--config",
+        &cfg,
+        "--dir",
+        &dir,
+        "--seeds",
+        "3,5",
+        "--set",
+        "train.steps=30",
+        "--set",
+        "train.val_every=15",
+        "--set",
+        "train.val_size=256",
+        "--set",
+        "sample.count=16",
+        "--set",
+        "sample.trajectories=1",
+        "--closed-loop",
+        "pusht",
+        "--episodes",
+        "0..2",
+        "--max-steps",
+        "8",
+        "--disturb",
+    ];
+    args.extend(extra);
+    msfm(&args)
+}
+
+fn numbers(value: &Value) -> Vec<f64> {
+    value.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect()
+}
+
+#[test]
+fn a_study_tabulates_its_seeds_and_resumes_without_retraining() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = study(dir.path(), &[]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let report = json(&dir.path().join("study.json"));
+    assert_eq!(report, serde_json::from_slice::<Value>(&out.stdout).unwrap(), "printed and written reports differ");
+    assert_eq!(report["seeds"], serde_json::json!([3, 5]));
+    let runs = ["seed3", "seed5"].map(|s| dir.path().join(s));
+    for (run, seed) in runs.iter().zip([3, 5]) {
+        let saved = std::fs::read_to_string(run.join("config.toml")).unwrap();
+        assert!(saved.contains(&format!("seed = {seed}")), "{}", run.display());
+    }
+
+    // The sampled-plan figures are the runs' own metrics.json values, with their mean.
+    let off_proxy = report["samples"].as_array().unwrap().iter().find(|f| f["figure"] == "off_proxy_mean").unwrap();
+    let per_seed: Vec<f64> = runs.iter().map(|r| json(&r.join("metrics.json"))["off_proxy"]["mean"].as_f64().unwrap()).collect();
+    assert_eq!(numbers(&off_proxy["values"]), per_seed);
+    assert_ne!(per_seed[0], per_seed[1], "the two seeds trained the same network");
+    let mean = off_proxy["mean"].as_f64().unwrap();
+    let [low, high] = [0, 1].map(|k| off_proxy["ci95"][k].as_f64().unwrap());
+    assert!((mean - (per_seed[0] + per_seed[1]) / 2.0).abs() <= 1e-15 * mean.abs());
+    // Two seeds: Student's t with one degree of freedom, 12.7 standard errors.
+    let half = 12.706_205 * (per_seed[0] - per_seed[1]).abs() / 2.0;
+    assert!((high - mean - half).abs() <= 1e-9 * half && (mean - low - half).abs() <= 1e-9 * half, "{low} {mean} {high}");
+
+    // Closed loop: each checkpoint's figures come from the evaluation files, pooled over 4 episodes.
+    let closed = report["closed_loop"].as_array().unwrap();
+    assert_eq!(closed.iter().map(|c| c["checkpoint"].as_str().unwrap()).collect::<Vec<_>>(), ["best", "last"]);
+    for summary in closed {
+        let files: Vec<Value> = summary["files"].as_array().unwrap().iter().map(|f| json(Path::new(f.as_str().unwrap()))).collect();
+        assert_eq!(files.len(), 2);
+        let rates: Vec<f64> = files.iter().map(|f| f["success"]["rate"].as_f64().unwrap()).collect();
+        assert_eq!(numbers(&summary["success_rate"]["values"]), rates);
+        let rewards: Vec<f64> = files.iter().map(|f| f["mean_max_reward"].as_f64().unwrap()).collect();
+        assert_eq!(numbers(&summary["mean_max_reward"]["values"]), rewards);
+        assert!(files.iter().all(|f| f["episodes"] == 2 && f["max_steps"] == 8 && f["disturbed"] == true));
+        let pooled = &summary["pooled"];
+        let successes: u64 = files.iter().map(|f| f["success"]["count"].as_u64().unwrap()).sum();
+        assert_eq!((pooled["episodes"].as_u64(), pooled["successes"].as_u64()), (Some(4), Some(successes)));
+        let rate = pooled["rate"].as_f64().unwrap();
+        assert!(pooled["wilson95"][0].as_f64().unwrap() <= rate && rate <= pooled["wilson95"][1].as_f64().unwrap());
+    }
+    let table = std::fs::read_to_string(dir.path().join("study.md")).unwrap();
+    assert!(table.contains("| off_proxy_mean |") && table.contains("| last: success rate |") && table.contains("/4 episodes"), "{table}");
+
+    // The same command again trains and evaluates nothing and writes the same report.
+    let history = std::fs::read(runs[0].join("metrics.jsonl")).unwrap();
+    let timing = std::fs::read(runs[1].join("timing.json")).unwrap();
+    let again = study(dir.path(), &[]);
+    assert!(again.status.success(), "{}", stderr(&again));
+    assert_eq!(std::fs::read(runs[0].join("metrics.jsonl")).unwrap(), history);
+    assert_eq!(std::fs::read(runs[1].join("timing.json")).unwrap(), timing);
+    assert_eq!(json(&dir.path().join("study.json")), report);
+
+    // A different config for runs that exist is refused, naming the run's config file.
+    let changed = study(dir.path(), &["--set", "optimizer.lr=0.002"]);
+    assert_eq!(changed.status.code(), Some(2));
+    assert!(stderr(&changed).contains("seed3/config.toml") && stderr(&changed).contains("different config"), "{}", stderr(&changed));
+    assert_eq!(json(&dir.path().join("study.json")), report, "a refused study left its report alone");
+}
+
+#[test]
+fn bad_seed_lists_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    for (seeds, needle) in [("1,1", "appears twice"), ("1,x", "\"x\" is not a seed"), ("4..4", "--seeds")] {
+        let out = msfm(&["study", "--config", &config("ellipse_msfm.toml"), "--dir", &dir.path().display().to_string(), "--seeds", seeds]);
+        assert_eq!(out.status.code(), Some(2), "{seeds}");
+        assert!(stderr(&out).contains(needle), "{seeds}: {}", stderr(&out));
+    }
+    assert!(!dir.path().join("seed1").exists(), "nothing is trained for a bad seed list");
+}
