@@ -258,14 +258,9 @@ fn markdown(report: &StudyReport) -> String {
         "---|".repeat(seeds.len())
     );
     let mut row = |name: &str, figure: &AcrossSeeds| {
-        let values: Vec<String> = figure.values.iter().map(|v| format!("{v:.4e}")).collect();
-        text.push_str(&format!(
-            "| {name} | {:.4e} [{:.4e}, {:.4e}] | {} |\n",
-            figure.mean,
-            figure.ci95[0],
-            figure.ci95[1],
-            values.join(" | ")
-        ));
+        let values: Vec<String> = figure.values.iter().map(|&v| readable(v)).collect();
+        let [low, high] = figure.ci95.map(readable);
+        text.push_str(&format!("| {name} | {} [{low}, {high}] | {} |\n", readable(figure.mean), values.join(" | ")));
     };
     for sample in &report.samples {
         row(sample.figure, &sample.across);
@@ -284,4 +279,9 @@ fn markdown(report: &StudyReport) -> String {
         ));
     }
     text
+}
+
+/// Four decimals between 0.01 and 10,000, else four significant digits in scientific notation.
+fn readable(value: f64) -> String {
+    if value == 0.0 || (1e-2..1e4).contains(&value.abs()) { format!("{value:.4}") } else { format!("{value:.3e}") }
 }
