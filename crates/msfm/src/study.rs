@@ -88,6 +88,8 @@ struct ClosedLoopSummary {
     success_rate: AcrossSeeds,
     mean_max_reward: AcrossSeeds,
     mean_final_coverage: AcrossSeeds,
+    /// Mean off-proxy error of the executed plans (MSFM's bound, FM's distance from it).
+    off_proxy_per_plan: AcrossSeeds,
     /// Every episode of every seed as one sample.
     pooled: Pooled,
     /// The evaluation file of each seed.
@@ -239,6 +241,7 @@ fn closed_loop_across(runs: &[PathBuf], which: Which, spec: &ClosedLoop, device:
         success_rate: across(|t| t.success.rate),
         mean_max_reward: across(|t| t.mean_max_reward),
         mean_final_coverage: across(|t| t.mean_final_coverage),
+        off_proxy_per_plan: across(|t| t.off_proxy_per_plan.mean),
         pooled: Pooled { successes, episodes, rate: successes as f64 / episodes.max(1) as f64, wilson95: [low, high] },
         files: totals.iter().map(|(f, _)| f.display().to_string()).collect(),
     })
@@ -270,6 +273,7 @@ fn markdown(report: &StudyReport) -> String {
         row(&format!("{c}: success rate"), &summary.success_rate);
         row(&format!("{c}: mean max reward"), &summary.mean_max_reward);
         row(&format!("{c}: mean final coverage"), &summary.mean_final_coverage);
+        row(&format!("{c}: off-proxy error per plan"), &summary.off_proxy_per_plan);
     }
     for summary in &report.closed_loop {
         let p = &summary.pooled;

@@ -82,6 +82,9 @@ fn a_study_tabulates_its_seeds_and_resumes_without_retraining() {
         assert_eq!(numbers(&summary["success_rate"]["values"]), rates);
         let rewards: Vec<f64> = files.iter().map(|f| f["mean_max_reward"].as_f64().unwrap()).collect();
         assert_eq!(numbers(&summary["mean_max_reward"]["values"]), rewards);
+        let errors: Vec<f64> = files.iter().map(|f| f["off_proxy_per_plan"]["mean"].as_f64().unwrap()).collect();
+        assert_eq!(numbers(&summary["off_proxy_per_plan"]["values"]), errors);
+        assert!(errors.iter().all(|&e| e < 1e-3), "MSFM's executed plans left their proxies: {errors:?}");
         assert!(files.iter().all(|f| f["episodes"] == 2 && f["max_steps"] == 8 && f["disturbed"] == true));
         let pooled = &summary["pooled"];
         let successes: u64 = files.iter().map(|f| f["success"]["count"].as_u64().unwrap()).sum();
