@@ -185,6 +185,10 @@ enum Command {
         /// The protocol file (default: `pusht/eval_protocol.json` under the data root).
         #[arg(long)]
         protocol: Option<PathBuf>,
+        /// Train the first seed in stages of this many updates, evaluating its last checkpoint
+        /// closed loop after each: success against training.
+        #[arg(long, value_parser = at_least_one)]
+        curve_every: Option<usize>,
         /// Compute device (default: `$MSFM_DEVICE`, else flex).
         #[arg(long, value_enum)]
         device: Option<DeviceKind>,
@@ -534,6 +538,7 @@ fn run(cli: Cli) -> Result<()> {
             disturb,
             max_steps,
             protocol,
+            curve_every,
             device: kind,
             max_memory,
         } => {
@@ -548,7 +553,7 @@ fn run(cli: Cli) -> Result<()> {
                     protocol,
                 }),
             };
-            let request = study::StudyRequest { config, overrides, seeds: parse_seeds(&seeds)?, dir, closed_loop, max_memory };
+            let request = study::StudyRequest { config, overrides, seeds: parse_seeds(&seeds)?, dir, closed_loop, curve_every, max_memory };
             let mut bar = progress_bar();
             let done = study::run(&request, &device(kind)?, &mut bar);
             bar.0.finish_and_clear();

@@ -40,6 +40,9 @@ pub struct StudyRequest {
     pub seeds: Vec<u64>,
     pub dir: Option<PathBuf>,
     pub closed_loop: Option<ClosedLoop>,
+    /// Train the first seed in stages of this many updates and evaluate its last checkpoint
+    /// closed loop after each: the success-against-training curve.
+    pub curve_every: Option<usize>,
     pub max_memory: Option<u64>,
 }
 
@@ -114,6 +117,29 @@ struct StudyReport {
     /// The selected checkpoint's sampled-plan figures.
     samples: Vec<SampleFigure>,
     closed_loop: Vec<ClosedLoopSummary>,
+    curve: Option<Curve>,
+}
+
+/// The first seed's last checkpoint, evaluated closed loop after every stage of training.
+#[derive(Debug, Serialize)]
+struct Curve {
+    seed: u64,
+    every: usize,
+    /// The update of the checkpoint validation selected, for reading it off the curve.
+    selected_step: Option<u64>,
+    points: Vec<CurvePoint>,
+}
+
+/// Point `step`: the last checkpoint after `step` updates (fewer if the run stopped early).
+#[derive(Debug, Serialize)]
+struct CurvePoint {
+    step: usize,
+    successes: usize,
+    episodes: usize,
+    wilson95: [f64; 2],
+    mean_max_reward: f64,
+    off_proxy_per_plan: f64,
+    file: String,
 }
 
 /// Trains and evaluates every seed (resuming whatever is there), then writes `study.json` and
@@ -124,13 +150,19 @@ pub fn run(request: &StudyRequest, device: &Device, observer: &mut dyn TrainObse
     }
     let base = ExperimentConfig::load(&request.config, &request.overrides)?;
     let dir = request.dir.clone().unwrap_or_else(|| Path::new("runs").join(format!("study-{}", base.experiment.name)));
+    let curve = match (request.curve_every, &request.closed_loop) {
+        (Some(every), Some(spec)) => Some((every, spec)),
+        (Some(_), None) => bail!("--curve-every needs a closed-loop evaluation (--closed-loop pusht)"),
+        (None, _) => None,
+    };
     let mut runs = Vec::new();
     for &seed in &request.seeds {
         let run_dir = dir.join(format!("seed{seed}"));
         let mut overrides = request.overrides.clone();
         overrides.push(format!("experiment.seed={seed}"));
         let config = ExperimentConfig::load(&request.config, &overrides)?;
-        train_seed(&config, &run_dir, runs.first(), device, request.max_memory, observer)?;
+        let staged = if runs.is_empty() { curve } else { None };
+        train_seed(&config, &run_dir, runs.first(), staged, device, request.max_memory, observer)?;
         runs.push(run_dir);
     }
     let samples = SAMPLE_FIGURES
@@ -153,6 +185,10 @@ pub fn run(request: &StudyRequest, device: &Device, observer: &mut dyn TrainObse
         runs: runs.iter().map(|r| r.display().to_string()).collect(),
         samples,
         closed_loop,
+        curve: match curve {
+            Some((every, spec)) => Some(read_curve(&runs[0], request.seeds[0], every, &base, spec)?),
+            None => None,
+        },
     };
     let text = serde_json::to_string_pretty(&report)?;
     write_atomic(&dir.join("study.json"), text.as_bytes())?;
@@ -167,6 +203,7 @@ fn train_seed(
     config: &ExperimentConfig,
     run_dir: &Path,
     first_run: Option<&PathBuf>,
+    curve: Option<(usize, &ClosedLoop)>,
     device: &Device,
     max_memory: Option<u64>,
     observer: &mut dyn TrainObserver,
@@ -183,6 +220,16 @@ fn train_seed(
         }
     }
     if run_dir.join("metrics.json").exists() {
+        if let Some((every, spec)) = curve {
+            for stop in curve_stops(every, config.train.steps) {
+                if !evaluation_file(config, &curve_point(run_dir, stop), Which::Last, spec)?.exists() {
+                    bail!(
+                        "{}: finished without a curve point at step {stop}; a curve needs a run trained in stages (use another --dir)",
+                        run_dir.display()
+                    );
+                }
+            }
+        }
         say!("{}: finished before, reusing it", run_dir.display());
         return Ok(());
     }
@@ -195,10 +242,28 @@ fn train_seed(
         std::fs::copy(first.join("atlas.bin"), run_dir.join("atlas.bin"))
             .with_context(|| format!("copying the atlas into {}", run_dir.display()))?;
     }
-    say!("{}: training (seed {})", run_dir.display(), config.experiment.seed);
-    let outcome = train(config, run_dir, device, true, None, observer)?;
-    if !outcome.finished {
-        bail!("{}: training stopped before its last step", run_dir.display());
+    let mut finished = false;
+    if let Some((every, spec)) = curve {
+        for stop in curve_stops(every, config.train.steps) {
+            let point = curve_point(run_dir, stop);
+            if evaluation_file(config, &point, Which::Last, spec)?.exists() {
+                continue;
+            }
+            say!("{}: training to step {stop} (seed {}, curve)", run_dir.display(), config.experiment.seed);
+            let outcome = train(config, run_dir, device, true, Some(stop), observer)?;
+            evaluated(run_dir, &point, Which::Last, spec, device)?;
+            if outcome.finished {
+                finished = true;
+                break;
+            }
+        }
+    }
+    if !finished {
+        say!("{}: training (seed {})", run_dir.display(), config.experiment.seed);
+        let outcome = train(config, run_dir, device, true, None, observer)?;
+        if !outcome.finished {
+            bail!("{}: training stopped before its last step", run_dir.display());
+        }
     }
     crate::sample_and_write(run_dir, Which::Best, SampleRequest::default(), device, true)?;
     Ok(())
@@ -206,33 +271,7 @@ fn train_seed(
 
 /// One checkpoint's closed-loop evaluation in every run (read from its file when it exists).
 fn closed_loop_across(runs: &[PathBuf], which: Which, spec: &ClosedLoop, device: &Device) -> Result<ClosedLoopSummary> {
-    let mut totals = Vec::new();
-    for run in runs {
-        let config = ExperimentConfig::load_resolved(&run.join("config.toml"))?;
-        let protocol_path = spec.protocol.clone().unwrap_or_else(|| Protocol::path(&config.data.data_root()));
-        let protocol = Protocol::read(&protocol_path)?;
-        let max_steps = spec.max_steps.unwrap_or(protocol.max_steps);
-        let name = protocol_name(spec.init, spec.disturb, which, &spec.episodes, max_steps, &protocol);
-        let file = run.join("eval").join(format!("{name}.json"));
-        let run_totals: EvalTotals = if file.exists() {
-            read_json(&file)?
-        } else {
-            say!("{}: closed loop, {} checkpoint", run.display(), which.name());
-            let policy = Deployed::open(&existing_dir(run, which), device)?;
-            let request = EvalRequest {
-                run: run.clone(),
-                which,
-                seeds: spec.episodes.clone(),
-                init: spec.init,
-                disturb: spec.disturb,
-                max_steps: spec.max_steps,
-                protocol: spec.protocol.clone(),
-                force: false,
-            };
-            evaluate(&policy, &request)?
-        };
-        totals.push((file, run_totals));
-    }
+    let totals: Vec<(PathBuf, EvalTotals)> = runs.iter().map(|run| evaluated(run, run, which, spec, device)).collect::<Result<_>>()?;
     let across = |figure: fn(&EvalTotals) -> f64| AcrossSeeds::of(totals.iter().map(|(_, t)| figure(t)).collect());
     let (successes, episodes) = totals.iter().fold((0, 0), |(k, n), (_, t)| (k + t.success.count, n + t.episodes));
     let (low, high) = wilson(successes, episodes);
@@ -245,6 +284,70 @@ fn closed_loop_across(runs: &[PathBuf], which: Which, spec: &ClosedLoop, device:
         pooled: Pooled { successes, episodes, rate: successes as f64 / episodes.max(1) as f64, wilson95: [low, high] },
         files: totals.iter().map(|(f, _)| f.display().to_string()).collect(),
     })
+}
+
+/// The closed-loop evaluation of `run`'s `which` checkpoint, written under `output` (a run, or
+/// one of its curve points), or read back when its file exists: the file and its totals.
+fn evaluated(run: &Path, output: &Path, which: Which, spec: &ClosedLoop, device: &Device) -> Result<(PathBuf, EvalTotals)> {
+    let file = evaluation_file(&ExperimentConfig::load_resolved(&run.join("config.toml"))?, output, which, spec)?;
+    if file.exists() {
+        return Ok((file.clone(), read_json(&file)?));
+    }
+    say!("{}: closed loop, {} checkpoint", output.display(), which.name());
+    let policy = Deployed::open(&existing_dir(run, which), device)?;
+    let request = EvalRequest {
+        run: output.to_path_buf(),
+        which,
+        seeds: spec.episodes.clone(),
+        init: spec.init,
+        disturb: spec.disturb,
+        max_steps: spec.max_steps,
+        protocol: spec.protocol.clone(),
+        force: false,
+    };
+    Ok((file, evaluate(&policy, &request)?))
+}
+
+/// Where [`evaluated`] writes: `eval pusht`'s file name under `output`.
+fn evaluation_file(config: &ExperimentConfig, output: &Path, which: Which, spec: &ClosedLoop) -> Result<PathBuf> {
+    let protocol_path = spec.protocol.clone().unwrap_or_else(|| Protocol::path(&config.data.data_root()));
+    let protocol = Protocol::read(&protocol_path)?;
+    let max_steps = spec.max_steps.unwrap_or(protocol.max_steps);
+    let name = protocol_name(spec.init, spec.disturb, which, &spec.episodes, max_steps, &protocol);
+    Ok(output.join("eval").join(format!("{name}.json")))
+}
+
+/// The curve's stages: every `every` updates, and the last step.
+fn curve_stops(every: usize, total: usize) -> Vec<usize> {
+    (1..).map(|k| k * every).take_while(|&stop| stop < total).chain([total]).collect()
+}
+
+/// The directory of one curve point's evaluation.
+fn curve_point(run: &Path, stop: usize) -> PathBuf {
+    run.join("curve").join(format!("step{stop}"))
+}
+
+/// The curve's points from their evaluation files.
+fn read_curve(run: &Path, seed: u64, every: usize, config: &ExperimentConfig, spec: &ClosedLoop) -> Result<Curve> {
+    let mut points = Vec::new();
+    for stop in curve_stops(every, config.train.steps) {
+        let file = evaluation_file(config, &curve_point(run, stop), Which::Last, spec)?;
+        if !file.exists() {
+            break; // the run stopped early before this stage
+        }
+        let totals: EvalTotals = read_json(&file)?;
+        points.push(CurvePoint {
+            step: stop,
+            successes: totals.success.count,
+            episodes: totals.episodes,
+            wilson95: totals.success.wilson95,
+            mean_max_reward: totals.mean_max_reward,
+            off_proxy_per_plan: totals.off_proxy_per_plan.mean,
+            file: file.display().to_string(),
+        });
+    }
+    let selected_step = read_json::<Value>(&run.join("metrics.json")).ok().and_then(|m| m["checkpoint_step"].as_u64());
+    Ok(Curve { seed, every, selected_step, points })
 }
 
 /// The study as a Markdown table: one row per figure, mean [interval] and the per-seed values.
@@ -274,6 +377,27 @@ fn markdown(report: &StudyReport) -> String {
         row(&format!("{c}: mean max reward"), &summary.mean_max_reward);
         row(&format!("{c}: mean final coverage"), &summary.mean_final_coverage);
         row(&format!("{c}: off-proxy error per plan"), &summary.off_proxy_per_plan);
+    }
+    if let Some(curve) = &report.curve {
+        text.push_str(&format!(
+            "\nClosed loop against training, seed {} (last checkpoint every {} updates; validation selected step {}):\n\n\
+             | step | successes [Wilson 95 %] | mean max reward | off-proxy error per plan |\n|---|---|---|---|\n",
+            curve.seed,
+            curve.every,
+            curve.selected_step.map_or("?".into(), |s| s.to_string())
+        ));
+        for p in &curve.points {
+            text.push_str(&format!(
+                "| {} | {}/{} [{}, {}] | {} | {} |\n",
+                p.step,
+                p.successes,
+                p.episodes,
+                readable(p.wilson95[0]),
+                readable(p.wilson95[1]),
+                readable(p.mean_max_reward),
+                readable(p.off_proxy_per_plan)
+            ));
+        }
     }
     for summary in &report.closed_loop {
         let p = &summary.pooled;

@@ -109,6 +109,32 @@ fn a_study_tabulates_its_seeds_and_resumes_without_retraining() {
     assert_eq!(changed.status.code(), Some(2));
     assert!(stderr(&changed).contains("seed3/config.toml") && stderr(&changed).contains("different config"), "{}", stderr(&changed));
     assert_eq!(json(&dir.path().join("study.json")), report, "a refused study left its report alone");
+
+    // The curve: seed 3 again, trained in stages of 12 updates with its last checkpoint
+    // evaluated after each (steps 12, 24, 30). Staged training is the same run as above, and
+    // the final point is the `last` evaluation of that run.
+    let staged = dir.path().join("staged");
+    let (cfg, staged_s) = (config("pusht_msfm.toml"), staged.display().to_string());
+    let mut args = vec!["study", "--config", &cfg, "--dir", &staged_s, "--seeds", "3", "--curve-every", "12"];
+    args.extend(["--set", "train.steps=30", "--set", "train.val_every=15", "--set", "train.val_size=256"]);
+    args.extend(["--set", "sample.count=16", "--set", "sample.trajectories=1", "--closed-loop", "pusht", "--checkpoints", "last"]);
+    args.extend(["--episodes", "0..2", "--max-steps", "8", "--disturb"]);
+    let out = msfm(&args);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let curve = &json(&staged.join("study.json"))["curve"];
+    let points = curve["points"].as_array().unwrap();
+    assert_eq!(points.iter().map(|p| p["step"].as_u64().unwrap()).collect::<Vec<_>>(), [12, 24, 30]);
+    assert_eq!(curve["selected_step"], json(&runs[0].join("metrics.json"))["checkpoint_step"]);
+    let without_time = |mut v: Value| {
+        v.as_object_mut().unwrap().remove("sampling_seconds");
+        v
+    };
+    assert_eq!(without_time(json(&staged.join("seed3/metrics.json"))), without_time(json(&runs[0].join("metrics.json"))));
+    let last = &report["closed_loop"][1];
+    let final_point = &points[2];
+    assert_eq!(final_point["mean_max_reward"].as_f64(), last["mean_max_reward"]["values"][0].as_f64());
+    assert_eq!(final_point["off_proxy_per_plan"].as_f64(), last["off_proxy_per_plan"]["values"][0].as_f64());
+    assert!(std::fs::read_to_string(staged.join("study.md")).unwrap().contains("| 24 |"));
 }
 
 #[test]
