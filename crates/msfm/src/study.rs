@@ -197,8 +197,10 @@ pub fn run(request: &StudyRequest, device: &Device, observer: &mut dyn TrainObse
 }
 
 /// Trains one seed's run to the end unless it finished before (its `metrics.json`, written
-/// after the final evaluation, is there), resuming a partial one. A new run reuses the first
-/// run's atlas cache, which depends on the data and geometry only.
+/// after the final evaluation, is there), resuming a partial one. With `curve` it trains in
+/// stages and evaluates the last checkpoint after each; a stage whose evaluation exists is
+/// done. A new run reuses the first run's atlas cache, which depends on the data and geometry
+/// only.
 fn train_seed(
     config: &ExperimentConfig,
     run_dir: &Path,
