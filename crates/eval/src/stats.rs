@@ -41,7 +41,7 @@ pub fn student_t_975(df: usize) -> f64 {
     if (1..=30).contains(&df) {
         return TABLE[df - 1];
     }
-    let (z, v) = (NORMAL_975, df.max(1) as f64);
+    let (z, v) = (NORMAL_975, df as f64);
     z + (z.powi(3) + z) / (4.0 * v) + (5.0 * z.powi(5) + 16.0 * z.powi(3) + 3.0 * z) / (96.0 * v * v)
 }
 

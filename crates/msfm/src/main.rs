@@ -173,18 +173,8 @@ enum Command {
         /// Protocol seeds of the closed-loop episodes, `a..b` (end excluded).
         #[arg(long, default_value = "0..50")]
         episodes: String,
-        /// Initial-state mapping.
-        #[arg(long, value_enum, default_value = "legacy")]
-        init: eval::InitArg,
-        /// Apply the protocol's ten block translations per episode.
-        #[arg(long)]
-        disturb: bool,
-        /// Step limit per episode (default: the protocol's 1,000).
-        #[arg(long, value_parser = at_least_one)]
-        max_steps: Option<usize>,
-        /// The protocol file (default: `pusht/eval_protocol.json` under the data root).
-        #[arg(long)]
-        protocol: Option<PathBuf>,
+        #[command(flatten)]
+        protocol: eval::ProtocolArgs,
         /// Train the first seed in stages of this many updates, evaluating its last checkpoint
         /// closed loop after each: success against training.
         #[arg(long, value_parser = at_least_one)]
@@ -353,21 +343,11 @@ enum EvalCommand {
         /// Seeds of eval_protocol.json, `a..b` (end excluded).
         #[arg(long, default_value = "0..50")]
         seeds: String,
-        /// Initial-state mapping.
-        #[arg(long, value_enum, default_value = "legacy")]
-        init: eval::InitArg,
-        /// Apply the protocol's ten block translations per episode.
-        #[arg(long)]
-        disturb: bool,
-        /// Step limit (default: the protocol's 1,000).
-        #[arg(long, value_parser = at_least_one)]
-        max_steps: Option<usize>,
+        #[command(flatten)]
+        protocol: eval::ProtocolArgs,
         /// Compute device.
         #[arg(long, value_enum)]
         device: Option<DeviceKind>,
-        /// The protocol file (default: `pusht/eval_protocol.json` under the run's data root).
-        #[arg(long)]
-        protocol: Option<PathBuf>,
         /// Replace an earlier evaluation with the same parameters.
         #[arg(long)]
         force: bool,
@@ -534,10 +514,7 @@ fn run(cli: Cli) -> Result<()> {
             closed_loop,
             checkpoints,
             episodes,
-            init,
-            disturb,
-            max_steps,
-            protocol,
+            protocol: p,
             curve_every,
             device: kind,
             max_memory,
@@ -547,10 +524,10 @@ fn run(cli: Cli) -> Result<()> {
                 ClosedLoopArg::Pusht => Some(study::ClosedLoop {
                     checkpoints: checkpoints.into_iter().map(Which::from).collect(),
                     episodes: sim::parse_range("--episodes", &episodes, usize::MAX)?,
-                    init: init.into(),
-                    disturb,
-                    max_steps,
-                    protocol,
+                    init: p.init.into(),
+                    disturb: p.disturb,
+                    max_steps: p.max_steps,
+                    protocol: p.protocol,
                 }),
             };
             let request = study::StudyRequest { config, overrides, seeds: parse_seeds(&seeds)?, dir, closed_loop, curve_every, max_memory };
@@ -567,12 +544,18 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Sim { command: SimCommand::Replay { episodes, verbose, root } } => sim::run(root, &episodes, verbose),
-        Command::Eval {
-            command: EvalCommand::Pusht { run, checkpoint, seeds, init, disturb, max_steps, device: kind, protocol, force },
-        } => {
+        Command::Eval { command: EvalCommand::Pusht { run, checkpoint, seeds, protocol: p, device: kind, force } } => {
             let seeds = sim::parse_range("--seeds", &seeds, usize::MAX)?;
-            let request =
-                EvalRequest { run, which: Which::from(checkpoint), seeds, init: init.into(), disturb, max_steps, protocol, force };
+            let request = EvalRequest {
+                run,
+                which: Which::from(checkpoint),
+                seeds,
+                init: p.init.into(),
+                disturb: p.disturb,
+                max_steps: p.max_steps,
+                protocol: p.protocol,
+                force,
+            };
             eval::run(request, &device(kind)?)
         }
         Command::Inspect { config: path, overrides, demo: Some(demo) } => {

@@ -5,7 +5,8 @@
 //! network's forward and backward pass. Both searches here rank keys by `‖k‖² − 2q·k` in f32.
 //! On a GPU that is one matrix product and a device reduction. On a CPU the product's
 //! `[rows, N]` output cost more than the search itself (written once, read again by the
-//! argmin), so a fused kernel keeps each row's running minimum in registers instead. Sampling
+//! argmin), so a fused kernel keeps each row's running minimum instead, in registers while a
+//! cached tile of keys passes and in a small array between tiles. Sampling
 //! keeps the host search in f64: its result decides the terminal off-proxy error, which must
 //! not depend on f32 ties.
 
