@@ -61,8 +61,13 @@ enum DeviceKind {
 
 #[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
 enum CheckpointKind {
+    /// Best by the run's selection metric (`train.select`).
     Best,
+    /// The most recent.
     Last,
+    /// Best by the integrated score, kept when `train.track_score = true`.
+    #[value(name = "best_score")]
+    BestScore,
 }
 
 /// Which simulator a study's runs are evaluated in.
@@ -117,6 +122,7 @@ impl From<CheckpointKind> for Which {
         match kind {
             CheckpointKind::Best => Which::Best,
             CheckpointKind::Last => Which::Last,
+            CheckpointKind::BestScore => Which::BestScore,
         }
     }
 }
@@ -231,9 +237,13 @@ enum Command {
     /// closed-loop results beside a baseline run.
     Report {
         /// The run directory.
+        #[arg(long, required_unless_present = "study", conflicts_with = "study")]
+        run: Option<PathBuf>,
+        /// A study directory instead (`msfm study --curve-every`): draws its closed-loop curve
+        /// against training into `<study>/figures/curve.png`.
         #[arg(long)]
-        run: PathBuf,
-        /// Another run drawn beside this one in the closed-loop figures (e.g. FM for MSFM).
+        study: Option<PathBuf>,
+        /// Another run (or study, with `--study`) drawn beside this one (e.g. FM for MSFM).
         #[arg(long)]
         baseline: Option<PathBuf>,
     },
@@ -580,7 +590,12 @@ fn run(cli: Cli) -> Result<()> {
             emit(serde_json::to_string_pretty(&summary)?)?;
             Ok(())
         }
-        Command::Report { run, baseline } => report::write(&run, baseline.as_deref()),
+        Command::Report { run: Some(run), baseline, .. } => report::write(&run, baseline.as_deref()),
+        Command::Report { study: Some(dir), baseline, .. } => {
+            let figure = study::curve_figure(&dir, baseline.as_deref())?;
+            emit(serde_json::json!({ "figure": figure.display().to_string() }).to_string())
+        }
+        Command::Report { run: None, study: None, .. } => unreachable!("clap requires --run or --study"),
         Command::Export { run, checkpoint, format, out } => {
             let which = Which::from(checkpoint);
             let exported = match format {

@@ -38,7 +38,7 @@ pub fn write(run: &Path, baseline: Option<&Path>) -> Result<()> {
         (RecordSplit::Val, |r| r.val_parallel, "val parallel"),
         (RecordSplit::Val, |r| r.val_normal, "val normal residual"),
         (RecordSplit::Val, |r| r.val_loss, "val loss"),
-        (RecordSplit::Val, |r| r.val_score, "val integrated score (selects)"),
+        (RecordSplit::Val, |r| r.val_score, "val integrated score"),
     ];
     let mut series = Vec::new();
     for (split, field, label) in curves {

@@ -13,7 +13,10 @@ use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 use msfm_eval::pusht::{EvalRequest, EvalTotals, InitMapping, Protocol, evaluate, protocol_name};
 use msfm_eval::{mean_interval, wilson};
-use msfm_train::{Deployed, ExperimentConfig, TrainObserver, Which, existing_dir, memory, read_json, train, write_atomic};
+use msfm_train::{
+    Deployed, ExperimentConfig, MANIFEST_FILE, Manifest, MetricsLog, TrainObserver, Which, existing_dir, memory, read_json, train,
+    write_atomic,
+};
 use serde::Serialize;
 use serde_json::Value;
 
@@ -88,6 +91,8 @@ impl AcrossSeeds {
 #[derive(Debug, Serialize)]
 struct ClosedLoopSummary {
     checkpoint: String,
+    /// The epoch each seed's checkpoint completes (absent without epoch batches).
+    epoch: Option<AcrossSeeds>,
     success_rate: AcrossSeeds,
     mean_max_reward: AcrossSeeds,
     mean_final_coverage: AcrossSeeds,
@@ -127,6 +132,8 @@ struct Curve {
     every: usize,
     /// The update of the checkpoint validation selected, for reading it off the curve.
     selected_step: Option<u64>,
+    /// The update of the checkpoint the integrated score ranked best (`train.track_score`).
+    score_selected_step: Option<u64>,
     points: Vec<CurvePoint>,
 }
 
@@ -155,6 +162,12 @@ pub fn run(request: &StudyRequest, device: &Device, observer: &mut dyn TrainObse
         (Some(_), None) => bail!("--curve-every needs a closed-loop evaluation (--closed-loop pusht)"),
         (None, _) => None,
     };
+    if let Some(spec) = &request.closed_loop
+        && spec.checkpoints.contains(&Which::BestScore)
+        && !base.train.track_score
+    {
+        bail!("--checkpoints best_score: the runs keep no such checkpoint; add --set train.track_score=true (or set it in the config)");
+    }
     let mut runs = Vec::new();
     for &seed in &request.seeds {
         let run_dir = dir.join(format!("seed{seed}"));
@@ -277,8 +290,13 @@ fn closed_loop_across(runs: &[PathBuf], which: Which, spec: &ClosedLoop, device:
     let across = |figure: fn(&EvalTotals) -> f64| AcrossSeeds::of(totals.iter().map(|(_, t)| figure(t)).collect());
     let (successes, episodes) = totals.iter().fold((0, 0), |(k, n), (_, t)| (k + t.success.count, n + t.episodes));
     let (low, high) = wilson(successes, episodes);
+    let epochs: Option<Vec<f64>> = runs
+        .iter()
+        .map(|run| Ok(read_json::<Manifest>(&existing_dir(run, which).join(MANIFEST_FILE))?.epoch.map(|e| e as f64)))
+        .collect::<Result<_>>()?;
     Ok(ClosedLoopSummary {
         checkpoint: which.name().into(),
+        epoch: epochs.map(AcrossSeeds::of),
         success_rate: across(|t| t.success.rate),
         mean_max_reward: across(|t| t.mean_max_reward),
         mean_final_coverage: across(|t| t.mean_final_coverage),
@@ -349,7 +367,9 @@ fn read_curve(run: &Path, seed: u64, every: usize, config: &ExperimentConfig, sp
         });
     }
     let selected_step = read_json::<Value>(&run.join("metrics.json")).ok().and_then(|m| m["checkpoint_step"].as_u64());
-    Ok(Curve { seed, every, selected_step, points })
+    let score_manifest = existing_dir(run, Which::BestScore).join(MANIFEST_FILE);
+    let score_selected_step = read_json::<Manifest>(&score_manifest).ok().map(|m| m.step as u64);
+    Ok(Curve { seed, every, selected_step, score_selected_step, points })
 }
 
 /// The study as a Markdown table: one row per figure, mean [interval] and the per-seed values.
@@ -375,6 +395,9 @@ fn markdown(report: &StudyReport) -> String {
     }
     for summary in &report.closed_loop {
         let c = &summary.checkpoint;
+        if let Some(epoch) = &summary.epoch {
+            row(&format!("{c}: epoch"), epoch);
+        }
         row(&format!("{c}: success rate"), &summary.success_rate);
         row(&format!("{c}: mean max reward"), &summary.mean_max_reward);
         row(&format!("{c}: mean final coverage"), &summary.mean_final_coverage);
@@ -382,11 +405,12 @@ fn markdown(report: &StudyReport) -> String {
     }
     if let Some(curve) = &report.curve {
         text.push_str(&format!(
-            "\nClosed loop against training, seed {} (last checkpoint every {} updates; validation selected step {}):\n\n\
+            "\nClosed loop against training, seed {} (last checkpoint every {} updates; validation selected step {}{}):\n\n\
              | step | successes [Wilson 95 %] | mean max reward | off-proxy error per plan |\n|---|---|---|---|\n",
             curve.seed,
             curve.every,
-            curve.selected_step.map_or("?".into(), |s| s.to_string())
+            curve.selected_step.map_or("?".into(), |s| s.to_string()),
+            curve.score_selected_step.map_or(String::new(), |s| format!(", the integrated score step {s}"))
         ));
         for p in &curve.points {
             text.push_str(&format!(
@@ -414,4 +438,67 @@ fn markdown(report: &StudyReport) -> String {
 /// Four decimals between 0.01 and 10,000, else four significant digits in scientific notation.
 fn readable(value: f64) -> String {
     if value == 0.0 || (1e-2..1e4).contains(&value.abs()) { format!("{value:.4}") } else { format!("{value:.3e}") }
+}
+
+/// Draws `<dir>/figures/curve.png` from a study's curve (and a baseline study's beside it):
+/// closed-loop success with Wilson whiskers and mean max reward against the training epoch
+/// (the update where the runs have no epochs), the velocity-selected epoch dashed.
+pub fn curve_figure(dir: &Path, baseline: Option<&Path>) -> Result<PathBuf> {
+    let studies: Vec<&Path> = baseline.into_iter().chain([dir]).collect();
+    let mut series = Vec::new();
+    for study in &studies {
+        let report: Value = read_json(&study.join("study.json"))?;
+        let curve = &report["curve"];
+        if curve.is_null() {
+            bail!("{}: this study has no curve (run it with --curve-every)", study.join("study.json").display());
+        }
+        let run = PathBuf::from(report["runs"][0].as_str().unwrap_or_default());
+        series.push((report["method"].as_str().unwrap_or("?").to_uppercase(), run, curve.clone()));
+    }
+    // Each run's validation records give the epoch a step completes.
+    let epochs: Vec<std::collections::HashMap<u64, u64>> = series
+        .iter()
+        .map(|(_, run, _)| {
+            let records = MetricsLog::read(&run.join("metrics.jsonl"))?;
+            Ok(records.iter().filter_map(|r| Some((r.step as u64, r.epoch? as u64))).collect())
+        })
+        .collect::<Result<_>>()?;
+    let points = |curve: &Value| curve["points"].as_array().cloned().unwrap_or_default();
+    let by_epoch = series
+        .iter()
+        .zip(&epochs)
+        .all(|((_, _, curve), map)| points(curve).iter().all(|p| p["step"].as_u64().is_some_and(|s| map.contains_key(&s))));
+    let x_of = |map: &std::collections::HashMap<u64, u64>, step: u64| if by_epoch { map[&step] as f64 } else { step as f64 };
+    let mut success = Vec::new();
+    let mut reward = Vec::new();
+    for ((method, _, curve), map) in series.iter().zip(&epochs) {
+        let marked_x = curve["selected_step"].as_u64().filter(|s| !by_epoch || map.contains_key(s)).map(|s| x_of(map, s));
+        let score_x = curve["score_selected_step"].as_u64().filter(|s| !by_epoch || map.contains_key(s)).map(|s| x_of(map, s));
+        let name = match (marked_x, score_x) {
+            (Some(x), Some(score)) => format!("{method} (selected: {x}, dashed; by score: {score})"),
+            (Some(x), None) => format!("{method} (selected: {x}, dashed)"),
+            _ => method.clone(),
+        };
+        let mut rate = Vec::new();
+        let mut max_reward = Vec::new();
+        for p in points(curve) {
+            let x = x_of(map, p["step"].as_u64().unwrap_or_default());
+            let (k, n) = (p["successes"].as_f64().unwrap_or(0.0), p["episodes"].as_f64().unwrap_or(1.0).max(1.0));
+            let interval = (p["wilson95"][0].as_f64().unwrap_or(0.0), p["wilson95"][1].as_f64().unwrap_or(0.0));
+            rate.push(msfm_plot::CurvePoint { x, y: k / n, interval: Some(interval) });
+            max_reward.push(msfm_plot::CurvePoint { x, y: p["mean_max_reward"].as_f64().unwrap_or(0.0), interval: None });
+        }
+        success.push(msfm_plot::Curve { name: name.clone(), points: rate, marked_x });
+        reward.push(msfm_plot::Curve { name, points: max_reward, marked_x });
+    }
+    let panels = [
+        msfm_plot::Panel { y_label: "closed-loop success rate".into(), top: 1.0, curves: success },
+        msfm_plot::Panel { y_label: "mean max reward".into(), top: 1.0, curves: reward },
+    ];
+    let figures = dir.join("figures");
+    std::fs::create_dir_all(&figures).with_context(|| format!("creating {}", figures.display()))?;
+    let path = figures.join("curve.png");
+    let x_label = if by_epoch { "training epoch (last checkpoint)" } else { "training update (last checkpoint)" };
+    msfm_plot::panels(&path, "Closed loop against training", x_label, &panels)?;
+    Ok(path)
 }

@@ -49,7 +49,8 @@ fn numbers(value: &Value) -> Vec<f64> {
 #[test]
 fn a_study_tabulates_its_seeds_and_resumes_without_retraining() {
     let dir = tempfile::tempdir().unwrap();
-    let out = study(dir.path(), &[]);
+    let checkpoints = ["--checkpoints", "best,last,best_score"];
+    let out = study(dir.path(), &checkpoints);
     assert!(out.status.success(), "{}", stderr(&out));
     let report = json(&dir.path().join("study.json"));
     assert_eq!(report, serde_json::from_slice::<Value>(&out.stdout).unwrap(), "printed and written reports differ");
@@ -74,8 +75,12 @@ fn a_study_tabulates_its_seeds_and_resumes_without_retraining() {
 
     // Closed loop: each checkpoint's figures come from the evaluation files, pooled over 4 episodes.
     let closed = report["closed_loop"].as_array().unwrap();
-    assert_eq!(closed.iter().map(|c| c["checkpoint"].as_str().unwrap()).collect::<Vec<_>>(), ["best", "last"]);
+    assert_eq!(closed.iter().map(|c| c["checkpoint"].as_str().unwrap()).collect::<Vec<_>>(), ["best", "last", "best_score"]);
     for summary in closed {
+        let checkpoint = summary["checkpoint"].as_str().unwrap();
+        let epochs: Vec<f64> =
+            runs.iter().map(|r| json(&r.join("checkpoints").join(checkpoint).join("manifest.json"))["epoch"].as_f64().unwrap()).collect();
+        assert_eq!(numbers(&summary["epoch"]["values"]), epochs, "{checkpoint}");
         let files: Vec<Value> = summary["files"].as_array().unwrap().iter().map(|f| json(Path::new(f.as_str().unwrap()))).collect();
         assert_eq!(files.len(), 2);
         let rates: Vec<f64> = files.iter().map(|f| f["success"]["rate"].as_f64().unwrap()).collect();
@@ -98,7 +103,7 @@ fn a_study_tabulates_its_seeds_and_resumes_without_retraining() {
     // The same command again trains and evaluates nothing and writes the same report.
     let history = std::fs::read(runs[0].join("metrics.jsonl")).unwrap();
     let timing = std::fs::read(runs[1].join("timing.json")).unwrap();
-    let again = study(dir.path(), &[]);
+    let again = study(dir.path(), &checkpoints);
     assert!(again.status.success(), "{}", stderr(&again));
     assert_eq!(std::fs::read(runs[0].join("metrics.jsonl")).unwrap(), history);
     assert_eq!(std::fs::read(runs[1].join("timing.json")).unwrap(), timing);
@@ -108,6 +113,14 @@ fn a_study_tabulates_its_seeds_and_resumes_without_retraining() {
     let changed = study(dir.path(), &["--set", "optimizer.lr=0.002"]);
     assert_eq!(changed.status.code(), Some(2));
     assert!(stderr(&changed).contains("seed3/config.toml") && stderr(&changed).contains("different config"), "{}", stderr(&changed));
+    // Runs that track no score have no score-selected checkpoint to evaluate.
+    let untracked = study(dir.path(), &["--set", "train.track_score=false", "--checkpoints", "best_score"]);
+    assert_eq!(untracked.status.code(), Some(2));
+    assert!(
+        stderr(&untracked).contains("--checkpoints best_score") && stderr(&untracked).contains("train.track_score"),
+        "{}",
+        stderr(&untracked)
+    );
     assert_eq!(json(&dir.path().join("study.json")), report, "a refused study left its report alone");
 
     // The curve: seed 3 again, trained in stages of 12 updates with its last checkpoint
@@ -135,6 +148,16 @@ fn a_study_tabulates_its_seeds_and_resumes_without_retraining() {
     assert_eq!(final_point["mean_max_reward"].as_f64(), last["mean_max_reward"]["values"][0].as_f64());
     assert_eq!(final_point["off_proxy_per_plan"].as_f64(), last["off_proxy_per_plan"]["values"][0].as_f64());
     assert!(std::fs::read_to_string(staged.join("study.md")).unwrap().contains("| 24 |"));
+    assert_eq!(curve["score_selected_step"], json(&staged.join("seed3/checkpoints/best_score/manifest.json"))["step"]);
+
+    // The curve as a figure, with the same study as its own baseline; a study without a curve
+    // has nothing to draw.
+    let out = msfm(&["report", "--study", &staged_s, "--baseline", &staged_s]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(std::fs::read(staged.join("figures/curve.png")).unwrap().starts_with(b"\x89PNG"));
+    let out = msfm(&["report", "--study", &dir.path().display().to_string()]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("no curve"), "{}", stderr(&out));
 }
 
 #[test]

@@ -229,6 +229,84 @@ pub fn bars(path: &Path, title: &str, y_label: &str, top: f64, bars: &[Bar]) -> 
     root.present().map_err(|e| err(&e))
 }
 
+/// One point of a [`Curve`], with an optional `(low, high)` whisker.
+pub struct CurvePoint {
+    /// Abscissa.
+    pub x: f64,
+    /// Ordinate.
+    pub y: f64,
+    /// `(low, high)` whisker.
+    pub interval: Option<(f64, f64)>,
+}
+
+/// A named line of points, with an optional x to mark by a dashed vertical line (the step a
+/// selection rule picked).
+pub struct Curve {
+    /// Legend entry.
+    pub name: String,
+    /// Points in order of x.
+    pub points: Vec<CurvePoint>,
+    /// Where the dashed line goes.
+    pub marked_x: Option<f64>,
+}
+
+/// One panel of [`panels`]: curves on a `[0, top]` y axis.
+pub struct Panel {
+    /// The y axis' name.
+    pub y_label: String,
+    /// The y axis' upper end.
+    pub top: f64,
+    /// Curves, coloured in order.
+    pub curves: Vec<Curve>,
+}
+
+/// Panels side by side that share an x axis, each curve with its whiskers and marked x, one
+/// colour per curve across panels.
+pub fn panels(path: &Path, title: &str, x_label: &str, panels: &[Panel]) -> Result<(), PlotError> {
+    register_font();
+    let err = fail(path);
+    let all = panels.iter().flat_map(|p| &p.curves).flat_map(|c| c.points.iter().map(|p| p.x).chain(c.marked_x));
+    let (x0, x1) = all.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| (lo.min(x), hi.max(x)));
+    if !x0.is_finite() {
+        return Err(PlotError { path: path.to_path_buf(), message: "no points to plot".into() });
+    }
+    let (x0, x1) = padded(x0, x1);
+    let root = BitMapBackend::new(path, (520 * panels.len().max(1) as u32, 480)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let root = root.titled(title, ("sans-serif", 22)).map_err(|e| err(&e))?;
+    for (area, panel) in root.split_evenly((1, panels.len().max(1))).iter().zip(panels) {
+        let mut chart = ChartBuilder::on(area)
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(55)
+            .build_cartesian_2d(x0..x1, 0.0..panel.top)
+            .map_err(|e| err(&e))?;
+        chart.configure_mesh().x_desc(x_label).y_desc(panel.y_label.as_str()).draw().map_err(|e| err(&e))?;
+        for (k, curve) in panel.curves.iter().enumerate() {
+            let color = PALETTE[k % PALETTE.len()];
+            let line = curve.points.iter().map(|p| (p.x, p.y));
+            chart
+                .draw_series(LineSeries::new(line, color.stroke_width(2)).point_size(3))
+                .map_err(|e| err(&e))?
+                .label(curve.name.as_str())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+            let whiskers = curve.points.iter().filter_map(|p| p.interval.map(|(lo, hi)| (p.x, lo, hi)));
+            chart
+                .draw_series(whiskers.map(|(x, lo, hi)| PathElement::new(vec![(x, lo), (x, hi)], color.mix(0.6).stroke_width(1))))
+                .map_err(|e| err(&e))?;
+            if let Some(x) = curve.marked_x {
+                let dashes = (0..20).map(|i| {
+                    let (a, b) = (i as f64 / 20.0 * panel.top, (i as f64 + 0.5) / 20.0 * panel.top);
+                    PathElement::new(vec![(x, a), (x, b)], color.stroke_width(1))
+                });
+                chart.draw_series(dashes).map_err(|e| err(&e))?;
+            }
+        }
+        draw_legend(&mut chart).map_err(|e| err(&e))?;
+    }
+    root.present().map_err(|e| err(&e))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -240,5 +318,21 @@ mod tests {
         let series = vec![("diverged".to_string(), vec![(0.0, 1e-300), (1.0, 1e300), (2.0, f64::INFINITY), (3.0, f64::MAX), (4.0, 0.5)])];
         log_lines(&path, "extreme", "step", &series).unwrap();
         assert!(std::fs::read(&path).unwrap().starts_with(b"\x89PNG"));
+    }
+
+    #[test]
+    fn panels_draw_whiskers_and_marks_and_refuse_nothing_to_draw() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("curve.png");
+        let point = |x: f64, y: f64| CurvePoint { x, y, interval: Some((y / 2.0, y.min(0.5) * 2.0)) };
+        let curve = |name: &str| Curve { name: name.into(), points: vec![point(5.0, 0.1), point(10.0, 0.4)], marked_x: Some(7.0) };
+        let panel = |label: &str| Panel { y_label: label.into(), top: 1.0, curves: vec![curve("FM"), curve("MSFM")] };
+        panels(&path, "success", "epoch", &[panel("success rate"), panel("reward")]).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        assert!(bytes.starts_with(b"\x89PNG"));
+        // Width 2 × 520 in the IHDR chunk.
+        assert_eq!(u32::from_be_bytes(bytes[16..20].try_into().unwrap()), 1040);
+        let empty = Panel { y_label: "nothing".into(), top: 1.0, curves: Vec::new() };
+        assert!(panels(&path, "empty", "epoch", &[empty]).unwrap_err().message.contains("no points"));
     }
 }

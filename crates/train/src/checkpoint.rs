@@ -1,4 +1,4 @@
-//! Checkpoints: `checkpoints/{best,last}/` each holding the model, the EMA, the optimizer state,
+//! Checkpoints: `checkpoints/{best,last}/` (and `best_score/` when `train.track_score`) each holding the model, the EMA, the optimizer state,
 //! the trainer state (step, RNG position, selection and stopping bookkeeping) and the resolved
 //! config. Each is also a policy bundle (`bundle.rs`): its manifest lists what planning needs.
 //! A checkpoint directory is written whole under a temporary name and swapped in by
@@ -21,6 +21,8 @@ pub enum Which {
     Best,
     /// The most recent.
     Last,
+    /// Best by the integrated score, kept beside `Best` when `train.track_score`.
+    BestScore,
 }
 
 impl Which {
@@ -29,6 +31,7 @@ impl Which {
         match self {
             Self::Best => "best",
             Self::Last => "last",
+            Self::BestScore => "best_score",
         }
     }
 }
@@ -48,6 +51,9 @@ pub struct TrainerState {
     pub stopped_early: bool,
     /// Name of the selection metric.
     pub select_metric: String,
+    /// `train.track_score`: the best integrated score so far and the step it was reached at.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub best_score: Option<(f64, usize)>,
 }
 
 /// Path of a run's checkpoint: `checkpoints/<best|last>`, a symbolic link to the version

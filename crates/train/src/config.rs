@@ -419,6 +419,11 @@ pub struct TrainSection {
     /// What selects the best checkpoint.
     #[serde(default = "velocity_selection")]
     pub select: Selection,
+    /// Also compute the integrated score at every validation when the velocity selects, and
+    /// keep the checkpoint it ranks best as `checkpoints/best_score`: both selections from one
+    /// run, for comparing them. Early stopping still follows `select`.
+    #[serde(default)]
+    pub track_score: bool,
     /// Integrated score: fixed validation examples.
     #[serde(default = "score_examples")]
     pub score_examples: usize,
@@ -436,9 +441,10 @@ pub struct TrainSection {
 pub enum Selection {
     /// The velocity loss on fixed validation tuples (MSFM: its parallel part).
     Velocity,
-    /// Square: the integrated validation score of sampled plans (Appendix H): the first
-    /// `score_actions` tokens of plans for `score_examples` validation examples ×
-    /// `score_draws` draws, scored by (squared position error in σ_p units + squared geodesic
+    /// The integrated validation score of sampled plans (Appendix H): the first
+    /// `score_actions` actions of plans for `score_examples` validation examples ×
+    /// `score_draws` draws against their demonstrations. Push-T: the squared error per
+    /// coordinate in normalised units. Square: (squared position error in σ_p units + squared geodesic
     /// angle after projection + squared clipped-gripper error) / 7.
     IntegratedScore,
 }
@@ -635,14 +641,24 @@ impl ExperimentConfig {
             (TrainingPath::AffineProxy, true) => return Err(invalid("path.kind", "affine_proxy", "needs geometry.kind = affine_proxies")),
             _ => {}
         }
-        if self.train.select == Selection::IntegratedScore {
-            let DataSection::Square(square) = &self.data else {
-                return Err(invalid("train.select", "integrated_score", "scores decoded SO(3) tokens; it needs data.kind = \"square\""));
-            };
+        let scored = self.train.select == Selection::IntegratedScore;
+        if scored && self.train.track_score {
+            return Err(invalid(
+                "train.track_score",
+                true,
+                "train.select = \"integrated_score\" already keeps the score's best as checkpoints/best",
+            ));
+        }
+        if scored || self.train.track_score {
+            if !self.data.section().has_integrated_score() {
+                let (key, value) = if scored { ("train.select", "integrated_score") } else { ("train.track_score", "true") };
+                let reason = format!("data.kind = \"{}\" defines no integrated score (Push-T and Square do)", self.data.kind());
+                return Err(invalid(key, value, &reason));
+            }
             nonzero("train.score_examples", self.train.score_examples)?;
             nonzero("train.score_draws", self.train.score_draws)?;
             nonzero("train.score_actions", self.train.score_actions)?;
-            if self.train.score_actions > square.horizon {
+            if self.train.score_actions > self.data.section().horizon() {
                 return Err(invalid("train.score_actions", self.train.score_actions, "must not exceed data.horizon"));
             }
         }
@@ -850,6 +866,22 @@ steps = 5
 method = "rk4"
 delta = 1e-6
 "#;
+
+    #[test]
+    fn the_integrated_score_is_tracked_only_where_a_task_defines_it_and_not_twice() {
+        let (_d, ellipse) = write(MINIMAL);
+        let err = ExperimentConfig::load(&ellipse, &["train.track_score=true".into()]).unwrap_err().to_string();
+        assert!(err.contains("train.track_score") && err.contains("\"ellipse\""), "{err}");
+        let pusht = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pusht_msfm.toml");
+        let tracked = ExperimentConfig::load(&pusht, &["train.track_score=true".into()]).unwrap();
+        assert_eq!((tracked.train.track_score, tracked.train.select), (true, Selection::Velocity));
+        let twice = ["train.track_score=true".into(), "train.select=\"integrated_score\"".into()];
+        let err = ExperimentConfig::load(&pusht, &twice).unwrap_err().to_string();
+        assert!(err.contains("train.track_score") && err.contains("already"), "{err}");
+        let err =
+            ExperimentConfig::load(&pusht, &["train.track_score=true".into(), "train.score_actions=9".into()]).unwrap_err().to_string();
+        assert!(err.contains("train.score_actions") && err.contains('9'), "{err}");
+    }
 
     #[test]
     fn overrides_apply_and_unknown_keys_are_rejected() {

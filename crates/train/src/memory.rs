@@ -66,7 +66,7 @@ pub fn estimate(config: &ExperimentConfig) -> Result<Vec<MemoryNeed>, TrainError
             bytes: times(config.sample.count, planned).saturating_add(trajectories),
         },
     ];
-    if t.select == Selection::IntegratedScore {
+    if t.select == Selection::IntegratedScore || t.track_score {
         let plans = t.score_examples.saturating_mul(t.score_draws);
         needs.push(MemoryNeed { key: "train.score_examples", value: t.score_examples, bytes: times(plans, planned) });
     }

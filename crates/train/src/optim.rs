@@ -126,6 +126,7 @@ mod tests {
             log_every: 1,
             batches: crate::config::BatchOrder::Random,
             select: crate::config::Selection::Velocity,
+            track_score: false,
             score_examples: 1,
             score_draws: 1,
             score_actions: 1,

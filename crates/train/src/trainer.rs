@@ -337,6 +337,7 @@ impl Trainer {
             best_step: 0,
             stopped_early: false,
             select_metric: selection_metric(config).into(),
+            best_score: None,
         };
         if resume {
             let last = checkpoint::existing_dir(run_dir, Which::Last);
@@ -371,7 +372,8 @@ impl Trainer {
         let validation = draw_batch(&exp, selection.as_ref(), val_rows, train_cfg.val_size, &mut val_rng, |r| {
             (0..train_cfg.val_size).map(|_| r.random_range(0..val_rows.len())).collect()
         })?;
-        let score_set = (train_cfg.select == Selection::IntegratedScore).then(|| ScoreSet::draw(&exp, val_rows, config.experiment.seed));
+        let scored = train_cfg.select == Selection::IntegratedScore || train_cfg.track_score;
+        let score_set = scored.then(|| ScoreSet::draw(&exp, val_rows, config.experiment.seed));
         let indices = BatchIndices {
             order: train_cfg.batches,
             rows: exp.training().len(),
@@ -497,8 +499,9 @@ impl Trainer {
     }
 
     /// Validates the evaluation weights (the EMA when kept) on the fixed tuples (and the
-    /// integrated score when it selects), keeps the best checkpoint, decides early stopping and
-    /// writes `checkpoints/last`.
+    /// integrated score when it selects or is tracked), keeps the best checkpoint (and the
+    /// score's best beside it when tracked), decides early stopping and writes
+    /// `checkpoints/last`.
     pub fn validate(&mut self) -> Result<MetricsRecord, TrainError> {
         let exp = &self.exp;
         let train_cfg = &exp.config.train;
@@ -512,23 +515,30 @@ impl Trainer {
             }
             Method::Fm => record.val_loss = Some(velocity),
         }
-        let value = match &self.score_set {
-            Some(set) => {
-                let score = set.score(exp, &eval_net, exp.validation_rows(), &self.device)?;
-                record.val_score = Some(score);
-                score
-            }
-            None => velocity,
+        let score = match &self.score_set {
+            Some(set) => Some(set.score(exp, &eval_net, exp.validation_rows(), &self.device)?),
+            None => None,
         };
+        record.val_score = score;
         record.epoch = self.indices.epoch_of(self.state.step);
         self.log.record(&record)?;
+        let value = match train_cfg.select {
+            Selection::IntegratedScore => score.expect("the score set exists when the score selects"),
+            Selection::Velocity => velocity,
+        };
         let state = &mut self.state;
+        state.rng_word_pos = self.rng.get_word_pos().to_string();
+        let epoch = self.indices.epoch_of(state.step);
         if state.best_metric.is_none_or(|best| value < best) {
             state.best_metric = Some(value);
             state.best_step = state.step;
-            state.rng_word_pos = self.rng.get_word_pos().to_string();
-            let epoch = self.indices.epoch_of(state.step);
             checkpoint::save(&self.run_dir, Which::Best, &eval_net, None, None, state, &self.bundle, epoch)?;
+        }
+        if let (true, Some(score)) = (train_cfg.track_score, score)
+            && state.best_score.is_none_or(|(best, _)| score < best)
+        {
+            state.best_score = Some((score, state.step));
+            checkpoint::save(&self.run_dir, Which::BestScore, &eval_net, None, None, state, &self.bundle, epoch)?;
         }
         if train_cfg.patience_steps > 0 && state.step - state.best_step >= train_cfg.patience_steps {
             state.stopped_early = true;

@@ -4,7 +4,10 @@
 use std::path::{Path, PathBuf};
 
 use burn::tensor::Device;
-use msfm_train::{ExperimentConfig, MetricsLog, Quiet, RecordSplit, Trainer, train};
+use msfm_train::{
+    ATLAS_CACHE, ExperimentConfig, MANIFEST_FILE, Manifest, MetricsLog, Quiet, RecordSplit, STATE_FILE, Trainer, TrainerState, Which,
+    existing_dir, train,
+};
 
 #[allow(deprecated)]
 fn device() -> Device {
@@ -55,4 +58,55 @@ fn stepping_the_trainer_equals_one_training_call() {
     drop(trainer);
     assert!(Trainer::start(&config, &stepped, &device).is_err());
     assert!(Trainer::resume(&config, &stepped, &device).unwrap().done());
+}
+
+/// A tiny Push-T MSFM run, with or without `train.track_score`.
+fn pusht(track_score: bool) -> ExperimentConfig {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pusht_msfm.toml");
+    let overrides = [
+        "train.steps=24".into(),
+        "train.val_every=4".into(),
+        "train.val_size=128".into(),
+        "train.score_examples=8".into(),
+        "train.score_draws=2".into(),
+        "sample.steps=4".into(),
+        format!("train.track_score={track_score}"),
+    ];
+    ExperimentConfig::load(&path, &overrides).unwrap()
+}
+
+fn manifest_step(run: &Path, which: Which) -> usize {
+    let text = std::fs::read_to_string(existing_dir(run, which).join(MANIFEST_FILE)).unwrap();
+    serde_json::from_str::<Manifest>(&text).unwrap().step
+}
+
+#[test]
+fn a_tracked_score_keeps_its_own_best_beside_the_velocity_selection_and_changes_nothing_else() {
+    let dir = tempfile::tempdir().unwrap();
+    let device = device();
+    let (plain, tracked) = (dir.path().join("plain"), dir.path().join("tracked"));
+    train(&pusht(false), &plain, &device, false, None, &mut Quiet).unwrap();
+    std::fs::create_dir_all(&tracked).unwrap();
+    std::fs::copy(plain.join(ATLAS_CACHE), tracked.join(ATLAS_CACHE)).unwrap();
+    let outcome = train(&pusht(true), &tracked, &device, false, None, &mut Quiet).unwrap();
+
+    let val = |run: &Path| metrics(run).into_iter().filter(|r| r.split == RecordSplit::Val).collect::<Vec<_>>();
+    let (plain_val, tracked_val) = (val(&plain), val(&tracked));
+    assert_eq!(tracked_val.len(), 6);
+    assert!(plain_val.iter().all(|r| r.val_score.is_none()));
+    // Scoring plans draws from its own stream: the velocity figures and selection are untouched.
+    let parallel = |records: &[msfm_train::MetricsRecord]| records.iter().map(|r| r.val_parallel).collect::<Vec<_>>();
+    assert_eq!(parallel(&plain_val), parallel(&tracked_val));
+    assert_eq!(manifest_step(&plain, Which::Best), manifest_step(&tracked, Which::Best));
+    assert_eq!(outcome.select_metric, "val_parallel");
+    assert!(!plain.join("checkpoints").join("best_score").exists());
+
+    // The score's best is the first validation with the lowest score.
+    let scores: Vec<(f64, usize)> = tracked_val.iter().map(|r| (r.val_score.unwrap(), r.step)).collect();
+    let best = scores.iter().fold(scores[0], |best, &s| if s.0 < best.0 { s } else { best });
+    assert!(scores.iter().any(|s| s.0 != scores[0].0), "the score did not change over training: {scores:?}");
+    assert_eq!(manifest_step(&tracked, Which::BestScore), best.1);
+    let state: TrainerState =
+        serde_json::from_str(&std::fs::read_to_string(existing_dir(&tracked, Which::Last).join(STATE_FILE)).unwrap()).unwrap();
+    assert_eq!(state.best_score, Some(best));
 }

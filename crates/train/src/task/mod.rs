@@ -44,6 +44,11 @@ pub trait TaskSection {
     /// Planning for raw observations from the config and the saved normalisation alone, with no
     /// data: what a deployed policy runs.
     fn deployment(&self, config: &ExperimentConfig, normalization: Option<&Normalization>) -> Result<Box<dyn Deployment>, TrainError>;
+    /// Whether the task's [`Task::score`] is defined, so `train.select = "integrated_score"`
+    /// and `train.track_score` can use it.
+    fn has_integrated_score(&self) -> bool {
+        false
+    }
     /// The known SO(3) blocks of the task's states, for `geometry.kind = "rotation_blocks"`.
     fn rotation_blocks(&self) -> Result<RotationBlocks, TrainError> {
         Err(invalid("geometry.kind", "rotation_blocks", "this task has no rotation blocks; use affine_proxies"))
@@ -202,7 +207,8 @@ pub trait Task: Send + Sync {
     fn metrics(&self, samples: &Samples) -> Result<TaskMetrics, TrainError>;
 
     /// The integrated score of `plans` (one per entry of `rows`) against rows of `truth`, which
-    /// `train.select = "integrated_score"` selects checkpoints by.
+    /// `train.select = "integrated_score"` selects checkpoints by and `train.track_score`
+    /// tracks; defined where [`TaskSection::has_integrated_score`].
     fn score(&self, _plans: &[f64], _truth: &TargetSet, _rows: &[usize]) -> Result<f64, TrainError> {
         Err(invalid("train.select", "integrated_score", "this task defines no integrated score"))
     }

@@ -91,8 +91,12 @@ impl TaskSection for PushtSection {
         Ok(())
     }
 
-    fn load(&self, _config: &ExperimentConfig) -> Result<Box<dyn Task>, TrainError> {
-        Ok(Box::new(Pusht::load(self)?))
+    fn has_integrated_score(&self) -> bool {
+        true
+    }
+
+    fn load(&self, config: &ExperimentConfig) -> Result<Box<dyn Task>, TrainError> {
+        Ok(Box::new(Pusht::load(self, config.train.score_actions)?))
     }
 
     fn deployment(&self, _config: &ExperimentConfig, normalization: Option<&Normalization>) -> Result<Box<dyn Deployment>, TrainError> {
@@ -149,6 +153,19 @@ impl Deployment for PushtDeployment {
     }
 }
 
+/// Push-T's integrated score: the squared error per coordinate of the first `actions` pusher
+/// targets of every plan against its demonstration, `Σ_p Σ_{j<actions} ‖a_pj − a*_pj‖² /
+/// (2 · actions · plans)`, in the units of `truth`; plan `p` is scored against row `rows[p]`.
+fn leading_action_mse(plans: &[f64], truth: &TargetSet, rows: &[usize], actions: usize) -> f64 {
+    let width = actions * pusht::ACTION_DIM;
+    let total: f64 = plans
+        .chunks(truth.dim)
+        .zip(rows)
+        .map(|(plan, &row)| plan[..width].iter().zip(&truth.target(row)[..width]).map(|(a, b)| (a - b).powi(2)).sum::<f64>())
+        .sum();
+    total / (width * rows.len()).max(1) as f64
+}
+
 /// Side of the Push-T workspace in pixels: decoded targets are clipped to `[0, 512]`.
 const WORKSPACE: f64 = 512.0;
 
@@ -161,10 +178,12 @@ pub struct Pusht {
     /// Incomplete horizons dropped at episode ends, per split (train, val, test).
     dropped: [usize; 3],
     deployment: PushtDeployment,
+    /// Leading actions of a plan the integrated score compares.
+    score_actions: usize,
 }
 
 impl Pusht {
-    fn load(section: &PushtSection) -> Result<Self, TrainError> {
+    fn load(section: &PushtSection, score_actions: usize) -> Result<Self, TrainError> {
         let root = section.data_root();
         let replay = PushtReplay::open(&pusht::replay_path(&root))?;
         let split = match section.split {
@@ -190,7 +209,7 @@ impl Pusht {
         let (test, test_dropped) = rows(&split.test, replay.horizons(&split.test, section.horizon));
         let (train, train_dropped) = rows(&split.train, train);
         let deployment = PushtDeployment { normalization, horizon: section.horizon };
-        Ok(Self { root, train, val, test, dropped: [train_dropped, val_dropped, test_dropped], deployment })
+        Ok(Self { root, train, val, test, dropped: [train_dropped, val_dropped, test_dropped], deployment, score_actions })
     }
 
     fn rows(&self, split: Split) -> &SplitRows {
@@ -233,6 +252,10 @@ impl Task for Pusht {
         })
     }
 
+    fn score(&self, plans: &[f64], truth: &TargetSet, rows: &[usize]) -> Result<f64, TrainError> {
+        Ok(leading_action_mse(plans, truth, rows, self.score_actions))
+    }
+
     fn summary(&self) -> serde_json::Value {
         let split = |rows: &SplitRows, dropped: usize| {
             serde_json::json!({"episodes": rows.episodes, "samples": rows.raw.len(),
@@ -256,5 +279,27 @@ impl Task for Pusht {
 
     fn plan_view(&self) -> PlanView {
         PlanView::Waypoints
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_score_compares_only_the_leading_actions_of_each_plan_with_its_row() {
+        let truth = TargetSet {
+            dim: 4,
+            targets: vec![0.0, 0.0, 9.0, 9.0, 1.0, 1.0, 9.0, 9.0],
+            conditions: Vec::new(),
+            cond_dim: 0,
+            mask: Vec::new(),
+        };
+        // Plan 0 against row 1 is off by (1, 3) in its first action; its second never counts.
+        let plans = [2.0, 4.0, -5.0, 7.0, 0.0, 2.0, 0.0, 0.0];
+        let want = ((1.0 + 9.0) + (0.0 + 4.0)) / 4.0;
+        assert_eq!(leading_action_mse(&plans, &truth, &[1, 0], 1), want);
+        let both = ((1.0 + 9.0 + 14.0f64.powi(2) + 4.0) + (4.0 + 81.0 + 81.0)) / 8.0;
+        assert_eq!(leading_action_mse(&plans, &truth, &[1, 0], 2), both);
     }
 }

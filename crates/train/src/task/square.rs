@@ -164,6 +164,10 @@ impl TaskSection for SquareSection {
         }))
     }
 
+    fn has_integrated_score(&self) -> bool {
+        true
+    }
+
     fn rotation_blocks(&self) -> Result<RotationBlocks, TrainError> {
         Ok(RotationBlocks::tokens(self.horizon, TOKEN_DIM, ROTATION_OFFSET)?)
     }
