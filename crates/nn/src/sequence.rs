@@ -13,8 +13,7 @@ use std::collections::HashMap;
 use burn::module::ParamId;
 use burn::nn::GroupNorm;
 use burn::nn::conv::{Conv1d, ConvTranspose1d};
-use burn::tensor::Tensor;
-use burn::tensor::ops::PadMode;
+use burn::tensor::{Int, Tensor, TensorData};
 
 /// Convolution kernels flattened for the matrix products below, prepared once for a network
 /// whose weights no longer change (sampling): rearranging every kernel at each of a plan's 80
@@ -23,7 +22,7 @@ use burn::tensor::ops::PadMode;
 /// Valid only for the weights it was made from (parameters are looked up by id).
 #[derive(Clone, Debug, Default)]
 pub struct InferenceKernels {
-    kernels: HashMap<ParamId, Vec<Tensor<2>>>,
+    kernels: HashMap<ParamId, Tensor<2>>,
 }
 
 impl InferenceKernels {
@@ -38,11 +37,11 @@ impl InferenceKernels {
     }
 
     pub(crate) fn add_conv(&mut self, conv: &Conv1d) {
-        self.kernels.insert(conv.weight.id, vec![flatten_kernel(conv.weight.val())]);
+        self.kernels.insert(conv.weight.id, flatten_kernel(conv.weight.val()));
     }
 
     pub(crate) fn add_transposed(&mut self, conv: &ConvTranspose1d) {
-        self.kernels.insert(conv.weight.id, transposed_kernels(conv).to_vec());
+        self.kernels.insert(conv.weight.id, transposed_kernel(conv));
     }
 }
 
@@ -55,39 +54,51 @@ pub(crate) enum Kernels<'a> {
 }
 
 impl Kernels<'_> {
-    fn prepared(&self, id: ParamId) -> Option<&Vec<Tensor<2>>> {
+    fn prepared(&self, id: ParamId) -> Option<Tensor<2>> {
         match self {
             Self::Live => None,
-            Self::Prepared(k) => k.kernels.get(&id),
+            Self::Prepared(k) => k.kernels.get(&id).cloned(),
         }
     }
 
     fn conv(&self, conv: &Conv1d) -> Tensor<2> {
-        match self.prepared(conv.weight.id) {
-            Some(k) => k[0].clone(),
-            None => flatten_kernel(conv.weight.val()),
-        }
+        self.prepared(conv.weight.id).unwrap_or_else(|| flatten_kernel(conv.weight.val()))
     }
 
-    fn transposed(&self, conv: &ConvTranspose1d) -> [Tensor<2>; 2] {
-        match self.prepared(conv.weight.id) {
-            Some(k) => [k[0].clone(), k[1].clone()],
-            None => transposed_kernels(conv),
-        }
+    fn transposed(&self, conv: &ConvTranspose1d) -> Tensor<2> {
+        self.prepared(conv.weight.id).unwrap_or_else(|| transposed_kernel(conv))
     }
 }
 
-/// Zero-pads the length axis by `before` and `after`.
-fn pad_length(x: Tensor<3>, before: usize, after: usize) -> Tensor<3> {
-    x.pad([(0, 0), (before, after), (0, 0)], PadMode::Constant(0.0))
+/// The im2col matrix of a 1-D convolution in one gather: row `(b, o)` holds, tap by tap, input
+/// position `source(o, j)` of sample `b`, or zeros where it is `None` (the padding).
+///
+/// One `select` of whole channel rows, from the input with a zero row appended: its backward
+/// pass is one scatter-add, where narrowed taps of a padded copy cost a zero-filled tensor,
+/// an assignment and an addition per tap.
+///
+/// # Shapes
+/// - `x`: `[batch, length, C]` → `[batch, out_length, taps·C]`
+fn gather_taps(x: Tensor<3>, out_length: usize, taps: usize, source: impl Fn(usize, usize) -> Option<usize>) -> Tensor<3> {
+    let [batch, length, channels] = x.dims();
+    let device = x.device();
+    let zero_row = batch * length;
+    let rows = Tensor::cat(vec![x.reshape([batch * length, channels]), Tensor::zeros([1, channels], &device)], 0);
+    let source = &source;
+    let index: Vec<i64> = (0..batch)
+        .flat_map(|b| (0..out_length).flat_map(move |o| (0..taps).map(move |j| source(o, j).map_or(zero_row, |i| b * length + i) as i64)))
+        .collect();
+    let count = index.len();
+    let index = Tensor::<1, Int>::from_data(TensorData::new(index, [count]), &device);
+    rows.select(0, index).reshape([batch, out_length, taps * channels])
 }
 
-/// `Σ_j taps[j] · W_j + b`: the taps (each `[batch, length, C_in]`) side by side times the
-/// `[k·C_in, C_out]` kernel, tap-major.
-fn taps_times_kernel(taps: Vec<Tensor<3>>, kernel: Tensor<2>, bias: Option<Tensor<1>>) -> Tensor<3> {
-    let [batch, length, _] = taps[0].dims();
-    let columns = if taps.len() == 1 { taps.into_iter().next().expect("one tap") } else { Tensor::cat(taps, 2) };
-    let width = columns.dims()[2];
+/// `columns · kernel + b`: the gathered taps times the `[taps·C_in, C_out]` kernel.
+///
+/// # Shapes
+/// - `columns`: `[batch, length, taps·C_in]` → `[batch, length, C_out]`
+fn columns_times_kernel(columns: Tensor<3>, kernel: Tensor<2>, bias: Option<Tensor<1>>) -> Tensor<3> {
+    let [batch, length, width] = columns.dims();
     let out_channels = kernel.dims()[1];
     let y = columns.reshape([batch * length, width]).matmul(kernel);
     let y = match bias {
@@ -97,7 +108,7 @@ fn taps_times_kernel(taps: Vec<Tensor<3>>, kernel: Tensor<2>, bias: Option<Tenso
     y.reshape([batch, length, out_channels])
 }
 
-/// `[out, in, k]` → `[k·in, out]`, tap-major, matching the tap order of [`taps_times_kernel`].
+/// `[out, in, k]` → `[k·in, out]`, tap-major, matching the tap order of [`gather_taps`].
 ///
 /// Written as a 2-D transpose followed by a swap that keeps rows contiguous: Flex copies both
 /// at memory speed, while a single 3-D reversal falls back to an element-wise strided walk
@@ -112,6 +123,11 @@ fn flatten_kernel(weight: Tensor<3>) -> Tensor<2> {
         .reshape([k * in_channels, out_channels])
 }
 
+/// Position `o·stride + j − pad` of an input of `length`, if it lies inside.
+fn tap_source(stride: usize, pad: usize, length: usize) -> impl Fn(usize, usize) -> Option<usize> {
+    move |o, j| (o * stride + j).checked_sub(pad).filter(|&i| i < length)
+}
+
 /// A stride-1 `Conv1d` with "same" zero padding `k/2` (odd `k`).
 ///
 /// # Shapes
@@ -119,13 +135,8 @@ fn flatten_kernel(weight: Tensor<3>) -> Tensor<2> {
 pub(crate) fn conv_same(conv: &Conv1d, x: Tensor<3>, kernels: Kernels) -> Tensor<3> {
     let k = conv.kernel_size;
     let length = x.dims()[1];
-    let taps = if k == 1 {
-        vec![x]
-    } else {
-        let padded = pad_length(x, k / 2, k / 2);
-        (0..k).map(|j| padded.clone().narrow(1, j, length)).collect()
-    };
-    taps_times_kernel(taps, kernels.conv(conv), conv.bias.as_ref().map(|b| b.val()))
+    let columns = if k == 1 { x } else { gather_taps(x, length, k, tap_source(1, k / 2, length)) };
+    columns_times_kernel(columns, kernels.conv(conv), conv.bias.as_ref().map(|b| b.val()))
 }
 
 /// `Conv1d(k, stride 2, padding (k − 1)/2)`: output position `o` reads input `2o + j − p`.
@@ -134,47 +145,37 @@ pub(crate) fn conv_same(conv: &Conv1d, x: Tensor<3>, kernels: Kernels) -> Tensor
 /// - `x`: `[batch, length, C]` (even `length`) → `[batch, length/2, C_out]`
 pub(crate) fn conv_stride2(conv: &Conv1d, x: Tensor<3>, kernels: Kernels) -> Tensor<3> {
     let k = conv.kernel_size;
-    let [batch, length, channels] = x.dims();
-    let pad = (k - 1) / 2;
-    let padded = pad_length(x, pad, pad);
-    let taps = (0..k)
-        .map(|j| {
-            // Positions j, j + 2, …: fold pairs and keep the first of each.
-            padded.clone().narrow(1, j, length).reshape([batch, length / 2, 2, channels]).narrow(2, 0, 1).reshape([
-                batch,
-                length / 2,
-                channels,
-            ])
-        })
-        .collect();
-    taps_times_kernel(taps, kernels.conv(conv), conv.bias.as_ref().map(|b| b.val()))
+    let length = x.dims()[1];
+    let columns = gather_taps(x, length / 2, k, tap_source(2, (k - 1) / 2, length));
+    columns_times_kernel(columns, kernels.conv(conv), conv.bias.as_ref().map(|b| b.val()))
 }
 
 /// `ConvTranspose1d(k = 4, stride 2, padding 1)`, which doubles the length: with
 /// `y[n] = Σ_{n = 2i − 1 + k} x[i] W_k`, the even outputs are `x[m] W₁ + x[m − 1] W₃` and the
-/// odd ones `x[m] W₂ + x[m + 1] W₀`.
+/// odd ones `x[m] W₂ + x[m + 1] W₀`. Both come from one product: the taps `x[m − 1], x[m],
+/// x[m + 1]` times [`transposed_kernel`] give `[even, odd]` side by side, which is the
+/// interleaved output as it lies in memory.
 ///
 /// # Shapes
 /// - `x`: `[batch, length, C_in]` → `[batch, 2·length, C_out]`
 pub(crate) fn conv_transpose_double(conv: &ConvTranspose1d, x: Tensor<3>, kernels: Kernels) -> Tensor<3> {
     let [batch, length, _] = x.dims();
     let out_channels = conv.weight.dims()[1];
-    let padded = pad_length(x, 1, 1);
-    let at = |offset: usize| padded.clone().narrow(1, offset, length);
-    let bias = conv.bias.as_ref().map(|b| b.val());
-    let [even_kernel, odd_kernel] = kernels.transposed(conv);
-    let even = taps_times_kernel(vec![at(1), at(0)], even_kernel, bias.clone());
-    let odd = taps_times_kernel(vec![at(1), at(2)], odd_kernel, bias);
-    Tensor::stack::<4>(vec![even, odd], 2).reshape([batch, 2 * length, out_channels])
+    let columns = gather_taps(x, length, 3, tap_source(1, 1, length));
+    let bias = conv.bias.as_ref().map(|b| Tensor::cat(vec![b.val(), b.val()], 0));
+    columns_times_kernel(columns, kernels.transposed(conv), bias).reshape([batch, 2 * length, out_channels])
 }
 
-/// `[W₁; W₃]` and `[W₂; W₀]` of a `[in, out, 4]` transposed-convolution weight, for the even
-/// and odd outputs of [`conv_transpose_double`].
-fn transposed_kernels(conv: &ConvTranspose1d) -> [Tensor<2>; 2] {
+/// The `[3·in, 2·out]` kernel of [`conv_transpose_double`] from a `[in, out, 4]` weight: rows
+/// for the taps `x[m − 1], x[m], x[m + 1]`, columns for the even and odd outputs,
+/// `[[W₃, 0], [W₁, W₂], [0, W₀]]`.
+fn transposed_kernel(conv: &ConvTranspose1d) -> Tensor<2> {
     let weight = conv.weight.val();
     let [in_channels, out_channels, _] = weight.dims();
     let tap = |k: usize| weight.clone().narrow(2, k, 1).reshape([in_channels, out_channels]);
-    [Tensor::cat(vec![tap(1), tap(3)], 0), Tensor::cat(vec![tap(2), tap(0)], 0)]
+    let zeros = Tensor::zeros([in_channels, out_channels], &weight.device());
+    let row = |even: Tensor<2>, odd: Tensor<2>| Tensor::cat(vec![even, odd], 1);
+    Tensor::cat(vec![row(tap(3), zeros.clone()), row(tap(1), tap(2)), row(zeros, tap(0))], 0)
 }
 
 /// GroupNorm over channels-last input: statistics per (sample, group) over the group's
@@ -251,6 +252,45 @@ mod tests {
             prepared.add_transposed(&conv);
             assert_matches(conv_transpose_double(&conv, x.clone().swap_dims(1, 2), Kernels::Prepared(&prepared)), conv.forward(x));
         }
+    }
+
+    /// The input and weight gradients of `ours` (channels-last) against Burn's layer, for the
+    /// loss `Σ y ⊙ r` with a fixed random `r`.
+    fn assert_gradients_match(
+        x: Tensor<3>,
+        weight: &burn::module::Param<Tensor<3>>,
+        ours: impl Fn(Tensor<3>) -> Tensor<3>,
+        reference: impl Fn(Tensor<3>) -> Tensor<3>,
+    ) {
+        let probe = reference(x.clone()).detach();
+        let r = random(probe.dims(), &x.device());
+        let grads_of = |channels_last: bool| {
+            let x = x.clone().detach().require_grad();
+            let y = if channels_last { ours(x.clone().swap_dims(1, 2)).swap_dims(1, 2) } else { reference(x.clone()) };
+            let grads = (y * r.clone()).sum().backward();
+            (x.grad(&grads).unwrap(), weight.grad(&grads).unwrap())
+        };
+        let ((x_ours, w_ours), (x_ref, w_ref)) = (grads_of(true), grads_of(false));
+        for (a, b) in [(x_ours, x_ref), (w_ours, w_ref)] {
+            let diff = (a - b.clone()).abs().max().into_scalar::<f32>();
+            let scale = b.abs().max().into_scalar::<f32>();
+            assert!(diff <= 1e-5 * scale.max(1.0), "gradient differs by {diff} (scale {scale})");
+        }
+    }
+
+    #[test]
+    fn gradients_through_the_gathered_taps_match_burn() {
+        let device = crate::test_device().autodiff();
+        for (c_in, c_out, k, length) in [(2, 16, 5, 8), (13, 32, 3, 4)] {
+            let conv = Conv1dConfig::new(c_in, c_out, k).with_padding(PaddingConfig1d::Explicit(k / 2, k / 2)).init(&device);
+            let x = random([3, c_in, length], &device);
+            assert_gradients_match(x, &conv.weight, |x| conv_same(&conv, x, Kernels::Live), |x| conv.forward(x));
+        }
+        let conv = Conv1dConfig::new(16, 16, 3).with_stride(2).with_padding(PaddingConfig1d::Explicit(1, 1)).init(&device);
+        assert_gradients_match(random([3, 16, 8], &device), &conv.weight, |x| conv_stride2(&conv, x, Kernels::Live), |x| conv.forward(x));
+        let conv = ConvTranspose1dConfig::new([8, 16], 4).with_stride(2).with_padding(1).init(&device);
+        let x = random([3, 8, 4], &device);
+        assert_gradients_match(x, &conv.weight, |x| conv_transpose_double(&conv, x, Kernels::Live), |x| conv.forward(x));
     }
 
     #[test]
