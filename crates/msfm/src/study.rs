@@ -7,6 +7,7 @@
 //! read rather than run again. A rerun of the same command after a stopped session therefore
 //! continues where it stopped; a changed config for an existing run is refused.
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
@@ -456,7 +457,7 @@ pub fn curve_figure(dir: &Path, baseline: Option<&Path>) -> Result<PathBuf> {
         series.push((report["method"].as_str().unwrap_or("?").to_uppercase(), run, curve.clone()));
     }
     // Each run's validation records give the epoch a step completes.
-    let epochs: Vec<std::collections::HashMap<u64, u64>> = series
+    let epochs: Vec<HashMap<u64, u64>> = series
         .iter()
         .map(|(_, run, _)| {
             let records = MetricsLog::read(&run.join("metrics.jsonl"))?;
@@ -468,13 +469,13 @@ pub fn curve_figure(dir: &Path, baseline: Option<&Path>) -> Result<PathBuf> {
         .iter()
         .zip(&epochs)
         .all(|((_, _, curve), map)| points(curve).iter().all(|p| p["step"].as_u64().is_some_and(|s| map.contains_key(&s))));
-    let x_of = |map: &std::collections::HashMap<u64, u64>, step: u64| if by_epoch { map[&step] as f64 } else { step as f64 };
+    let x_of = |map: &HashMap<u64, u64>, step: u64| if by_epoch { map[&step] as f64 } else { step as f64 };
     let mut success = Vec::new();
     let mut reward = Vec::new();
     for ((method, _, curve), map) in series.iter().zip(&epochs) {
-        let marked_x = curve["selected_step"].as_u64().filter(|s| !by_epoch || map.contains_key(s)).map(|s| x_of(map, s));
-        let score_x = curve["score_selected_step"].as_u64().filter(|s| !by_epoch || map.contains_key(s)).map(|s| x_of(map, s));
-        let name = match (marked_x, score_x) {
+        let selected = |key: &str| curve[key].as_u64().filter(|s| !by_epoch || map.contains_key(s)).map(|s| x_of(map, s));
+        let marked_x = selected("selected_step");
+        let name = match (marked_x, selected("score_selected_step")) {
             (Some(x), Some(score)) => format!("{method} (selected: {x}, dashed; by score: {score})"),
             (Some(x), None) => format!("{method} (selected: {x}, dashed)"),
             _ => method.clone(),
