@@ -18,7 +18,7 @@ use msfm_train::{
     Deployed, ExperimentConfig, MANIFEST_FILE, Manifest, MetricsLog, TrainObserver, Which, existing_dir, memory, read_json, train,
     write_atomic,
 };
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
 use crate::{SampleRequest, emit};
@@ -127,7 +127,7 @@ struct StudyReport {
 }
 
 /// The first seed's last checkpoint, evaluated closed loop after every stage of training.
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, Deserialize)]
 struct Curve {
     seed: u64,
     every: usize,
@@ -139,7 +139,7 @@ struct Curve {
 }
 
 /// Point `step`: the last checkpoint after `step` updates (fewer if the run stopped early).
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, Deserialize)]
 struct CurvePoint {
     step: usize,
     successes: usize,
@@ -441,54 +441,50 @@ fn readable(value: f64) -> String {
     if value == 0.0 || (1e-2..1e4).contains(&value.abs()) { format!("{value:.4}") } else { format!("{value:.3e}") }
 }
 
+/// What [`curve_figure`] reads of a `study.json`.
+#[derive(Deserialize)]
+struct StudyCurve {
+    method: String,
+    runs: Vec<PathBuf>,
+    curve: Option<Curve>,
+}
+
 /// Draws `<dir>/figures/curve.png` from a study's curve (and a baseline study's beside it):
 /// closed-loop success with Wilson whiskers and mean max reward against the training epoch
 /// (the update where the runs have no epochs), the velocity-selected epoch dashed.
 pub fn curve_figure(dir: &Path, baseline: Option<&Path>) -> Result<PathBuf> {
-    let studies: Vec<&Path> = baseline.into_iter().chain([dir]).collect();
     let mut series = Vec::new();
-    for study in &studies {
-        let report: Value = read_json(&study.join("study.json"))?;
-        let curve = &report["curve"];
-        if curve.is_null() {
-            bail!("{}: this study has no curve (run it with --curve-every)", study.join("study.json").display());
-        }
-        let run = PathBuf::from(report["runs"][0].as_str().unwrap_or_default());
-        series.push((report["method"].as_str().unwrap_or("?").to_uppercase(), run, curve.clone()));
+    for study in baseline.into_iter().chain([dir]) {
+        let file = study.join("study.json");
+        let report: StudyCurve = read_json(&file)?;
+        let (Some(curve), Some(run)) = (report.curve, report.runs.first()) else {
+            bail!("{}: this study has no curve (run it with --curve-every)", file.display());
+        };
+        // The run's validation records give the epoch a step completes.
+        let records = MetricsLog::read(&run.join("metrics.jsonl"))?;
+        let epochs: HashMap<u64, u64> = records.iter().filter_map(|r| Some((r.step as u64, r.epoch? as u64))).collect();
+        series.push((report.method.to_uppercase(), curve, epochs));
     }
-    // Each run's validation records give the epoch a step completes.
-    let epochs: Vec<HashMap<u64, u64>> = series
-        .iter()
-        .map(|(_, run, _)| {
-            let records = MetricsLog::read(&run.join("metrics.jsonl"))?;
-            Ok(records.iter().filter_map(|r| Some((r.step as u64, r.epoch? as u64))).collect())
-        })
-        .collect::<Result<_>>()?;
-    let points = |curve: &Value| curve["points"].as_array().cloned().unwrap_or_default();
-    let by_epoch = series
-        .iter()
-        .zip(&epochs)
-        .all(|((_, _, curve), map)| points(curve).iter().all(|p| p["step"].as_u64().is_some_and(|s| map.contains_key(&s))));
-    let x_of = |map: &HashMap<u64, u64>, step: u64| if by_epoch { map[&step] as f64 } else { step as f64 };
+    let by_epoch = series.iter().all(|(_, curve, epochs)| curve.points.iter().all(|p| epochs.contains_key(&(p.step as u64))));
+    let x_of = |epochs: &HashMap<u64, u64>, step: u64| if by_epoch { epochs[&step] as f64 } else { step as f64 };
     let mut success = Vec::new();
     let mut reward = Vec::new();
-    for ((method, _, curve), map) in series.iter().zip(&epochs) {
-        let selected = |key: &str| curve[key].as_u64().filter(|s| !by_epoch || map.contains_key(s)).map(|s| x_of(map, s));
-        let marked_x = selected("selected_step");
-        let name = match (marked_x, selected("score_selected_step")) {
+    for (method, curve, epochs) in &series {
+        let selected = |step: Option<u64>| step.filter(|s| !by_epoch || epochs.contains_key(s)).map(|s| x_of(epochs, s));
+        let marked_x = selected(curve.selected_step);
+        let name = match (marked_x, selected(curve.score_selected_step)) {
             (Some(x), Some(score)) => format!("{method} (selected: {x}, dashed; by score: {score})"),
             (Some(x), None) => format!("{method} (selected: {x}, dashed)"),
             _ => method.clone(),
         };
-        let mut rate = Vec::new();
-        let mut max_reward = Vec::new();
-        for p in points(curve) {
-            let x = x_of(map, p["step"].as_u64().unwrap_or_default());
-            let (k, n) = (p["successes"].as_f64().unwrap_or(0.0), p["episodes"].as_f64().unwrap_or(1.0).max(1.0));
-            let interval = (p["wilson95"][0].as_f64().unwrap_or(0.0), p["wilson95"][1].as_f64().unwrap_or(0.0));
-            rate.push(msfm_plot::CurvePoint { x, y: k / n, interval: Some(interval) });
-            max_reward.push(msfm_plot::CurvePoint { x, y: p["mean_max_reward"].as_f64().unwrap_or(0.0), interval: None });
-        }
+        let point =
+            |p: &CurvePoint, y: f64, interval: Option<(f64, f64)>| msfm_plot::CurvePoint { x: x_of(epochs, p.step as u64), y, interval };
+        let rate = curve
+            .points
+            .iter()
+            .map(|p| point(p, p.successes as f64 / p.episodes.max(1) as f64, Some((p.wilson95[0], p.wilson95[1]))))
+            .collect();
+        let max_reward = curve.points.iter().map(|p| point(p, p.mean_max_reward, None)).collect();
         success.push(msfm_plot::Curve { name: name.clone(), points: rate, marked_x });
         reward.push(msfm_plot::Curve { name, points: max_reward, marked_x });
     }

@@ -1,6 +1,6 @@
-//! Checkpoints: `checkpoints/{best,last}/` (and `best_score/` when `train.track_score`) each holding the model, the EMA, the optimizer state,
-//! the trainer state (step, RNG position, selection and stopping bookkeeping) and the resolved
-//! config. Each is also a policy bundle (`bundle.rs`): its manifest lists what planning needs.
+//! Checkpoints: `checkpoints/{best,last}/` (and `best_score/` when `train.track_score`), each
+//! holding the model, the EMA, the optimizer state, the trainer state (step, RNG position,
+//! selection and stopping bookkeeping) and the resolved config. Each is also a policy bundle (`bundle.rs`): its manifest lists what planning needs.
 //! A checkpoint directory is written whole under a temporary name and swapped in by
 //! renames, so a crash leaves either the old or the new checkpoint, never a mix.
 

@@ -263,11 +263,12 @@ pub fn proxy_geometry(g: &ProxySection, targets: &TargetSet, cache_dir: Option<&
 /// File name of the atlas cache in a run directory.
 pub const ATLAS_CACHE: &str = "atlas.bin";
 
-/// Mean squared error per coordinate of `plans` against the leading rows of `truth`.
-pub(crate) fn plan_mse<'a>(plans: impl Iterator<Item = &'a [f64]>, truth: &TargetSet) -> f64 {
+/// Mean squared error per value over pairs of equally long slices: plans (or their leading
+/// actions) against their demonstrations.
+pub(crate) fn mean_squared_error<'a>(pairs: impl Iterator<Item = (&'a [f64], &'a [f64])>) -> f64 {
     let (mut total, mut values) = (0.0, 0usize);
-    for (i, plan) in plans.enumerate() {
-        total += plan.iter().zip(truth.target(i)).map(|(a, b)| (a - b).powi(2)).sum::<f64>();
+    for (plan, truth) in pairs {
+        total += plan.iter().zip(truth).map(|(a, b)| (a - b).powi(2)).sum::<f64>();
         values += plan.len();
     }
     total / values.max(1) as f64

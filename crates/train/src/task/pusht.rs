@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use msfm_data::{EpisodeSplit, MinMax, Normalization, PushtReplay, TargetSet, pusht};
 use serde::{Deserialize, Serialize};
 
-use super::{ActionFormat, Deployment, ObservationKey, PlanView, SplitRows, Task, TaskMetrics, TaskSection, plan_mse};
+use super::{ActionFormat, Deployment, ObservationKey, PlanView, SplitRows, Task, TaskMetrics, TaskSection, mean_squared_error};
 use crate::config::{ExperimentConfig, Split, invalid, nonzero};
 use crate::error::TrainError;
 use crate::policy::Samples;
@@ -158,12 +158,7 @@ impl Deployment for PushtDeployment {
 /// (2 · actions · plans)`, in the units of `truth`; plan `p` is scored against row `rows[p]`.
 fn leading_action_mse(plans: &[f64], truth: &TargetSet, rows: &[usize], actions: usize) -> f64 {
     let width = actions * pusht::ACTION_DIM;
-    let total: f64 = plans
-        .chunks(truth.dim)
-        .zip(rows)
-        .map(|(plan, &row)| plan[..width].iter().zip(&truth.target(row)[..width]).map(|(a, b)| (a - b).powi(2)).sum::<f64>())
-        .sum();
-    total / (width * rows.len()).max(1) as f64
+    mean_squared_error(plans.chunks(truth.dim).zip(rows).map(|(plan, &row)| (&plan[..width], &truth.target(row)[..width])))
 }
 
 /// Side of the Push-T workspace in pixels: decoded targets are clipped to `[0, 512]`.
@@ -245,9 +240,12 @@ impl Task for Pusht {
     fn metrics(&self, samples: &Samples) -> Result<TaskMetrics, TrainError> {
         let Some(split) = samples.split else { return Ok(TaskMetrics::default()) };
         let rows = self.rows(split);
+        let against = |plans: &'_ [Vec<f64>], truth: &'_ TargetSet| {
+            mean_squared_error(plans.iter().enumerate().map(|(i, plan)| (plan.as_slice(), truth.target(i))))
+        };
         Ok(TaskMetrics {
-            action_mse: Some(plan_mse(samples.decoded.iter().map(Vec::as_slice), &rows.raw)),
-            action_mse_normalized: Some(plan_mse(samples.points.iter().map(Vec::as_slice), &rows.normalized)),
+            action_mse: Some(against(&samples.decoded, &rows.raw)),
+            action_mse_normalized: Some(against(&samples.points, &rows.normalized)),
             ..TaskMetrics::default()
         })
     }
