@@ -1,7 +1,8 @@
 //! `msfm bench unet`: the paper's two U-Net presets on flex and ndarray — one training step
 //! (forward, backward, AdamW) at batch 256 and one action plan (20 RK4 steps, 80 network
 //! evaluations, through the sampler the policies use) at batch 1 and 50. Medians of repeated
-//! runs after a warm-up; ndarray is reported as a ratio to flex measured in the same process.
+//! runs after a warm-up; ndarray is reported as a ratio to flex measured in the same process,
+//! and on a CPU device the host sampling pass as a ratio to Burn's pass on the same plans.
 
 use std::time::Instant;
 
@@ -52,6 +53,9 @@ struct Figures {
     /// a later preset's figure includes the earlier ones' peak when that was larger).
     peak_resident_bytes: Option<u64>,
     plan_ms: Vec<f64>,
+    /// On a CPU device, where plans take the host pass: the same plans through Burn's pass,
+    /// the baseline measured in the same process.
+    burn_plan_ms: Option<Vec<f64>>,
 }
 
 fn measure(config: &TemporalUnetConfig, device: &Device, reps: usize) -> Result<Figures> {
@@ -78,24 +82,48 @@ fn measure(config: &TemporalUnetConfig, device: &Device, reps: usize) -> Result<
     // Planning: the policy sampler (host f64 state, RK4 in t), condition encoded once per plan.
     let net = model.valid();
     let solver = Solver::new(StepRule::Rk4, PLAN_STEPS, TimeGrid::Flow { end: 1.0 })?;
-    let mut plan_ms = Vec::new();
+    let on_cpu = msfm_train::is_cpu(device);
+    let (mut plan_ms, mut burn_plan_ms) = (Vec::new(), Vec::new());
     for batch in PLAN_BATCHES {
         let cond_values = gaussian(&mut rng, batch * config.cond_dim);
         let x0: Vec<f64> = gaussian(&mut rng, batch * n).into_iter().map(f64::from).collect();
+        let cond = || tensor(cond_values.clone(), [batch, config.cond_dim], device);
         plan_ms.push(time_ms(reps, || {
-            let cond = tensor(cond_values.clone(), [batch, config.cond_dim], device);
-            let planner = net.planner(n, Some(cond), device);
-            solver.integrate(&FlowMatchingField::new(planner), x0.clone(), |_, _, _| {})?;
+            solver.integrate(&FlowMatchingField::new(net.planner(n, Some(cond()), device)?), x0.clone(), |_, _, _| {})?;
             Ok(())
         })?);
+        if on_cpu {
+            burn_plan_ms.push(time_ms(reps, || {
+                solver.integrate(&FlowMatchingField::new(net.burn_planner(n, Some(cond()), device)), x0.clone(), |_, _, _| {})?;
+                Ok(())
+            })?);
+        }
     }
-    Ok(Figures { train_step_ms, peak_resident_bytes, plan_ms })
+    let burn_plan_ms = on_cpu.then_some(burn_plan_ms);
+    Ok(Figures { train_step_ms, peak_resident_bytes, plan_ms, burn_plan_ms })
+}
+
+/// `{"batch_1": …, "batch_50": …}`.
+fn per_batch(values: impl Iterator<Item = f64>) -> serde_json::Value {
+    PLAN_BATCHES
+        .iter()
+        .zip(values)
+        .map(|(b, v)| (format!("batch_{b}"), serde_json::Value::from(v)))
+        .collect::<serde_json::Map<_, _>>()
+        .into()
 }
 
 fn figures_json(f: &Figures) -> serde_json::Value {
-    let plans: serde_json::Map<_, _> =
-        PLAN_BATCHES.iter().zip(&f.plan_ms).map(|(b, ms)| (format!("batch_{b}"), serde_json::Value::from(*ms))).collect();
-    serde_json::json!({"train_step_ms": f.train_step_ms, "peak_resident_bytes_after_training": f.peak_resident_bytes, "plan_ms": plans})
+    let mut figures = serde_json::json!({
+        "train_step_ms": f.train_step_ms,
+        "peak_resident_bytes_after_training": f.peak_resident_bytes,
+        "plan_ms": per_batch(f.plan_ms.iter().copied()),
+    });
+    if let Some(burn) = &f.burn_plan_ms {
+        figures["burn_plan_ms"] = per_batch(burn.iter().copied());
+        figures["plan_over_burn_plan_time"] = per_batch(f.plan_ms.iter().zip(burn).map(|(ours, burn)| ours / burn));
+    }
+    figures
 }
 
 /// Runs the benchmark on `only` (a named device) or on flex and ndarray; returns the report.
@@ -115,11 +143,7 @@ pub fn run(reps: usize, only: Option<(String, Device)>) -> Result<serde_json::Va
                 let flex = measure(&config, &Device::flex(), reps)?;
                 #[allow(deprecated)]
                 let ndarray = measure(&config, &Device::ndarray(), reps)?;
-                let plan_ratios: serde_json::Map<_, _> = PLAN_BATCHES
-                    .iter()
-                    .zip(flex.plan_ms.iter().zip(&ndarray.plan_ms))
-                    .map(|(b, (f, nd))| (format!("batch_{b}"), serde_json::Value::from(nd / f)))
-                    .collect();
+                let plan_ratios = per_batch(flex.plan_ms.iter().zip(&ndarray.plan_ms).map(|(f, nd)| nd / f));
                 entry["flex"] = figures_json(&flex);
                 entry["ndarray"] = figures_json(&ndarray);
                 entry["ndarray_over_flex_time"] =

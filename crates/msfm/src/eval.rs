@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use burn::tensor::Device;
 use msfm_eval::pusht::{EvalRequest, InitMapping, evaluate};
-use msfm_train::{Deployed, existing_dir};
+use msfm_train::Deployed;
 
 use crate::emit;
 
@@ -49,7 +49,7 @@ pub struct ProtocolArgs {
 /// Runs the evaluation and prints its totals.
 pub fn run(request: EvalRequest, device: &Device) -> Result<()> {
     // The checkpoint alone: the native simulator needs no training data.
-    let policy = Deployed::open(&existing_dir(&request.run, request.which), device)?;
+    let policy = Deployed::open_checkpoint(&request.run, request.which, device)?;
     let totals = evaluate(&policy, &request)?;
     emit(serde_json::to_string_pretty(&totals)?)?;
     Ok(())

@@ -315,7 +315,7 @@ fn evaluated(run: &Path, output: &Path, which: Which, spec: &ClosedLoop, device:
         return Ok((file.clone(), read_json(&file)?));
     }
     say!("{}: closed loop, {} checkpoint", output.display(), which.name());
-    let policy = Deployed::open(&existing_dir(run, which), device)?;
+    let policy = Deployed::open_checkpoint(run, which, device)?;
     let request = EvalRequest {
         run: output.to_path_buf(),
         which,
@@ -351,6 +351,8 @@ fn curve_point(run: &Path, stop: usize) -> PathBuf {
 /// The curve's points from their evaluation files.
 fn read_curve(run: &Path, seed: u64, every: usize, config: &ExperimentConfig, spec: &ClosedLoop) -> Result<Curve> {
     let mut points = Vec::new();
+    // A run that stops early (patience) ends inside a stage: that stage's point is its last step.
+    let last_step = read_json::<Manifest>(&existing_dir(run, Which::Last).join(MANIFEST_FILE))?.step;
     for stop in curve_stops(every, config.train.steps) {
         let file = evaluation_file(config, &curve_point(run, stop), Which::Last, spec)?;
         if !file.exists() {
@@ -358,7 +360,7 @@ fn read_curve(run: &Path, seed: u64, every: usize, config: &ExperimentConfig, sp
         }
         let totals: EvalTotals = read_json(&file)?;
         points.push(CurvePoint {
-            step: stop,
+            step: stop.min(last_step),
             successes: totals.success.count,
             episodes: totals.episodes,
             wilson95: totals.success.wilson95,

@@ -31,4 +31,76 @@ impl Activation {
             Self::Elu => activation::elu(x, 1.0),
         }
     }
+
+    /// The same activation on host values, in place (the host sampling pass, `host.rs`). Every
+    /// one maps 0 to 0, which lets that pass skip zero-fed inputs.
+    pub fn apply_slice(self, values: &mut [f32]) {
+        // One loop per activation, so that each compiles to vector code.
+        match self {
+            Self::Tanh => values.iter_mut().for_each(|v| *v = v.tanh()),
+            Self::Silu => values.iter_mut().for_each(|v| *v = *v / (1.0 + exp(-*v))),
+            // Burn's softplus threshold: above 20, softplus(x) = x to f32 precision.
+            Self::Mish => values.iter_mut().for_each(|v| *v *= if *v > 20.0 { *v } else { exp(*v).ln_1p() }.tanh()),
+            Self::Elu => values.iter_mut().for_each(|v| {
+                let negative = exp(v.min(0.0)) - 1.0;
+                *v = if *v > 0.0 { *v } else { negative };
+            }),
+        }
+    }
+}
+
+/// `eˣ` in `f32` within 2 ulp, written so that a loop of it vectorises (libm's `expf` is one
+/// call per value): `eˣ = 2ⁿ·eʳ` with `n = round(x·log₂e)` and `|r| ≤ ln2/2`, `eʳ` by Cephes'
+/// degree-7 polynomial, `2ⁿ` assembled in the exponent bits. Inputs are clamped to where the
+/// result is a normal float.
+#[inline(always)]
+fn exp(x: f32) -> f32 {
+    // 1.5·2²³: adding it rounds to an integer (without SSE4.1) that then sits in the low
+    // mantissa bits; taking it from there avoids a float-to-int cast, which does not vectorise.
+    const ROUND: f32 = 12_582_912.0;
+    let x = x.clamp(-87.336_55, 88.376_26);
+    let shifted = x * std::f32::consts::LOG2_E + ROUND;
+    let n = shifted - ROUND;
+    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 1.666_666_5e-1) * r + 0.5;
+    let e = p * r * r + r + 1.0;
+    let biased_exponent = shifted.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127);
+    e * f32::from_bits(biased_exponent << 23)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_vectorisable_exp_is_within_two_ulp() {
+        for i in -87_000..=88_000 {
+            let x = i as f32 / 1000.0 + 3.7e-4;
+            let (ours, exact) = (f64::from(exp(x)), f64::from(x).exp());
+            assert!(((ours - exact) / exact).abs() <= 2.0 * f64::from(f32::EPSILON), "exp({x}) = {ours}, exactly {exact}");
+        }
+        assert_eq!(exp(-1000.0), exp(-87.336_55));
+        assert!(exp(1000.0).is_finite());
+    }
+
+    #[test]
+    fn host_activations_match_burn() {
+        let device = crate::test_device();
+        let inputs: Vec<f32> = (-60..=60).map(|i| i as f32 / 4.0).chain([25.0, -30.0, 0.0]).collect();
+        for activation in [Activation::Tanh, Activation::Silu, Activation::Mish, Activation::Elu] {
+            let burn = activation
+                .forward(Tensor::<1>::from_data(burn::tensor::TensorData::new(inputs.clone(), [inputs.len()]), &device))
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap();
+            let mut ours = inputs.clone();
+            activation.apply_slice(&mut ours);
+            for ((x, a), b) in inputs.iter().zip(&ours).zip(&burn) {
+                assert!((a - b).abs() <= 1e-6 * (1.0 + b.abs()), "{activation:?}({x}) = {a}, Burn {b}");
+            }
+            let mut zero = [0.0];
+            activation.apply_slice(&mut zero);
+            assert_eq!(zero, [0.0], "{activation:?}(0)");
+        }
+    }
 }

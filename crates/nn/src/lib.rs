@@ -1,7 +1,9 @@
-//! Velocity networks `w_θ` as Burn modules (a config + module pair each).
+//! Velocity networks `w_θ` as Burn modules (a config + module pair each), and the U-Net's
+//! sampling pass on host buffers for CPU devices ([`HostUnet`]).
 
 mod activation;
 mod error;
+mod host;
 mod init;
 mod mlp;
 mod sequence;
@@ -9,6 +11,7 @@ mod unet;
 
 pub use activation::Activation;
 pub use error::NnError;
+pub use host::{HostPlan, HostUnet};
 pub use init::init_seeded;
 pub use mlp::{Mlp, MlpConfig};
 pub use sequence::InferenceKernels;

@@ -113,7 +113,7 @@ fn columns_times_kernel(columns: Tensor<3>, kernel: Tensor<2>, bias: Option<Tens
 /// Written as a 2-D transpose followed by a swap that keeps rows contiguous: Flex copies both
 /// at memory speed, while a single 3-D reversal falls back to an element-wise strided walk
 /// that cost more than the convolution itself at batch 1.
-fn flatten_kernel(weight: Tensor<3>) -> Tensor<2> {
+pub(crate) fn flatten_kernel(weight: Tensor<3>) -> Tensor<2> {
     let [out_channels, in_channels, k] = weight.dims();
     weight
         .reshape([out_channels, in_channels * k])
@@ -169,7 +169,7 @@ pub(crate) fn conv_transpose_double(conv: &ConvTranspose1d, x: Tensor<3>, kernel
 /// The `[3·in, 2·out]` kernel of [`conv_transpose_double`] from a `[in, out, 4]` weight: rows
 /// for the taps `x[m − 1], x[m], x[m + 1]`, columns for the even and odd outputs,
 /// `[[W₃, 0], [W₁, W₂], [0, W₀]]`.
-fn transposed_kernel(conv: &ConvTranspose1d) -> Tensor<2> {
+pub(crate) fn transposed_kernel(conv: &ConvTranspose1d) -> Tensor<2> {
     let weight = conv.weight.val();
     let [in_channels, out_channels, _] = weight.dims();
     let tap = |k: usize| weight.clone().narrow(2, k, 1).reshape([in_channels, out_channels]);

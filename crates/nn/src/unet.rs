@@ -234,16 +234,16 @@ impl TemporalUnetConfig {
 
 /// `Linear(d, hidden) → act → Linear(hidden, d)` on the sinusoidal embedding.
 #[derive(Module, Debug)]
-struct TimeMlp {
-    hidden: Linear,
-    output: Linear,
+pub(crate) struct TimeMlp {
+    pub(crate) hidden: Linear,
+    pub(crate) output: Linear,
 }
 
 /// `Conv1d(k, same) → GroupNorm → act`.
 #[derive(Module, Debug)]
-struct ConvNormAct {
-    conv: Conv1d,
-    norm: GroupNorm,
+pub(crate) struct ConvNormAct {
+    pub(crate) conv: Conv1d,
+    pub(crate) norm: GroupNorm,
 }
 
 impl ConvNormAct {
@@ -264,12 +264,12 @@ impl ConvNormAct {
 
 /// Two conv blocks with FiLM between them and a residual connection.
 #[derive(Module, Debug)]
-struct ResidualBlock {
-    block1: ConvNormAct,
-    film: Linear,
-    block2: ConvNormAct,
+pub(crate) struct ResidualBlock {
+    pub(crate) block1: ConvNormAct,
+    pub(crate) film: Linear,
+    pub(crate) block2: ConvNormAct,
     /// 1×1 convolution when the channel count changes, identity otherwise.
-    skip: Option<Conv1d>,
+    pub(crate) skip: Option<Conv1d>,
 }
 
 impl ResidualBlock {
@@ -314,9 +314,9 @@ fn film_modulate(h: Tensor<3>, e: Tensor<2>) -> Tensor<3> {
 
 /// `ConvNormAct(w0 → w0) → Conv1d(w0 → out, 1)`.
 #[derive(Module, Debug)]
-struct Head {
-    block: ConvNormAct,
-    out: Conv1d,
+pub(crate) struct Head {
+    pub(crate) block: ConvNormAct,
+    pub(crate) out: Conv1d,
 }
 
 fn channels_first(x: &Tensor<3>) -> [usize; 3] {
@@ -336,23 +336,23 @@ pub struct ParameterCounts {
 /// The temporal U-Net `w_θ(x, t, c)` over action sequences.
 #[derive(Module, Debug)]
 pub struct TemporalUnet {
-    time_mlp: TimeMlp,
-    cond_encoder: Option<Linear>,
-    down: Vec<Vec<ResidualBlock>>,
-    downsample: Vec<Conv1d>,
-    mid: Vec<ResidualBlock>,
-    up: Vec<Vec<ResidualBlock>>,
-    upsample: Vec<ConvTranspose1d>,
-    head: Head,
+    pub(crate) time_mlp: TimeMlp,
+    pub(crate) cond_encoder: Option<Linear>,
+    pub(crate) down: Vec<Vec<ResidualBlock>>,
+    pub(crate) downsample: Vec<Conv1d>,
+    pub(crate) mid: Vec<ResidualBlock>,
+    pub(crate) up: Vec<Vec<ResidualBlock>>,
+    pub(crate) upsample: Vec<ConvTranspose1d>,
+    pub(crate) head: Head,
     #[module(skip)]
-    activation: Activation,
-    input_channels: usize,
-    output_channels: usize,
-    horizon: usize,
+    pub(crate) activation: Activation,
+    pub(crate) input_channels: usize,
+    pub(crate) output_channels: usize,
+    pub(crate) horizon: usize,
     #[module(skip)]
-    frequencies: Vec<f32>,
-    time_scale: f64,
-    film_extra_dims: usize,
+    pub(crate) frequencies: Vec<f32>,
+    pub(crate) time_scale: f64,
+    pub(crate) film_extra_dims: usize,
 }
 
 impl TemporalUnet {

@@ -9,7 +9,6 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use burn::module::Module;
 use burn::tensor::Device;
 use msfm_data::Normalization;
 use msfm_flow::{ContractionSchedule, Solver, StepRule};
@@ -17,7 +16,7 @@ use msfm_geometry::{AffineProxyAtlas, ProxyGeometry};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use crate::checkpoint::TrainerState;
+use crate::checkpoint::{TrainerState, Which, existing_dir};
 use crate::config::{ExperimentConfig, GeometrySection};
 use crate::error::TrainError;
 use crate::experiment::{Flow, Prior, init_network};
@@ -260,7 +259,25 @@ pub struct Deployed {
     device: Device,
 }
 
+/// How often [`Deployed::open_checkpoint`] resolves a checkpoint again after its version
+/// vanished mid-read; each time means the training saved twice during one read.
+const REOPEN_ATTEMPTS: usize = 100;
+
 impl Deployed {
+    /// Loads `which` checkpoint of the run in `run_dir`. A training run keeps the version before
+    /// its newest for readers inside it, but a reader slower than two saves can find its version
+    /// deleted under it; it then resolves the link again and reads the newer, whole version.
+    pub fn open_checkpoint(run_dir: &Path, which: Which, device: &Device) -> Result<Self, TrainError> {
+        let mut attempts = 0;
+        loop {
+            let dir = existing_dir(run_dir, which);
+            match Self::open(&dir, device) {
+                Err(_) if !dir.exists() && attempts < REOPEN_ATTEMPTS => attempts += 1,
+                opened => return opened,
+            }
+        }
+    }
+
     /// Loads the bundle in `dir` (a checkpoint directory or an exported bundle) onto `device`,
     /// after checking its manifest.
     pub fn open(dir: &Path, device: &Device) -> Result<Self, TrainError> {
@@ -297,8 +314,7 @@ impl Deployed {
         };
         let weights = dir.join(&manifest.weights);
         let template = init_network(&config, device, config.experiment.seed)?;
-        let network =
-            template.try_load_file(&weights).map_err(|e| TrainError::Checkpoint { path: weights.clone(), message: format!("{e:?}") })?;
+        let network = crate::checkpoint::load_weights(template, &weights)?;
         let schedule = ContractionSchedule::new(config.schedule.alpha0, config.schedule.beta)?;
         Ok(Self {
             prior: Prior::of(&config),

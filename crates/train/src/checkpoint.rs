@@ -8,6 +8,8 @@ use std::path::{Path, PathBuf};
 
 use burn::module::Module;
 use burn::optim::ModuleOptimizer;
+use burn::store::ModuleRecord;
+use burn::tensor::Bytes;
 use serde::{Deserialize, Serialize};
 
 use crate::bundle::{BundleFiles, MANIFEST_FILE, STATE_FILE};
@@ -182,6 +184,21 @@ pub(crate) fn upgrade(
     bundle.write(&dir, weights, state.step, epoch_of(state.step))
 }
 
+/// A burnpack file's bytes, read now. Burn's file loaders keep the path and read each tensor
+/// when it is first used, so a checkpoint that a running training swaps out after loading
+/// would fail the reader's next forward pass.
+fn read_whole(path: &Path) -> Result<Bytes, TrainError> {
+    Ok(Bytes::from_bytes_vec(std::fs::read(path).map_err(|e| TrainError::io(path, e))?))
+}
+
+/// Network weights from a burnpack file into `template` (its architecture and device), read
+/// whole (see [`read_whole`]).
+pub(crate) fn load_weights(template: VelocityNet, path: &Path) -> Result<VelocityNet, TrainError> {
+    let bad = |e: &dyn std::fmt::Debug| TrainError::Checkpoint { path: path.to_path_buf(), message: format!("{e:?}") };
+    let record = ModuleRecord::from_bytes(read_whole(path)?).map_err(|e| bad(&e))?;
+    template.try_load_record(record).map_err(|e| bad(&e))
+}
+
 /// A checkpoint read back from disk.
 pub struct Loaded {
     /// Live weights.
@@ -208,15 +225,13 @@ pub fn load(run_dir: &Path, which: Which, template: VelocityNet, optimizer: Opti
     let state_path = dir.join(STATE_FILE);
     let text = std::fs::read_to_string(&state_path).map_err(|e| TrainError::io(&state_path, e))?;
     let state: TrainerState = serde_json::from_str(&text).map_err(|e| bad(state_path.clone(), &e))?;
-    let model_path = dir.join("model.bpk");
-    let model = template.clone().try_load_file(&model_path).map_err(|e| bad(model_path.clone(), &e))?;
+    let model = load_weights(template.clone(), &dir.join("model.bpk"))?;
     let ema_path = dir.join("ema.bpk");
-    let ema =
-        if ema_path.exists() { Some(template.valid().try_load_file(&ema_path).map_err(|e| bad(ema_path.clone(), &e))?) } else { None };
+    let ema = if ema_path.exists() { Some(load_weights(template.valid(), &ema_path)?) } else { None };
     let optimizer = match optimizer {
         Some(optimizer) if dir.join("optimizer.bpk").exists() => {
             let path = dir.join("optimizer.bpk");
-            Some(optimizer.load(&path).map_err(|e| bad(path.clone(), &e))?)
+            Some(optimizer.from_bytes(read_whole(&path)?).map_err(|e| bad(path.clone(), &e))?)
         }
         _ => None,
     };

@@ -206,7 +206,7 @@ impl Flow<'_> {
         let n = self.config.data.state_dim();
         let rows = x0.len() / n;
         let cond_tensor = conditions.as_ref().map(|c| matrix(c, rows, self.config.data.cond_dim(), self.device));
-        let planner = self.network.planner(n, cond_tensor, self.device);
+        let planner = self.network.planner(n, cond_tensor, self.device)?;
         let field = self.config.experiment.method.field(planner, self.geometry.as_dyn(), self.schedule, conditions)?;
         Ok(solver.integrate(field.as_ref(), x0, observe)?)
     }

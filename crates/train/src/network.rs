@@ -1,11 +1,18 @@
 //! The velocity network of a run, whichever architecture the config names.
 
+use burn::backend::DispatchDevice;
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 use msfm_flow::tensor::{matrix, to_host};
 use msfm_flow::{FlowError, Network};
-use msfm_nn::{InferenceKernels, Mlp, TemporalUnet};
+use msfm_nn::{HostPlan, HostUnet, InferenceKernels, Mlp, TemporalUnet};
 use rayon::prelude::*;
+
+/// Whether `device` is one of the CPU backends (flex, ndarray), where work on host buffers
+/// beats a chain of small tensor operations.
+pub fn is_cpu(device: &Device) -> bool {
+    matches!(device.as_dispatch(), DispatchDevice::Flex(_) | DispatchDevice::NdArray(_))
+}
 
 /// `w_θ(x, t, c)`.
 // One network per run, so the U-Net's size costs nothing unboxed (and Burn's Module derive
@@ -45,21 +52,44 @@ impl VelocityNet {
 
     /// The network as a solver sees it for one batch of plans: the raw condition `[rows, c]` is
     /// encoded once and the U-Net's kernels are prepared once, for every evaluation of the solve.
+    /// On a CPU device the U-Net plans on the host ([`HostUnet`]), elsewhere through Burn.
     /// Use it on weights that no longer change (`valid()`).
-    pub fn planner(&self, dim: usize, cond: Option<Tensor<2>>, device: &Device) -> Planner<'_> {
-        let kernels = match self {
-            Self::Mlp(_) => None,
-            Self::Unet(u) => Some(u.inference_kernels()),
-        };
-        Planner { net: self, kernels, cond: cond.map(|c| self.encode_condition(c)), dim, device: device.clone() }
+    pub fn planner(&self, dim: usize, cond: Option<Tensor<2>>, device: &Device) -> Result<Planner<'_>, FlowError> {
+        match self {
+            Self::Unet(u) if is_cpu(device) => {
+                let cond = cond.map(|c| self.encode_condition(c));
+                let host_cond = cond.map(|c| c.try_into_vec_as::<f32>().map_err(|e| FlowError::Readback(format!("{e:?}")))).transpose()?;
+                let engine = Engine::Host(HostUnet::new(u).plan(host_cond.as_deref()));
+                Ok(Planner { net: self, engine, dim, device: device.clone() })
+            }
+            _ => Ok(self.burn_planner(dim, cond, device)),
+        }
     }
+
+    /// [`Self::planner`] through Burn's pass on any device: on a CPU, the baseline the host pass
+    /// is measured against (`msfm bench unet`).
+    pub fn burn_planner(&self, dim: usize, cond: Option<Tensor<2>>, device: &Device) -> Planner<'_> {
+        let kernels = match self {
+            Self::Unet(u) => Some(u.inference_kernels()),
+            Self::Mlp(_) => None,
+        };
+        let engine = Engine::Burn { kernels, cond: cond.map(|c| self.encode_condition(c)) };
+        Planner { net: self, engine, dim, device: device.clone() }
+    }
+}
+
+/// How a [`Planner`] evaluates the network.
+enum Engine {
+    /// Burn's pass with the condition encoded once (and the U-Net's kernels prepared).
+    Burn { kernels: Option<InferenceKernels>, cond: Option<Tensor<2>> },
+    /// The U-Net's host pass with the plan's conditions applied.
+    Host(HostPlan),
 }
 
 /// `w_θ(·, ·, c)` for fixed conditions, on host rows (see [`VelocityNet::planner`]).
 pub struct Planner<'a> {
     net: &'a VelocityNet,
-    kernels: Option<InferenceKernels>,
-    cond: Option<Tensor<2>>,
+    engine: Engine,
     dim: usize,
     device: Device,
 }
@@ -71,11 +101,18 @@ const ROWS_PER_CALL: usize = 25;
 impl Planner<'_> {
     /// `w_θ` for the rows `start..start + rows` of the plan.
     fn evaluate_rows(&self, x: &[f64], t: f64, start: usize, rows: usize) -> Result<Vec<f64>, FlowError> {
+        let (kernels, cond) = match &self.engine {
+            Engine::Host(plan) => {
+                let x: Vec<f32> = x.iter().map(|&v| v as f32).collect();
+                return Ok(plan.forward(&x, t as f32, start).into_iter().map(f64::from).collect());
+            }
+            Engine::Burn { kernels, cond } => (kernels, cond),
+        };
         let x = matrix(x, rows, self.dim, &self.device);
         let time = Tensor::<2>::full([rows, 1], t, &self.device);
-        let total = self.cond.as_ref().map_or(rows, |c| c.dims()[0]);
-        let cond = self.cond.clone().map(|c| if rows == total { c } else { c.narrow(0, start, rows) });
-        let w = match (self.net, &self.kernels) {
+        let total = cond.as_ref().map_or(rows, |c| c.dims()[0]);
+        let cond = cond.clone().map(|c| if rows == total { c } else { c.narrow(0, start, rows) });
+        let w = match (self.net, kernels) {
             (VelocityNet::Unet(u), Some(k)) => u.forward_rows_prepared(x, time, cond, k),
             (net, _) => net.forward(x, time, cond),
         };
@@ -114,17 +151,22 @@ mod tests {
         let (rows, n, c) = (2 * ROWS_PER_CALL + 3, config.input_channels * config.horizon, config.cond_dim);
         let x: Vec<f64> = (0..rows * n).map(|i| ((i * 37 % 101) as f64 / 50.0) - 1.0).collect();
         let cond: Vec<f64> = (0..rows * c).map(|i| ((i * 13 % 29) as f64 / 14.0) - 1.0).collect();
-        let planner = net.planner(n, Some(matrix(&cond, rows, c, &device)), &device);
-        let split = planner.evaluate(&x, 0.3).unwrap();
         let whole = to_host(net.forward(
             matrix(&x, rows, n, &device),
             Tensor::<2>::full([rows, 1], 0.3, &device),
             Some(net.encode_condition(matrix(&cond, rows, c, &device))),
         ))
         .unwrap();
-        assert_eq!(split.len(), whole.len());
-        for (a, b) in split.iter().zip(&whole) {
-            assert!((a - b).abs() < 1e-4 * (1.0 + b.abs()), "{a} against {b}");
+        // The host pass (`planner` on a CPU device) and Burn's.
+        let host = net.planner(n, Some(matrix(&cond, rows, c, &device)), &device).unwrap();
+        assert!(matches!(host.engine, Engine::Host(_)), "a CPU device plans on the host");
+        let burn = net.burn_planner(n, Some(matrix(&cond, rows, c, &device)), &device);
+        for planner in [host, burn] {
+            let split = planner.evaluate(&x, 0.3).unwrap();
+            assert_eq!(split.len(), whole.len());
+            for (a, b) in split.iter().zip(&whole) {
+                assert!((a - b).abs() < 1e-4 * (1.0 + b.abs()), "{a} against {b}");
+            }
         }
     }
 }

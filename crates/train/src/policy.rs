@@ -133,13 +133,12 @@ pub struct Policy {
 impl Policy {
     /// Loads `which` checkpoint of the run in `run_dir` onto `device`, and its data.
     pub fn load(run_dir: &Path, which: Which, device: &Device) -> Result<Self, TrainError> {
-        let dir = checkpoint::existing_dir(run_dir, which);
-        let deployed = Deployed::open(&dir, device)?;
+        let deployed = Deployed::open_checkpoint(run_dir, which, device)?;
         let task = deployed.config.data.section().load(&deployed.config)?;
         if task.normalization() != deployed.normalization.as_ref() {
             // Sampling must measure with the normalisation the network was trained under.
             return Err(TrainError::Checkpoint {
-                path: dir.join(NORMALIZATION_FILE),
+                path: checkpoint::checkpoint_dir(run_dir, which).join(NORMALIZATION_FILE),
                 message: "differs from the normalisation of the data now under the data root: the data changed since training".into(),
             });
         }

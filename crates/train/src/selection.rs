@@ -10,7 +10,6 @@
 //! keeps the host search in f64: its result decides the terminal off-proxy error, which must
 //! not depend on f32 ties.
 
-use burn::backend::DispatchDevice;
 use burn::tensor::{Device, Int, Tensor};
 use msfm_flow::FlowError;
 use msfm_flow::tensor::matrix;
@@ -39,9 +38,10 @@ impl TrainingSearch {
     /// The selector's keys for `device`; `None` for the minimum-residual selector.
     pub fn new(geometry: &ProxyGeometry, device: &Device) -> Option<Self> {
         let (keys, width) = geometry.atlas.selection_keys(geometry.selector)?;
-        let keys = match device.as_dispatch() {
-            DispatchDevice::Flex(_) | DispatchDevice::NdArray(_) => SearchKeys::Host(KeyBlocks::new(&keys, width)),
-            _ => SearchKeys::Device(Box::new(device_keys(&keys, width, device))),
+        let keys = if crate::is_cpu(device) {
+            SearchKeys::Host(KeyBlocks::new(&keys, width))
+        } else {
+            SearchKeys::Device(Box::new(device_keys(&keys, width, device)))
         };
         Some(Self { keys, width, selector: geometry.selector })
     }

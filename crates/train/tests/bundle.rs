@@ -1,6 +1,7 @@
 //! Every checkpoint is a self-contained policy bundle: `Deployed` plans from it what `Policy`
 //! samples with the data at hand, bit for bit; the manifest refuses a changed file or another
-//! format by name; a checkpoint written before bundles becomes one when its run is resumed.
+//! format by name; an opened bundle plans after its files are gone; a checkpoint written before
+//! bundles becomes one when its run is resumed.
 
 use std::path::Path;
 
@@ -55,6 +56,14 @@ fn a_checkpoint_plans_alone_what_the_policy_samples_with_its_data() {
         export_bundle(&exported, &to).unwrap();
         to
     };
+    // The weights are read whole when the bundle opens: one swapped away afterwards (a
+    // training run replacing `last` under a reader) still plans.
+    let vanishing = copy("vanishing");
+    let opened = Deployed::open(&vanishing, &device).unwrap();
+    std::fs::remove_dir_all(&vanishing).unwrap();
+    let x0 = opened.prior.sample(&mut ChaCha8Rng::seed_from_u64(5), 40);
+    assert_eq!(opened.plan(&[], x0, &solver).unwrap().0, samples.points);
+
     let tampered = copy("tampered");
     let mut bytes = std::fs::read(tampered.join("atlas.bin")).unwrap();
     *bytes.last_mut().unwrap() ^= 1;

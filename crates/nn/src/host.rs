@@ -1,0 +1,498 @@
+//! The U-Net's sampling pass on host `f32` buffers, for plans on a CPU device.
+//!
+//! A plan evaluates the network 80 times on a few dozen rows at most. There each of the Burn
+//! pass's tensor operations (about 150 per evaluation) costs more in allocation, dispatch and
+//! whole-tensor memory passes than in arithmetic: a `perf` profile of a batch-50 Push-T plan
+//! put 22 % of its time in GEMMs and the rest in the elementwise operations around them. Here
+//! every convolution is one GEMM (the `gemm` crate, which Flex itself calls) on taps gathered
+//! into a reused buffer, and normalisation, activation and FiLM are one pass over its output
+//! while it is in cache. The condition's share of every FiLM layer is the same at all of a
+//! plan's evaluations, so [`HostUnet::plan`] computes it once.
+//!
+//! The weights and the kernel layouts come from the Burn module ([`HostUnet::new`]); the
+//! arithmetic is the Burn pass's in a different order, so results agree to rounding (tested
+//! against [`TemporalUnet::forward_rows`] for both presets).
+
+use burn::nn::conv::{Conv1d, ConvTranspose1d};
+use burn::nn::{GroupNorm, Linear};
+use burn::tensor::Tensor;
+
+use crate::Activation;
+use crate::sequence::{flatten_kernel, transposed_kernel};
+use crate::unet::{ConvNormAct, ResidualBlock, TemporalUnet};
+
+/// `dst += lhs · rhs` for row-major `dst [m, n]`, `lhs [m, k]`, `rhs [k, n]`.
+fn add_product(dst: &mut [f32], lhs: &[f32], rhs: &[f32], m: usize, k: usize, n: usize) {
+    assert!(dst.len() == m * n && lhs.len() == m * k && rhs.len() == k * n, "add_product: shapes do not match the buffers");
+    if m == 0 || n == 0 || k == 0 {
+        return;
+    }
+    // SAFETY: the three buffers hold exactly `m·n`, `m·k` and `k·n` floats (checked above), the
+    // strides describe dense row-major matrices inside them, and `dst` is borrowed mutably, so
+    // it aliases neither operand.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            true,
+            lhs.as_ptr(),
+            1,
+            k as isize,
+            rhs.as_ptr(),
+            1,
+            n as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+fn host<const D: usize>(tensor: Tensor<D>) -> Vec<f32> {
+    tensor.into_data().convert::<f32>().try_to_vec::<f32>().expect("converted to f32 above")
+}
+
+/// `y = x W + b` (Burn's `[in, out]` weight layout).
+struct Dense {
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+    outputs: usize,
+}
+
+impl Dense {
+    fn new(linear: &Linear) -> Self {
+        let outputs = linear.weight.dims()[1];
+        let bias = linear.bias.as_ref().map_or_else(|| vec![0.0; outputs], |b| host(b.val()));
+        Self { weight: host(linear.weight.val()), bias, outputs }
+    }
+
+    fn inputs(&self) -> usize {
+        self.weight.len() / self.outputs
+    }
+
+    /// # Shapes
+    /// - `x`: `[rows, in]` → `[rows, out]`
+    fn forward(&self, x: &[f32]) -> Vec<f32> {
+        let rows = x.len() / self.inputs();
+        let mut y = self.bias.repeat(rows);
+        add_product(&mut y, x, &self.weight, rows, self.inputs(), self.outputs);
+        y
+    }
+}
+
+/// A convolution as one product: output position `o` reads input positions
+/// `o·stride + j − pad`, `j < taps` (zeros outside), times the `[taps·c_in, c_out]` kernel.
+struct Conv {
+    kernel: Vec<f32>,
+    bias: Vec<f32>,
+    taps: usize,
+    stride: usize,
+    pad: usize,
+    c_in: usize,
+    c_out: usize,
+}
+
+impl Conv {
+    /// `Conv1d` with stride 1 and "same" padding, or the stride-2 downsampling.
+    fn new(conv: &Conv1d) -> Self {
+        let [c_out, c_in, taps] = conv.weight.dims();
+        let pad = if conv.stride == 1 { taps / 2 } else { (taps - 1) / 2 };
+        let bias = conv.bias.as_ref().map_or_else(|| vec![0.0; c_out], |b| host(b.val()));
+        Self { kernel: host(flatten_kernel(conv.weight.val())), bias, taps, stride: conv.stride, pad, c_in, c_out }
+    }
+
+    /// The length-doubling `ConvTranspose1d` as the three-tap product whose `[even, odd]`
+    /// outputs lie side by side (see `conv_transpose_double`).
+    fn transposed(conv: &ConvTranspose1d) -> Self {
+        let [c_in, c_out, _] = conv.weight.dims();
+        let bias = conv.bias.as_ref().map_or_else(|| vec![0.0; c_out], |b| host(b.val())).repeat(2);
+        Self { kernel: host(transposed_kernel(conv)), bias, taps: 3, stride: 1, pad: 1, c_in, c_out: 2 * c_out }
+    }
+
+    fn out_length(&self, length: usize) -> usize {
+        (length + 2 * self.pad - self.taps) / self.stride + 1
+    }
+
+    /// # Shapes
+    /// - `x`: `[rows, length, c_in]` → `[rows, out_length, c_out]`
+    fn forward(&self, x: &[f32], rows: usize, length: usize, columns: &mut Vec<f32>) -> Vec<f32> {
+        let out_length = self.out_length(length);
+        let lhs = if self.taps == 1 && self.stride == 1 {
+            x
+        } else {
+            columns.clear();
+            columns.resize(rows * out_length * self.taps * self.c_in, 0.0);
+            let width = self.taps * self.c_in;
+            for (b, sample) in x.chunks_exact(length * self.c_in).enumerate() {
+                for o in 0..out_length {
+                    let row = &mut columns[(b * out_length + o) * width..][..width];
+                    for j in 0..self.taps {
+                        if let Some(i) = (o * self.stride + j).checked_sub(self.pad).filter(|&i| i < length) {
+                            row[j * self.c_in..][..self.c_in].copy_from_slice(&sample[i * self.c_in..][..self.c_in]);
+                        }
+                    }
+                }
+            }
+            columns.as_slice()
+        };
+        let mut y = self.bias.repeat(rows * out_length);
+        add_product(&mut y, lhs, &self.kernel, rows * out_length, self.taps * self.c_in, self.c_out);
+        y
+    }
+}
+
+/// GroupNorm (biased variance over each group's channels and the whole length) followed by
+/// the activation.
+struct NormAct {
+    groups: usize,
+    gamma: Vec<f32>,
+    beta: Vec<f32>,
+    epsilon: f32,
+}
+
+impl NormAct {
+    fn new(norm: &GroupNorm) -> Self {
+        let channels = norm.num_channels;
+        let gamma = norm.gamma.as_ref().map_or_else(|| vec![1.0; channels], |g| host(g.val()));
+        let beta = norm.beta.as_ref().map_or_else(|| vec![0.0; channels], |b| host(b.val()));
+        Self { groups: norm.num_groups, gamma, beta, epsilon: norm.epsilon as f32 }
+    }
+
+    /// `act(GroupNorm(h))` in place, then, with `film = [scale, shift]` per row, `scale·h + shift`.
+    ///
+    /// # Shapes
+    /// - `h`: `[rows, length, C]`, `film`: `[rows, 2C]`
+    fn apply(&self, h: &mut [f32], rows: usize, activation: Activation, film: Option<&[f32]>) {
+        let channels = self.gamma.len();
+        let per_group = channels / self.groups;
+        let length = h.len() / (rows * channels);
+        let count = (length * per_group) as f32;
+        // Sums per channel first (vector code across channels), then per group, each group's
+        // mean written back to all its channels.
+        let group_means = |sums: &[f32], means: &mut [f32]| {
+            for (s, m) in sums.chunks_exact(per_group).zip(means.chunks_exact_mut(per_group)) {
+                m.fill(s.iter().sum::<f32>() / count);
+            }
+        };
+        let mut sums = vec![0.0f32; channels];
+        let (mut mean, mut variance) = (vec![0.0f32; channels], vec![0.0f32; channels]);
+        let (mut scale, mut shift) = (vec![0.0f32; channels], vec![0.0f32; channels]);
+        for (b, sample) in h.chunks_exact_mut(length * channels).enumerate() {
+            sums.fill(0.0);
+            for step in sample.chunks_exact(channels) {
+                sums.iter_mut().zip(step).for_each(|(s, v)| *s += v);
+            }
+            group_means(&sums, &mut mean);
+            sums.fill(0.0);
+            for step in sample.chunks_exact(channels) {
+                sums.iter_mut().zip(step).zip(&mean).for_each(|((s, v), m)| *s += (v - m) * (v - m));
+            }
+            group_means(&sums, &mut variance);
+            for c in 0..channels {
+                scale[c] = self.gamma[c] / (variance[c] + self.epsilon).sqrt();
+                shift[c] = self.beta[c] - mean[c] * scale[c];
+            }
+            for step in sample.chunks_exact_mut(channels) {
+                for ((v, a), b) in step.iter_mut().zip(&scale).zip(&shift) {
+                    *v = *v * a + b;
+                }
+            }
+            activation.apply_slice(sample);
+            if let Some(film) = film {
+                let (film_scale, film_shift) = film[b * 2 * channels..][..2 * channels].split_at(channels);
+                for step in sample.chunks_exact_mut(channels) {
+                    for ((v, a), b) in step.iter_mut().zip(film_scale).zip(film_shift) {
+                        *v = *v * a + b;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// A residual block; its FiLM layer is split into the weight rows of the time embedding and
+/// those of the condition (the zero-fed extra inputs contribute nothing: `act(0) = 0`).
+struct Block {
+    conv1: Conv,
+    norm1: NormAct,
+    film_time: Vec<f32>,
+    film: Dense,
+    conv2: Conv,
+    norm2: NormAct,
+    skip: Option<Conv>,
+}
+
+impl Block {
+    fn new(block: &ResidualBlock, time_dim: usize) -> Self {
+        let film = Dense::new(&block.film);
+        let film_time = film.weight[..time_dim * film.outputs].to_vec();
+        let ConvNormAct { conv, norm } = &block.block1;
+        let (conv1, norm1) = (Conv::new(conv), NormAct::new(norm));
+        Self {
+            conv1,
+            norm1,
+            film_time,
+            film,
+            conv2: Conv::new(&block.block2.conv),
+            norm2: NormAct::new(&block.block2.norm),
+            skip: block.skip.as_ref().map(Conv::new),
+        }
+    }
+
+    /// The FiLM output without its time share: `act(c) W_c + b`.
+    ///
+    /// One product per row: gemm sums a single row in another order than several, and a plan
+    /// must not depend on which other rows share its batch (a served plan equals the one the
+    /// native evaluation made beside other episodes).
+    ///
+    /// # Shapes
+    /// - `activated_cond`: `[rows, c]` → `[rows, 2C]`
+    fn film_of_condition(&self, activated_cond: &[f32], rows: usize, time_dim: usize) -> Vec<f32> {
+        let outputs = self.film.outputs;
+        let mut y = self.film.bias.repeat(rows);
+        let width = activated_cond.len() / rows.max(1);
+        let weight = &self.film.weight[time_dim * outputs..][..width * outputs];
+        if width > 0 {
+            for (row, cond) in y.chunks_exact_mut(outputs).zip(activated_cond.chunks_exact(width)) {
+                add_product(row, cond, weight, 1, width, outputs);
+            }
+        }
+        y
+    }
+
+    /// # Shapes
+    /// - `x`: `[rows, length, c_in]`, `film`: `[rows, 2·c_out]` → `[rows, length, c_out]`
+    fn forward(&self, x: &[f32], rows: usize, length: usize, film: &[f32], activation: Activation, columns: &mut Vec<f32>) -> Vec<f32> {
+        let mut h = self.conv1.forward(x, rows, length, columns);
+        self.norm1.apply(&mut h, rows, activation, Some(film));
+        let mut out = self.conv2.forward(&h, rows, length, columns);
+        self.norm2.apply(&mut out, rows, activation, None);
+        match &self.skip {
+            Some(conv) => out.iter_mut().zip(conv.forward(x, rows, length, columns)).for_each(|(o, r)| *o += r),
+            None => out.iter_mut().zip(x).for_each(|(o, r)| *o += r),
+        }
+        out
+    }
+}
+
+/// A [`TemporalUnet`]'s weights on the host, for sampling on a CPU device. Valid only for the
+/// weights it was made from.
+pub struct HostUnet {
+    activation: Activation,
+    /// Width of the encoded condition.
+    cond_width: usize,
+    horizon: usize,
+    input_channels: usize,
+    time_scale: f32,
+    frequencies: Vec<f32>,
+    time_hidden: Dense,
+    time_output: Dense,
+    down: Vec<Vec<Block>>,
+    downsample: Vec<Conv>,
+    mid: Vec<Block>,
+    up: Vec<Vec<Block>>,
+    upsample: Vec<Conv>,
+    head_conv: Conv,
+    head_norm: NormAct,
+    head_out: Conv,
+}
+
+impl HostUnet {
+    /// Copies the network's weights and prepared kernels to the host.
+    pub fn new(unet: &TemporalUnet) -> Self {
+        let time_dim = unet.time_mlp.output.weight.dims()[1];
+        let blocks = |level: &Vec<ResidualBlock>| level.iter().map(|b| Block::new(b, time_dim)).collect::<Vec<_>>();
+        let film_inputs = unet.mid[0].film.weight.dims()[0];
+        Self {
+            cond_width: film_inputs - time_dim - unet.film_extra_dims,
+            activation: unet.activation,
+            horizon: unet.horizon,
+            input_channels: unet.input_channels,
+            time_scale: unet.time_scale as f32,
+            frequencies: unet.frequencies.clone(),
+            time_hidden: Dense::new(&unet.time_mlp.hidden),
+            time_output: Dense::new(&unet.time_mlp.output),
+            down: unet.down.iter().map(blocks).collect(),
+            downsample: unet.downsample.iter().map(Conv::new).collect(),
+            mid: blocks(&unet.mid),
+            up: unet.up.iter().map(blocks).collect(),
+            upsample: unet.upsample.iter().map(Conv::transposed).collect(),
+            head_conv: Conv::new(&unet.head.block.conv),
+            head_norm: NormAct::new(&unet.head.block.norm),
+            head_out: Conv::new(&unet.head.out),
+        }
+    }
+
+    fn blocks(&self) -> impl Iterator<Item = &Block> {
+        self.down.iter().flatten().chain(&self.mid).chain(self.up.iter().flatten())
+    }
+
+    /// Fixes the plan's already encoded conditions (`[rows, c]`, row-major) for every
+    /// evaluation of one solve; `None` for an unconditional network, whose plans take any
+    /// number of rows.
+    pub fn plan(self, encoded_cond: Option<&[f32]>) -> HostPlan {
+        let time_dim = self.time_output.outputs;
+        let rows = encoded_cond.map(|c| c.len() / self.cond_width.max(1));
+        let mut activated = encoded_cond.map_or_else(Vec::new, <[f32]>::to_vec);
+        self.activation.apply_slice(&mut activated);
+        let film_of_condition = self.blocks().map(|b| b.film_of_condition(&activated, rows.unwrap_or(1), time_dim)).collect();
+        HostPlan { net: self, rows, film_of_condition }
+    }
+
+    /// `act(time_mlp(emb(t)))`, the time share of every FiLM input; one `t` for all rows.
+    fn activated_time(&self, t: f32) -> Vec<f32> {
+        let phase: Vec<f32> = self.frequencies.iter().map(|f| (t * self.time_scale) * f).collect();
+        let embedding: Vec<f32> = phase.iter().map(|p| p.sin()).chain(phase.iter().map(|p| p.cos())).collect();
+        let mut hidden = self.time_hidden.forward(&embedding);
+        self.activation.apply_slice(&mut hidden);
+        let mut time = self.time_output.forward(&hidden);
+        self.activation.apply_slice(&mut time);
+        time
+    }
+}
+
+/// A [`HostUnet`] with one plan's conditions applied (see [`HostUnet::plan`]).
+pub struct HostPlan {
+    net: HostUnet,
+    /// The plan's rows, if it has conditions.
+    rows: Option<usize>,
+    /// Per residual block in [`HostUnet::blocks`] order: `[rows, 2C]` (one row without
+    /// conditions).
+    film_of_condition: Vec<Vec<f32>>,
+}
+
+impl HostPlan {
+    /// `w_θ(x, t, c)` for the plan's rows `start..start + rows`, on flattened action sequences
+    /// (as [`TemporalUnet::forward_rows`]).
+    ///
+    /// # Shapes
+    /// - `x`: `[rows, horizon · input_channels]` → `[rows, horizon · output_channels]`
+    pub fn forward(&self, x: &[f32], t: f32, start: usize) -> Vec<f32> {
+        let net = &self.net;
+        let rows = x.len() / (net.horizon * net.input_channels);
+        if let Some(total) = self.rows {
+            assert!(start + rows <= total, "rows {start}..{} outside the plan's {total}", start + rows);
+        }
+        let time = net.activated_time(t);
+        let mut films = net.blocks().zip(&self.film_of_condition).map(|(block, condition)| {
+            let width = block.film.outputs;
+            let mut film = match self.rows {
+                Some(_) => condition[start * width..][..rows * width].to_vec(),
+                None => condition.repeat(rows),
+            };
+            for row in film.chunks_exact_mut(width) {
+                add_product(row, &time, &block.film_time, 1, time.len(), width);
+            }
+            film
+        });
+        let mut columns = Vec::new();
+        let mut length = net.horizon;
+        let mut x = x.to_vec();
+        let mut skips = Vec::with_capacity(net.down.len());
+        for (level, blocks) in net.down.iter().enumerate() {
+            for block in blocks {
+                x = block.forward(&x, rows, length, &films.next().expect("one FiLM per block"), net.activation, &mut columns);
+            }
+            skips.push(x.clone());
+            if let Some(downsample) = net.downsample.get(level) {
+                x = downsample.forward(&x, rows, length, &mut columns);
+                length = downsample.out_length(length);
+            }
+        }
+        for block in &net.mid {
+            x = block.forward(&x, rows, length, &films.next().expect("one FiLM per block"), net.activation, &mut columns);
+        }
+        for ((blocks, upsample), skip) in net.up.iter().zip(&net.upsample).zip(skips.into_iter().rev()) {
+            let (channels, skip_channels) = (x.len() / (rows * length), skip.len() / (rows * length));
+            let mut joined = Vec::with_capacity(x.len() + skip.len());
+            for (a, b) in x.chunks_exact(channels).zip(skip.chunks_exact(skip_channels)) {
+                joined.extend_from_slice(a);
+                joined.extend_from_slice(b);
+            }
+            x = joined;
+            for block in blocks {
+                x = block.forward(&x, rows, length, &films.next().expect("one FiLM per block"), net.activation, &mut columns);
+            }
+            // `[rows, length, 2·C]` with even and odd outputs side by side is `[rows, 2·length, C]`.
+            x = upsample.forward(&x, rows, length, &mut columns);
+            length *= 2;
+        }
+        let mut h = net.head_conv.forward(&x, rows, length, &mut columns);
+        net.head_norm.apply(&mut h, rows, net.activation, None);
+        net.head_out.forward(&h, rows, length, &mut columns)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::TensorData;
+
+    use super::*;
+    use crate::{TemporalUnetConfig, init_seeded};
+
+    fn values(count: usize, salt: usize) -> Vec<f32> {
+        (0..count).map(|i| ((i * 37 + salt * 11) % 101) as f32 / 50.0 - 1.0).collect()
+    }
+
+    /// The host pass against Burn's for `rows` rows evaluated as two plan slices.
+    fn assert_matches_burn(config: TemporalUnetConfig) {
+        let device = crate::test_device();
+        let unet = init_seeded(&device, 7, |d| config.init(d)).unwrap();
+        let rows = 5;
+        let n = config.horizon * config.input_channels;
+        let x = values(rows * n, 1);
+        let cond = values(rows * config.cond_dim, 2);
+        let t = 0.37f32;
+        let encoded = unet.encode_condition(Tensor::<2>::from_data(TensorData::new(cond, [rows, config.cond_dim]), &device));
+        let reference = host(unet.forward_rows(
+            Tensor::<2>::from_data(TensorData::new(x.clone(), [rows, n]), &device),
+            Tensor::<2>::full([rows, 1], t, &device),
+            Some(encoded.clone()),
+        ));
+        let engine = HostUnet::new(&unet);
+        let plan = engine.plan(Some(&host(encoded)));
+        let out_width = config.horizon * config.output_channels;
+        let mut ours = plan.forward(&x[..2 * n], t, 0);
+        ours.extend(plan.forward(&x[2 * n..], t, 2));
+        assert_eq!(ours.len(), rows * out_width);
+        let scale = reference.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        for (a, b) in ours.iter().zip(&reference) {
+            assert!((a - b).abs() <= 1e-5 * scale.max(1.0), "{a} against {b} (scale {scale})");
+        }
+    }
+
+    #[test]
+    fn the_pusht_host_pass_matches_burn() {
+        assert_matches_burn(TemporalUnetConfig::pusht());
+    }
+
+    #[test]
+    fn the_square_host_pass_matches_burn() {
+        assert_matches_burn(TemporalUnetConfig::square());
+    }
+
+    #[test]
+    fn zero_fed_film_inputs_and_an_unconditional_net_match_burn() {
+        let config = TemporalUnetConfig::new(3, 3, 4, vec![8, 16], 3, 4, Activation::Mish, 1, 1, 8, 16, 0).with_film_extra_dims(5);
+        let device = crate::test_device();
+        let unet = init_seeded(&device, 3, |d| config.init(d)).unwrap();
+        let x = values(2 * 12, 4);
+        let reference = host(unet.forward_rows(
+            Tensor::<2>::from_data(TensorData::new(x.clone(), [2, 12]), &device),
+            Tensor::<2>::full([2, 1], 0.8, &device),
+            None,
+        ));
+        let engine = HostUnet::new(&unet);
+        let ours = engine.plan(None).forward(&x, 0.8, 0);
+        for (a, b) in ours.iter().zip(&reference) {
+            assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{a} against {b}");
+        }
+    }
+}
