@@ -220,18 +220,20 @@ impl<'a> JointPlan<'a> {
         if points.len() != self.rows.len() * n {
             return Err(GeometryError::Shape { what: "query points", expected: self.rows.len() * n, got: points.len() });
         }
-        let active: Vec<usize> = points
-            .par_chunks(n)
-            .zip(&self.rows)
-            .map(|(point, row)| {
-                let best = match row.search_sorted(atlas, point) {
-                    (best, true) => best,
-                    (best, false) => row.scan_all(atlas, point, best),
-                };
-                row.previous.store(best.key, Ordering::Relaxed);
-                best.key
-            })
-            .collect();
+        let nearest = |(point, row): (&[f64], &ConditionRow)| {
+            let best = match row.search_sorted(atlas, point) {
+                (best, true) => best,
+                (best, false) => row.scan_all(atlas, point, best),
+            };
+            row.previous.store(best.key, Ordering::Relaxed);
+            best.key
+        };
+        // On a one-thread pool the rows gain nothing from it and each call would cost a wake-up.
+        let active: Vec<usize> = if rayon::current_num_threads() == 1 {
+            points.chunks(n).zip(&self.rows).map(nearest).collect()
+        } else {
+            points.par_chunks(n).zip(&self.rows).map(nearest).collect()
+        };
         // Only a state with a NaN coordinate compares with no key at all.
         if active.contains(&usize::MAX) {
             return Err(GeometryError::NonFinite { what: "plan states" });
@@ -274,6 +276,13 @@ mod tests {
 
     #[test]
     fn pruned_selection_is_the_brute_force_argmin_along_a_plan() {
+        // On one thread the rows are searched in turn, on more in parallel.
+        for threads in [1, 2] {
+            rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap().install(assert_pruned_selection_is_brute_force);
+        }
+    }
+
+    fn assert_pruned_selection_is_brute_force() {
         // More keys than the sorted head, and a heavy action term, so that far from the data the
         // winner often lies beyond the head and the scan of the rest is exercised too.
         let geometry = geometry(3 * SORTED_KEYS, 5, 10.0);

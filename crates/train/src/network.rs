@@ -129,11 +129,13 @@ impl Network for Planner<'_> {
         if rows <= ROWS_PER_CALL {
             return self.evaluate_rows(x, t, 0, rows);
         }
-        let parts: Vec<Vec<f64>> = x
-            .par_chunks(ROWS_PER_CALL * self.dim)
-            .enumerate()
-            .map(|(i, chunk)| self.evaluate_rows(chunk, t, i * ROWS_PER_CALL, chunk.len() / self.dim))
-            .collect::<Result<_, _>>()?;
+        let call = |(i, chunk): (usize, &[f64])| self.evaluate_rows(chunk, t, i * ROWS_PER_CALL, chunk.len() / self.dim);
+        // On a one-thread pool the calls gain nothing from it and each would cost a wake-up.
+        let parts: Vec<Vec<f64>> = if rayon::current_num_threads() == 1 {
+            x.chunks(ROWS_PER_CALL * self.dim).enumerate().map(call).collect::<Result<_, _>>()?
+        } else {
+            x.par_chunks(ROWS_PER_CALL * self.dim).enumerate().map(call).collect::<Result<_, _>>()?
+        };
         Ok(parts.concat())
     }
 }
@@ -162,7 +164,10 @@ mod tests {
         assert!(matches!(host.engine, Engine::Host(_)), "a CPU device plans on the host");
         let burn = net.burn_planner(n, Some(matrix(&cond, rows, c, &device)), &device);
         for planner in [host, burn] {
+            // The calls in turn on one thread, in parallel on more: the same bits.
+            let alone = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(|| planner.evaluate(&x, 0.3).unwrap());
             let split = planner.evaluate(&x, 0.3).unwrap();
+            assert_eq!(alone, split);
             assert_eq!(split.len(), whole.len());
             for (a, b) in split.iter().zip(&whole) {
                 assert!((a - b).abs() < 1e-4 * (1.0 + b.abs()), "{a} against {b}");
