@@ -237,12 +237,16 @@ fn train_seed(
     }
     if run_dir.join("metrics.json").exists() {
         if let Some((every, spec)) = curve {
+            let last = last_step(run_dir)?;
             for stop in curve_stops(every, config.train.steps) {
                 if !evaluation_file(config, &curve_point(run_dir, stop), Which::Last, spec)?.exists() {
                     bail!(
                         "{}: finished without a curve point at step {stop}; a curve needs a run trained in stages (use another --dir)",
                         run_dir.display()
                     );
+                }
+                if stop >= last {
+                    break; // the stage the run stopped in (early, by patience, or at its end)
                 }
             }
         }
@@ -343,6 +347,11 @@ fn curve_stops(every: usize, total: usize) -> Vec<usize> {
     (1..).map(|k| k * every).take_while(|&stop| stop < total).chain([total]).collect()
 }
 
+/// The step of a run's `last` checkpoint.
+fn last_step(run: &Path) -> Result<usize> {
+    Ok(read_json::<Manifest>(&existing_dir(run, Which::Last).join(MANIFEST_FILE))?.step)
+}
+
 /// The directory of one curve point's evaluation.
 fn curve_point(run: &Path, stop: usize) -> PathBuf {
     run.join("curve").join(format!("step{stop}"))
@@ -352,7 +361,7 @@ fn curve_point(run: &Path, stop: usize) -> PathBuf {
 fn read_curve(run: &Path, seed: u64, every: usize, config: &ExperimentConfig, spec: &ClosedLoop) -> Result<Curve> {
     let mut points = Vec::new();
     // A run that stops early (patience) ends inside a stage: that stage's point is its last step.
-    let last_step = read_json::<Manifest>(&existing_dir(run, Which::Last).join(MANIFEST_FILE))?.step;
+    let last_step = last_step(run)?;
     for stop in curve_stops(every, config.train.steps) {
         let file = evaluation_file(config, &curve_point(run, stop), Which::Last, spec)?;
         if !file.exists() {

@@ -150,6 +150,26 @@ fn a_study_tabulates_its_seeds_and_resumes_without_retraining() {
     assert!(std::fs::read_to_string(staged.join("study.md")).unwrap().contains("| 24 |"));
     assert_eq!(curve["score_selected_step"], json(&staged.join("seed3/checkpoints/best_score/manifest.json"))["step"]);
 
+    // A run that patience stops inside a stage (no update moves the weights at lr 1e-30, so
+    // the first validation stays the best and step 30 ends the run): its last point is step 30,
+    // not the stage's 48, and a rerun of the finished study reuses it.
+    let stopped = dir.path().join("stopped").display().to_string();
+    let mut args = vec!["study", "--config", &cfg, "--dir", &stopped, "--seeds", "3", "--curve-every", "24"];
+    args.extend(["--set", "train.steps=60", "--set", "train.val_every=15", "--set", "train.patience_steps=15"]);
+    args.extend(["--set", "optimizer.lr=1e-30", "--set", "train.val_size=256", "--set", "sample.count=16"]);
+    args.extend(["--set", "sample.trajectories=1", "--closed-loop", "pusht", "--checkpoints", "last"]);
+    args.extend(["--episodes", "0..2", "--max-steps", "8", "--disturb"]);
+    assert!(msfm(&args).status.success());
+    let steps =
+        |report: &Value| report["curve"]["points"].as_array().unwrap().iter().map(|p| p["step"].as_u64().unwrap()).collect::<Vec<_>>();
+    let first = json(&Path::new(&stopped).join("study.json"));
+    assert_eq!(steps(&first), [24, 30]);
+    let log = std::fs::read(Path::new(&stopped).join("seed3/metrics.jsonl")).unwrap();
+    let out = msfm(&args);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_eq!(std::fs::read(Path::new(&stopped).join("seed3/metrics.jsonl")).unwrap(), log, "the rerun trained");
+    assert_eq!(steps(&json(&Path::new(&stopped).join("study.json"))), [24, 30]);
+
     // The curve as a figure, with the same study as its own baseline; a study without a curve
     // has nothing to draw.
     let out = msfm(&["report", "--study", &staged_s, "--baseline", &staged_s]);
