@@ -201,7 +201,9 @@ fn damaged_data_and_closed_or_full_streams_end_with_a_clear_exit() {
 #[test]
 fn killed_at_random_moments_and_resumed_a_run_ends_as_if_never_stopped() {
     let dir = tempfile::tempdir().unwrap();
-    let overrides = ["--set", "train.steps=300", "--set", "train.val_every=3", "--set", "sample.count=50"];
+    // Long enough for about a dozen kills of 150–900 ms on a quiet machine (14 measured; 300
+    // steps once gave only two).
+    let overrides = ["--set", "train.steps=2400", "--set", "train.val_every=3", "--set", "sample.count=50"];
     let reference = dir.path().join("reference");
     assert!(train(&reference, "msfm", &overrides).status.success());
 
