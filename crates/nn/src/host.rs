@@ -383,12 +383,15 @@ impl HostPlan {
         let time = net.activated_time(t);
         let mut films = net.blocks().zip(&self.film_of_condition).map(|(block, condition)| {
             let width = block.film.outputs;
+            // One `t` for all rows: its share of the FiLM input is one product, added to each row.
+            let mut time_share = vec![0.0; width];
+            add_product(&mut time_share, &time, &block.film_time, 1, time.len(), width);
             let mut film = match self.rows {
                 Some(_) => condition[start * width..][..rows * width].to_vec(),
                 None => condition.repeat(rows),
             };
             for row in film.chunks_exact_mut(width) {
-                add_product(row, &time, &block.film_time, 1, time.len(), width);
+                row.iter_mut().zip(&time_share).for_each(|(v, s)| *v += s);
             }
             film
         });
