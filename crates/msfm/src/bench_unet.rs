@@ -8,11 +8,11 @@ use std::time::Instant;
 
 use anyhow::Result;
 use burn::module::Module;
-use burn::optim::{AdamWConfig, GradientsParams};
+use burn::optim::AdamWConfig;
 use burn::tensor::{Device, Tensor, TensorData};
 use msfm_flow::{FlowMatchingField, Solver, StepRule, TimeGrid};
 use msfm_nn::{TemporalUnetConfig, init_seeded};
-use msfm_train::VelocityNet;
+use msfm_train::{RegressionInputs, VelocityNet};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -49,6 +49,9 @@ fn time_ms(reps: usize, mut run: impl FnMut() -> Result<()>) -> Result<f64> {
 
 struct Figures {
     train_step_ms: f64,
+    /// On a CPU device, where training steps take the host pass: the same steps through Burn's
+    /// autodiff, measured in the same process.
+    burn_train_step_ms: Option<f64>,
     /// The process's resident high-water mark once the training steps ran (it only grows, so
     /// a later preset's figure includes the earlier ones' peak when that was larger).
     peak_resident_bytes: Option<u64>,
@@ -61,28 +64,35 @@ struct Figures {
 fn measure(config: &TemporalUnetConfig, device: &Device, reps: usize) -> Result<Figures> {
     let n = config.input_channels * config.horizon;
     let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let on_cpu = msfm_train::is_cpu(device);
 
-    // Training: flow-matching regression on host-drawn batches, as the trainer feeds them.
+    // Training: flow-matching regression on host-drawn batches, as the trainer feeds them,
+    // through the trainer's step (on a CPU the host pass) and, on a CPU, Burn's autodiff.
     let ad = device.clone().autodiff();
-    let mut model = VelocityNet::Unet(init_seeded(&ad, 0, |d| config.init(d))?);
+    let mut model = Some(VelocityNet::Unet(init_seeded(&ad, 0, |d| config.init(d))?));
     let mut optim = AdamWConfig::new().with_epsilon(1e-8).with_weight_decay(1e-5).init();
-    let train_step_ms = time_ms(reps, || {
-        let xt = tensor(gaussian(&mut rng, TRAIN_BATCH * n), [TRAIN_BATCH, n], &ad);
-        let u = tensor(gaussian(&mut rng, TRAIN_BATCH * n), [TRAIN_BATCH, n], &ad);
-        let t = tensor(gaussian(&mut rng, TRAIN_BATCH).iter().map(|z| z.abs().min(1.0)).collect(), [TRAIN_BATCH, 1], &ad);
-        let cond = tensor(gaussian(&mut rng, TRAIN_BATCH * config.cond_dim), [TRAIN_BATCH, config.cond_dim], &ad);
-        let cond = model.encode_condition(cond);
-        let loss = (model.forward(xt, t, Some(cond)) - u).powi_scalar(2).mean();
-        let grads = GradientsParams::from_grads(loss.backward(), &model);
-        model = optim.step(1e-4, model.clone(), grads);
+    let mut step = |through_burn: bool| -> Result<()> {
+        let wide = |values: Vec<f32>| values.into_iter().map(f64::from).collect::<Vec<f64>>();
+        let xt = wide(gaussian(&mut rng, TRAIN_BATCH * n));
+        let u = gaussian(&mut rng, TRAIN_BATCH * n);
+        let t = wide(gaussian(&mut rng, TRAIN_BATCH).iter().map(|z| z.abs().min(1.0)).collect());
+        let conditions = wide(gaussian(&mut rng, TRAIN_BATCH * config.cond_dim));
+        let inputs = RegressionInputs { xt: &xt, t: &t, conditions: &conditions };
+        let loss = |w: Tensor<2>| (w - tensor(u, [TRAIN_BATCH, n], &ad)).powi_scalar(2).mean();
+        let net = model.take().expect("the weights are back after every step");
+        let (_, grads) =
+            if through_burn { net.burn_loss_and_gradients(&inputs, &ad, loss) } else { net.loss_and_gradients(&inputs, &ad, loss)? };
+        model = Some(optim.step(1e-4, net, grads));
         Ok(())
-    })?;
+    };
+    let train_step_ms = time_ms(reps, || step(false))?;
+    let burn_train_step_ms = on_cpu.then(|| time_ms(reps, || step(true))).transpose()?;
     let peak_resident_bytes = msfm_train::memory::resident().map(|r| r.peak);
+    let model = model.expect("the weights are back after every step");
 
     // Planning: the policy sampler (host f64 state, RK4 in t), condition encoded once per plan.
     let net = model.valid();
     let solver = Solver::new(StepRule::Rk4, PLAN_STEPS, TimeGrid::Flow { end: 1.0 })?;
-    let on_cpu = msfm_train::is_cpu(device);
     let (mut plan_ms, mut burn_plan_ms) = (Vec::new(), Vec::new());
     for batch in PLAN_BATCHES {
         let cond_values = gaussian(&mut rng, batch * config.cond_dim);
@@ -100,7 +110,7 @@ fn measure(config: &TemporalUnetConfig, device: &Device, reps: usize) -> Result<
         }
     }
     let burn_plan_ms = on_cpu.then_some(burn_plan_ms);
-    Ok(Figures { train_step_ms, peak_resident_bytes, plan_ms, burn_plan_ms })
+    Ok(Figures { train_step_ms, burn_train_step_ms, peak_resident_bytes, plan_ms, burn_plan_ms })
 }
 
 /// `{"batch_1": …, "batch_50": …}`.
@@ -119,6 +129,10 @@ fn figures_json(f: &Figures) -> serde_json::Value {
         "peak_resident_bytes_after_training": f.peak_resident_bytes,
         "plan_ms": per_batch(f.plan_ms.iter().copied()),
     });
+    if let Some(burn) = f.burn_train_step_ms {
+        figures["burn_train_step_ms"] = burn.into();
+        figures["train_step_over_burn_train_step_time"] = (f.train_step_ms / burn).into();
+    }
     if let Some(burn) = &f.burn_plan_ms {
         figures["burn_plan_ms"] = per_batch(burn.iter().copied());
         figures["plan_over_burn_plan_time"] = per_batch(f.plan_ms.iter().zip(burn).map(|(ours, burn)| ours / burn));

@@ -380,7 +380,26 @@ enum SimCommand {
     },
 }
 
+/// Keeps freed memory in the process rather than handing it back to the kernel at once.
+///
+/// glibc serves every block above a threshold (128 KiB at first) with its own `mmap`, unmaps it
+/// when freed, and trims the heap whenever its free top passes 128 KiB. The host U-Net passes
+/// allocate and free buffers of a few MB at every layer, so each one cost fresh page faults
+/// and, with two threads, an `munmap` whose TLB shootdown stalled the other core: two threads
+/// trained no faster than one. Blocks up to 32 MiB (glibc's largest threshold) now come from
+/// the heap, which keeps up to 1 GiB of free space.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn keep_freed_memory() {
+    // SAFETY: `mallopt` only sets allocator parameters, and it runs before any other thread.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+    }
+}
+
 fn main() -> ExitCode {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    keep_freed_memory();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         // The reader of stdout has gone (`msfm inspect … | head`): it has what it wanted.

@@ -49,6 +49,34 @@ impl Activation {
     }
 }
 
+impl Activation {
+    /// Multiplies `grad` by the activation's derivative, in place, at inputs `pre` whose
+    /// activations are `post` (the host training pass, `host_training.rs`).
+    pub(crate) fn backward_slice(self, pre: &[f32], post: &[f32], grad: &mut [f32]) {
+        let sigmoid = |v: f32| 1.0 / (1.0 + exp(-v));
+        let values = grad.iter_mut().zip(pre).zip(post);
+        match self {
+            Self::Tanh => values.for_each(|((g, _), a)| *g *= 1.0 - a * a),
+            Self::Silu => values.for_each(|((g, z), _)| {
+                let s = sigmoid(*z);
+                *g *= s * (1.0 + z * (1.0 - s));
+            }),
+            // x·tanh(sp(x)): tanh(sp) + x·(1 − tanh²(sp))·sp'(x), sp' = σ below Burn's
+            // softplus threshold and 1 above it.
+            Self::Mish => values.for_each(|((g, z), _)| {
+                let (softplus, slope) = if *z > 20.0 { (*z, 1.0) } else { (exp(*z).ln_1p(), sigmoid(*z)) };
+                let th = softplus.tanh();
+                *g *= th + z * (1.0 - th * th) * slope;
+            }),
+            Self::Elu => values.for_each(|((g, z), a)| {
+                if *z <= 0.0 {
+                    *g *= a + 1.0;
+                }
+            }),
+        }
+    }
+}
+
 /// `eˣ` in `f32` within 2 ulp, written so that a loop of it vectorises (libm's `expf` is one
 /// call per value): `eˣ = 2ⁿ·eʳ` with `n = round(x·log₂e)` and `|r| ≤ ln2/2`, `eʳ` by Cephes'
 /// degree-7 polynomial, `2ⁿ` assembled in the exponent bits. Inputs are clamped to where the

@@ -18,18 +18,37 @@ use burn::nn::{GroupNorm, Linear};
 use burn::tensor::Tensor;
 
 use crate::Activation;
-use crate::sequence::{flatten_kernel, transposed_kernel};
 use crate::unet::{ConvNormAct, ResidualBlock, TemporalUnet};
 
-/// `dst += lhs · rhs` for row-major `dst [m, n]`, `lhs [m, k]`, `rhs [k, n]`.
-fn add_product(dst: &mut [f32], lhs: &[f32], rhs: &[f32], m: usize, k: usize, n: usize) {
-    assert!(dst.len() == m * n && lhs.len() == m * k && rhs.len() == k * n, "add_product: shapes do not match the buffers");
+/// How an operand of [`add_product_of`] lies in memory.
+#[derive(Clone, Copy)]
+pub(crate) enum Stored {
+    /// As the product reads it, row-major.
+    AsIs,
+    /// Its transpose, row-major (read through strides: no copy).
+    Transposed,
+}
+
+/// `dst += op(lhs) · op(rhs)` for row-major `dst [m, n]`, `op(lhs) [m, k]` and `op(rhs) [k, n]`,
+/// each operand stored as it is read or as its transpose.
+pub(crate) fn add_product_of(dst: &mut [f32], lhs: (&[f32], Stored), rhs: (&[f32], Stored), m: usize, k: usize, n: usize) {
+    let ((lhs, lhs_stored), (rhs, rhs_stored)) = (lhs, rhs);
+    assert!(dst.len() == m * n && lhs.len() == m * k && rhs.len() == k * n, "add_product_of: shapes do not match the buffers");
     if m == 0 || n == 0 || k == 0 {
         return;
     }
+    // (column stride, row stride) of each operand as the product reads it.
+    let (lhs_cs, lhs_rs) = match lhs_stored {
+        Stored::AsIs => (1, k as isize),
+        Stored::Transposed => (m as isize, 1),
+    };
+    let (rhs_cs, rhs_rs) = match rhs_stored {
+        Stored::AsIs => (1, n as isize),
+        Stored::Transposed => (k as isize, 1),
+    };
     // SAFETY: the three buffers hold exactly `m·n`, `m·k` and `k·n` floats (checked above), the
-    // strides describe dense row-major matrices inside them, and `dst` is borrowed mutably, so
-    // it aliases neither operand.
+    // strides address dense row-major matrices (or their transposes) inside them, and `dst`
+    // is borrowed mutably, so it aliases neither operand.
     unsafe {
         gemm::gemm(
             m,
@@ -40,11 +59,11 @@ fn add_product(dst: &mut [f32], lhs: &[f32], rhs: &[f32], m: usize, k: usize, n:
             n as isize,
             true,
             lhs.as_ptr(),
-            1,
-            k as isize,
+            lhs_cs,
+            lhs_rs,
             rhs.as_ptr(),
-            1,
-            n as isize,
+            rhs_cs,
+            rhs_rs,
             1.0,
             1.0,
             false,
@@ -55,15 +74,21 @@ fn add_product(dst: &mut [f32], lhs: &[f32], rhs: &[f32], m: usize, k: usize, n:
     }
 }
 
-fn host<const D: usize>(tensor: Tensor<D>) -> Vec<f32> {
+/// `dst += lhs · rhs` for row-major `dst [m, n]`, `lhs [m, k]`, `rhs [k, n]`.
+pub(crate) fn add_product(dst: &mut [f32], lhs: &[f32], rhs: &[f32], m: usize, k: usize, n: usize) {
+    add_product_of(dst, (lhs, Stored::AsIs), (rhs, Stored::AsIs), m, k, n);
+}
+
+pub(crate) fn host<const D: usize>(tensor: Tensor<D>) -> Vec<f32> {
     tensor.into_data().convert::<f32>().try_to_vec::<f32>().expect("converted to f32 above")
 }
 
 /// `y = x W + b` (Burn's `[in, out]` weight layout).
-struct Dense {
-    weight: Vec<f32>,
-    bias: Vec<f32>,
-    outputs: usize,
+#[derive(Clone)]
+pub(crate) struct Dense {
+    pub(crate) weight: Vec<f32>,
+    pub(crate) bias: Vec<f32>,
+    pub(crate) outputs: usize,
 }
 
 impl Dense {
@@ -73,13 +98,13 @@ impl Dense {
         Self { weight: host(linear.weight.val()), bias, outputs }
     }
 
-    fn inputs(&self) -> usize {
+    pub(crate) fn inputs(&self) -> usize {
         self.weight.len() / self.outputs
     }
 
     /// # Shapes
     /// - `x`: `[rows, in]` → `[rows, out]`
-    fn forward(&self, x: &[f32]) -> Vec<f32> {
+    pub(crate) fn forward(&self, x: &[f32]) -> Vec<f32> {
         let rows = x.len() / self.inputs();
         let mut y = self.bias.repeat(rows);
         add_product(&mut y, x, &self.weight, rows, self.inputs(), self.outputs);
@@ -87,74 +112,127 @@ impl Dense {
     }
 }
 
+/// Where weight `[c_out, c_in, j]` of a `Conv1d` sits in the `[taps·c_in, c_out]` kernel
+/// (tap-major, the order in which [`Conv::gather`] lays out the taps).
+pub(crate) fn flat_index(co: usize, ci: usize, j: usize, c_in: usize, c_out: usize) -> usize {
+    (j * c_in + ci) * c_out + co
+}
+
+/// The length-doubling `ConvTranspose1d` (kernel 4, stride 2, padding 1) as a three-tap
+/// convolution with `[even, odd]` outputs side by side: `(tap, half, k)` says that tap `tap`
+/// (input `m − 1`, `m`, `m + 1`) reaches output half `half` through weight `[:, :, k]`; the
+/// other blocks of the `[3·c_in, 2·c_out]` kernel are zero.
+pub(crate) const TRANSPOSED_BLOCKS: [(usize, usize, usize); 4] = [(0, 0, 3), (1, 0, 1), (1, 1, 2), (2, 1, 0)];
+
 /// A convolution as one product: output position `o` reads input positions
 /// `o·stride + j − pad`, `j < taps` (zeros outside), times the `[taps·c_in, c_out]` kernel.
-struct Conv {
-    kernel: Vec<f32>,
-    bias: Vec<f32>,
-    taps: usize,
-    stride: usize,
-    pad: usize,
-    c_in: usize,
-    c_out: usize,
+#[derive(Clone)]
+pub(crate) struct Conv {
+    pub(crate) kernel: Vec<f32>,
+    pub(crate) bias: Vec<f32>,
+    pub(crate) taps: usize,
+    pub(crate) stride: usize,
+    pub(crate) pad: usize,
+    pub(crate) c_in: usize,
+    pub(crate) c_out: usize,
 }
 
 impl Conv {
     /// `Conv1d` with stride 1 and "same" padding, or the stride-2 downsampling.
-    fn new(conv: &Conv1d) -> Self {
+    pub(crate) fn new(conv: &Conv1d) -> Self {
         let [c_out, c_in, taps] = conv.weight.dims();
         let pad = if conv.stride == 1 { taps / 2 } else { (taps - 1) / 2 };
         let bias = conv.bias.as_ref().map_or_else(|| vec![0.0; c_out], |b| host(b.val()));
-        Self { kernel: host(flatten_kernel(conv.weight.val())), bias, taps, stride: conv.stride, pad, c_in, c_out }
+        let weight = host(conv.weight.val());
+        let mut kernel = vec![0.0; weight.len()];
+        for (i, w) in weight.into_iter().enumerate() {
+            let (co, ci, j) = (i / (c_in * taps), i / taps % c_in, i % taps);
+            kernel[flat_index(co, ci, j, c_in, c_out)] = w;
+        }
+        Self { kernel, bias, taps, stride: conv.stride, pad, c_in, c_out }
     }
 
-    /// The length-doubling `ConvTranspose1d` as the three-tap product whose `[even, odd]`
-    /// outputs lie side by side (see `conv_transpose_double`).
-    fn transposed(conv: &ConvTranspose1d) -> Self {
-        let [c_in, c_out, _] = conv.weight.dims();
+    /// The length-doubling `ConvTranspose1d` as the three-tap product of [`TRANSPOSED_BLOCKS`].
+    pub(crate) fn transposed(conv: &ConvTranspose1d) -> Self {
+        let [c_in, c_out, taps] = conv.weight.dims();
         let bias = conv.bias.as_ref().map_or_else(|| vec![0.0; c_out], |b| host(b.val())).repeat(2);
-        Self { kernel: host(transposed_kernel(conv)), bias, taps: 3, stride: 1, pad: 1, c_in, c_out: 2 * c_out }
+        let weight = host(conv.weight.val());
+        let mut kernel = vec![0.0; 3 * c_in * 2 * c_out];
+        for (tap, half, k) in TRANSPOSED_BLOCKS {
+            for ci in 0..c_in {
+                for co in 0..c_out {
+                    kernel[(tap * c_in + ci) * 2 * c_out + half * c_out + co] = weight[(ci * c_out + co) * taps + k];
+                }
+            }
+        }
+        Self { kernel, bias, taps: 3, stride: 1, pad: 1, c_in, c_out: 2 * c_out }
     }
 
-    fn out_length(&self, length: usize) -> usize {
+    pub(crate) fn out_length(&self, length: usize) -> usize {
         (length + 2 * self.pad - self.taps) / self.stride + 1
+    }
+
+    /// Whether the input itself is the product's left operand (a 1×1 convolution).
+    pub(crate) fn reads_input_directly(&self) -> bool {
+        self.taps == 1 && self.stride == 1
+    }
+
+    /// Input position `o·stride + j − pad`, if it lies inside.
+    pub(crate) fn source(&self, o: usize, j: usize, length: usize) -> Option<usize> {
+        (o * self.stride + j).checked_sub(self.pad).filter(|&i| i < length)
+    }
+
+    /// The taps of every output position, `[rows·out_length, taps·c_in]`, into `columns`.
+    ///
+    /// # Shapes
+    /// - `x`: `[rows, length, c_in]`
+    pub(crate) fn gather(&self, x: &[f32], rows: usize, length: usize, columns: &mut Vec<f32>) {
+        let out_length = self.out_length(length);
+        let width = self.taps * self.c_in;
+        columns.clear();
+        columns.resize(rows * out_length * width, 0.0);
+        for (b, sample) in x.chunks_exact(length * self.c_in).enumerate() {
+            for o in 0..out_length {
+                let row = &mut columns[(b * out_length + o) * width..][..width];
+                for j in 0..self.taps {
+                    if let Some(i) = self.source(o, j, length) {
+                        row[j * self.c_in..][..self.c_in].copy_from_slice(&sample[i * self.c_in..][..self.c_in]);
+                    }
+                }
+            }
+        }
+    }
+
+    /// `lhs · kernel + bias` for gathered taps (or the input of a 1×1 convolution).
+    ///
+    /// # Shapes
+    /// - `lhs`: `[positions, taps·c_in]` → `[positions, c_out]`
+    pub(crate) fn times_kernel(&self, lhs: &[f32]) -> Vec<f32> {
+        let positions = lhs.len() / (self.taps * self.c_in);
+        let mut y = self.bias.repeat(positions);
+        add_product(&mut y, lhs, &self.kernel, positions, self.taps * self.c_in, self.c_out);
+        y
     }
 
     /// # Shapes
     /// - `x`: `[rows, length, c_in]` → `[rows, out_length, c_out]`
     fn forward(&self, x: &[f32], rows: usize, length: usize, columns: &mut Vec<f32>) -> Vec<f32> {
-        let out_length = self.out_length(length);
-        let lhs = if self.taps == 1 && self.stride == 1 {
-            x
-        } else {
-            columns.clear();
-            columns.resize(rows * out_length * self.taps * self.c_in, 0.0);
-            let width = self.taps * self.c_in;
-            for (b, sample) in x.chunks_exact(length * self.c_in).enumerate() {
-                for o in 0..out_length {
-                    let row = &mut columns[(b * out_length + o) * width..][..width];
-                    for j in 0..self.taps {
-                        if let Some(i) = (o * self.stride + j).checked_sub(self.pad).filter(|&i| i < length) {
-                            row[j * self.c_in..][..self.c_in].copy_from_slice(&sample[i * self.c_in..][..self.c_in]);
-                        }
-                    }
-                }
-            }
-            columns.as_slice()
-        };
-        let mut y = self.bias.repeat(rows * out_length);
-        add_product(&mut y, lhs, &self.kernel, rows * out_length, self.taps * self.c_in, self.c_out);
-        y
+        if self.reads_input_directly() {
+            return self.times_kernel(x);
+        }
+        self.gather(x, rows, length, columns);
+        self.times_kernel(columns)
     }
 }
 
 /// GroupNorm (biased variance over each group's channels and the whole length) followed by
 /// the activation.
-struct NormAct {
-    groups: usize,
-    gamma: Vec<f32>,
-    beta: Vec<f32>,
-    epsilon: f32,
+#[derive(Clone)]
+pub(crate) struct NormAct {
+    pub(crate) groups: usize,
+    pub(crate) gamma: Vec<f32>,
+    pub(crate) beta: Vec<f32>,
+    pub(crate) epsilon: f32,
 }
 
 impl NormAct {
@@ -165,36 +243,49 @@ impl NormAct {
         Self { groups: norm.num_groups, gamma, beta, epsilon: norm.epsilon as f32 }
     }
 
-    /// `act(GroupNorm(h))` in place, then, with `film = [scale, shift]` per row, `scale·h + shift`.
+    pub(crate) fn channels(&self) -> usize {
+        self.gamma.len()
+    }
+
+    /// Each channel's group mean and biased group variance over one sample.
+    ///
+    /// Sums per channel first (vector code across channels), then per group, each group's
+    /// figure written back to all its channels.
     ///
     /// # Shapes
-    /// - `h`: `[rows, length, C]`, `film`: `[rows, 2C]`
-    fn apply(&self, h: &mut [f32], rows: usize, activation: Activation, film: Option<&[f32]>) {
-        let channels = self.gamma.len();
+    /// - `sample`: `[length, C]`; `mean`, `variance`: `[C]`
+    pub(crate) fn moments(&self, sample: &[f32], mean: &mut [f32], variance: &mut [f32]) {
+        let channels = self.channels();
         let per_group = channels / self.groups;
-        let length = h.len() / (rows * channels);
-        let count = (length * per_group) as f32;
-        // Sums per channel first (vector code across channels), then per group, each group's
-        // mean written back to all its channels.
+        let count = (sample.len() / channels * per_group) as f32;
         let group_means = |sums: &[f32], means: &mut [f32]| {
             for (s, m) in sums.chunks_exact(per_group).zip(means.chunks_exact_mut(per_group)) {
                 m.fill(s.iter().sum::<f32>() / count);
             }
         };
         let mut sums = vec![0.0f32; channels];
+        for step in sample.chunks_exact(channels) {
+            sums.iter_mut().zip(step).for_each(|(s, v)| *s += v);
+        }
+        group_means(&sums, mean);
+        sums.fill(0.0);
+        for step in sample.chunks_exact(channels) {
+            sums.iter_mut().zip(step).zip(&*mean).for_each(|((s, v), m)| *s += (v - m) * (v - m));
+        }
+        group_means(&sums, variance);
+    }
+
+    /// `act(GroupNorm(h))` in place, then, with `film = [scale, shift]` per row, `scale·h + shift`.
+    ///
+    /// # Shapes
+    /// - `h`: `[rows, length, C]`, `film`: `[rows, 2C]`
+    fn apply(&self, h: &mut [f32], rows: usize, activation: Activation, film: Option<&[f32]>) {
+        let channels = self.channels();
+        let length = h.len() / (rows * channels);
         let (mut mean, mut variance) = (vec![0.0f32; channels], vec![0.0f32; channels]);
         let (mut scale, mut shift) = (vec![0.0f32; channels], vec![0.0f32; channels]);
         for (b, sample) in h.chunks_exact_mut(length * channels).enumerate() {
-            sums.fill(0.0);
-            for step in sample.chunks_exact(channels) {
-                sums.iter_mut().zip(step).for_each(|(s, v)| *s += v);
-            }
-            group_means(&sums, &mut mean);
-            sums.fill(0.0);
-            for step in sample.chunks_exact(channels) {
-                sums.iter_mut().zip(step).zip(&mean).for_each(|((s, v), m)| *s += (v - m) * (v - m));
-            }
-            group_means(&sums, &mut variance);
+            self.moments(sample, &mut mean, &mut variance);
             for c in 0..channels {
                 scale[c] = self.gamma[c] / (variance[c] + self.epsilon).sqrt();
                 shift[c] = self.beta[c] - mean[c] * scale[c];
@@ -206,40 +297,45 @@ impl NormAct {
             }
             activation.apply_slice(sample);
             if let Some(film) = film {
-                let (film_scale, film_shift) = film[b * 2 * channels..][..2 * channels].split_at(channels);
-                for step in sample.chunks_exact_mut(channels) {
-                    for ((v, a), b) in step.iter_mut().zip(film_scale).zip(film_shift) {
-                        *v = *v * a + b;
-                    }
-                }
+                modulate(sample, &film[b * 2 * channels..][..2 * channels]);
             }
         }
     }
 }
 
-/// A residual block; its FiLM layer is split into the weight rows of the time embedding and
-/// those of the condition (the zero-fed extra inputs contribute nothing: `act(0) = 0`).
-struct Block {
-    conv1: Conv,
-    norm1: NormAct,
-    film_time: Vec<f32>,
-    film: Dense,
-    conv2: Conv,
-    norm2: NormAct,
-    skip: Option<Conv>,
+/// FiLM: `scale·h + shift` at every step of one sample, `film = [scale, shift]`.
+///
+/// # Shapes
+/// - `sample`: `[length, C]`, `film`: `[2C]`
+pub(crate) fn modulate(sample: &mut [f32], film: &[f32]) {
+    let (scale, shift) = film.split_at(film.len() / 2);
+    for step in sample.chunks_exact_mut(scale.len()) {
+        for ((v, a), b) in step.iter_mut().zip(scale).zip(shift) {
+            *v = *v * a + b;
+        }
+    }
+}
+
+/// A residual block. Its FiLM weight's first rows take the time embedding, the next the
+/// condition, the last the zero-fed extra inputs (which contribute nothing: `act(0) = 0`).
+#[derive(Clone)]
+pub(crate) struct Block {
+    pub(crate) conv1: Conv,
+    pub(crate) norm1: NormAct,
+    pub(crate) film: Dense,
+    pub(crate) conv2: Conv,
+    pub(crate) norm2: NormAct,
+    pub(crate) skip: Option<Conv>,
 }
 
 impl Block {
-    fn new(block: &ResidualBlock, time_dim: usize) -> Self {
-        let film = Dense::new(&block.film);
-        let film_time = film.weight[..time_dim * film.outputs].to_vec();
+    fn new(block: &ResidualBlock) -> Self {
         let ConvNormAct { conv, norm } = &block.block1;
         let (conv1, norm1) = (Conv::new(conv), NormAct::new(norm));
         Self {
             conv1,
             norm1,
-            film_time,
-            film,
+            film: Dense::new(&block.film),
             conv2: Conv::new(&block.block2.conv),
             norm2: NormAct::new(&block.block2.norm),
             skip: block.skip.as_ref().map(Conv::new),
@@ -282,36 +378,41 @@ impl Block {
     }
 }
 
-/// A [`TemporalUnet`]'s weights on the host, for sampling on a CPU device. Valid only for the
-/// weights it was made from.
+/// A [`TemporalUnet`]'s weights on the host, for sampling and training on a CPU device. Valid
+/// only for the weights it was made from.
+#[derive(Clone)]
 pub struct HostUnet {
-    activation: Activation,
+    pub(crate) activation: Activation,
     /// Width of the encoded condition.
-    cond_width: usize,
-    horizon: usize,
-    input_channels: usize,
-    time_scale: f32,
-    frequencies: Vec<f32>,
-    time_hidden: Dense,
-    time_output: Dense,
-    down: Vec<Vec<Block>>,
-    downsample: Vec<Conv>,
-    mid: Vec<Block>,
-    up: Vec<Vec<Block>>,
-    upsample: Vec<Conv>,
-    head_conv: Conv,
-    head_norm: NormAct,
-    head_out: Conv,
+    pub(crate) cond_width: usize,
+    pub(crate) film_extra_dims: usize,
+    pub(crate) horizon: usize,
+    pub(crate) input_channels: usize,
+    pub(crate) time_scale: f32,
+    pub(crate) frequencies: Vec<f32>,
+    pub(crate) cond_encoder: Option<Dense>,
+    pub(crate) time_hidden: Dense,
+    pub(crate) time_output: Dense,
+    pub(crate) down: Vec<Vec<Block>>,
+    pub(crate) downsample: Vec<Conv>,
+    pub(crate) mid: Vec<Block>,
+    pub(crate) up: Vec<Vec<Block>>,
+    pub(crate) upsample: Vec<Conv>,
+    pub(crate) head_conv: Conv,
+    pub(crate) head_norm: NormAct,
+    pub(crate) head_out: Conv,
 }
 
 impl HostUnet {
-    /// Copies the network's weights and prepared kernels to the host.
+    /// Copies the network's weights to the host, the kernels in the layouts of its products.
     pub fn new(unet: &TemporalUnet) -> Self {
         let time_dim = unet.time_mlp.output.weight.dims()[1];
-        let blocks = |level: &Vec<ResidualBlock>| level.iter().map(|b| Block::new(b, time_dim)).collect::<Vec<_>>();
+        let blocks = |level: &Vec<ResidualBlock>| level.iter().map(Block::new).collect::<Vec<_>>();
         let film_inputs = unet.mid[0].film.weight.dims()[0];
         Self {
             cond_width: film_inputs - time_dim - unet.film_extra_dims,
+            film_extra_dims: unet.film_extra_dims,
+            cond_encoder: unet.cond_encoder.as_ref().map(Dense::new),
             activation: unet.activation,
             horizon: unet.horizon,
             input_channels: unet.input_channels,
@@ -330,7 +431,7 @@ impl HostUnet {
         }
     }
 
-    fn blocks(&self) -> impl Iterator<Item = &Block> {
+    pub(crate) fn blocks(&self) -> impl Iterator<Item = &Block> {
         self.down.iter().flatten().chain(&self.mid).chain(self.up.iter().flatten())
     }
 
@@ -346,10 +447,15 @@ impl HostUnet {
         HostPlan { net: self, rows, film_of_condition }
     }
 
+    /// `emb(t) = [sin(s·t·f), cos(s·t·f)]` of one time.
+    pub(crate) fn time_embedding(&self, t: f32) -> impl Iterator<Item = f32> + '_ {
+        let phase = self.frequencies.iter().map(move |f| (t * self.time_scale) * f);
+        phase.clone().map(f32::sin).chain(phase.map(f32::cos))
+    }
+
     /// `act(time_mlp(emb(t)))`, the time share of every FiLM input; one `t` for all rows.
     fn activated_time(&self, t: f32) -> Vec<f32> {
-        let phase: Vec<f32> = self.frequencies.iter().map(|f| (t * self.time_scale) * f).collect();
-        let embedding: Vec<f32> = phase.iter().map(|p| p.sin()).chain(phase.iter().map(|p| p.cos())).collect();
+        let embedding: Vec<f32> = self.time_embedding(t).collect();
         let mut hidden = self.time_hidden.forward(&embedding);
         self.activation.apply_slice(&mut hidden);
         let mut time = self.time_output.forward(&hidden);
@@ -385,7 +491,7 @@ impl HostPlan {
             let width = block.film.outputs;
             // One `t` for all rows: its share of the FiLM input is one product, added to each row.
             let mut time_share = vec![0.0; width];
-            add_product(&mut time_share, &time, &block.film_time, 1, time.len(), width);
+            add_product(&mut time_share, &time, &block.film.weight[..time.len() * width], 1, time.len(), width);
             let mut film = match self.rows {
                 Some(_) => condition[start * width..][..rows * width].to_vec(),
                 None => condition.repeat(rows),

@@ -1,9 +1,10 @@
 //! Velocity networks `w_θ` as Burn modules (a config + module pair each), and the U-Net's
-//! sampling pass on host buffers for CPU devices ([`HostUnet`]).
+//! sampling and training passes on host buffers for CPU devices ([`HostUnet`]).
 
 mod activation;
 mod error;
 mod host;
+mod host_training;
 mod init;
 mod mlp;
 mod sequence;
@@ -12,6 +13,7 @@ mod unet;
 pub use activation::Activation;
 pub use error::NnError;
 pub use host::{HostPlan, HostUnet};
+pub use host_training::{HostGradients, HostTape};
 pub use init::init_seeded;
 pub use mlp::{Mlp, MlpConfig};
 pub use sequence::InferenceKernels;

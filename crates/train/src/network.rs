@@ -2,16 +2,46 @@
 
 use burn::backend::DispatchDevice;
 use burn::module::Module;
-use burn::tensor::{Device, Tensor};
+use burn::optim::GradientsParams;
+use burn::tensor::{Device, Tensor, TensorData};
 use msfm_flow::tensor::{matrix, to_host};
 use msfm_flow::{FlowError, Network};
-use msfm_nn::{HostPlan, HostUnet, InferenceKernels, Mlp, TemporalUnet};
+use msfm_nn::{HostGradients, HostPlan, HostTape, HostUnet, InferenceKernels, Mlp, TemporalUnet};
 use rayon::prelude::*;
 
-/// Whether `device` is one of the CPU backends (flex, ndarray), where work on host buffers
-/// beats a chain of small tensor operations.
+/// Whether `device` is one of the CPU backends (flex, ndarray), with or without autodiff, where
+/// work on host buffers beats a chain of small tensor operations.
 pub fn is_cpu(device: &Device) -> bool {
-    matches!(device.as_dispatch(), DispatchDevice::Flex(_) | DispatchDevice::NdArray(_))
+    matches!(device.as_dispatch().clone().inner(), DispatchDevice::Flex(_) | DispatchDevice::NdArray(_))
+}
+
+/// `f(0), …, f(count − 1)`: in turn on a one-thread pool (where a parallel call gains nothing
+/// and each task would cost a hand-off and a wake-up), on the thread pool otherwise.
+fn map_calls<T: Send>(count: usize, f: impl Fn(usize) -> T + Sync + Send) -> Vec<T> {
+    if rayon::current_num_threads() == 1 { (0..count).map(f).collect() } else { (0..count).into_par_iter().map(f).collect() }
+}
+
+/// Rows per call of the U-Net's host training pass. Calls run side by side on the thread pool
+/// and their gradients are summed in row order; fixed, not derived from the thread count, so
+/// that a batch gives the same gradients however many threads run it.
+const ROWS_PER_TRAINING_CALL: usize = 64;
+
+/// One regression batch as the trainer draws it, host side, row-major.
+pub struct RegressionInputs<'a> {
+    /// `x_t`, `[rows, n]`.
+    pub xt: &'a [f64],
+    /// `t`, `[rows]`.
+    pub t: &'a [f64],
+    /// The raw conditions, `[rows, c]` (empty without).
+    pub conditions: &'a [f64],
+}
+
+impl RegressionInputs<'_> {
+    /// `(rows, n, c)`.
+    fn shape(&self) -> (usize, usize, usize) {
+        let rows = self.t.len();
+        (rows, self.xt.len() / rows.max(1), self.conditions.len() / rows.max(1))
+    }
 }
 
 /// `w_θ(x, t, c)`.
@@ -48,6 +78,72 @@ impl VelocityNet {
             Self::Mlp(m) => m.forward(x, t, cond),
             Self::Unet(u) => u.forward_rows(x, t, cond),
         }
+    }
+
+    /// A batch's loss `loss(w_θ(x_t, t, c))` (detached) and the gradients of every parameter,
+    /// for the optimizer; the weights must live on the autodiff `device`.
+    ///
+    /// On a CPU device the U-Net takes its host training pass (`msfm_nn::HostTape`): `loss`
+    /// gets `w` as a leaf tensor, Burn differentiates the loss to `∂/∂w`, and the host pass
+    /// takes it back through the network. Elsewhere Burn's autodiff runs the whole step.
+    pub fn loss_and_gradients(
+        &self,
+        inputs: &RegressionInputs<'_>,
+        device: &Device,
+        loss: impl FnOnce(Tensor<2>) -> Tensor<1>,
+    ) -> Result<(Tensor<1>, GradientsParams), FlowError> {
+        let (rows, n, cond_dim) = inputs.shape();
+        let unet = match self {
+            Self::Unet(unet) if is_cpu(device) && rows > 0 => unet,
+            _ => return Ok(self.burn_loss_and_gradients(inputs, device, loss)),
+        };
+        let net = HostUnet::new(unet);
+        let narrow = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+        let (xt, t, cond) = (narrow(inputs.xt), narrow(inputs.t), narrow(inputs.conditions));
+        let calls = rows.div_ceil(ROWS_PER_TRAINING_CALL);
+        let call_rows = |i: usize| i * ROWS_PER_TRAINING_CALL..((i + 1) * ROWS_PER_TRAINING_CALL).min(rows);
+        let tapes: Vec<HostTape> = map_calls(calls, |i| {
+            let r = call_rows(i);
+            let cond = (cond_dim > 0).then(|| &cond[r.start * cond_dim..r.end * cond_dim]);
+            net.forward_tape(&xt[r.start * n..r.end * n], &t[r.clone()], cond)
+        });
+        let output: Vec<f32> = tapes.iter().flat_map(|tape| tape.output().iter().copied()).collect();
+        let width = output.len() / rows.max(1);
+        let w = Tensor::<2>::from_data(TensorData::new(output, [rows, width]), device).require_grad();
+        let loss = loss(w.clone());
+        let value = loss.clone().detach().inner();
+        let d_w = w.grad(&loss.backward()).ok_or_else(|| FlowError::Readback("the loss does not depend on w".into()))?;
+        let inner = d_w.device();
+        let d_w = d_w.try_into_vec_as::<f32>().map_err(|e| FlowError::Readback(format!("{e:?}")))?;
+        let parts: Vec<HostGradients> = map_calls(calls, |i| {
+            let r = call_rows(i);
+            tapes[i].backward(&net, &d_w[r.start * width..r.end * width])
+        });
+        let mut parts = parts.into_iter();
+        let mut total = parts.next().expect("a batch of at least one row makes one call");
+        parts.for_each(|part| total.add(part));
+        let mut grads = GradientsParams::new();
+        total.for_each(unet, &mut |id, data| match data.rank() {
+            1 => grads.register(id, Tensor::<1>::from_data(data, &inner)),
+            2 => grads.register(id, Tensor::<2>::from_data(data, &inner)),
+            _ => grads.register(id, Tensor::<3>::from_data(data, &inner)),
+        });
+        Ok((value, grads))
+    }
+
+    /// [`Self::loss_and_gradients`] through Burn's autodiff on any device: on a CPU, the
+    /// baseline the host pass is measured against (`msfm bench unet`).
+    pub fn burn_loss_and_gradients(
+        &self,
+        inputs: &RegressionInputs<'_>,
+        device: &Device,
+        loss: impl FnOnce(Tensor<2>) -> Tensor<1>,
+    ) -> (Tensor<1>, GradientsParams) {
+        let (rows, n, cond_dim) = inputs.shape();
+        let cond = (cond_dim > 0).then(|| self.encode_condition(matrix(inputs.conditions, rows, cond_dim, device)));
+        let loss = loss(self.forward(matrix(inputs.xt, rows, n, device), matrix(inputs.t, rows, 1, device), cond));
+        let value = loss.clone().detach().inner();
+        (value, GradientsParams::from_grads(loss.backward(), self))
     }
 
     /// The network as a solver sees it for one batch of plans: the raw condition `[rows, c]` is
@@ -129,21 +225,70 @@ impl Network for Planner<'_> {
         if rows <= ROWS_PER_CALL {
             return self.evaluate_rows(x, t, 0, rows);
         }
-        let call = |(i, chunk): (usize, &[f64])| self.evaluate_rows(chunk, t, i * ROWS_PER_CALL, chunk.len() / self.dim);
-        // On a one-thread pool the calls gain nothing from it and each would cost a wake-up.
-        let parts: Vec<Vec<f64>> = if rayon::current_num_threads() == 1 {
-            x.chunks(ROWS_PER_CALL * self.dim).enumerate().map(call).collect::<Result<_, _>>()?
-        } else {
-            x.par_chunks(ROWS_PER_CALL * self.dim).enumerate().map(call).collect::<Result<_, _>>()?
-        };
-        Ok(parts.concat())
+        let chunks: Vec<&[f64]> = x.chunks(ROWS_PER_CALL * self.dim).collect();
+        let parts = map_calls(chunks.len(), |i| self.evaluate_rows(chunks[i], t, i * ROWS_PER_CALL, chunks[i].len() / self.dim));
+        Ok(parts.into_iter().collect::<Result<Vec<_>, _>>()?.concat())
     }
 }
 
 #[cfg(test)]
 mod tests {
+    use burn::module::{ModuleVisitor, Param};
+
     use super::*;
     use msfm_nn::{TemporalUnetConfig, init_seeded};
+
+    /// Every parameter's gradient, in the module's visiting order.
+    struct Collect<'a> {
+        grads: &'a GradientsParams,
+        found: Vec<Vec<f32>>,
+    }
+
+    impl ModuleVisitor for Collect<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let grad = self.grads.get::<D>(param.id).expect("every parameter has a gradient");
+            self.found.push(grad.try_into_vec_as::<f32>().unwrap());
+        }
+    }
+
+    fn collect(net: &VelocityNet, grads: &GradientsParams) -> Vec<Vec<f32>> {
+        let mut visitor = Collect { grads, found: Vec::new() };
+        net.visit(&mut visitor);
+        visitor.found
+    }
+
+    #[test]
+    fn the_host_training_step_matches_burns_and_ignores_the_thread_count() {
+        let device = crate::test_device().autodiff();
+        let config = TemporalUnetConfig::square();
+        let net = VelocityNet::Unet(init_seeded(&device, 6, |d| config.init(d)).unwrap());
+        let (rows, n, c) = (ROWS_PER_TRAINING_CALL + 5, config.input_channels * config.horizon, config.cond_dim);
+        let wave = |count: usize, salt: usize| (0..count).map(|i| ((i * 37 + salt) % 101) as f64 / 50.0 - 1.0).collect::<Vec<f64>>();
+        let (xt, conditions, u) = (wave(rows * n, 1), wave(rows * c, 2), wave(rows * n, 3));
+        let t: Vec<f64> = (0..rows).map(|i| i as f64 / rows as f64).collect();
+        let inputs = RegressionInputs { xt: &xt, t: &t, conditions: &conditions };
+        let loss = |w: Tensor<2>| (w - matrix(&u, rows, n, &device)).powi_scalar(2).mean();
+        let (host_loss, host) = net.loss_and_gradients(&inputs, &device, loss).unwrap();
+        let (burn_loss, burn) = net.burn_loss_and_gradients(&inputs, &device, loss);
+        let (host_loss, burn_loss) = (host_loss.into_scalar::<f64>(), burn_loss.into_scalar::<f64>());
+        assert!((host_loss - burn_loss).abs() <= 1e-5 * burn_loss, "loss {host_loss} against Burn's {burn_loss}");
+        let (ours, theirs) = (collect(&net, &host), collect(&net, &burn));
+        assert_eq!(ours.len(), theirs.len());
+        for (a, b) in ours.iter().zip(&theirs) {
+            let scale = b.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-6);
+            assert!(
+                a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-3 * scale),
+                "a gradient differs from Burn's beyond 1e-3 of its largest entry"
+            );
+        }
+        // The calls in turn on one thread, in parallel on more: the same bits.
+        let (_, alone) = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap()
+            .install(|| net.loss_and_gradients(&inputs, &device, loss).unwrap());
+        assert_eq!(collect(&net, &alone), ours);
+    }
 
     #[test]
     fn a_split_batch_plans_what_the_whole_batch_does() {

@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use burn::module::Module;
-use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::{AdamWConfig, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
 use msfm_data::TargetSet;
 use msfm_flow::tensor::{matrix, projectors};
@@ -23,7 +23,7 @@ use crate::error::TrainError;
 use crate::experiment::Experiment;
 use crate::memory;
 use crate::metrics::{MetricsLog, MetricsRecord, RecordSplit, write_atomic};
-use crate::network::VelocityNet;
+use crate::network::{RegressionInputs, VelocityNet};
 use crate::optim::{clip_global_norm, learning_rate, update_ema};
 use crate::score::ScoreSet;
 use crate::selection::TrainingSearch;
@@ -199,18 +199,28 @@ impl BatchIndices {
     }
 }
 
+impl Batch {
+    fn inputs(&self) -> RegressionInputs<'_> {
+        RegressionInputs { xt: &self.xt, t: &self.t, conditions: &self.conditions }
+    }
+}
+
 /// The loss on one batch: MSFM's parallel loss or FM's full loss, `[1]`.
 fn batch_loss(exp: &Experiment, net: &VelocityNet, batch: &Batch, device: &Device) -> Tensor<1> {
     let n = exp.dim();
     let xt = matrix(&batch.xt, batch.rows, n, device);
     let t = matrix(&batch.t, batch.rows, 1, device);
-    let u = matrix(&batch.ut, batch.rows, n, device);
     let cond_dim = exp.training().cond_dim;
     let cond = (cond_dim > 0).then(|| net.encode_condition(matrix(&batch.conditions, batch.rows, cond_dim, device)));
-    let w = net.forward(xt, t, cond);
+    velocity_loss(exp, net.forward(xt, t, cond), batch, device)
+}
+
+/// The batch's loss given the network's output `w` (`[rows, n]`), `[1]`.
+fn velocity_loss(exp: &Experiment, w: Tensor<2>, batch: &Batch, device: &Device) -> Tensor<1> {
+    let u = matrix(&batch.ut, batch.rows, exp.dim(), device);
     match (&batch.tangent, &exp.geometry) {
         (Tangent::Full, _) => flow_matching_loss(w, u, &batch.weights),
-        (Tangent::Dense(p), _) => parallel_loss(projectors(p, batch.rows, n, device), w, u, &batch.weights),
+        (Tangent::Dense(p), _) => parallel_loss(projectors(p, batch.rows, exp.dim(), device), w, u, &batch.weights),
         (Tangent::Rotations(r), ExperimentGeometry::Rotations(blocks)) => {
             let rotations = Tensor::<3>::from_data(TensorData::new(r.clone(), [r.len() / 9, 3, 3]), device);
             rotation_parallel_loss(rotations, blocks.offsets(), w, u, &batch.weights)
@@ -434,13 +444,18 @@ impl Trainer {
             draw_batch(exp, self.selection.as_ref(), exp.training(), indices.rows_at(step), &mut self.rng, |r| indices.at(step, r))?;
         // Nothing between this and the end of the update can fail, so the weights always come back.
         let model = self.model.take().expect("the weights are back after every update");
-        let loss = batch_loss(exp, &model, &batch, &self.autodiff);
-        let detached = loss.clone().detach().inner();
+        let autodiff = &self.autodiff;
+        let (loss, mut grads) = match model.loss_and_gradients(&batch.inputs(), autodiff, |w| velocity_loss(exp, w, &batch, autodiff)) {
+            Ok(done) => done,
+            Err(e) => {
+                self.model = Some(model);
+                return Err(e.into());
+            }
+        };
         self.window.loss = Some(match self.window.loss.take() {
-            Some(w) => w + detached,
-            None => detached,
+            Some(w) => w + loss,
+            None => loss,
         });
-        let mut grads = GradientsParams::from_grads(loss.backward(), &model);
         if train_cfg.grad_clip > 0.0 {
             self.window.grad += clip_global_norm(&model, &mut grads, train_cfg.grad_clip);
         }
