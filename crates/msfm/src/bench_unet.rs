@@ -2,7 +2,9 @@
 //! (forward, backward, AdamW) at batch 256 and one action plan (20 RK4 steps, 80 network
 //! evaluations, through the sampler the policies use) at batch 1 and 50. Medians of repeated
 //! runs after a warm-up; ndarray is reported as a ratio to flex measured in the same process,
-//! and on a CPU device the host sampling pass as a ratio to Burn's pass on the same plans.
+//! and on a CPU device the host training and sampling passes as ratios to Burn's passes on the
+//! same batches and plans. Training steps also report their FLOP rate
+//! (`TemporalUnetConfig::multiply_adds`).
 
 use std::time::Instant;
 
@@ -123,14 +125,21 @@ fn per_batch(values: impl Iterator<Item = f64>) -> serde_json::Value {
         .into()
 }
 
-fn figures_json(f: &Figures) -> serde_json::Value {
+/// FLOP per second of a training step: forward and backward, `6 · rows · multiply_adds`.
+fn train_gflops(config: &TemporalUnetConfig, step_ms: f64) -> f64 {
+    6.0 * TRAIN_BATCH as f64 * config.multiply_adds() as f64 / (step_ms * 1e-3) / 1e9
+}
+
+fn figures_json(config: &TemporalUnetConfig, f: &Figures) -> serde_json::Value {
     let mut figures = serde_json::json!({
         "train_step_ms": f.train_step_ms,
+        "train_gflops": train_gflops(config, f.train_step_ms),
         "peak_resident_bytes_after_training": f.peak_resident_bytes,
         "plan_ms": per_batch(f.plan_ms.iter().copied()),
     });
     if let Some(burn) = f.burn_train_step_ms {
         figures["burn_train_step_ms"] = burn.into();
+        figures["burn_train_gflops"] = train_gflops(config, burn).into();
         figures["train_step_over_burn_train_step_time"] = (f.train_step_ms / burn).into();
     }
     if let Some(burn) = &f.burn_plan_ms {
@@ -148,18 +157,19 @@ pub fn run(reps: usize, only: Option<(String, Device)>) -> Result<serde_json::Va
         let mut entry = serde_json::json!({
             "parameters": counts.unet,
             "cond_encoder_parameters": counts.cond_encoder,
+            "multiply_adds_per_row": config.multiply_adds(),
         });
         match &only {
             Some((device_name, device)) => {
-                entry[device_name.as_str()] = figures_json(&measure(&config, device, reps)?);
+                entry[device_name.as_str()] = figures_json(&config, &measure(&config, device, reps)?);
             }
             None => {
                 let flex = measure(&config, &Device::flex(), reps)?;
                 #[allow(deprecated)]
                 let ndarray = measure(&config, &Device::ndarray(), reps)?;
                 let plan_ratios = per_batch(flex.plan_ms.iter().zip(&ndarray.plan_ms).map(|(f, nd)| nd / f));
-                entry["flex"] = figures_json(&flex);
-                entry["ndarray"] = figures_json(&ndarray);
+                entry["flex"] = figures_json(&config, &flex);
+                entry["ndarray"] = figures_json(&config, &ndarray);
                 entry["ndarray_over_flex_time"] =
                     serde_json::json!({"train_step": ndarray.train_step_ms / flex.train_step_ms, "plan": plan_ratios});
             }

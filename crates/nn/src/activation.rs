@@ -68,11 +68,9 @@ impl Activation {
                 let th = softplus.tanh();
                 *g *= th + z * (1.0 - th * th) * slope;
             }),
-            Self::Elu => values.for_each(|((g, z), a)| {
-                if *z <= 0.0 {
-                    *g *= a + 1.0;
-                }
-            }),
+            // `eˣ = a + 1` where `x ≤ 0`, 1 elsewhere: `a ≤ 0` exactly where `x ≤ 0`, so it is
+            // `1 + min(a, 0)`, a form that vectorises (a select compiled to a branch).
+            Self::Elu => grad.iter_mut().zip(post).for_each(|(g, a)| *g *= 1.0 + a.min(0.0)),
         }
     }
 }

@@ -11,7 +11,8 @@
 //!
 //! The weights and the kernel layouts come from the Burn module ([`HostUnet::new`]); the
 //! arithmetic is the Burn pass's in a different order, so results agree to rounding (tested
-//! against [`TemporalUnet::forward_rows`] for both presets).
+//! against [`TemporalUnet::forward_rows`] for both presets). The layers here are also those of
+//! the training pass (`host_training.rs`), which adds their backward passes.
 
 use burn::nn::conv::{Conv1d, ConvTranspose1d};
 use burn::nn::{GroupNorm, Linear};
@@ -145,9 +146,12 @@ impl Conv {
         let bias = conv.bias.as_ref().map_or_else(|| vec![0.0; c_out], |b| host(b.val()));
         let weight = host(conv.weight.val());
         let mut kernel = vec![0.0; weight.len()];
-        for (i, w) in weight.into_iter().enumerate() {
-            let (co, ci, j) = (i / (c_in * taps), i / taps % c_in, i % taps);
-            kernel[flat_index(co, ci, j, c_in, c_out)] = w;
+        for (co, per_output) in weight.chunks_exact(c_in * taps).enumerate() {
+            for (ci, per_input) in per_output.chunks_exact(taps).enumerate() {
+                for (j, &w) in per_input.iter().enumerate() {
+                    kernel[flat_index(co, ci, j, c_in, c_out)] = w;
+                }
+            }
         }
         Self { kernel, bias, taps, stride: conv.stride, pad, c_in, c_out }
     }

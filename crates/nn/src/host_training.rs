@@ -29,19 +29,26 @@ fn add_row_sums(sum: &mut [f32], dy: &[f32]) {
 }
 
 impl Dense {
-    /// Adds the gradients of `y = x W + b` to `grads`; returns `∂/∂x` if asked for.
+    /// Adds the gradients of `y = x W + b` to `grads`.
+    ///
+    /// # Shapes
+    /// - `x`: `[rows, in]`, `dy`: `[rows, out]`
+    fn add_gradients(&self, x: &[f32], dy: &[f32], grads: &mut Dense) {
+        let rows = dy.len() / self.outputs;
+        add_row_sums(&mut grads.bias, dy);
+        add_product_of(&mut grads.weight, (x, Stored::Transposed), (dy, Stored::AsIs), self.inputs(), rows, self.outputs);
+    }
+
+    /// [`Dense::add_gradients`], returning `∂/∂x`.
     ///
     /// # Shapes
     /// - `x`: `[rows, in]`, `dy`: `[rows, out]` → `[rows, in]`
-    fn backward(&self, x: &[f32], dy: &[f32], grads: &mut Dense, input_gradient: bool) -> Option<Vec<f32>> {
-        let (rows, inputs, outputs) = (dy.len() / self.outputs, self.inputs(), self.outputs);
-        add_row_sums(&mut grads.bias, dy);
-        add_product_of(&mut grads.weight, (x, Stored::Transposed), (dy, Stored::AsIs), inputs, rows, outputs);
-        input_gradient.then(|| {
-            let mut dx = vec![0.0; rows * inputs];
-            add_product_of(&mut dx, (dy, Stored::AsIs), (&self.weight, Stored::Transposed), rows, outputs, inputs);
-            dx
-        })
+    fn backward(&self, x: &[f32], dy: &[f32], grads: &mut Dense) -> Vec<f32> {
+        self.add_gradients(x, dy, grads);
+        let rows = dy.len() / self.outputs;
+        let mut dx = vec![0.0; rows * self.inputs()];
+        add_product_of(&mut dx, (dy, Stored::AsIs), (&self.weight, Stored::Transposed), rows, self.outputs, self.inputs());
+        dx
     }
 }
 
@@ -65,23 +72,20 @@ impl Conv {
         (self.times_kernel(&operand), ConvTape { operand, length })
     }
 
-    /// Adds the kernel and bias gradients to `grads`; returns `∂/∂x` if asked for (the taps'
-    /// gradients scattered back to the positions they were read from).
+    /// Adds the kernel and bias gradients to `grads`; returns `∂/∂x` (the taps' gradients
+    /// scattered back to the positions they were read from).
     ///
     /// # Shapes
     /// - `dy`: `[rows, out_length, c_out]` → `[rows, length, c_in]`
-    fn backward(&self, tape: &ConvTape, dy: &[f32], grads: &mut Conv, input_gradient: bool) -> Option<Vec<f32>> {
+    fn backward(&self, tape: &ConvTape, dy: &[f32], grads: &mut Conv) -> Vec<f32> {
         let width = self.taps * self.c_in;
         let positions = dy.len() / self.c_out;
         add_row_sums(&mut grads.bias, dy);
         add_product_of(&mut grads.kernel, (&tape.operand, Stored::Transposed), (dy, Stored::AsIs), width, positions, self.c_out);
-        if !input_gradient {
-            return None;
-        }
         let mut d_operand = vec![0.0; positions * width];
         add_product_of(&mut d_operand, (dy, Stored::AsIs), (&self.kernel, Stored::Transposed), positions, self.c_out, width);
         if self.reads_input_directly() {
-            return Some(d_operand);
+            return d_operand;
         }
         let (length, out_length) = (tape.length, self.out_length(tape.length));
         let rows = positions / out_length;
@@ -97,7 +101,7 @@ impl Conv {
                 }
             }
         }
-        Some(dx)
+        dx
     }
 }
 
@@ -168,19 +172,20 @@ impl NormAct {
                 let (scale, _) = film[b * 2 * channels..][..2 * channels].split_at(channels);
                 let (d_scale, d_shift) = film_grad[b * 2 * channels..][..2 * channels].split_at_mut(channels);
                 for (g_step, a_step) in grad.chunks_exact_mut(channels).zip(post.chunks_exact(channels)) {
-                    for c in 0..channels {
-                        d_scale[c] += g_step[c] * a_step[c];
-                        d_shift[c] += g_step[c];
-                        g_step[c] *= scale[c];
+                    let lanes = g_step.iter_mut().zip(a_step).zip(d_scale.iter_mut()).zip(d_shift.iter_mut()).zip(scale);
+                    for ((((g, a), ds), dt), s) in lanes {
+                        *ds += *g * a;
+                        *dt += *g;
+                        *g *= s;
                     }
                 }
             }
         }
         activation.backward_slice(&tape.pre, &tape.post, dy);
         for (g_step, n_step) in dy.chunks_exact(channels).zip(tape.normalised.chunks_exact(channels)) {
-            for c in 0..channels {
-                grads.gamma[c] += g_step[c] * n_step[c];
-                grads.beta[c] += g_step[c];
+            for (((g, x), dg), db) in g_step.iter().zip(n_step).zip(grads.gamma.iter_mut()).zip(grads.beta.iter_mut()) {
+                *dg += g * x;
+                *db += g;
             }
         }
         // ∂h = σ⁻¹·(∂x̂ − mean(∂x̂) − x̂·mean(∂x̂·x̂)) over each group, with ∂x̂ = γ·∂z.
@@ -193,10 +198,11 @@ impl NormAct {
             sum_g.fill(0.0);
             sum_gx.fill(0.0);
             for (g_step, n_step) in grad.chunks_exact_mut(channels).zip(normalised.chunks_exact(channels)) {
-                for c in 0..channels {
-                    g_step[c] *= self.gamma[c];
-                    sum_g[c] += g_step[c];
-                    sum_gx[c] += g_step[c] * n_step[c];
+                let lanes = g_step.iter_mut().zip(n_step).zip(&self.gamma).zip(sum_g.iter_mut()).zip(sum_gx.iter_mut());
+                for ((((g, x), gamma), sg), sgx) in lanes {
+                    *g *= gamma;
+                    *sg += *g;
+                    *sgx += *g * x;
                 }
             }
             for sums in [&mut sum_g, &mut sum_gx] {
@@ -206,8 +212,8 @@ impl NormAct {
                 }
             }
             for (g_step, n_step) in grad.chunks_exact_mut(channels).zip(normalised.chunks_exact(channels)) {
-                for c in 0..channels {
-                    g_step[c] = inverse[c] * (g_step[c] - sum_g[c] - n_step[c] * sum_gx[c]);
+                for ((((g, x), i), sg), sgx) in g_step.iter_mut().zip(n_step).zip(inverse).zip(&sum_g).zip(&sum_gx) {
+                    *g = i * (*g - sg - x * sgx);
                 }
             }
         }
@@ -235,11 +241,11 @@ impl Block {
         let skip = match &self.skip {
             Some(conv) => {
                 let (residual, tape) = conv.forward_tape(x, rows, length);
-                out.iter_mut().zip(residual).for_each(|(o, r)| *o += r);
+                accumulate(&mut out, &residual);
                 Some(tape)
             }
             None => {
-                out.iter_mut().zip(x).for_each(|(o, r)| *o += r);
+                accumulate(&mut out, x);
                 None
             }
         };
@@ -258,18 +264,18 @@ impl Block {
         grads: &mut Block,
     ) -> Vec<f32> {
         let mut dx = match (&self.skip, &tape.skip, &mut grads.skip) {
-            (Some(conv), Some(skip_tape), Some(skip_grads)) => conv.backward(skip_tape, d_out, skip_grads, true).expect("asked for"),
+            (Some(conv), Some(skip_tape), Some(skip_grads)) => conv.backward(skip_tape, d_out, skip_grads),
             _ => d_out.to_vec(),
         };
         let mut dh = d_out.to_vec();
         self.norm2.backward(&tape.norm2, &mut dh, activation, None, &mut grads.norm2);
-        let mut dh = self.conv2.backward(&tape.conv2, &dh, &mut grads.conv2, true).expect("asked for");
+        let mut dh = self.conv2.backward(&tape.conv2, &dh, &mut grads.conv2);
         let mut film_grad = vec![0.0; tape.film.len()];
         self.norm1.backward(&tape.norm1, &mut dh, activation, Some((&tape.film, &mut film_grad)), &mut grads.norm1);
-        let d_input = self.conv1.backward(&tape.conv1, &dh, &mut grads.conv1, true).expect("asked for");
-        dx.iter_mut().zip(d_input).for_each(|(d, g)| *d += g);
-        let d_film_input = self.film.backward(film_input, &film_grad, &mut grads.film, true).expect("asked for");
-        film_input_grad.iter_mut().zip(d_film_input).for_each(|(d, g)| *d += g);
+        let d_input = self.conv1.backward(&tape.conv1, &dh, &mut grads.conv1);
+        accumulate(&mut dx, &d_input);
+        let d_film_input = self.film.backward(film_input, &film_grad, &mut grads.film);
+        accumulate(film_input_grad, &d_film_input);
         dx
     }
 }
@@ -426,9 +432,9 @@ impl HostTape {
         let HostUnet {
             cond_encoder, time_hidden, time_output, down, downsample, mid, up, upsample, head_conv, head_norm, head_out, ..
         } = &mut grads.0;
-        let mut dh = net.head_out.backward(&self.head_out, d_output, head_out, true).expect("asked for");
+        let mut dh = net.head_out.backward(&self.head_out, d_output, head_out);
         net.head_norm.backward(&self.head_norm, &mut dh, act, None, head_norm);
-        let mut dx = net.head_conv.backward(&self.head_conv, &dh, head_conv, true).expect("asked for");
+        let mut dx = net.head_conv.backward(&self.head_conv, &dh, head_conv);
 
         // Blocks in exactly the reverse of the forward pass's order, which is `blocks()`'s.
         let mut film_input_grad = vec![0.0; self.film_input.len()];
@@ -443,7 +449,7 @@ impl HostTape {
         let mut skip_grads: Vec<Option<Vec<f32>>> = vec![None; levels];
         let decoder = net.up.iter().zip(&net.upsample).zip(&self.up).zip(upsample.iter_mut()).enumerate().rev();
         for (u, (((level_blocks, conv), (channels, skip_channels, tape)), conv_grads)) in decoder {
-            dx = conv.backward(tape, &dx, conv_grads, true).expect("asked for");
+            dx = conv.backward(tape, &dx, conv_grads);
             for _ in level_blocks {
                 dx = back(&dx);
             }
@@ -456,7 +462,7 @@ impl HostTape {
         }
         for level in (0..levels).rev() {
             if let Some(conv) = net.downsample.get(level) {
-                dx = conv.backward(&self.downsample[level], &dx, &mut downsample[level], true).expect("asked for");
+                dx = conv.backward(&self.downsample[level], &dx, &mut downsample[level]);
             }
             if let Some(d_skip) = &skip_grads[level] {
                 accumulate(&mut dx, d_skip);
@@ -473,11 +479,11 @@ impl HostTape {
         let row_part = |offset: usize, count: usize| -> Vec<f32> {
             film_input_grad.chunks_exact(width).flat_map(|row| row[offset..][..count].iter().copied()).collect()
         };
-        let mut d_hidden = net.time_output.backward(&self.time_hidden, &row_part(0, time_dim), time_output, true).expect("asked for");
+        let mut d_hidden = net.time_output.backward(&self.time_hidden, &row_part(0, time_dim), time_output);
         act.backward_slice(&self.time_hidden_pre, &self.time_hidden, &mut d_hidden);
-        net.time_hidden.backward(&self.embedding, &d_hidden, time_hidden, false);
+        net.time_hidden.add_gradients(&self.embedding, &d_hidden, time_hidden);
         if let (Some(encoder), Some(encoder_grads)) = (&net.cond_encoder, cond_encoder) {
-            encoder.backward(&self.raw_cond, &row_part(time_dim, net.cond_width), encoder_grads, false);
+            encoder.add_gradients(&self.raw_cond, &row_part(time_dim, net.cond_width), encoder_grads);
         }
         grads
     }
@@ -584,8 +590,12 @@ fn dense_gradients(linear: &Linear, grads: &Dense, f: &mut dyn FnMut(ParamId, Te
 /// The `[taps·c_in, c_out]` kernel gradient back in `Conv1d`'s `[c_out, c_in, taps]`.
 fn conv_gradients(conv: &Conv1d, grads: &Conv, f: &mut dyn FnMut(ParamId, TensorData)) {
     let [c_out, c_in, taps] = conv.weight.dims();
-    let weight =
-        (0..c_out * c_in * taps).map(|i| grads.kernel[flat_index(i / (c_in * taps), i / taps % c_in, i % taps, c_in, c_out)]).collect();
+    let mut weight = Vec::with_capacity(c_out * c_in * taps);
+    for co in 0..c_out {
+        for ci in 0..c_in {
+            weight.extend((0..taps).map(|j| grads.kernel[flat_index(co, ci, j, c_in, c_out)]));
+        }
+    }
     emit(conv.weight.id, weight, &[c_out, c_in, taps], f);
     if let Some(bias) = &conv.bias {
         emit(bias.id, grads.bias.clone(), &[c_out], f);

@@ -107,6 +107,38 @@ impl TemporalUnetConfig {
         total + self.horizon * (k * self.widths[0] + self.output_channels) + 4 * self.film_dim() + 2 * self.time_hidden
     }
 
+    /// Multiply-adds of one sample's forward pass: every convolution weight once per output
+    /// position (a transposed convolution's once per input position), every dense weight once.
+    /// A training step costs about three times this per row (forward, and the backward
+    /// pass's two products per layer), so `6 · rows · multiply_adds()` FLOP.
+    pub fn multiply_adds(&self) -> usize {
+        let k = self.kernel;
+        let film = self.film_dim();
+        let block = |c_in: usize, c_out: usize, length: usize| {
+            length * (k * c_in * c_out + k * c_out * c_out + if c_in == c_out { 0 } else { c_in * c_out }) + film * 2 * c_out
+        };
+        let levels = self.widths.len();
+        let length = |i: usize| self.horizon >> i;
+        let mut total = self.time_dim * self.time_hidden * 2 + self.cond_embed.map_or(0, |e| e * self.cond_dim);
+        let mut previous = self.input_channels;
+        for (i, &w) in self.widths.iter().enumerate() {
+            total += (0..self.blocks_per_level).map(|j| block(if j == 0 { previous } else { w }, w, length(i))).sum::<usize>();
+            if i + 1 < levels {
+                total += length(i + 1) * 3 * w * w;
+            }
+            previous = w;
+        }
+        let deepest = self.widths[levels - 1];
+        total += self.mid_blocks * block(deepest, deepest, length(levels - 1));
+        for i in (1..levels).rev() {
+            let (w, target) = (self.widths[i], self.widths[i - 1]);
+            total += (0..self.blocks_per_level).map(|j| block(if j == 0 { 2 * w } else { target }, target, length(i))).sum::<usize>();
+            total += length(i) * 4 * target * target;
+        }
+        let w0 = self.widths[0];
+        total + self.horizon * (k * w0 * w0 + w0 * self.output_channels)
+    }
+
     /// Floats one sample's inference pass holds at its peak, for memory estimates: without
     /// autodiff a layer's inputs are freed as it finishes, so the peak is the largest
     /// convolution (taps, output and its normalised and activated copies) beside the encoder
@@ -586,6 +618,17 @@ mod tests {
             ("head", 0, [13, 64]),
         ];
         assert_eq!(stages(TemporalUnetConfig::square()), expected);
+    }
+
+    #[test]
+    fn multiply_adds_count_every_weight_at_every_position() {
+        // Two levels of widths 8, 16 at lengths 4, 2, kernel 3, FiLM width 8 + 2 = 10:
+        // down 0: 4·(3·2·8 + 3·8·8 + 2·8) + 10·16 = 1,184; downsample 2·3·8·8 = 384;
+        // down 1: 2·(3·8·16 + 3·16·16 + 8·16) + 10·32 = 2,880; mid: 2·(2·3·16·16) + 320 = 3,392;
+        // up: 2·(3·32·8 + 3·8·8 + 32·8) + 160 = 2,592; upsample 2·4·8·8 = 512;
+        // head 4·(3·8·8 + 8·2) = 832; time MLP 2·8·16 = 256; encoder 2·3 = 6.
+        let config = TemporalUnetConfig::new(2, 2, 4, vec![8, 16], 3, 4, Activation::Mish, 1, 1, 8, 16, 3).with_cond_embed(Some(2));
+        assert_eq!(config.multiply_adds(), 1_184 + 384 + 2_880 + 3_392 + 2_592 + 512 + 832 + 256 + 6);
     }
 
     #[test]
