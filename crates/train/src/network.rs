@@ -44,6 +44,38 @@ impl RegressionInputs<'_> {
     }
 }
 
+/// [`RegressionInputs`] in `f32`, split into the host pass's calls of
+/// [`ROWS_PER_TRAINING_CALL`] rows.
+struct HostCalls {
+    xt: Vec<f32>,
+    t: Vec<f32>,
+    cond: Vec<f32>,
+    n: usize,
+    cond_dim: usize,
+}
+
+impl HostCalls {
+    fn new(inputs: &RegressionInputs<'_>) -> Self {
+        let (_, n, cond_dim) = inputs.shape();
+        let narrow = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+        Self { xt: narrow(inputs.xt), t: narrow(inputs.t), cond: narrow(inputs.conditions), n, cond_dim }
+    }
+
+    fn count(&self) -> usize {
+        self.t.len().div_ceil(ROWS_PER_TRAINING_CALL)
+    }
+
+    fn rows(&self, call: usize) -> std::ops::Range<usize> {
+        call * ROWS_PER_TRAINING_CALL..((call + 1) * ROWS_PER_TRAINING_CALL).min(self.t.len())
+    }
+
+    fn forward_tape(&self, net: &HostUnet, call: usize) -> HostTape {
+        let r = self.rows(call);
+        let cond = (self.cond_dim > 0).then(|| &self.cond[r.start * self.cond_dim..r.end * self.cond_dim]);
+        net.forward_tape(&self.xt[r.start * self.n..r.end * self.n], &self.t[r], cond)
+    }
+}
+
 /// `w_θ(x, t, c)`.
 // One network per run, so the U-Net's size costs nothing unboxed (and Burn's Module derive
 // takes plain variants).
@@ -92,21 +124,14 @@ impl VelocityNet {
         device: &Device,
         loss: impl FnOnce(Tensor<2>) -> Tensor<1>,
     ) -> Result<(Tensor<1>, GradientsParams), FlowError> {
-        let (rows, n, cond_dim) = inputs.shape();
+        let rows = inputs.t.len();
         let unet = match self {
             Self::Unet(unet) if is_cpu(device) && rows > 0 => unet,
             _ => return Ok(self.burn_loss_and_gradients(inputs, device, loss)),
         };
         let net = HostUnet::new(unet);
-        let narrow = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-        let (xt, t, cond) = (narrow(inputs.xt), narrow(inputs.t), narrow(inputs.conditions));
-        let calls = rows.div_ceil(ROWS_PER_TRAINING_CALL);
-        let call_rows = |i: usize| i * ROWS_PER_TRAINING_CALL..((i + 1) * ROWS_PER_TRAINING_CALL).min(rows);
-        let tapes: Vec<HostTape> = map_calls(calls, |i| {
-            let r = call_rows(i);
-            let cond = (cond_dim > 0).then(|| &cond[r.start * cond_dim..r.end * cond_dim]);
-            net.forward_tape(&xt[r.start * n..r.end * n], &t[r.clone()], cond)
-        });
+        let calls = HostCalls::new(inputs);
+        let tapes: Vec<HostTape> = map_calls(calls.count(), |i| calls.forward_tape(&net, i));
         let output: Vec<f32> = tapes.iter().flat_map(|tape| tape.output().iter().copied()).collect();
         let width = output.len() / rows.max(1);
         let w = Tensor::<2>::from_data(TensorData::new(output, [rows, width]), device).require_grad();
@@ -115,8 +140,8 @@ impl VelocityNet {
         let d_w = w.grad(&loss.backward()).ok_or_else(|| FlowError::Readback("the loss does not depend on w".into()))?;
         let inner = d_w.device();
         let d_w = d_w.try_into_vec_as::<f32>().map_err(|e| FlowError::Readback(format!("{e:?}")))?;
-        let parts: Vec<HostGradients> = map_calls(calls, |i| {
-            let r = call_rows(i);
+        let parts: Vec<HostGradients> = map_calls(calls.count(), |i| {
+            let r = calls.rows(i);
             tapes[i].backward(&net, &d_w[r.start * width..r.end * width])
         });
         let mut parts = parts.into_iter();
@@ -129,6 +154,27 @@ impl VelocityNet {
             _ => grads.register(id, Tensor::<3>::from_data(data, &inner)),
         });
         Ok((value, grads))
+    }
+
+    /// `w_θ(x_t, t, c)` of a batch of host rows (raw conditions), `[rows, n]` on `device`
+    /// (validation): on a CPU device the U-Net's host pass, one call's tape at a time, elsewhere
+    /// Burn's forward pass.
+    pub fn predict(&self, inputs: &RegressionInputs<'_>, device: &Device) -> Tensor<2> {
+        let (rows, n, cond_dim) = inputs.shape();
+        match self {
+            Self::Unet(unet) if is_cpu(device) && rows > 0 => {
+                let net = HostUnet::new(unet);
+                let calls = HostCalls::new(inputs);
+                let outputs = map_calls(calls.count(), |i| calls.forward_tape(&net, i).output().to_vec());
+                let output = outputs.concat();
+                let width = output.len() / rows;
+                Tensor::from_data(TensorData::new(output, [rows, width]), device)
+            }
+            _ => {
+                let cond = (cond_dim > 0).then(|| self.encode_condition(matrix(inputs.conditions, rows, cond_dim, device)));
+                self.forward(matrix(inputs.xt, rows, n, device), matrix(inputs.t, rows, 1, device), cond)
+            }
+        }
     }
 
     /// [`Self::loss_and_gradients`] through Burn's autodiff on any device: on a CPU, the
@@ -258,7 +304,7 @@ mod tests {
     }
 
     #[test]
-    fn the_host_training_step_matches_burns_and_ignores_the_thread_count() {
+    fn the_host_training_step_and_forward_pass_match_burns_and_ignore_the_thread_count() {
         let device = crate::test_device().autodiff();
         let config = TemporalUnetConfig::square();
         let net = VelocityNet::Unet(init_seeded(&device, 6, |d| config.init(d)).unwrap());
@@ -281,6 +327,13 @@ mod tests {
                 "a gradient differs from Burn's beyond 1e-3 of its largest entry"
             );
         }
+        // Validation's forward pass: the host calls' outputs against Burn's.
+        let predicted = net.predict(&inputs, &device).try_into_vec_as::<f32>().unwrap();
+        let cond = net.encode_condition(matrix(&conditions, rows, c, &device));
+        let burn_w = net.forward(matrix(&xt, rows, n, &device), matrix(&t, rows, 1, &device), Some(cond)).try_into_vec_as::<f32>().unwrap();
+        assert_eq!(predicted.len(), burn_w.len());
+        let scale = burn_w.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        assert!(predicted.iter().zip(&burn_w).all(|(a, b)| (a - b).abs() <= 1e-5 * scale), "the host forward pass differs from Burn's");
         // The calls in turn on one thread, in parallel on more: the same bits.
         let (_, alone) = rayon::ThreadPoolBuilder::new()
             .num_threads(1)

@@ -207,12 +207,7 @@ impl Batch {
 
 /// The loss on one batch: MSFM's parallel loss or FM's full loss, `[1]`.
 fn batch_loss(exp: &Experiment, net: &VelocityNet, batch: &Batch, device: &Device) -> Tensor<1> {
-    let n = exp.dim();
-    let xt = matrix(&batch.xt, batch.rows, n, device);
-    let t = matrix(&batch.t, batch.rows, 1, device);
-    let cond_dim = exp.training().cond_dim;
-    let cond = (cond_dim > 0).then(|| net.encode_condition(matrix(&batch.conditions, batch.rows, cond_dim, device)));
-    velocity_loss(exp, net.forward(xt, t, cond), batch, device)
+    velocity_loss(exp, net.predict(&batch.inputs(), device), batch, device)
 }
 
 /// The batch's loss given the network's output `w` (`[rows, n]`), `[1]`.
