@@ -548,11 +548,7 @@ mod tests {
     use burn::tensor::TensorData;
 
     use super::*;
-    use crate::{TemporalUnetConfig, init_seeded};
-
-    fn values(count: usize, salt: usize) -> Vec<f32> {
-        (0..count).map(|i| ((i * 37 + salt * 11) % 101) as f32 / 50.0 - 1.0).collect()
-    }
+    use crate::{TemporalUnetConfig, init_seeded, values};
 
     /// The host pass against Burn's for `rows` rows evaluated as two plan slices.
     fn assert_matches_burn(config: TemporalUnetConfig) {
@@ -593,7 +589,7 @@ mod tests {
 
     #[test]
     fn zero_fed_film_inputs_and_an_unconditional_net_match_burn() {
-        let config = TemporalUnetConfig::new(3, 3, 4, vec![8, 16], 3, 4, Activation::Mish, 1, 1, 8, 16, 0).with_film_extra_dims(5);
+        let config = crate::unconditional_mish_config();
         let device = crate::test_device();
         let unet = init_seeded(&device, 3, |d| config.init(d)).unwrap();
         let x = values(2 * 12, 4);

@@ -647,11 +647,7 @@ mod tests {
     use burn::tensor::{Gradients, Tensor};
 
     use super::*;
-    use crate::{TemporalUnetConfig, init_seeded};
-
-    fn values(count: usize, salt: usize) -> Vec<f32> {
-        (0..count).map(|i| ((i * 37 + salt * 11) % 101) as f32 / 50.0 - 1.0).collect()
-    }
+    use crate::{TemporalUnetConfig, init_seeded, values};
 
     /// Every parameter's gradient from Burn's autodiff, by id.
     struct BurnGradients<'a> {
@@ -727,8 +723,6 @@ mod tests {
 
     #[test]
     fn unconditional_mish_gradients_with_zero_fed_film_inputs_match_burn() {
-        assert_gradients_match_burn(
-            TemporalUnetConfig::new(3, 3, 4, vec![8, 16], 3, 4, Activation::Mish, 1, 1, 8, 16, 0).with_film_extra_dims(5),
-        );
+        assert_gradients_match_burn(crate::unconditional_mish_config());
     }
 }

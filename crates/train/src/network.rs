@@ -160,7 +160,7 @@ impl VelocityNet {
     /// (validation): on a CPU device the U-Net's host pass, one call's tape at a time, elsewhere
     /// Burn's forward pass.
     pub fn predict(&self, inputs: &RegressionInputs<'_>, device: &Device) -> Tensor<2> {
-        let (rows, n, cond_dim) = inputs.shape();
+        let rows = inputs.t.len();
         match self {
             Self::Unet(unet) if is_cpu(device) && rows > 0 => {
                 let net = HostUnet::new(unet);
@@ -170,11 +170,15 @@ impl VelocityNet {
                 let width = output.len() / rows;
                 Tensor::from_data(TensorData::new(output, [rows, width]), device)
             }
-            _ => {
-                let cond = (cond_dim > 0).then(|| self.encode_condition(matrix(inputs.conditions, rows, cond_dim, device)));
-                self.forward(matrix(inputs.xt, rows, n, device), matrix(inputs.t, rows, 1, device), cond)
-            }
+            _ => self.burn_forward(inputs, device),
         }
+    }
+
+    /// `w_θ(x_t, t, c)` of host rows through Burn's forward pass (tracked on an autodiff device).
+    fn burn_forward(&self, inputs: &RegressionInputs<'_>, device: &Device) -> Tensor<2> {
+        let (rows, n, cond_dim) = inputs.shape();
+        let cond = (cond_dim > 0).then(|| self.encode_condition(matrix(inputs.conditions, rows, cond_dim, device)));
+        self.forward(matrix(inputs.xt, rows, n, device), matrix(inputs.t, rows, 1, device), cond)
     }
 
     /// [`Self::loss_and_gradients`] through Burn's autodiff on any device: on a CPU, the
@@ -185,9 +189,7 @@ impl VelocityNet {
         device: &Device,
         loss: impl FnOnce(Tensor<2>) -> Tensor<1>,
     ) -> (Tensor<1>, GradientsParams) {
-        let (rows, n, cond_dim) = inputs.shape();
-        let cond = (cond_dim > 0).then(|| self.encode_condition(matrix(inputs.conditions, rows, cond_dim, device)));
-        let loss = loss(self.forward(matrix(inputs.xt, rows, n, device), matrix(inputs.t, rows, 1, device), cond));
+        let loss = loss(self.burn_forward(inputs, device));
         let value = loss.clone().detach().inner();
         (value, GradientsParams::from_grads(loss.backward(), self))
     }

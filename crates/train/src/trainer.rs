@@ -212,10 +212,11 @@ fn batch_loss(exp: &Experiment, net: &VelocityNet, batch: &Batch, device: &Devic
 
 /// The batch's loss given the network's output `w` (`[rows, n]`), `[1]`.
 fn velocity_loss(exp: &Experiment, w: Tensor<2>, batch: &Batch, device: &Device) -> Tensor<1> {
-    let u = matrix(&batch.ut, batch.rows, exp.dim(), device);
+    let n = exp.dim();
+    let u = matrix(&batch.ut, batch.rows, n, device);
     match (&batch.tangent, &exp.geometry) {
         (Tangent::Full, _) => flow_matching_loss(w, u, &batch.weights),
-        (Tangent::Dense(p), _) => parallel_loss(projectors(p, batch.rows, exp.dim(), device), w, u, &batch.weights),
+        (Tangent::Dense(p), _) => parallel_loss(projectors(p, batch.rows, n, device), w, u, &batch.weights),
         (Tangent::Rotations(r), ExperimentGeometry::Rotations(blocks)) => {
             let rotations = Tensor::<3>::from_data(TensorData::new(r.clone(), [r.len() / 9, 3, 3]), device);
             rotation_parallel_loss(rotations, blocks.offsets(), w, u, &batch.weights)
@@ -437,7 +438,7 @@ impl Trainer {
         let indices = &mut self.indices;
         let batch =
             draw_batch(exp, self.selection.as_ref(), exp.training(), indices.rows_at(step), &mut self.rng, |r| indices.at(step, r))?;
-        // Nothing between this and the end of the update can fail, so the weights always come back.
+        // The weights are taken for the update and put back on every path out, failures included.
         let model = self.model.take().expect("the weights are back after every update");
         let autodiff = &self.autodiff;
         let (loss, mut grads) = match model.loss_and_gradients(&batch.inputs(), autodiff, |w| velocity_loss(exp, w, &batch, autodiff)) {
