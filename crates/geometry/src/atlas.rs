@@ -12,7 +12,8 @@ use rayon::prelude::*;
 
 use crate::error::GeometryError;
 use crate::frames::{FixedConditions, Frames, Geometry, PlanGeometry};
-use crate::plan::{ActionSketch, JointPlan};
+use crate::plan::JointPlan;
+use crate::search::{Best, KeyDistance, KeyTree};
 
 /// How many tangent directions each proxy keeps.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -74,15 +75,13 @@ pub struct AffineProxyAtlas {
     bases: Vec<f64>,
     basis_offsets: Vec<usize>,
     projectors: Vec<f64>,
-    /// Distance indexes for the selectors, built once so selection is matrix products only.
-    action_index: KeyIndex,
-    joint_index: KeyIndex,
-    /// The anchors' principal frame, whose bound prunes a plan's far-from-data searches.
-    sketch: ActionSketch,
+    /// The exact searches of the nearest-anchor and (with conditions) the joint selector.
+    action_tree: KeyTree,
+    joint_tree: KeyTree,
 }
 
-/// Keys (`N × width`, one key per row) with their squared norms, for `‖q‖² − 2q·k + ‖k‖²`.
-#[derive(Clone, Debug, Default)]
+/// Keys (`N × width`, one key per row) with their squared norms, for `‖q‖² − 2q·k + ‖k‖²`:
+/// Algorithm 1's neighbour search of every key among all keys, one matrix product per block.
 struct KeyIndex {
     width: usize,
     keys: DMatrix<f64>,
@@ -110,33 +109,13 @@ impl KeyIndex {
         }
         d
     }
-
-    fn argmin(&self, queries: &[f64]) -> Vec<usize> {
-        // Small batches (closed-loop planning) are split across the threads too.
-        let rows = queries.len() / self.width.max(1);
-        let chunk = rows.div_ceil(rayon::current_num_threads()).clamp(1, CHUNK);
-        queries
-            .par_chunks(chunk * self.width)
-            .flat_map_iter(|block| {
-                let d = self.distances(block);
-                d.column_iter()
-                    .map(|column| {
-                        let mut best = (f64::INFINITY, 0);
-                        for (i, v) in column.iter().enumerate() {
-                            if *v < best.0 {
-                                best = (*v, i);
-                            }
-                        }
-                        best.1
-                    })
-                    .collect::<Vec<_>>()
-            })
-            .collect()
-    }
 }
 
 /// First bytes of an atlas cache file (format version 1).
 const CACHE_MAGIC: &[u8; 8] = b"MSFMATL1";
+
+/// Fewest rows a search splits across the pool.
+const PARALLEL_ROWS: usize = 64;
 
 /// Query rows handled per distance block; bounds memory at `CHUNK × N` doubles.
 const CHUNK: usize = 256;
@@ -187,12 +166,12 @@ impl AffineProxyAtlas {
             bases: Vec::new(),
             basis_offsets: Vec::new(),
             projectors: Vec::new(),
-            action_index: KeyIndex::default(),
-            joint_index: KeyIndex::default(),
-            sketch: ActionSketch::default(),
+            action_tree: KeyTree::default(),
+            joint_tree: KeyTree::default(),
         };
-        let joint = atlas.index_keys();
-        let neighbours = nearest_neighbours(&atlas.joint_index, &joint, config.neighbours);
+        atlas.build_trees();
+        let joint = atlas.joint_keys();
+        let neighbours = nearest_neighbours(&KeyIndex::new(&joint, dim + cond_dim), &joint, config.neighbours);
         let local: Vec<(usize, Vec<f64>)> = (0..count).into_par_iter().map(|i| atlas.local_basis(i, &neighbours[i], config.rank)).collect();
         for (rank, basis) in local {
             atlas.ranks.push(rank);
@@ -202,18 +181,37 @@ impl AffineProxyAtlas {
         Ok(atlas)
     }
 
-    /// Builds the selectors' distance indexes; returns the joint keys (the anchors themselves
+    /// The keys of the joint distance, `[c_i, √w x_i*]` per anchor (the anchors themselves
     /// without conditions), which Algorithm 1's neighbour search also uses.
-    fn index_keys(&mut self) -> Vec<f64> {
-        self.action_index = KeyIndex::new(&self.anchors, self.dim);
-        let joint = if self.cond_dim > 0 {
+    fn joint_keys(&self) -> Vec<f64> {
+        if self.cond_dim > 0 {
             joint_keys(&self.anchors, self.dim, &self.conditions, self.cond_dim, self.action_weight)
         } else {
             self.anchors.clone()
-        };
-        self.joint_index = KeyIndex::new(&joint, self.dim + self.cond_dim);
-        self.sketch = ActionSketch::new(&self.anchors, self.dim);
-        joint
+        }
+    }
+
+    fn build_trees(&mut self) {
+        self.action_tree = KeyTree::new(self.key_distance(Selector::NearestAnchor));
+        if self.cond_dim > 0 {
+            self.joint_tree = KeyTree::new(self.key_distance(Selector::Joint));
+        }
+    }
+
+    /// What a distance selector ranks keys by; the joint distance without conditions is the
+    /// action distance.
+    pub(crate) fn key_distance(&self, selector: Selector) -> KeyDistance<'_> {
+        if selector == Selector::Joint && self.cond_dim > 0 {
+            KeyDistance {
+                conditions: &self.conditions,
+                cond_dim: self.cond_dim,
+                anchors: &self.anchors,
+                dim: self.dim,
+                weight: self.action_weight,
+            }
+        } else {
+            KeyDistance { conditions: &[], cond_dim: 0, anchors: &self.anchors, dim: self.dim, weight: 1.0 }
+        }
     }
 
     /// Derives the basis offsets and projectors from `ranks` and `bases`.
@@ -307,11 +305,10 @@ impl AffineProxyAtlas {
             bases,
             basis_offsets: Vec::new(),
             projectors: Vec::new(),
-            action_index: KeyIndex::default(),
-            joint_index: KeyIndex::default(),
-            sketch: ActionSketch::default(),
+            action_tree: KeyTree::default(),
+            joint_tree: KeyTree::default(),
         };
-        atlas.index_keys();
+        atlas.build_trees();
         atlas.finish();
         Ok((atlas, fingerprint))
     }
@@ -369,21 +366,6 @@ impl AffineProxyAtlas {
         }
     }
 
-    /// Condition `c_i` of anchor `i` (empty without conditions).
-    pub(crate) fn condition(&self, i: usize) -> &[f64] {
-        &self.conditions[i * self.cond_dim..(i + 1) * self.cond_dim]
-    }
-
-    /// Weight `w` of the action term in the joint distance.
-    pub(crate) fn action_weight(&self) -> f64 {
-        self.action_weight
-    }
-
-    /// The anchors' principal frame (see [`ActionSketch`]).
-    pub(crate) fn sketch(&self) -> &ActionSketch {
-        &self.sketch
-    }
-
     /// Normal residual `r_i(x) = Q_i(x − x_i*)`.
     pub fn residual(&self, i: usize, x: &[f64]) -> Vec<f64> {
         let diff: Vec<f64> = x.iter().zip(self.anchor(i)).map(|(a, b)| a - b).collect();
@@ -397,17 +379,39 @@ impl AffineProxyAtlas {
         out
     }
 
-    /// Active proxy for each query row (batched; distances as one matrix product per block).
+    /// Active proxy for each query row.
     ///
     /// `points` holds `B` rows of `n`; `conditions` `B` rows of the condition width, required by
     /// [`Selector::Joint`] and ignored otherwise.
     pub fn select(&self, points: &[f64], conditions: Option<&[f64]>, selector: Selector) -> Result<Vec<usize>, GeometryError> {
+        self.select_from(points, conditions, selector, None)
+    }
+
+    /// [`AffineProxyAtlas::select`] with a key for each row to start its search from (a
+    /// training row's own anchor): a distance selector's first bound is that key's distance,
+    /// so a start near the answer saves work; the answer is the exact argmin whatever the start.
+    pub fn select_from(
+        &self,
+        points: &[f64],
+        conditions: Option<&[f64]>,
+        selector: Selector,
+        starts: Option<&[usize]>,
+    ) -> Result<Vec<usize>, GeometryError> {
         if !points.len().is_multiple_of(self.dim) {
             return Err(GeometryError::Shape { what: "query points", expected: self.dim, got: points.len() });
         }
         let batch = points.len() / self.dim;
+        if let Some(starts) = starts {
+            if starts.len() != batch {
+                return Err(GeometryError::Shape { what: "start keys", expected: batch, got: starts.len() });
+            }
+            if let Some(&key) = starts.iter().find(|&&key| key >= self.len()) {
+                return Err(GeometryError::Shape { what: "start key", expected: self.len(), got: key });
+            }
+        }
+        let start = |b: usize| starts.map(|s| s[b]);
         match selector {
-            Selector::NearestAnchor => Ok(self.action_index.argmin(points)),
+            Selector::NearestAnchor => self.nearest_keys(selector, points, &[], &start),
             Selector::Joint => {
                 let conditions = match conditions {
                     Some(c) if c.len() == batch * self.cond_dim => c,
@@ -419,23 +423,59 @@ impl AffineProxyAtlas {
                         });
                     }
                 };
-                let queries = joint_keys(points, self.dim, conditions, self.cond_dim, self.action_weight);
-                Ok(self.joint_index.argmin(&queries))
+                self.nearest_keys(selector, points, conditions, &start)
             }
             Selector::MinResidual => Ok(self.argmin_residual(points)),
         }
     }
 
-    /// The keys a distance selector compares queries against, `N` rows of `width` (row-major),
-    /// for callers that run the nearest-key search elsewhere (the trainer does it on its
-    /// device); `None` for [`Selector::MinResidual`], which is not a nearest-key search.
-    pub fn selection_keys(&self, selector: Selector) -> Option<(Vec<f64>, usize)> {
-        let index = match selector {
-            Selector::NearestAnchor => &self.action_index,
-            Selector::Joint => &self.joint_index,
-            Selector::MinResidual => return None,
+    /// The nearest key of each row of `points` (and `conditions`, rows of the condition width
+    /// or empty) under a distance selector, row `b`'s search started from `start(b)`, a key
+    /// whose distance bounds the answer (a plan's previous argmin), if any. Shapes are the
+    /// caller's to check.
+    pub(crate) fn nearest_keys(
+        &self,
+        selector: Selector,
+        points: &[f64],
+        conditions: &[f64],
+        start: &(dyn Fn(usize) -> Option<usize> + Sync),
+    ) -> Result<Vec<usize>, GeometryError> {
+        let distance = self.key_distance(selector);
+        let tree = if distance.cond_dim > 0 { &self.joint_tree } else { &self.action_tree };
+        let c = distance.cond_dim;
+        let nearest = |(b, x): (usize, &[f64])| {
+            let condition = &conditions[b * c..(b + 1) * c];
+            let mut best = Best::NONE;
+            if let Some(key) = start(b) {
+                best.offer(distance.of_key(key, condition, x), key);
+            }
+            tree.nearest(condition, x, best).key
         };
-        Some((index.keys.transpose().as_slice().to_vec(), index.width))
+        // A closed loop's few rows (a plan's batch, at each of its evaluations) cost less than
+        // waking the pool: on two threads, splitting ten rows made a Push-T evaluation 1.6×
+        // slower than one thread.
+        let rows = points.len() / self.dim;
+        let keys: Vec<usize> = if rayon::current_num_threads() == 1 || rows < PARALLEL_ROWS {
+            points.chunks(self.dim).enumerate().map(nearest).collect()
+        } else {
+            points.par_chunks(self.dim).enumerate().map(nearest).collect()
+        };
+        // Only a state with a NaN coordinate compares with no key at all.
+        if keys.contains(&usize::MAX) {
+            return Err(GeometryError::NonFinite { what: "query points" });
+        }
+        Ok(keys)
+    }
+
+    /// The keys a distance selector compares queries against, `N` rows of `width` (row-major),
+    /// for callers that run the nearest-key search elsewhere (the trainer does it on a GPU);
+    /// `None` for [`Selector::MinResidual`], which is not a nearest-key search.
+    pub fn selection_keys(&self, selector: Selector) -> Option<(Vec<f64>, usize)> {
+        match selector {
+            Selector::NearestAnchor => Some((self.anchors.clone(), self.dim)),
+            Selector::Joint => Some((self.joint_keys(), self.dim + self.cond_dim)),
+            Selector::MinResidual => None,
+        }
     }
 
     /// Query keys matching [`AffineProxyAtlas::selection_keys`]: the points, or for

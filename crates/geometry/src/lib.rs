@@ -9,6 +9,7 @@ mod ellipse;
 mod error;
 mod frames;
 mod plan;
+mod search;
 pub mod so3;
 
 pub use atlas::{AffineProxyAtlas, AtlasConfig, ProxyGeometry, RankRule, RankStatistics, Selector};

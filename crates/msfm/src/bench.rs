@@ -153,9 +153,10 @@ fn atlas_benchmark() -> Result<serde_json::Value> {
     }))
 }
 
-/// The MSFM field's geometry under the joint selector for 256 rows, once per evaluation as
-/// before plans (every call a full search) and within a plan ([`Geometry::plan`]: the condition
-/// term once, then pruned searches), at states on the data and at Gaussian noise (`t = 0`).
+/// The MSFM field's geometry under the joint selector for 256 rows, once per evaluation with
+/// no state (every call a fresh search) and within a plan ([`Geometry::plan`]: each row's
+/// search starts from its previous argmin), at states on the data and at Gaussian noise
+/// (`t = 0`).
 fn joint_velocity_in_a_plan(atlas: AffineProxyAtlas, near: &[f64], conditions: &[f64]) -> Result<serde_json::Value> {
     let geometry = ProxyGeometry { atlas: std::sync::Arc::new(atlas), selector: Selector::Joint };
     let mut rng = ChaCha8Rng::seed_from_u64(0);

@@ -1,0 +1,485 @@
+//! The exact nearest-key search of the distance selectors.
+//!
+//! The joint selector picks the anchor minimizing `D_i = ‖c − c_i‖² + w‖x − x_i*‖²`, the
+//! nearest-anchor selector the one minimizing `‖x − x_i*‖²`. Both run at every `x_t` of every
+//! training batch and at every field evaluation of a plan, against every key of the training
+//! set. Each key gets a short feature vector `f_i = [c_i, √w p_i, √w ρ_i]` (the condition, and
+//! the anchor in the [`ActionSketch`] frame) with `‖f(c, x) − f_i‖² ≤ D_i`, and the keys are
+//! grouped into the leaves of a k-d tree over the features. A search bounds every leaf's box,
+//! scans only the leaves whose bound does not exceed the best `D` found, and in them measures
+//! only the keys whose own feature bound survives. The answer is the exact argmin of `D`
+//! (ties to the lowest index), the one a scan of every key returns.
+//!
+//! Why it prunes: near the data the query's leaf holds the winner and its `D` is small. Far
+//! from it (Gaussian `x₀`) the state's component outside the anchors' principal directions
+//! dominates `‖x − x_i*‖²` alike for every key, and `ρ(x)` carries it into every bound; what
+//! is left to decide is mostly the condition term, which the leaves split well. On the Push-T
+//! training set a query measures about 30 of 19,232 keys.
+
+use nalgebra::DMatrix;
+
+use crate::atlas::leading_directions;
+
+/// Keys per leaf: a leaf's feature bounds are a few vector operations per feature, and a
+/// training set of 20,000 keys has a few hundred leaves to bound per search.
+const LEAF_KEYS: usize = 32;
+const _: () = assert!(LEAF_KEYS <= 64, "a leaf's survivors are a 64-bit mask");
+
+/// Principal directions of the anchors kept by the sketch (fewer when `n` is smaller).
+const SKETCH_RANK: usize = 8;
+
+/// Relative slack of every bound, far above its rounding error in f64 (about 1e-15) and far
+/// below any distance gap that decides a proxy.
+const BOUND_MARGIN: f64 = 1e-9;
+
+/// The f32 features' further slack, per unit of `1 + ‖f(c, x)‖² + D`: a feature rounds by a
+/// relative 6e-8, which moves the squared distance of a key within `D` of the query by at
+/// most about `1e-7 (‖f‖² + D)`.
+const F32_SLACK: f64 = 1e-5;
+
+/// The anchors in the frame of their leading principal directions `U` (`n × r`, orthonormal):
+/// `p_i = Uᵀ(x_i* − μ)` and the length `ρ_i = ‖(I − UUᵀ)(x_i* − μ)‖` of the rest. Since
+/// `‖x − x_i*‖² = ‖p(x) − p_i‖² + ‖r(x) − r_i‖² ≥ ‖p(x) − p_i‖² + (ρ(x) − ρ_i)²`, `r + 1` numbers
+/// per key bound the distance from below; far from the data, where the state's own component
+/// outside the anchors' span dominates, the bound is nearly tight.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct ActionSketch {
+    mean: Vec<f64>,
+    /// `r` rows of `n`: the principal directions.
+    directions: Vec<f64>,
+}
+
+impl ActionSketch {
+    /// The sketch of `anchors` (`N` rows of `dim`).
+    pub(crate) fn new(anchors: &[f64], dim: usize) -> Self {
+        let count = anchors.len() / dim.max(1);
+        if count == 0 {
+            return Self::default();
+        }
+        let mut mean = vec![0.0; dim];
+        for a in anchors.chunks(dim) {
+            mean.iter_mut().zip(a).for_each(|(m, v)| *m += v / count as f64);
+        }
+        let centred = DMatrix::from_fn(dim, count, |r, c| anchors[c * dim + r] - mean[r]);
+        let (_, mut directions) = leading_directions(&centred);
+        directions.truncate(SKETCH_RANK.min(dim) * dim);
+        Self { mean, directions }
+    }
+
+    /// `r + 1`, the numbers [`ActionSketch::project`] gives per state.
+    fn width(&self) -> usize {
+        self.directions.len() / self.mean.len().max(1) + 1
+    }
+
+    /// `[s p(x), s ρ(x)]` appended to `out`; the rest is formed as a vector, not as
+    /// `‖x − μ‖² − ‖p‖²`, which would lose its digits to cancellation when `ρ` is small.
+    #[inline(always)]
+    fn project(&self, x: &[f64], scale: f64, out: &mut Vec<f64>) {
+        let mut rest: Vec<f64> = x.iter().zip(&self.mean).map(|(v, m)| v - m).collect();
+        let centred = rest.clone();
+        for u in self.directions.chunks(self.mean.len()) {
+            let p: f64 = u.iter().zip(&centred).map(|(a, b)| a * b).sum();
+            rest.iter_mut().zip(u).for_each(|(r, u)| *r -= p * u);
+            out.push(scale * p);
+        }
+        out.push(scale * rest.iter().map(|v| v * v).sum::<f64>().sqrt());
+    }
+}
+
+/// What a selector ranks keys by: the joint distance, or (with no condition term and weight 1)
+/// the distance to the anchor.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct KeyDistance<'a> {
+    /// `N` rows of the condition width (empty for the action distance).
+    pub conditions: &'a [f64],
+    pub cond_dim: usize,
+    /// `N` rows of `n`.
+    pub anchors: &'a [f64],
+    pub dim: usize,
+    /// `w`.
+    pub weight: f64,
+}
+
+impl KeyDistance<'_> {
+    fn len(&self) -> usize {
+        self.anchors.len() / self.dim
+    }
+
+    /// `D_i` of key `i` for the query `(c, x)`; every search and every test ranks by this one
+    /// expression, so all agree to the bit.
+    pub(crate) fn of_key(&self, i: usize, condition: &[f64], x: &[f64]) -> f64 {
+        let (c, n) = (self.cond_dim, self.dim);
+        joint_distance(condition, &self.conditions[i * c..(i + 1) * c], x, &self.anchors[i * n..(i + 1) * n], self.weight)
+    }
+}
+
+/// `‖c − c_i‖² + w‖x − x_i*‖²`.
+#[inline(always)]
+fn joint_distance(condition: &[f64], key_condition: &[f64], x: &[f64], anchor: &[f64], weight: f64) -> f64 {
+    squared_distance(condition, key_condition) + weight * squared_distance(x, anchor)
+}
+
+/// The keys in leaves of a k-d tree over their lower-bounding features (see the module's
+/// doc), stored flat: a search bounds every leaf's box in one vectorised pass, then scans the
+/// leaves whose bound survives in tree order (neighbours in memory are neighbours in feature
+/// space). On Push-T a tree walk visited fewer keys and took longer than these few hundred
+/// branch-free bounds, and sorting the open leaves by bound saved no time.
+///
+/// Features and boxes are f32: the bounds only filter, so half the bytes and twice the lanes
+/// cost nothing but a wider margin ([`F32_SLACK`]); every distance that decides is f64, from
+/// a copy of the key kept in its leaf so that a scan reads one stretch of memory.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct KeyTree {
+    sketch: ActionSketch,
+    /// `√w`, the scale of the action features.
+    scale: f64,
+    /// Feature width: the condition width plus the sketch's `r + 1`.
+    width: usize,
+    leaves: usize,
+    /// Leaf boxes, feature-major: `lows[d · leaves + l]`.
+    lows: Vec<f32>,
+    highs: Vec<f32>,
+    /// Features by leaf and feature: `features[(l · width + d) · LEAF_KEYS + k]`; padding slots
+    /// hold infinity.
+    features: Vec<f32>,
+    /// The key of slot `l · LEAF_KEYS + k` (`u32::MAX` for padding).
+    keys: Vec<u32>,
+    /// `[c_i, x_i*]` of each slot's key (zeros for padding).
+    slot_keys: Vec<f64>,
+    cond_dim: usize,
+    weight: f64,
+}
+
+impl KeyTree {
+    /// The leaves of `distance`'s keys, with the action sketch of its anchors.
+    pub(crate) fn new(distance: KeyDistance<'_>) -> Self {
+        let sketch = ActionSketch::new(distance.anchors, distance.dim);
+        let scale = distance.weight.sqrt();
+        let (c, n) = (distance.cond_dim, distance.dim);
+        let width = c + sketch.width();
+        let count = distance.len();
+        let mut features = Vec::with_capacity(count * width);
+        for i in 0..count {
+            features.extend_from_slice(&distance.conditions[i * c..(i + 1) * c]);
+            sketch.project(&distance.anchors[i * n..(i + 1) * n], scale, &mut features);
+        }
+        let mut order: Vec<u32> = (0..count as u32).collect();
+        split(&mut order, &features, width);
+        let leaves = count.div_ceil(LEAF_KEYS);
+        let mut tree = Self {
+            sketch,
+            scale,
+            width,
+            leaves,
+            lows: vec![f32::INFINITY; width * leaves],
+            highs: vec![f32::NEG_INFINITY; width * leaves],
+            features: vec![f32::INFINITY; leaves * width * LEAF_KEYS],
+            keys: vec![u32::MAX; leaves * LEAF_KEYS],
+            slot_keys: vec![0.0; leaves * LEAF_KEYS * (c + n)],
+            cond_dim: c,
+            weight: distance.weight,
+        };
+        for (slot, &key) in order.iter().enumerate() {
+            let (leaf, k, i) = (slot / LEAF_KEYS, slot % LEAF_KEYS, key as usize);
+            tree.keys[slot] = key;
+            let copy = &mut tree.slot_keys[slot * (c + n)..(slot + 1) * (c + n)];
+            copy[..c].copy_from_slice(&distance.conditions[i * c..(i + 1) * c]);
+            copy[c..].copy_from_slice(&distance.anchors[i * n..(i + 1) * n]);
+            for d in 0..width {
+                let v = features[i * width + d] as f32;
+                tree.features[(leaf * width + d) * LEAF_KEYS + k] = v;
+                tree.lows[d * leaves + leaf] = tree.lows[d * leaves + leaf].min(v);
+                tree.highs[d * leaves + leaf] = tree.highs[d * leaves + leaf].max(v);
+            }
+        }
+        tree
+    }
+
+    /// The query's features `[c, √w p(x), √w ρ(x)]`.
+    #[inline(always)]
+    fn query(&self, condition: &[f64], x: &[f64]) -> Vec<f64> {
+        let mut features = Vec::with_capacity(self.width);
+        features.extend_from_slice(condition);
+        self.sketch.project(x, self.scale, &mut features);
+        features
+    }
+
+    /// The key nearest to `(condition, x)` under the distance the tree was built for, starting
+    /// from `best`: a scan's argmin, lowest index on ties. `Best::NONE` comes back only
+    /// for a query no key compares with (a NaN coordinate).
+    pub(crate) fn nearest(&self, condition: &[f64], x: &[f64], best: Best) -> Best {
+        pulp::Arch::new().dispatch(Nearest { tree: self, condition, x, best })
+    }
+
+    /// [`KeyTree::nearest`], compiled into each vector extension's copy of [`Nearest`].
+    #[inline(always)]
+    fn search(&self, condition: &[f64], x: &[f64], mut best: Best) -> Best {
+        if self.leaves == 0 {
+            return best;
+        }
+        let query = self.query(condition, x);
+        let scale = 1.0 + query.iter().map(|v| v * v).sum::<f64>();
+        let query: Vec<f32> = query.iter().map(|&v| v as f32).collect();
+        let bounds = self.leaf_bounds(&query);
+        let mut first = None;
+        if best.key == usize::MAX {
+            // No start key: the query's own leaf (the least bound) gives a tight first `best`.
+            let own = bounds.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1)).map_or(0, |(leaf, _)| leaf);
+            self.scan_leaf(own, &query, scale, condition, x, &mut best);
+            first = Some(own);
+        }
+        // The leaves the best so far leaves open, as bit masks (one compare per leaf, no
+        // branch), visited in tree order; each is checked again against the best by then.
+        let threshold = best.threshold_f32(scale);
+        for (chunk, bounds) in bounds.chunks(64).enumerate() {
+            let mut open = bounds.iter().enumerate().fold(0u64, |mask, (k, &bound)| mask | (u64::from(bound <= threshold) << k));
+            while open != 0 {
+                let k = open.trailing_zeros() as usize;
+                open &= open - 1;
+                let leaf = chunk * 64 + k;
+                if Some(leaf) != first && bounds[k] <= best.threshold_f32(scale) {
+                    self.scan_leaf(leaf, &query, scale, condition, x, &mut best);
+                }
+            }
+        }
+        best
+    }
+
+    /// `‖f − box‖²` of every leaf's box: no key of a leaf has a smaller feature distance.
+    #[inline(always)]
+    fn leaf_bounds(&self, query: &[f32]) -> Vec<f32> {
+        let mut bounds = vec![0.0f32; self.leaves];
+        for (d, &q) in query.iter().enumerate() {
+            let range = d * self.leaves..(d + 1) * self.leaves;
+            for ((bound, &low), &high) in bounds.iter_mut().zip(&self.lows[range.clone()]).zip(&self.highs[range]) {
+                let gap = (low - q).max(q - high).max(0.0);
+                *bound += gap * gap;
+            }
+        }
+        bounds
+    }
+
+    /// Offers every key of `leaf` whose feature bound does not rule it out.
+    #[inline(always)]
+    fn scan_leaf(&self, leaf: usize, query: &[f32], scale: f64, condition: &[f64], x: &[f64], best: &mut Best) {
+        let mut bounds = [0.0f32; LEAF_KEYS];
+        let block = &self.features[leaf * self.width * LEAF_KEYS..(leaf + 1) * self.width * LEAF_KEYS];
+        for (values, &q) in block.chunks_exact(LEAF_KEYS).zip(query) {
+            let values: &[f32; LEAF_KEYS] = values.try_into().expect("whole leaves");
+            for (bound, &v) in bounds.iter_mut().zip(values) {
+                let d = v - q;
+                *bound += d * d;
+            }
+        }
+        // The keys to measure, as a bit mask, so the loop below runs only over them (a few
+        // per leaf) rather than branching on every slot. The threshold of the leaf's start is
+        // looser than the running one, never tighter.
+        let threshold = best.threshold_f32(scale);
+        let mut survivors = bounds.iter().enumerate().fold(0u64, |mask, (k, &bound)| mask | (u64::from(bound <= threshold) << k));
+        let key_len = self.cond_dim + x.len();
+        while survivors != 0 {
+            let slot = leaf * LEAF_KEYS + survivors.trailing_zeros() as usize;
+            survivors &= survivors - 1;
+            let key = self.keys[slot];
+            if key != u32::MAX {
+                let (c, a) = self.slot_keys[slot * key_len..(slot + 1) * key_len].split_at(self.cond_dim);
+                best.offer(joint_distance(condition, c, x, a, self.weight), key as usize);
+            }
+        }
+    }
+}
+
+/// One search as a [`pulp::WithSimd`] operation: pulp compiles it once per vector extension
+/// and picks the widest at run time, so the bound loops run in AVX2 or AVX-512 lanes where
+/// the CPU has them (a closure would stay compiled for the baseline). The f64 distances that
+/// decide are the same operations in the same order on every extension (no fused
+/// multiply-adds), so every CPU returns the same key.
+struct Nearest<'a> {
+    tree: &'a KeyTree,
+    condition: &'a [f64],
+    x: &'a [f64],
+    best: Best,
+}
+
+impl pulp::WithSimd for Nearest<'_> {
+    type Output = Best;
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) -> Best {
+        self.tree.search(self.condition, self.x, self.best)
+    }
+}
+
+/// Orders `keys` so that every run of [`LEAF_KEYS`] is a leaf of a k-d tree: split at the
+/// median of the widest feature (ties by key, so the order is a pure function of the keys),
+/// with the left part a whole number of leaves.
+fn split(keys: &mut [u32], features: &[f64], width: usize) {
+    if keys.len() <= LEAF_KEYS {
+        return;
+    }
+    let feature = |key: u32, d: usize| features[key as usize * width + d];
+    let spread = |d: usize| {
+        let (low, high) = keys.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &k| (l.min(feature(k, d)), h.max(feature(k, d))));
+        high - low
+    };
+    let widest = (0..width).max_by(|&a, &b| spread(a).total_cmp(&spread(b))).unwrap_or(0);
+    let middle = keys.len().div_ceil(LEAF_KEYS).div_ceil(2) * LEAF_KEYS;
+    keys.select_nth_unstable_by(middle, |&a, &b| feature(a, widest).total_cmp(&feature(b, widest)).then(a.cmp(&b)));
+    let (left, right) = keys.split_at_mut(middle);
+    split(left, features, width);
+    split(right, features, width);
+}
+
+/// The smallest distance seen so far and its key; ties go to the lower index, as in a
+/// brute-force scan.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Best {
+    pub distance: f64,
+    pub key: usize,
+}
+
+impl Best {
+    pub(crate) const NONE: Self = Self { distance: f64::INFINITY, key: usize::MAX };
+
+    pub(crate) fn offer(&mut self, distance: f64, key: usize) {
+        if distance < self.distance || (distance == self.distance && key < self.key) {
+            *self = Self { distance, key };
+        }
+    }
+
+    /// The largest f32 lower bound, computed for a query of `scale = 1 + ‖f‖²`, that leaves a
+    /// key able to beat (or tie) the best; the margins keep every key that rounding could
+    /// misjudge, and the threshold rounds up.
+    fn threshold_f32(&self, scale: f64) -> f32 {
+        let threshold = self.distance + BOUND_MARGIN * (1.0 + self.distance) + F32_SLACK * (scale + self.distance);
+        (threshold as f32).next_up()
+    }
+}
+
+/// `‖a − b‖²`, summed in four interleaved lanes so the compiler can keep them in one vector
+/// register.
+#[inline(always)]
+pub(crate) fn squared_distance(a: &[f64], b: &[f64]) -> f64 {
+    let mut lanes = [0.0f64; 4];
+    let (a4, b4) = (a.chunks_exact(4), b.chunks_exact(4));
+    let tail: f64 = a4.remainder().iter().zip(b4.remainder()).map(|(x, y)| (x - y) * (x - y)).sum();
+    for (x, y) in a4.zip(b4) {
+        for lane in 0..4 {
+            let d = x[lane] - y[lane];
+            lanes[lane] += d * d;
+        }
+    }
+    (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]) + tail
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{RngExt, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// Anchors near a 3-d subspace of `dim`, as demonstrations are, plus a little of every
+    /// direction; conditions on a coarse grid, so that many keys tie in the condition term.
+    fn keys(count: usize, dim: usize, cond_dim: usize, seed: u64) -> (Vec<f64>, Vec<f64>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let basis: Vec<f64> = (0..3 * dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let anchors = (0..count)
+            .flat_map(|_| {
+                let z: [f64; 3] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+                (0..dim).map(|k| (0..3).map(|j| z[j] * basis[j * dim + k]).sum::<f64>() + rng.random_range(-0.05..0.05)).collect::<Vec<_>>()
+            })
+            .collect();
+        let conditions = (0..count * cond_dim).map(|_| f64::from(rng.random_range(0..4u8)) * 0.5).collect();
+        (anchors, conditions)
+    }
+
+    fn brute_force(distance: &KeyDistance<'_>, condition: &[f64], x: &[f64]) -> usize {
+        let d = |i: usize| distance.of_key(i, condition, x);
+        (0..distance.len()).min_by(|&a, &b| d(a).total_cmp(&d(b)).then(a.cmp(&b))).unwrap()
+    }
+
+    #[test]
+    fn the_tree_finds_the_brute_force_argmin_near_and_far_from_the_data() {
+        let (dim, cond_dim) = (9, 3);
+        let (anchors, conditions) = keys(2000, dim, cond_dim, 1);
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        for (cond_dim, conditions, weight) in [(cond_dim, conditions.as_slice(), 0.1), (cond_dim, &conditions, 10.0), (0, &[][..], 1.0)] {
+            let distance = KeyDistance { conditions, cond_dim, anchors: &anchors, dim, weight };
+            let tree = KeyTree::new(distance);
+            for scale in [0.0, 0.01, 0.3, 3.0, 30.0] {
+                for _ in 0..40 {
+                    // Around an anchor, moved by `scale` in every direction.
+                    let i = rng.random_range(0..distance.len());
+                    let x: Vec<f64> = anchors[i * dim..(i + 1) * dim].iter().map(|v| v + scale * rng.random_range(-1.0..1.0)).collect();
+                    let c: Vec<f64> = (0..cond_dim).map(|_| rng.random_range(-0.2..1.7)).collect();
+                    let found = tree.nearest(&c, &x, Best::NONE);
+                    assert_eq!(found.key, brute_force(&distance, &c, &x), "scale {scale}, weight {weight}");
+                    assert_eq!(found.distance, distance.of_key(found.key, &c, &x));
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn ties_go_to_the_lowest_index_and_a_start_key_is_only_a_bound() {
+        let dim = 4;
+        let (mut anchors, conditions) = keys(300, dim, 2, 3);
+        // Keys 250, 17 and 140 are the same point with the same condition.
+        let copy = anchors[250 * dim..251 * dim].to_vec();
+        let mut conditions = conditions;
+        let c = conditions[500..502].to_vec();
+        for i in [17, 140] {
+            anchors[i * dim..(i + 1) * dim].copy_from_slice(&copy);
+            conditions[i * 2..i * 2 + 2].copy_from_slice(&c);
+        }
+        let distance = KeyDistance { conditions: &conditions, cond_dim: 2, anchors: &anchors, dim, weight: 0.5 };
+        let tree = KeyTree::new(distance);
+        assert_eq!(tree.nearest(&c, &copy, Best::NONE).key, 17);
+        // Started from a tied key of higher index, or from a far one, the answer is the same.
+        for start in [250, 140, 3] {
+            let mut best = Best::NONE;
+            best.offer(distance.of_key(start, &c, &copy), start);
+            assert_eq!(tree.nearest(&c, &copy, best).key, 17);
+        }
+        let nan = vec![f64::NAN; dim];
+        assert_eq!(tree.nearest(&c, &nan, Best::NONE).key, usize::MAX);
+    }
+
+    #[test]
+    fn the_features_bound_every_distance_from_below_and_are_tight_far_away() {
+        let (dim, cond_dim) = (9, 2);
+        let (anchors, conditions) = keys(400, dim, cond_dim, 11);
+        let distance = KeyDistance { conditions: &conditions, cond_dim, anchors: &anchors, dim, weight: 0.3 };
+        let tree = KeyTree::new(distance);
+        let mut rng = ChaCha8Rng::seed_from_u64(12);
+        for scale in [0.5, 10.0] {
+            let x: Vec<f64> = (0..dim).map(|_| rng.random_range(-scale..scale)).collect();
+            let c = [0.25, 1.0];
+            let query: Vec<f32> = tree.query(&c, &x).iter().map(|&v| v as f32).collect();
+            for (slot, &key) in tree.keys.iter().enumerate().filter(|&(_, &key)| key != u32::MAX) {
+                let bound = f64::from(squared_distance_f32(&query, &slot_features(&tree, slot)));
+                let exact = distance.of_key(key as usize, &c, &x);
+                assert!(bound <= exact * (1.0 + 1e-6) + 1e-6, "{bound} > {exact}");
+                if scale > 1.0 {
+                    assert!(bound >= 0.9 * exact, "far away the bound is nearly the distance: {bound} against {exact}");
+                }
+            }
+        }
+        // Every leaf's box holds its keys' features, and every key is in one leaf.
+        for (slot, &key) in tree.keys.iter().enumerate().filter(|&(_, &key)| key != u32::MAX) {
+            assert_eq!(tree.leaf_bounds(&slot_features(&tree, slot))[slot / LEAF_KEYS], 0.0, "key {key}");
+        }
+        let mut keys: Vec<u32> = tree.keys.iter().copied().filter(|&k| k != u32::MAX).collect();
+        keys.sort_unstable();
+        assert_eq!(keys, (0..400).collect::<Vec<u32>>());
+    }
+
+    fn squared_distance_f32(a: &[f32], b: &[f32]) -> f32 {
+        a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
+    }
+
+    fn slot_features(tree: &KeyTree, slot: usize) -> Vec<f32> {
+        let (leaf, k) = (slot / LEAF_KEYS, slot % LEAF_KEYS);
+        (0..tree.width).map(|d| tree.features[(leaf * tree.width + d) * LEAF_KEYS + k]).collect()
+    }
+}
