@@ -384,34 +384,12 @@ impl AffineProxyAtlas {
     /// `points` holds `B` rows of `n`; `conditions` `B` rows of the condition width, required by
     /// [`Selector::Joint`] and ignored otherwise.
     pub fn select(&self, points: &[f64], conditions: Option<&[f64]>, selector: Selector) -> Result<Vec<usize>, GeometryError> {
-        self.select_from(points, conditions, selector, None)
-    }
-
-    /// [`AffineProxyAtlas::select`] with a key for each row to start its search from (a
-    /// training row's own anchor): a distance selector's first bound is that key's distance,
-    /// so a start near the answer saves work; the answer is the exact argmin whatever the start.
-    pub fn select_from(
-        &self,
-        points: &[f64],
-        conditions: Option<&[f64]>,
-        selector: Selector,
-        starts: Option<&[usize]>,
-    ) -> Result<Vec<usize>, GeometryError> {
         if !points.len().is_multiple_of(self.dim) {
             return Err(GeometryError::Shape { what: "query points", expected: self.dim, got: points.len() });
         }
         let batch = points.len() / self.dim;
-        if let Some(starts) = starts {
-            if starts.len() != batch {
-                return Err(GeometryError::Shape { what: "start keys", expected: batch, got: starts.len() });
-            }
-            if let Some(&key) = starts.iter().find(|&&key| key >= self.len()) {
-                return Err(GeometryError::Shape { what: "start key", expected: self.len(), got: key });
-            }
-        }
-        let start = |b: usize| starts.map(|s| s[b]);
         match selector {
-            Selector::NearestAnchor => self.nearest_keys(selector, points, &[], &start),
+            Selector::NearestAnchor => self.nearest_keys(selector, points, &[], &|_| None),
             Selector::Joint => {
                 let conditions = match conditions {
                     Some(c) if c.len() == batch * self.cond_dim => c,
@@ -423,7 +401,7 @@ impl AffineProxyAtlas {
                         });
                     }
                 };
-                self.nearest_keys(selector, points, conditions, &start)
+                self.nearest_keys(selector, points, conditions, &|_| None)
             }
             Selector::MinResidual => Ok(self.argmin_residual(points)),
         }

@@ -11,6 +11,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use msfm_data::TargetSet;
 use msfm_flow::tensor::{matrix, projectors};
 use msfm_flow::{LossWeights, PathGeometry, TrainingPath, flow_matching_loss, normal_residual, parallel_loss, rotation_parallel_loss};
+use msfm_geometry::Geometry;
 use rand::seq::SliceRandom;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -130,13 +131,7 @@ fn draw_batch(
                     let active = search.select(proxies, &path.xt, &conditions, device)?;
                     proxies.frames_at(&path.xt, &active)
                 }
-                None => {
-                    // A training row's target is an anchor of the atlas (built from the training
-                    // rows in order), and its distance a close first bound on the search.
-                    let own = std::ptr::eq(source, exp.training()).then_some(index.as_slice());
-                    let c = (source.cond_dim > 0).then_some(conditions.as_slice());
-                    proxies.frames_at(&path.xt, &proxies.atlas.select_from(&path.xt, c, proxies.selector, own)?)
-                }
+                None => proxies.frames(&path.xt, (source.cond_dim > 0).then_some(conditions.as_slice()))?,
             };
             let normal = normal_residual(&frames.normal_mismatch(&path.ut, &alpha), n, &weights);
             (Tangent::Dense(frames.projectors), normal)
