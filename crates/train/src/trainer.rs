@@ -145,6 +145,24 @@ fn draw_batch(
     Ok(Batch { rows, xt: path.xt, t, ut: path.ut, conditions, tangent, weights, normal })
 }
 
+/// The training batch of `step`: its rows under the batch order, and its draws from `rng`.
+fn draw_step_batch(
+    exp: &Experiment,
+    selection: Option<&(TrainingSearch, Device)>,
+    indices: &mut BatchIndices,
+    step: usize,
+    rng: &mut ChaCha8Rng,
+) -> Result<Batch, TrainError> {
+    draw_batch(exp, selection, exp.training(), indices.rows_at(step), rng, |r| indices.at(step, r))
+}
+
+/// A step's batch drawn during the step before it, with the RNG as it is after the draw.
+struct Prefetched {
+    step: usize,
+    batch: Result<Batch, TrainError>,
+    rng: ChaCha8Rng,
+}
+
 /// Rows of one training step under the config's batch order.
 struct BatchIndices {
     order: BatchOrder,
@@ -284,6 +302,7 @@ pub struct Trainer {
     validation: Batch,
     score_set: Option<ScoreSet>,
     indices: BatchIndices,
+    prefetched: Option<Prefetched>,
     bundle: BundleFiles,
     window: Window,
     summary: String,
@@ -408,6 +427,7 @@ impl Trainer {
             validation,
             score_set,
             indices,
+            prefetched: None,
             bundle,
             window: Window::default(),
             summary: String::new(),
@@ -435,9 +455,13 @@ impl Trainer {
         let exp = &self.exp;
         let train_cfg = &exp.config.train;
         let step = self.state.step;
-        let indices = &mut self.indices;
-        let batch =
-            draw_batch(exp, self.selection.as_ref(), exp.training(), indices.rows_at(step), &mut self.rng, |r| indices.at(step, r))?;
+        let batch = match self.prefetched.take() {
+            Some(next) if next.step == step => {
+                self.rng = next.rng;
+                next.batch?
+            }
+            _ => draw_step_batch(exp, self.selection.as_ref(), &mut self.indices, step, &mut self.rng)?,
+        };
         // The weights are taken for the update and put back on every path out, failures included.
         let model = self.model.take().expect("the weights are back after every update");
         let autodiff = &self.autodiff;
@@ -452,14 +476,36 @@ impl Trainer {
             Some(w) => w + loss,
             None => loss,
         });
-        if train_cfg.grad_clip > 0.0 {
-            self.window.grad += clip_global_norm(&model, &mut grads, train_cfg.grad_clip);
-        }
         let lr = learning_rate(train_cfg, exp.config.optimizer.lr, step);
-        let model = self.optim.step(lr, model, grads);
-        if let Some(e) = self.ema.take() {
-            self.ema = Some(update_ema(e, &model, train_cfg.ema_decay, step));
-        }
+        let (window, optim, ema) = (&mut self.window, &mut self.optim, &mut self.ema);
+        let update = || {
+            if train_cfg.grad_clip > 0.0 {
+                window.grad += clip_global_norm(&model, &mut grads, train_cfg.grad_clip);
+            }
+            let model = optim.step(lr, model, grads);
+            if let Some(e) = ema.take() {
+                *ema = Some(update_ema(e, &model, train_cfg.ema_decay, step));
+            }
+            model
+        };
+        // The next batch does not depend on the weights: drawn while the optimizer updates
+        // them, its geometry (MSFM's proxy search) takes a core the serial update leaves idle.
+        // It is drawn from a copy of the RNG, so a checkpoint written at this step holds the
+        // position before it, and a resumed run draws the same batch again. A GPU search
+        // stays on the calling thread.
+        let (model, prefetched) = if step + 1 < train_cfg.steps && self.selection.is_none() {
+            let (rng, indices) = (&self.rng, &mut self.indices);
+            let next = || {
+                let mut rng = rng.clone();
+                let batch = draw_step_batch(exp, None, indices, step + 1, &mut rng);
+                Prefetched { step: step + 1, batch, rng }
+            };
+            let (model, next) = rayon::join(update, next);
+            (model, Some(next))
+        } else {
+            (update(), None)
+        };
+        self.prefetched = prefetched;
         self.model = Some(model);
         self.state.step += 1;
         self.window.normal += batch.normal;
