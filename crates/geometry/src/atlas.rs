@@ -379,6 +379,22 @@ impl AffineProxyAtlas {
         out
     }
 
+    /// `v = c·P_i w − a·r_i(x)` (eq. proxy_vector_field) appended to `out`, as
+    /// `−a(x − x_i*) + T_iT_iᵀ(c w + a(x − x_i*))` through the `r_i` rows of the basis `T_i`:
+    /// `r_i n` values read and `2 r_i n` multiply-adds per row, against the dense projector's `n²`
+    /// (Push-T's proxies have rank 3.25 on average in `R^16`).
+    pub(crate) fn proxy_velocity(&self, i: usize, x: &[f64], w: &[f64], c: f64, a: f64, out: &mut Vec<f64>) {
+        let start = out.len();
+        let diff = x.iter().zip(self.anchor(i)).map(|(v, anchor)| v - anchor);
+        let combined: Vec<f64> = diff.clone().zip(w).map(|(d, w)| c * w + a * d).collect();
+        out.extend(diff.map(|d| -a * d));
+        let row = &mut out[start..];
+        for direction in self.basis(i).chunks(self.dim) {
+            let coeff: f64 = direction.iter().zip(&combined).map(|(t, v)| t * v).sum();
+            row.iter_mut().zip(direction).for_each(|(o, t)| *o += coeff * t);
+        }
+    }
+
     /// Active proxy for each query row.
     ///
     /// `points` holds `B` rows of `n`; `conditions` `B` rows of the condition width, required by
@@ -610,6 +626,20 @@ pub struct ProxyGeometry {
 }
 
 impl ProxyGeometry {
+    /// The field `v = c·P w − a·r` of `points` (rows of `n`, `w` alike) under the proxies
+    /// `indices`, without forming their projectors ([`AffineProxyAtlas::proxy_velocity`]).
+    pub(crate) fn velocity_at(&self, points: &[f64], indices: &[usize], w: &[f64], c: f64, a: f64) -> Result<Vec<f64>, GeometryError> {
+        let n = self.atlas.dim();
+        if w.len() != points.len() || points.len() != indices.len() * n {
+            return Err(GeometryError::Shape { what: "w", expected: indices.len() * n, got: w.len() });
+        }
+        let mut v = Vec::with_capacity(w.len());
+        for ((x, wr), &i) in points.chunks(n).zip(w.chunks(n)).zip(indices) {
+            self.atlas.proxy_velocity(i, x, wr, c, a, &mut v);
+        }
+        Ok(v)
+    }
+
     /// The frames of `points` (rows of `n`) under the proxies `indices`, however they were
     /// selected.
     pub fn frames_at(&self, points: &[f64], indices: &[usize]) -> Frames {
@@ -630,6 +660,11 @@ impl Geometry for ProxyGeometry {
     fn frames(&self, points: &[f64], conditions: Option<&[f64]>) -> Result<Frames, GeometryError> {
         let indices = self.atlas.select(points, conditions, self.selector)?;
         Ok(self.frames_at(points, &indices))
+    }
+
+    fn velocity(&self, points: &[f64], conditions: Option<&[f64]>, w: &[f64], c: f64, a: f64) -> Result<Vec<f64>, GeometryError> {
+        let indices = self.atlas.select(points, conditions, self.selector)?;
+        self.velocity_at(points, &indices, w, c, a)
     }
 
     fn plan(&self, conditions: Option<Vec<f64>>) -> Result<Box<dyn PlanGeometry + '_>, GeometryError> {
@@ -700,6 +735,30 @@ mod tests {
             let r = atlas.residual(i, &x);
             assert!((r[4] - 0.3).abs() < 1e-9 && r[..4].iter().all(|v| v.abs() < 1e-9));
         }
+    }
+
+    #[test]
+    fn the_field_through_the_basis_is_the_dense_projectors_field() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        // Curved data, so that the energy rule keeps ranks that differ between anchors.
+        let points: Vec<f64> = (0..150)
+            .flat_map(|_| {
+                let (u, v): (f64, f64) = (rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+                [u, v, u * u - v, u * v, 0.3 * v * v + rng.random_range(-0.02..0.02)]
+            })
+            .collect();
+        let atlas = AffineProxyAtlas::build(points, 5, None, &config(RankRule::Energy(0.9))).unwrap();
+        assert!(atlas.rank_statistics().min < atlas.rank_statistics().max, "{:?}", atlas.rank_statistics());
+        let geometry = ProxyGeometry { atlas: std::sync::Arc::new(atlas), selector: Selector::NearestAnchor };
+        let x: Vec<f64> = (0..40 * 5).map(|_| rng.random_range(-2.0..2.0)).collect();
+        let w: Vec<f64> = (0..40 * 5).map(|_| rng.random_range(-3.0..3.0)).collect();
+        let dense = geometry.frames(&x, None).unwrap().velocity(&w, 0.7, 2.5);
+        let factored = geometry.velocity(&x, None, &w, 0.7, 2.5).unwrap();
+        for (a, b) in dense.iter().zip(&factored) {
+            assert!((a - b).abs() < 1e-12 * (1.0 + a.abs()), "{a} against {b}");
+        }
+        assert_eq!(dense.len(), factored.len());
+        assert!(geometry.velocity(&x, None, &w[..195], 0.7, 2.5).unwrap_err().to_string().contains('w'));
     }
 
     #[test]

@@ -50,7 +50,7 @@ impl<'a> JointPlan<'a> {
 impl PlanGeometry for JointPlan<'_> {
     fn velocity(&self, points: &[f64], w: &[f64], c: f64, a: f64) -> Result<Vec<f64>, GeometryError> {
         let active = self.select(points)?;
-        Ok(self.geometry.frames_at(points, &active).velocity(w, c, a))
+        self.geometry.velocity_at(points, &active, w, c, a)
     }
 }
 

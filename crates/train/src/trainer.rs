@@ -492,8 +492,9 @@ impl Trainer {
         // them, its geometry (MSFM's proxy search) takes a core the serial update leaves idle.
         // It is drawn from a copy of the RNG, so a checkpoint written at this step holds the
         // position before it, and a resumed run draws the same batch again. A GPU search
-        // stays on the calling thread.
-        let (model, prefetched) = if step + 1 < train_cfg.steps && self.selection.is_none() {
+        // stays on the calling thread, and a one-thread pool has no idle core to lend.
+        let overlap = self.selection.is_none() && rayon::current_num_threads() > 1;
+        let (model, prefetched) = if step + 1 < train_cfg.steps && overlap {
             let (rng, indices) = (&self.rng, &mut self.indices);
             let next = || {
                 let mut rng = rng.clone();

@@ -75,6 +75,27 @@ fn pusht(track_score: bool) -> ExperimentConfig {
     ExperimentConfig::load(&path, &overrides).unwrap()
 }
 
+#[test]
+fn a_batch_drawn_beside_the_update_is_the_batch_drawn_after_it() {
+    // On two threads each batch (with its proxy search) is drawn while the optimizer updates
+    // the weights; on one thread, after the update. The runs must not differ in any digit.
+    let dir = tempfile::tempdir().unwrap();
+    let device = device();
+    let run = |threads: usize, name: &str| {
+        let path = dir.path().join(name);
+        if threads == 2 {
+            std::fs::create_dir_all(&path).unwrap();
+            std::fs::copy(dir.path().join("one").join(ATLAS_CACHE), path.join(ATLAS_CACHE)).unwrap();
+        }
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| train(&pusht(false), &path, &device, false, None, &mut Quiet)).unwrap();
+        metrics(&path)
+    };
+    let one = run(1, "one");
+    assert_eq!(one.len(), 12);
+    assert_eq!(one, run(2, "two"));
+}
+
 fn manifest_step(run: &Path, which: Which) -> usize {
     let text = std::fs::read_to_string(existing_dir(run, which).join(MANIFEST_FILE)).unwrap();
     serde_json::from_str::<Manifest>(&text).unwrap().step
