@@ -223,6 +223,9 @@ impl VelocityNet {
 }
 
 /// How a [`Planner`] evaluates the network.
+// One per plan, so its size does not matter; which variant is the larger depends on the
+// backends compiled in (the host plan without wgpu, Burn's tensors with it).
+#[allow(clippy::large_enum_variant)]
 enum Engine {
     /// Burn's pass with the condition encoded once (and the U-Net's kernels prepared).
     Burn { kernels: Option<InferenceKernels>, cond: Option<Tensor<2>> },
