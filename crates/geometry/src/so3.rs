@@ -93,14 +93,19 @@ pub fn expmap(r: &Mat3, u: &Mat3) -> Mat3 {
 /// taken with its largest component positive, so the result is deterministic.
 pub fn log_rotation(r: &Mat3) -> Mat3 {
     let cos_theta = ((r.trace() - 1.0) * 0.5).clamp(-1.0, 1.0);
-    let theta = cos_theta.acos();
     let skew_part = vee(r); // = sin θ · axis
+    // θ by atan2 of both parts, and sin θ as the skew part's own length: acos of the trace
+    // loses digits near π (d acos/dx = 1/sin θ), and θ / sin(θ) of it was off by a relative
+    // 1e-10 at 1.3 mrad short of π, where exp(log R) then missed R by 1.1e-9 (a case the
+    // property test below found).
+    let sin_theta = skew_part.norm();
+    let theta = sin_theta.atan2(cos_theta);
     if theta < SMALL_ANGLE {
         // log R ≈ skew(R) (1 + θ²/6)
         return hat(&(skew_part * (1.0 + theta * theta / 6.0)));
     }
     if std::f64::consts::PI - theta > NEAR_PI {
-        return hat(&(skew_part * (theta / theta.sin())));
+        return hat(&(skew_part * (theta / sin_theta)));
     }
     // Near π, sin θ is tiny: read the axis from (R + Rᵀ)/2 = cos θ I + (1 − cos θ) n nᵀ.
     let nn = (sym(r) - Mat3::identity() * cos_theta) / (1.0 - cos_theta);
