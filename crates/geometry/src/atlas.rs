@@ -115,7 +115,7 @@ impl KeyIndex {
 const CACHE_MAGIC: &[u8; 8] = b"MSFMATL1";
 
 /// Fewest rows a search splits across the pool.
-const PARALLEL_ROWS: usize = 64;
+pub(crate) const PARALLEL_ROWS: usize = 64;
 
 /// Query rows handled per distance block; bounds memory at `CHUNK × N` doubles.
 const CHUNK: usize = 256;
@@ -459,6 +459,19 @@ impl AffineProxyAtlas {
             return Err(GeometryError::NonFinite { what: "query points" });
         }
         Ok(keys)
+    }
+
+    /// The joint selector's nearest key to `(condition, x)`, the search started from `start`,
+    /// with a lower bound on every other key's distance ([`KeyTree::nearest_with_others`]);
+    /// `usize::MAX` for a state no key compares with (a NaN coordinate).
+    pub(crate) fn joint_nearest_with_others(&self, condition: &[f64], x: &[f64], start: Option<usize>) -> (usize, f64) {
+        let distance = self.key_distance(Selector::Joint);
+        let mut best = Best::NONE;
+        if let Some(key) = start {
+            best.offer(distance.of_key(key, condition, x), key);
+        }
+        let (best, others) = self.joint_tree.nearest_with_others(condition, x, best);
+        (best.key, others)
     }
 
     /// The keys a distance selector compares queries against, `N` rows of `width` (row-major),

@@ -1,21 +1,42 @@
 //! The joint selector within one plan: every field evaluation of a plan asks for the anchor
 //! minimizing `D_i = ‖c − c_i‖² + w‖x − x_i*‖²` with the same observed condition `c` and a state
-//! `x` that moves a little between evaluations. Each row's search starts from its previous
-//! argmin, whose `D` at the new state is nearly the answer and so prunes the tree's boxes
-//! from the first one on; the result is still the exact argmin.
+//! `x` that moves a little between evaluations.
+//!
+//! `√D_i` is the Euclidean distance from `[c, √w x]` to the key `[c_i, √w x_i*]`, so with `c`
+//! fixed it moves by at most `√w‖x' − x‖` when the state moves from `x` to `x'`. Each row keeps
+//! its last search's answer `i*` at `x` and a lower bound `ρ` on `√D_j(x)` of every other key;
+//! at `x'` every other key has `√D_j(x') ≥ ρ − √w‖x' − x‖`, so when `√D_{i*}(x')` is below
+//! that, `i*` is still the strict argmin and the row needs no search. Otherwise the row is
+//! searched again, starting from `i*`. Either way the result is the exact argmin.
 
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
 
-use crate::atlas::{ProxyGeometry, Selector};
+use rayon::prelude::*;
+
+use crate::atlas::{PARALLEL_ROWS, ProxyGeometry, Selector};
 use crate::error::GeometryError;
 use crate::frames::PlanGeometry;
+use crate::search::squared_distance;
+
+/// Relative slack of a certificate's comparison, far above the rounding of its square roots
+/// and sums.
+const CERTIFICATE_MARGIN: f64 = 1e-9;
 
 /// [`ProxyGeometry`] under the joint selector with each row's condition fixed for a plan.
 pub(crate) struct JointPlan<'a> {
     geometry: &'a ProxyGeometry,
     conditions: Vec<f64>,
-    /// Each row's argmin at the previous evaluation (`usize::MAX` before the first).
-    previous: Vec<AtomicUsize>,
+    /// Each row's last search (`None` before the first).
+    rows: Mutex<Vec<Option<Certificate>>>,
+}
+
+/// A row's last search: the answer `key` at `x`, and `radius`, a lower bound on `√D` of every
+/// other key at `x`.
+#[derive(Clone, Debug)]
+struct Certificate {
+    key: usize,
+    x: Vec<f64>,
+    radius: f64,
 }
 
 impl<'a> JointPlan<'a> {
@@ -25,23 +46,41 @@ impl<'a> JointPlan<'a> {
         if width == 0 || !conditions.len().is_multiple_of(width) {
             return Err(GeometryError::Shape { what: "query conditions", expected: width, got: conditions.len() });
         }
-        let previous = (0..conditions.len() / width).map(|_| AtomicUsize::new(usize::MAX)).collect();
-        Ok(Self { geometry, conditions: conditions.to_vec(), previous })
+        let rows = Mutex::new(vec![None; conditions.len() / width]);
+        Ok(Self { geometry, conditions: conditions.to_vec(), rows })
     }
 
     /// The active proxy of each row of `points`.
     pub(crate) fn select(&self, points: &[f64]) -> Result<Vec<usize>, GeometryError> {
-        let n = self.geometry.atlas.dim();
-        if points.len() != self.previous.len() * n {
-            return Err(GeometryError::Shape { what: "query points", expected: self.previous.len() * n, got: points.len() });
+        let atlas = &self.geometry.atlas;
+        let (n, c) = (atlas.dim(), atlas.cond_dim());
+        let mut rows = self.rows.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        if points.len() != rows.len() * n {
+            return Err(GeometryError::Shape { what: "query points", expected: rows.len() * n, got: points.len() });
         }
-        let start = |b: usize| Some(self.previous[b].load(Ordering::Relaxed)).filter(|&key| key != usize::MAX);
-        let active = self.geometry.atlas.nearest_keys(Selector::Joint, points, &self.conditions, &start).map_err(|e| match e {
-            GeometryError::NonFinite { .. } => GeometryError::NonFinite { what: "plan states" },
-            other => other,
-        })?;
-        for (slot, &key) in self.previous.iter().zip(&active) {
-            slot.store(key, Ordering::Relaxed);
+        let distance = atlas.key_distance(Selector::Joint);
+        let scale = distance.weight.sqrt();
+        let select = |(b, (x, row)): (usize, (&[f64], &mut Option<Certificate>))| {
+            let condition = &self.conditions[b * c..(b + 1) * c];
+            if let Some(last) = row.as_ref() {
+                let moved = scale * squared_distance(x, &last.x).sqrt();
+                let own = distance.of_key(last.key, condition, x).sqrt();
+                if own * (1.0 + CERTIFICATE_MARGIN) < (last.radius - moved) * (1.0 - CERTIFICATE_MARGIN) {
+                    return last.key;
+                }
+            }
+            let (key, others) = atlas.joint_nearest_with_others(condition, x, row.as_ref().map(|last| last.key));
+            *row = Some(Certificate { key, x: x.to_vec(), radius: others.max(0.0).sqrt() });
+            key
+        };
+        let active: Vec<usize> = if rayon::current_num_threads() == 1 || rows.len() < PARALLEL_ROWS {
+            points.chunks(n).zip(rows.iter_mut()).enumerate().map(select).collect()
+        } else {
+            points.par_chunks(n).zip(rows.par_iter_mut()).enumerate().map(select).collect()
+        };
+        // Only a state with a NaN coordinate compares with no key at all.
+        if active.contains(&usize::MAX) {
+            return Err(GeometryError::NonFinite { what: "plan states" });
         }
         Ok(active)
     }
@@ -106,6 +145,28 @@ mod tests {
                 *xi += 0.4 * (ti - *xi);
             }
         }
+    }
+
+    #[test]
+    fn rows_that_move_little_keep_their_key_by_certificate_and_it_is_still_the_argmin() {
+        let geometry = geometry(3000, 9, 0.5);
+        let atlas = &geometry.atlas;
+        let mut rng = ChaCha8Rng::seed_from_u64(10);
+        let rows = 6;
+        let conditions: Vec<f64> = (0..rows * 2).map(|_| f64::from(rng.random_range(0..3u8))).collect();
+        let plan = JointPlan::new(&geometry, &conditions).unwrap();
+        let mut x: Vec<f64> = (0..rows).flat_map(|_| atlas.anchor(rng.random_range(0..atlas.len())).to_vec()).collect();
+        let (mut certified, mut searched) = (0, 0);
+        for _ in 0..60 {
+            let expected: Vec<usize> = x.chunks(6).zip(conditions.chunks(2)).map(|(p, c)| brute_force(atlas, p, c)).collect();
+            assert_eq!(plan.select(&x).unwrap(), expected);
+            // A row searched at this state keeps it; a certified one keeps the earlier state.
+            for (row, p) in plan.rows.lock().unwrap().iter().zip(x.chunks(6)) {
+                if row.as_ref().unwrap().x == p { searched += 1 } else { certified += 1 }
+            }
+            x.iter_mut().for_each(|v| *v += rng.random_range(-0.004..0.004));
+        }
+        assert!(certified > 100 && searched > rows, "{certified} certified, {searched} searched");
     }
 
     #[test]

@@ -208,39 +208,59 @@ impl KeyTree {
     /// from `best`: a scan's argmin, lowest index on ties. `Best::NONE` comes back only
     /// for a query no key compares with (a NaN coordinate).
     pub(crate) fn nearest(&self, condition: &[f64], x: &[f64], best: Best) -> Best {
-        pulp::Arch::new().dispatch(Nearest { tree: self, condition, x, best })
+        pulp::Arch::new().dispatch(Nearest { tree: self, condition, x, best, others: None })
+    }
+
+    /// [`KeyTree::nearest`], and a lower bound on the distance `D` of every other key: the
+    /// least of the distances measured and lost and of the bounds of the keys and leaves not
+    /// measured, taken below their f32 margin (a plan's certificate, see `plan.rs`).
+    pub(crate) fn nearest_with_others(&self, condition: &[f64], x: &[f64], best: Best) -> (Best, f64) {
+        let mut others = Others { measured: f64::INFINITY, bound: f32::INFINITY, scale: 1.0 };
+        let best = pulp::Arch::new().dispatch(Nearest { tree: self, condition, x, best, others: Some(&mut others) });
+        // Every key's f32 bound is at most `D + BOUND_MARGIN (1 + D) + F32_SLACK (scale + D)`.
+        let below = (f64::from(others.bound) - BOUND_MARGIN - F32_SLACK * others.scale) / (1.0 + BOUND_MARGIN + F32_SLACK);
+        (best, others.measured.min(below * (1.0 - BOUND_MARGIN)))
     }
 
     /// [`KeyTree::nearest`], compiled into each vector extension's copy of [`Nearest`].
     #[inline(always)]
-    fn search(&self, condition: &[f64], x: &[f64], mut best: Best) -> Best {
+    fn search(&self, condition: &[f64], x: &[f64], mut best: Best, mut others: Option<&mut Others>) -> Best {
         if self.leaves == 0 {
             return best;
         }
         let query = self.query(condition, x);
         let scale = 1.0 + query.iter().map(|v| v * v).sum::<f64>();
         let query: Vec<f32> = query.iter().map(|&v| v as f32).collect();
-        let bounds = self.leaf_bounds(&query);
+        let mut bounds = self.leaf_bounds(&query);
         let mut first = None;
         if best.key == usize::MAX {
             // No start key: the query's own leaf (the least bound) gives a tight first `best`.
             let own = bounds.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1)).map_or(0, |(leaf, _)| leaf);
-            self.scan_leaf(own, &query, scale, condition, x, &mut best);
+            self.scan_leaf(own, &query, scale, condition, x, &mut best, others.as_deref_mut());
             first = Some(own);
         }
         // The leaves the best so far leaves open, as bit masks (one compare per leaf, no
         // branch), visited in tree order; each is checked again against the best by then.
         let threshold = best.threshold_f32(scale);
-        for (chunk, bounds) in bounds.chunks(64).enumerate() {
+        for (chunk, bounds) in bounds.chunks_mut(64).enumerate() {
             let mut open = bounds.iter().enumerate().fold(0u64, |mask, (k, &bound)| mask | (u64::from(bound <= threshold) << k));
             while open != 0 {
                 let k = open.trailing_zeros() as usize;
                 open &= open - 1;
                 let leaf = chunk * 64 + k;
                 if Some(leaf) != first && bounds[k] <= best.threshold_f32(scale) {
-                    self.scan_leaf(leaf, &query, scale, condition, x, &mut best);
+                    self.scan_leaf(leaf, &query, scale, condition, x, &mut best, others.as_deref_mut());
+                    // Its keys spoke for themselves.
+                    bounds[k] = f32::INFINITY;
                 }
             }
+        }
+        if let Some(others) = others {
+            others.scale = scale;
+            if let Some(own) = first {
+                bounds[own] = f32::INFINITY;
+            }
+            others.bound = bounds.iter().fold(others.bound, |least, &b| least.min(b));
         }
         best
     }
@@ -259,9 +279,20 @@ impl KeyTree {
         bounds
     }
 
-    /// Offers every key of `leaf` whose feature bound does not rule it out.
+    /// Offers every key of `leaf` whose feature bound does not rule it out; `others` learns the
+    /// distances that lose and the bounds of the keys not measured.
     #[inline(always)]
-    fn scan_leaf(&self, leaf: usize, query: &[f32], scale: f64, condition: &[f64], x: &[f64], best: &mut Best) {
+    #[allow(clippy::too_many_arguments)]
+    fn scan_leaf(
+        &self,
+        leaf: usize,
+        query: &[f32],
+        scale: f64,
+        condition: &[f64],
+        x: &[f64],
+        best: &mut Best,
+        others: Option<&mut Others>,
+    ) {
         let mut bounds = [0.0f32; LEAF_KEYS];
         let block = &self.features[leaf * self.width * LEAF_KEYS..(leaf + 1) * self.width * LEAF_KEYS];
         for (values, &q) in block.chunks_exact(LEAF_KEYS).zip(query) {
@@ -277,14 +308,33 @@ impl KeyTree {
         let threshold = best.threshold_f32(scale);
         let mut survivors = bounds.iter().enumerate().fold(0u64, |mask, (k, &bound)| mask | (u64::from(bound <= threshold) << k));
         let key_len = self.cond_dim + x.len();
+        let Some(others) = others else {
+            while survivors != 0 {
+                let slot = leaf * LEAF_KEYS + survivors.trailing_zeros() as usize;
+                survivors &= survivors - 1;
+                let key = self.keys[slot];
+                if key != u32::MAX {
+                    let (c, a) = self.slot_keys[slot * key_len..(slot + 1) * key_len].split_at(self.cond_dim);
+                    best.offer(joint_distance(condition, c, x, a, self.weight), key as usize);
+                }
+            }
+            return;
+        };
+        let unmeasured =
+            bounds.iter().enumerate().filter(|&(k, _)| survivors & (1 << k) == 0).fold(f32::INFINITY, |least, (_, &b)| least.min(b));
+        others.bound = others.bound.min(unmeasured);
         while survivors != 0 {
             let slot = leaf * LEAF_KEYS + survivors.trailing_zeros() as usize;
             survivors &= survivors - 1;
-            let key = self.keys[slot];
-            if key != u32::MAX {
-                let (c, a) = self.slot_keys[slot * key_len..(slot + 1) * key_len].split_at(self.cond_dim);
-                best.offer(joint_distance(condition, c, x, a, self.weight), key as usize);
+            let key = self.keys[slot] as usize;
+            // A start key met again in its leaf is the best already, not another key.
+            if key == u32::MAX as usize || key == best.key {
+                continue;
             }
+            let (c, a) = self.slot_keys[slot * key_len..(slot + 1) * key_len].split_at(self.cond_dim);
+            let (before, distance) = (*best, joint_distance(condition, c, x, a, self.weight));
+            best.offer(distance, key);
+            others.measured = others.measured.min(if best.key == key { before.distance } else { distance });
         }
     }
 }
@@ -299,6 +349,17 @@ struct Nearest<'a> {
     condition: &'a [f64],
     x: &'a [f64],
     best: Best,
+    others: Option<&'a mut Others>,
+}
+
+/// What a search learns of the keys other than its answer.
+struct Others {
+    /// The least distance measured of a key that is not the answer.
+    measured: f64,
+    /// The least f32 bound of a key or leaf not measured.
+    bound: f32,
+    /// `1 + ‖f‖²` of the query, which sets the bounds' f32 margin.
+    scale: f64,
 }
 
 impl pulp::WithSimd for Nearest<'_> {
@@ -306,7 +367,7 @@ impl pulp::WithSimd for Nearest<'_> {
 
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, _: S) -> Best {
-        self.tree.search(self.condition, self.x, self.best)
+        self.tree.search(self.condition, self.x, self.best, self.others)
     }
 }
 
@@ -418,6 +479,39 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_bound_on_the_other_keys_is_below_the_second_distance() {
+        let (dim, cond_dim) = (9, 3);
+        let (anchors, conditions) = keys(2000, dim, cond_dim, 21);
+        let distance = KeyDistance { conditions: &conditions, cond_dim, anchors: &anchors, dim, weight: 0.2 };
+        let tree = KeyTree::new(distance);
+        let mut rng = ChaCha8Rng::seed_from_u64(22);
+        let mut tight = 0;
+        for scale in [0.0, 0.01, 0.3, 3.0] {
+            for _ in 0..40 {
+                let i = rng.random_range(0..distance.len());
+                let x: Vec<f64> = anchors[i * dim..(i + 1) * dim].iter().map(|v| v + scale * rng.random_range(-1.0..1.0)).collect();
+                let c: Vec<f64> = conditions[i * cond_dim..(i + 1) * cond_dim].to_vec();
+                let (best, others) = tree.nearest_with_others(&c, &x, Best::NONE);
+                assert_eq!(best.key, brute_force(&distance, &c, &x));
+                let second =
+                    (0..distance.len()).filter(|&k| k != best.key).map(|k| distance.of_key(k, &c, &x)).fold(f64::INFINITY, f64::min);
+                assert!(others <= second, "{others} above the second distance {second}");
+                tight += usize::from(others > 0.5 * second);
+            }
+        }
+        assert!(tight > 80, "the bound is near the second distance in {tight} of 160 queries");
+        // With another key at the answer's distance, no bound can exceed it.
+        let mut copy = anchors.clone();
+        copy.copy_within(5 * dim..6 * dim, 7 * dim);
+        let mut tied = conditions.clone();
+        tied.copy_within(5 * cond_dim..6 * cond_dim, 7 * cond_dim);
+        let tree = KeyTree::new(KeyDistance { conditions: &tied, cond_dim, anchors: &copy, dim, weight: 0.2 });
+        let (best, others) = tree.nearest_with_others(&tied[5 * cond_dim..6 * cond_dim], &copy[5 * dim..6 * dim], Best::NONE);
+        assert_eq!((best.key, best.distance), (5, 0.0));
+        assert!(others <= 0.0, "{others}");
     }
 
     #[test]
