@@ -17,6 +17,7 @@
 //! training set a query measures about 30 of 19,232 keys.
 
 use nalgebra::DMatrix;
+use pulp::Simd;
 
 use crate::atlas::leading_directions;
 
@@ -24,6 +25,11 @@ use crate::atlas::leading_directions;
 /// training set of 20,000 keys has a few hundred leaves to bound per search.
 const LEAF_KEYS: usize = 32;
 const _: () = assert!(LEAF_KEYS <= 64, "a leaf's survivors are a 64-bit mask");
+
+/// The widest vector of f32 lanes pulp may pick (AVX-512): the leaf boxes are stored in whole
+/// vectors of it.
+const BOX_LANES: usize = 16;
+const _: () = assert!(LEAF_KEYS.is_multiple_of(BOX_LANES), "a leaf's slots are whole vectors");
 
 /// Principal directions of the anchors kept by the sketch (fewer when `n` is smaller).
 const SKETCH_RANK: usize = 8;
@@ -136,7 +142,8 @@ pub(crate) struct KeyTree {
     /// Feature width: the condition width plus the sketch's `r + 1`.
     width: usize,
     leaves: usize,
-    /// Leaf boxes, feature-major: `lows[d · leaves + l]`.
+    /// Leaf boxes, feature-major: `lows[d · stride + l]`, the stride a whole number of
+    /// [`BOX_LANES`] (empty boxes after the last leaf).
     lows: Vec<f32>,
     highs: Vec<f32>,
     /// Features by leaf and feature: `features[(l · width + d) · LEAF_KEYS + k]`; padding slots
@@ -166,13 +173,14 @@ impl KeyTree {
         let mut order: Vec<u32> = (0..count as u32).collect();
         split(&mut order, &features, width);
         let leaves = count.div_ceil(LEAF_KEYS);
+        let stride = leaves.next_multiple_of(BOX_LANES);
         let mut tree = Self {
             sketch,
             scale,
             width,
             leaves,
-            lows: vec![f32::INFINITY; width * leaves],
-            highs: vec![f32::NEG_INFINITY; width * leaves],
+            lows: vec![f32::INFINITY; width * stride],
+            highs: vec![f32::NEG_INFINITY; width * stride],
             features: vec![f32::INFINITY; leaves * width * LEAF_KEYS],
             keys: vec![u32::MAX; leaves * LEAF_KEYS],
             slot_keys: vec![0.0; leaves * LEAF_KEYS * (c + n)],
@@ -188,8 +196,8 @@ impl KeyTree {
             for d in 0..width {
                 let v = features[i * width + d] as f32;
                 tree.features[(leaf * width + d) * LEAF_KEYS + k] = v;
-                tree.lows[d * leaves + leaf] = tree.lows[d * leaves + leaf].min(v);
-                tree.highs[d * leaves + leaf] = tree.highs[d * leaves + leaf].max(v);
+                tree.lows[d * stride + leaf] = tree.lows[d * stride + leaf].min(v);
+                tree.highs[d * stride + leaf] = tree.highs[d * stride + leaf].max(v);
             }
         }
         tree
@@ -208,35 +216,37 @@ impl KeyTree {
     /// from `best`: a scan's argmin, lowest index on ties. `Best::NONE` comes back only
     /// for a query no key compares with (a NaN coordinate).
     pub(crate) fn nearest(&self, condition: &[f64], x: &[f64], best: Best) -> Best {
-        pulp::Arch::new().dispatch(Nearest { tree: self, condition, x, best, others: None })
+        pulp::Arch::new().dispatch(Nearest::<false> { tree: self, condition, x, best, others: &mut { Others::NONE } })
     }
 
     /// [`KeyTree::nearest`], and a lower bound on the distance `D` of every other key: the
     /// least of the distances measured and lost and of the bounds of the keys and leaves not
     /// measured, taken below their f32 margin (a plan's certificate, see `plan.rs`).
     pub(crate) fn nearest_with_others(&self, condition: &[f64], x: &[f64], best: Best) -> (Best, f64) {
-        let mut others = Others { measured: f64::INFINITY, bound: f32::INFINITY, scale: 1.0 };
-        let best = pulp::Arch::new().dispatch(Nearest { tree: self, condition, x, best, others: Some(&mut others) });
+        let mut others = Others::NONE;
+        let best = pulp::Arch::new().dispatch(Nearest::<true> { tree: self, condition, x, best, others: &mut others });
         // Every key's f32 bound is at most `D + BOUND_MARGIN (1 + D) + F32_SLACK (scale + D)`.
         let below = (f64::from(others.bound) - BOUND_MARGIN - F32_SLACK * others.scale) / (1.0 + BOUND_MARGIN + F32_SLACK);
         (best, others.measured.min(below * (1.0 - BOUND_MARGIN)))
     }
 
     /// [`KeyTree::nearest`], compiled into each vector extension's copy of [`Nearest`].
+    /// With `TRACK`, `others` learns what [`KeyTree::nearest_with_others`] reports; without, the
+    /// bookkeeping compiles away.
     #[inline(always)]
-    fn search(&self, condition: &[f64], x: &[f64], mut best: Best, mut others: Option<&mut Others>) -> Best {
+    fn search<S: Simd, const TRACK: bool>(&self, simd: S, condition: &[f64], x: &[f64], mut best: Best, others: &mut Others) -> Best {
         if self.leaves == 0 {
             return best;
         }
         let query = self.query(condition, x);
         let scale = 1.0 + query.iter().map(|v| v * v).sum::<f64>();
         let query: Vec<f32> = query.iter().map(|&v| v as f32).collect();
-        let mut bounds = self.leaf_bounds(&query);
+        let mut bounds = self.leaf_bounds(simd, &query);
         let mut first = None;
         if best.key == usize::MAX {
             // No start key: the query's own leaf (the least bound) gives a tight first `best`.
             let own = bounds.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1)).map_or(0, |(leaf, _)| leaf);
-            self.scan_leaf(own, &query, scale, condition, x, &mut best, others.as_deref_mut());
+            self.scan_leaf::<S, TRACK>(simd, own, &query, scale, condition, x, &mut best, others);
             first = Some(own);
         }
         // The leaves the best so far leaves open, as bit masks (one compare per leaf, no
@@ -249,13 +259,15 @@ impl KeyTree {
                 open &= open - 1;
                 let leaf = chunk * 64 + k;
                 if Some(leaf) != first && bounds[k] <= best.threshold_f32(scale) {
-                    self.scan_leaf(leaf, &query, scale, condition, x, &mut best, others.as_deref_mut());
-                    // Its keys spoke for themselves.
-                    bounds[k] = f32::INFINITY;
+                    self.scan_leaf::<S, TRACK>(simd, leaf, &query, scale, condition, x, &mut best, others);
+                    if TRACK {
+                        // Its keys spoke for themselves.
+                        bounds[k] = f32::INFINITY;
+                    }
                 }
             }
         }
-        if let Some(others) = others {
+        if TRACK {
             others.scale = scale;
             if let Some(own) = first {
                 bounds[own] = f32::INFINITY;
@@ -267,15 +279,21 @@ impl KeyTree {
 
     /// `‖f − box‖²` of every leaf's box: no key of a leaf has a smaller feature distance.
     #[inline(always)]
-    fn leaf_bounds(&self, query: &[f32]) -> Vec<f32> {
-        let mut bounds = vec![0.0f32; self.leaves];
+    fn leaf_bounds<S: Simd>(&self, simd: S, query: &[f32]) -> Vec<f32> {
+        let stride = self.lows.len() / self.width;
+        let mut bounds = vec![0.0f32; stride];
+        let zero = simd.splat_f32s(0.0);
+        let (sums, _) = S::as_mut_simd_f32s(&mut bounds);
         for (d, &q) in query.iter().enumerate() {
-            let range = d * self.leaves..(d + 1) * self.leaves;
-            for ((bound, &low), &high) in bounds.iter_mut().zip(&self.lows[range.clone()]).zip(&self.highs[range]) {
-                let gap = (low - q).max(q - high).max(0.0);
-                *bound += gap * gap;
+            let range = d * stride..(d + 1) * stride;
+            let (lows, highs) = (S::as_simd_f32s(&self.lows[range.clone()]).0, S::as_simd_f32s(&self.highs[range]).0);
+            let q = simd.splat_f32s(q);
+            for ((sum, &low), &high) in sums.iter_mut().zip(lows).zip(highs) {
+                let gap = simd.max_f32s(simd.max_f32s(simd.sub_f32s(low, q), simd.sub_f32s(q, high)), zero);
+                *sum = simd.mul_add_f32s(gap, gap, *sum);
             }
         }
+        bounds.truncate(self.leaves);
         bounds
     }
 
@@ -283,23 +301,25 @@ impl KeyTree {
     /// distances that lose and the bounds of the keys not measured.
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
-    fn scan_leaf(
+    fn scan_leaf<S: Simd, const TRACK: bool>(
         &self,
+        simd: S,
         leaf: usize,
         query: &[f32],
         scale: f64,
         condition: &[f64],
         x: &[f64],
         best: &mut Best,
-        others: Option<&mut Others>,
+        others: &mut Others,
     ) {
         let mut bounds = [0.0f32; LEAF_KEYS];
         let block = &self.features[leaf * self.width * LEAF_KEYS..(leaf + 1) * self.width * LEAF_KEYS];
+        let (sums, _) = S::as_mut_simd_f32s(&mut bounds);
         for (values, &q) in block.chunks_exact(LEAF_KEYS).zip(query) {
-            let values: &[f32; LEAF_KEYS] = values.try_into().expect("whole leaves");
-            for (bound, &v) in bounds.iter_mut().zip(values) {
-                let d = v - q;
-                *bound += d * d;
+            let q = simd.splat_f32s(q);
+            for (sum, &v) in sums.iter_mut().zip(S::as_simd_f32s(values).0) {
+                let d = simd.sub_f32s(v, q);
+                *sum = simd.mul_add_f32s(d, d, *sum);
             }
         }
         // The keys to measure, as a bit mask, so the loop below runs only over them (a few
@@ -308,51 +328,48 @@ impl KeyTree {
         let threshold = best.threshold_f32(scale);
         let mut survivors = bounds.iter().enumerate().fold(0u64, |mask, (k, &bound)| mask | (u64::from(bound <= threshold) << k));
         let key_len = self.cond_dim + x.len();
-        let Some(others) = others else {
-            while survivors != 0 {
-                let slot = leaf * LEAF_KEYS + survivors.trailing_zeros() as usize;
-                survivors &= survivors - 1;
-                let key = self.keys[slot];
-                if key != u32::MAX {
-                    let (c, a) = self.slot_keys[slot * key_len..(slot + 1) * key_len].split_at(self.cond_dim);
-                    best.offer(joint_distance(condition, c, x, a, self.weight), key as usize);
-                }
-            }
-            return;
-        };
-        let unmeasured =
-            bounds.iter().enumerate().filter(|&(k, _)| survivors & (1 << k) == 0).fold(f32::INFINITY, |least, (_, &b)| least.min(b));
-        others.bound = others.bound.min(unmeasured);
+        if TRACK {
+            let unmeasured =
+                bounds.iter().enumerate().filter(|&(k, _)| survivors & (1 << k) == 0).fold(f32::INFINITY, |least, (_, &b)| least.min(b));
+            others.bound = others.bound.min(unmeasured);
+        }
         while survivors != 0 {
             let slot = leaf * LEAF_KEYS + survivors.trailing_zeros() as usize;
             survivors &= survivors - 1;
             let key = self.keys[slot] as usize;
-            // A start key met again in its leaf is the best already, not another key.
-            if key == u32::MAX as usize || key == best.key {
+            // A start key met again in its leaf is the best already (at the same distance), not
+            // another key.
+            if key == u32::MAX as usize || (TRACK && key == best.key) {
                 continue;
             }
             let (c, a) = self.slot_keys[slot * key_len..(slot + 1) * key_len].split_at(self.cond_dim);
             let (before, distance) = (*best, joint_distance(condition, c, x, a, self.weight));
             best.offer(distance, key);
-            others.measured = others.measured.min(if best.key == key { before.distance } else { distance });
+            if TRACK {
+                others.measured = others.measured.min(if best.key == key { before.distance } else { distance });
+            }
         }
     }
 }
 
 /// One search as a [`pulp::WithSimd`] operation: pulp compiles it once per vector extension
 /// and picks the widest at run time, so the bound loops run in AVX2 or AVX-512 lanes where
-/// the CPU has them (a closure would stay compiled for the baseline). The f64 distances that
-/// decide are the same operations in the same order on every extension (no fused
-/// multiply-adds), so every CPU returns the same key.
-struct Nearest<'a> {
+/// the CPU has them (a closure would stay compiled for the baseline), written with pulp's
+/// vectors rather than left to the compiler, which split the 32 slots of a leaf into odd
+/// pieces (0.84 × the time per search). The f32 bounds fuse their multiply-adds where the
+/// extension can, which moves them within [`F32_SLACK`]; the f64 distances that decide are the
+/// same operations in the same order on every extension (no fused multiply-adds), so every
+/// CPU returns the same key.
+struct Nearest<'a, const TRACK: bool> {
     tree: &'a KeyTree,
     condition: &'a [f64],
     x: &'a [f64],
     best: Best,
-    others: Option<&'a mut Others>,
+    others: &'a mut Others,
 }
 
 /// What a search learns of the keys other than its answer.
+#[derive(Clone, Copy, Debug)]
 struct Others {
     /// The least distance measured of a key that is not the answer.
     measured: f64,
@@ -362,12 +379,17 @@ struct Others {
     scale: f64,
 }
 
-impl pulp::WithSimd for Nearest<'_> {
+impl Others {
+    /// Nothing learnt yet.
+    const NONE: Self = Self { measured: f64::INFINITY, bound: f32::INFINITY, scale: 1.0 };
+}
+
+impl<const TRACK: bool> pulp::WithSimd for Nearest<'_, TRACK> {
     type Output = Best;
 
     #[inline(always)]
-    fn with_simd<S: pulp::Simd>(self, _: S) -> Best {
-        self.tree.search(self.condition, self.x, self.best, self.others)
+    fn with_simd<S: Simd>(self, simd: S) -> Best {
+        self.tree.search::<S, TRACK>(simd, self.condition, self.x, self.best, self.others)
     }
 }
 
@@ -561,7 +583,7 @@ mod tests {
         }
         // Every leaf's box holds its keys' features, and every key is in one leaf.
         for (slot, &key) in tree.keys.iter().enumerate().filter(|&(_, &key)| key != u32::MAX) {
-            assert_eq!(tree.leaf_bounds(&slot_features(&tree, slot))[slot / LEAF_KEYS], 0.0, "key {key}");
+            assert_eq!(tree.leaf_bounds(pulp::Scalar, &slot_features(&tree, slot))[slot / LEAF_KEYS], 0.0, "key {key}");
         }
         let mut keys: Vec<u32> = tree.keys.iter().copied().filter(|&k| k != u32::MAX).collect();
         keys.sort_unstable();
