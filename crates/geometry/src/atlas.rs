@@ -115,7 +115,14 @@ impl KeyIndex {
 const CACHE_MAGIC: &[u8; 8] = b"MSFMATL1";
 
 /// Fewest rows a search splits across the pool.
-pub(crate) const PARALLEL_ROWS: usize = 64;
+const PARALLEL_ROWS: usize = 64;
+
+/// Whether a search of `rows` rows splits them across the pool. A closed loop's few rows (a
+/// plan's batch, at each of its evaluations) cost less than waking the pool: on two threads,
+/// splitting ten rows made a Push-T evaluation 1.6× slower than one thread.
+pub(crate) fn search_in_parallel(rows: usize) -> bool {
+    rayon::current_num_threads() > 1 && rows >= PARALLEL_ROWS
+}
 
 /// Query rows handled per distance block; bounds memory at `CHUNK × N` doubles.
 const CHUNK: usize = 256;
@@ -384,13 +391,11 @@ impl AffineProxyAtlas {
     /// `r_i n` values read and `2 r_i n` multiply-adds per row, against the dense projector's `n²`
     /// (Push-T's proxies have rank 3.25 on average in `R^16`).
     pub(crate) fn proxy_velocity(&self, i: usize, x: &[f64], w: &[f64], c: f64, a: f64, out: &mut Vec<f64>) {
-        let start = out.len();
-        let diff = x.iter().zip(self.anchor(i)).map(|(v, anchor)| v - anchor);
-        let combined: Vec<f64> = diff.clone().zip(w).map(|(d, w)| c * w + a * d).collect();
-        out.extend(diff.map(|d| -a * d));
+        let (start, anchor) = (out.len(), self.anchor(i));
+        out.extend(x.iter().zip(anchor).map(|(v, p)| -a * (v - p)));
         let row = &mut out[start..];
         for direction in self.basis(i).chunks(self.dim) {
-            let coeff: f64 = direction.iter().zip(&combined).map(|(t, v)| t * v).sum();
+            let coeff: f64 = direction.iter().zip(x).zip(anchor).zip(w).map(|(((t, v), p), w)| t * (c * w + a * (v - p))).sum();
             row.iter_mut().zip(direction).for_each(|(o, t)| *o += coeff * t);
         }
     }
@@ -405,7 +410,7 @@ impl AffineProxyAtlas {
         }
         let batch = points.len() / self.dim;
         match selector {
-            Selector::NearestAnchor => self.nearest_keys(selector, points, &[], &|_| None),
+            Selector::NearestAnchor => self.nearest_keys(selector, points, &[]),
             Selector::Joint => {
                 let conditions = match conditions {
                     Some(c) if c.len() == batch * self.cond_dim => c,
@@ -417,42 +422,23 @@ impl AffineProxyAtlas {
                         });
                     }
                 };
-                self.nearest_keys(selector, points, conditions, &|_| None)
+                self.nearest_keys(selector, points, conditions)
             }
             Selector::MinResidual => Ok(self.argmin_residual(points)),
         }
     }
 
     /// The nearest key of each row of `points` (and `conditions`, rows of the condition width
-    /// or empty) under a distance selector, row `b`'s search started from `start(b)`, a key
-    /// whose distance bounds the answer (a plan's previous argmin), if any. Shapes are the
-    /// caller's to check.
-    pub(crate) fn nearest_keys(
-        &self,
-        selector: Selector,
-        points: &[f64],
-        conditions: &[f64],
-        start: &(dyn Fn(usize) -> Option<usize> + Sync),
-    ) -> Result<Vec<usize>, GeometryError> {
+    /// or empty) under a distance selector. Shapes are the caller's to check.
+    fn nearest_keys(&self, selector: Selector, points: &[f64], conditions: &[f64]) -> Result<Vec<usize>, GeometryError> {
         let distance = self.key_distance(selector);
         let tree = if distance.cond_dim > 0 { &self.joint_tree } else { &self.action_tree };
         let c = distance.cond_dim;
-        let nearest = |(b, x): (usize, &[f64])| {
-            let condition = &conditions[b * c..(b + 1) * c];
-            let mut best = Best::NONE;
-            if let Some(key) = start(b) {
-                best.offer(distance.of_key(key, condition, x), key);
-            }
-            tree.nearest(condition, x, best).key
-        };
-        // A closed loop's few rows (a plan's batch, at each of its evaluations) cost less than
-        // waking the pool: on two threads, splitting ten rows made a Push-T evaluation 1.6×
-        // slower than one thread.
-        let rows = points.len() / self.dim;
-        let keys: Vec<usize> = if rayon::current_num_threads() == 1 || rows < PARALLEL_ROWS {
-            points.chunks(self.dim).enumerate().map(nearest).collect()
-        } else {
+        let nearest = |(b, x): (usize, &[f64])| tree.nearest(&conditions[b * c..(b + 1) * c], x, Best::NONE).key;
+        let keys: Vec<usize> = if search_in_parallel(points.len() / self.dim) {
             points.par_chunks(self.dim).enumerate().map(nearest).collect()
+        } else {
+            points.chunks(self.dim).enumerate().map(nearest).collect()
         };
         // Only a state with a NaN coordinate compares with no key at all.
         if keys.contains(&usize::MAX) {

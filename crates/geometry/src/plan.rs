@@ -13,7 +13,7 @@ use std::sync::Mutex;
 
 use rayon::prelude::*;
 
-use crate::atlas::{PARALLEL_ROWS, ProxyGeometry, Selector};
+use crate::atlas::{ProxyGeometry, Selector, search_in_parallel};
 use crate::error::GeometryError;
 use crate::frames::PlanGeometry;
 use crate::search::squared_distance;
@@ -73,10 +73,10 @@ impl<'a> JointPlan<'a> {
             *row = Some(Certificate { key, x: x.to_vec(), radius: others.max(0.0).sqrt() });
             key
         };
-        let active: Vec<usize> = if rayon::current_num_threads() == 1 || rows.len() < PARALLEL_ROWS {
-            points.chunks(n).zip(rows.iter_mut()).enumerate().map(select).collect()
-        } else {
+        let active: Vec<usize> = if search_in_parallel(rows.len()) {
             points.par_chunks(n).zip(rows.par_iter_mut()).enumerate().map(select).collect()
+        } else {
+            points.chunks(n).zip(rows.iter_mut()).enumerate().map(select).collect()
         };
         // Only a state with a NaN coordinate compares with no key at all.
         if active.contains(&usize::MAX) {
