@@ -27,6 +27,7 @@ macro_rules! say {
 }
 
 mod bench;
+mod bench_methods;
 mod bench_unet;
 mod eval;
 mod report;
@@ -115,6 +116,10 @@ enum BenchTarget {
     Sim,
     /// `msfm serve` under concurrent loopback clients (`--run`, `--clients`, `--requests`).
     Serve,
+    /// MSFM's cost over FM on `--config`: training updates under both methods, and plans of
+    /// one network (`--run`'s best, or the bench's own MSFM weights) with each method's field,
+    /// rounds interleaved (`--reps` rounds, `--steps` updates and `--samples` plans a round).
+    Methods,
 }
 
 impl From<CheckpointKind> for Which {
@@ -318,7 +323,11 @@ enum Command {
         /// The config to measure.
         #[arg(long, default_value = "configs/ellipse_msfm.toml")]
         config: PathBuf,
-        /// Serve: the run whose best checkpoint is served.
+        /// Methods: overrides of the config, `key.path=value` (repeatable).
+        #[arg(long = "set")]
+        overrides: Vec<String>,
+        /// Serve: the run whose best checkpoint is served; methods: the run whose best
+        /// checkpoint plans.
         #[arg(long)]
         run: Option<PathBuf>,
         /// Serve: concurrent clients.
@@ -630,7 +639,7 @@ fn run(cli: Cli) -> Result<()> {
             emit(serde_json::to_string_pretty(&exported)?)?;
             Ok(())
         }
-        Command::Bench { target, reps, device: kind, steps, samples, config, run, clients, requests, body, json, baseline } => {
+        Command::Bench { target, reps, device: kind, steps, samples, config, overrides, run, clients, requests, body, json, baseline } => {
             // Read before measuring, so a bad file fails in a second rather than after the run.
             let baseline = baseline
                 .map(|path| read_json::<serde_json::Value>(&path).map(|before| (path, before)).with_context(|| "--baseline".to_string()))
@@ -644,6 +653,7 @@ fn run(cli: Cli) -> Result<()> {
                     let run = run.context("bench serve needs --run <RUN_DIR>")?;
                     serve::bench(&existing_dir(&run, Which::Best), clients, requests, body.as_deref(), &device(kind)?)?
                 }
+                BenchTarget::Methods => bench_methods::run(&config, &overrides, run.as_deref(), reps, steps, samples, &device(kind)?)?,
             };
             let failed = report["failed_requests"].as_u64().unwrap_or(0);
             bench::publish(report, json.as_deref(), baseline.as_ref().map(|(p, v)| (p.as_path(), v)))?;

@@ -154,6 +154,21 @@ fn bad_input_exits_2_and_names_the_key() {
     assert!(stderr(&out).contains("--seeds \"a..3\"") && !stderr(&out).contains("--episodes"), "{}", stderr(&out));
 }
 
+#[test]
+fn bench_methods_times_both_methods_round_by_round() {
+    let dir = tempfile::tempdir().unwrap();
+    let report = common::bench_methods(dir.path(), &["--config", &config("ellipse_msfm.toml")], 3, 20);
+    assert_eq!(report["training"]["updates_per_round"], 2);
+    assert_eq!(report["planning"]["field_evaluations_per_plan"], 80);
+    // Without --run the plans come from the bench's own MSFM run, gone with its scratch space.
+    assert!(!Path::new(report["planning"]["checkpoint"].as_str().unwrap()).exists());
+
+    let missing = dir.path().join("missing").display().to_string();
+    let out = msfm(&["bench", "methods", "--config", &config("ellipse_msfm.toml"), "--run", &missing]);
+    assert_ne!(out.status.code(), Some(0));
+    assert!(stderr(&out).contains(&missing), "{}", stderr(&out));
+}
+
 /// The ellipse with a one-level U-Net (2 channels × 1 step) in place of the MLP.
 const UNET_MODEL: [&str; 16] = [
     "--set",

@@ -103,6 +103,11 @@ fn short_fm_and_msfm_runs_learn_and_msfm_plans_stay_on_their_proxies() {
     let out = msfm(&["eval", "pusht", "--run", &msfm_run.display().to_string(), "--seeds", "40..60"]);
     assert_eq!(out.status.code(), Some(2));
     assert!(stderr(&out).contains("--seeds"), "{}", stderr(&out));
+
+    // MSFM's cost over FM, planned with this run's network (its atlas is the bench's too).
+    let report = common::bench_methods(dir.path(), &["--config", &common::config("pusht_msfm.toml"), "--run", &run_s], 2, 12);
+    assert_eq!(report["planning"]["checkpoint"], run_s.as_str());
+    assert_eq!(report["planning"]["split"], "test");
 }
 
 #[test]

@@ -4,6 +4,7 @@
 use std::path::Path;
 
 use burn::tensor::Device;
+use msfm_data::TargetSet;
 use msfm_flow::Solver;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -152,9 +153,8 @@ impl Policy {
         let deployed = &self.deployed;
         let n = deployed.dim();
         let split = split.unwrap_or(deployed.config.sample.split);
-        let (count, conditions, split) = match self.task.split(split)? {
+        let (count, conditions, split) = match self.split_rows(split)? {
             Some(rows) => {
-                let rows = &rows.normalized;
                 let count = count.min(rows.len());
                 (count, Some(rows.conditions[..count * rows.cond_dim].to_vec()), Some(split))
             }
@@ -179,6 +179,12 @@ impl Policy {
             None => Vec::new(),
         };
         Ok(Samples { points: end.chunks(n).map(<[f64]>::to_vec).collect(), trajectories, off_proxy, split, decoded, rotation_deviation })
+    }
+
+    /// The horizons of `split` in normalised units (targets and conditions); `None` for data
+    /// without splits.
+    pub fn split_rows(&self, split: Split) -> Result<Option<&TargetSet>, TrainError> {
+        Ok(self.task.split(split)?.map(|rows| &rows.normalized))
     }
 
     /// Geometric metrics of `samples`.

@@ -87,3 +87,35 @@ pub fn client_python(name: &str) -> PathBuf {
     assert!(python.exists(), "{}: run clients/setup.sh {name} (or set MSFM_CLIENT_VENVS)", python.display());
     python
 }
+
+/// Runs `msfm bench methods` with `args` (besides `--reps`, `--steps`, `--samples`, `--json`)
+/// and checks that its report is what was asked for and agrees with itself: every round
+/// timed for both methods, and each ratio the quotient of its round's figures. Returns it.
+pub fn bench_methods(dir: &Path, args: &[&str], rounds: usize, plans: usize) -> Value {
+    let path = dir.join("methods.json");
+    let (rounds_s, plans_s, path_s) = (rounds.to_string(), plans.to_string(), path.display().to_string());
+    let mut all = vec!["bench", "methods", "--reps", &rounds_s, "--steps", "2", "--samples", &plans_s, "--json", &path_s];
+    all.extend(args);
+    let out = msfm(&all);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let report = json(&path);
+    assert_eq!(report, serde_json::from_slice::<Value>(&out.stdout).unwrap(), "the printed report is the written one");
+    let planning = &report["planning"];
+    assert_eq!(planning["plans_per_round"].as_u64(), Some(plans as u64));
+    let figures = ["batch_1", "batch_10", "batch_50"].map(|b| &planning[b]);
+    for figure in figures.into_iter().chain([&report["training"]["per_update"]]) {
+        let rows = |key: &str| figure["rounds"][key].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect::<Vec<_>>();
+        let (fm, msfm, ratios) = (rows("fm_ms"), rows("msfm_ms"), rows("msfm_over_fm"));
+        assert_eq!((fm.len(), msfm.len(), ratios.len()), (rounds, rounds, rounds), "{figure}");
+        for k in 0..rounds {
+            assert!(fm[k] > 0.0 && msfm[k] > 0.0, "{figure}");
+            assert!((ratios[k] - msfm[k] / fm[k]).abs() < 1e-9 * ratios[k], "{figure}");
+        }
+        let ratio = figure["msfm_over_fm"].as_f64().unwrap();
+        assert!(ratios.iter().any(|r| *r <= ratio) && ratios.iter().any(|r| *r >= ratio), "the median lies among the rounds: {figure}");
+        let fastest = |values: &[f64]| values.iter().copied().fold(f64::INFINITY, f64::min);
+        let best = figure["fastest_msfm_over_fm"].as_f64().unwrap();
+        assert!((best - fastest(&msfm) / fastest(&fm)).abs() < 1e-9 * best, "{figure}");
+    }
+    report
+}

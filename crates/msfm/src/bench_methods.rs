@@ -1,0 +1,237 @@
+//! `msfm bench methods`: what MSFM costs over FM on one config. Training updates of the config
+//! under both methods, and plans of one checkpoint's network with MSFM's field and with FM's,
+//! measured in one process with the two methods' rounds interleaved: this machine's speed
+//! drifts between minutes by more than the difference being measured, and the ratio within a
+//! round does not.
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use burn::tensor::Device;
+use msfm_train::{ATLAS_CACHE, ExperimentConfig, Manifest, Method, Policy, Trainer, Which, existing_dir};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+/// Updates run once per method before the timed rounds (first allocations, the pool's warm-up).
+const WARMUP_STEPS: usize = 10;
+
+/// Rows per planning call: one robot, the closed loop's batched episodes, a serving batch.
+const PLAN_BATCHES: [usize; 3] = [1, 10, 50];
+
+/// Seconds per round of each method, and their ratio per round.
+#[derive(Default)]
+struct Rounds {
+    fm: Vec<f64>,
+    msfm: Vec<f64>,
+}
+
+impl Rounds {
+    /// Runs `measure(method)` `rounds` times for each method, alternating which goes first, so
+    /// that a drift of the machine's speed falls on both.
+    fn interleaved(rounds: usize, mut measure: impl FnMut(Method) -> Result<f64>) -> Result<Self> {
+        let mut times = Self::default();
+        for round in 0..rounds {
+            let order = if round % 2 == 0 { [Method::Fm, Method::Msfm] } else { [Method::Msfm, Method::Fm] };
+            for method in order {
+                let seconds = measure(method)?;
+                match method {
+                    Method::Fm => times.fm.push(seconds),
+                    Method::Msfm => times.msfm.push(seconds),
+                }
+            }
+        }
+        Ok(times)
+    }
+
+    /// Milliseconds per unit (update or plan) of each round, their medians, MSFM ÷ FM (the
+    /// median of the rounds' ratios) and the ratio of the two fastest rounds (other work on the
+    /// machine only ever slows a round down, so the fastest is the least disturbed).
+    fn report(&self, units: usize) -> serde_json::Value {
+        let per_unit = |seconds: &[f64]| seconds.iter().map(|s| s * 1e3 / units as f64).collect::<Vec<_>>();
+        let ratios: Vec<f64> = self.msfm.iter().zip(&self.fm).map(|(m, f)| m / f).collect();
+        let (fm, msfm) = (per_unit(&self.fm), per_unit(&self.msfm));
+        let fastest = |values: &[f64]| values.iter().copied().fold(f64::INFINITY, f64::min);
+        serde_json::json!({
+            "fm_ms": median(&fm),
+            "msfm_ms": median(&msfm),
+            "msfm_over_fm": median(&ratios),
+            "fastest_msfm_over_fm": fastest(&msfm) / fastest(&fm),
+            "rounds": {"fm_ms": fm, "msfm_ms": msfm, "msfm_over_fm": ratios},
+        })
+    }
+}
+
+fn median(values: &[f64]) -> f64 {
+    let mut sorted = values.to_vec();
+    sorted.sort_by(f64::total_cmp);
+    let mid = sorted.len() / 2;
+    if sorted.len() % 2 == 1 { sorted[mid] } else { (sorted[mid - 1] + sorted[mid]) / 2.0 }
+}
+
+/// The config under `method`, for `steps` updates with one validation, at the end, and no
+/// score: the timed updates are updates only.
+fn twin(config_path: &Path, overrides: &[String], method: Method, steps: usize) -> Result<ExperimentConfig> {
+    let name = match method {
+        Method::Fm => "fm",
+        Method::Msfm => "msfm",
+    };
+    let mut all = overrides.to_vec();
+    all.extend([
+        format!("experiment.method={name}"),
+        format!("train.steps={steps}"),
+        format!("train.val_every={steps}"),
+        format!("train.log_every={steps}"),
+        "train.track_score=false".into(),
+        "train.select=velocity".into(),
+    ]);
+    Ok(ExperimentConfig::load(config_path, &all)?)
+}
+
+/// Measures `config_path` (with `overrides`) under both methods on `device`: `rounds` rounds of
+/// `steps` training updates each, then `rounds` rounds of planning `plans` rows of the sample
+/// split at each of [`PLAN_BATCHES`] rows per call, with `run`'s best checkpoint (or, without
+/// one, the MSFM trainer's weights after its updates). Returns the report.
+pub fn run(
+    config_path: &Path,
+    overrides: &[String],
+    run: Option<&Path>,
+    rounds: usize,
+    steps: usize,
+    plans: usize,
+    device: &Device,
+) -> Result<serde_json::Value> {
+    let total = WARMUP_STEPS + rounds * steps + 1;
+    let scratch = tempfile::tempdir().context("a scratch directory for the two training runs")?;
+    let dir = |method: Method| scratch.path().join(format!("{method:?}").to_lowercase());
+    let msfm_config = twin(config_path, overrides, Method::Msfm, total)?;
+    let fm_config = twin(config_path, overrides, Method::Fm, total)?;
+    // Both methods use the same atlas (FM scores its plans against it): `run`'s cache, when it
+    // was built from the same data and geometry config (the trainer checks), or else the one
+    // the MSFM trainer builds, copied for FM.
+    let share_atlas = |from: &Path, to: &[Method]| -> Result<()> {
+        let atlas = from.join(ATLAS_CACHE);
+        if atlas.exists() {
+            for method in to {
+                std::fs::create_dir_all(dir(*method))?;
+                std::fs::copy(&atlas, dir(*method).join(ATLAS_CACHE)).with_context(|| format!("{}: cannot copy", atlas.display()))?;
+            }
+        }
+        Ok(())
+    };
+    if let Some(run) = run {
+        // Checked before the training rounds, so a wrong path fails at once.
+        Manifest::verify(&existing_dir(run, Which::Best)).with_context(|| format!("--run {}", run.display()))?;
+        share_atlas(run, &[Method::Msfm])?;
+    }
+    let mut msfm = Trainer::start(&msfm_config, &dir(Method::Msfm), device)?;
+    share_atlas(&dir(Method::Msfm), &[Method::Fm])?;
+    let mut fm = Trainer::start(&fm_config, &dir(Method::Fm), device)?;
+    for _ in 0..WARMUP_STEPS {
+        fm.step()?;
+        msfm.step()?;
+    }
+    let training = Rounds::interleaved(rounds, |method| {
+        let trainer = match method {
+            Method::Fm => &mut fm,
+            Method::Msfm => &mut msfm,
+        };
+        let start = Instant::now();
+        for _ in 0..steps {
+            trainer.step()?;
+        }
+        Ok(start.elapsed().as_secs_f64())
+    })?;
+    // The last update validates and saves the checkpoint planned from below.
+    fm.step()?;
+    msfm.step()?;
+    drop((fm, msfm));
+
+    let source = run.map_or_else(|| dir(Method::Msfm), Path::to_path_buf);
+    let planning = plan_rounds(&source, rounds, plans, device)?;
+    Ok(serde_json::json!({
+        "config": config_path.display().to_string(),
+        "overrides": overrides,
+        "threads": rayon::current_num_threads(),
+        "training": {
+            "batch_size": msfm_config.train.batch_size,
+            "updates_per_round": steps,
+            "per_update": training.report(steps),
+        },
+        "planning": planning,
+    }))
+}
+
+/// Plans from `run_dir`'s best checkpoint with its own network under both methods' fields and
+/// solvers (FM integrates `w_θ` in `t`, MSFM `P w − α r` in log time; the network's work is
+/// the same), each plan followed by its off-manifold error as in the closed loop.
+fn plan_rounds(run_dir: &Path, rounds: usize, plans: usize, device: &Device) -> Result<serde_json::Value> {
+    let load = |method: Method| -> Result<Policy> {
+        let mut policy = Policy::load(run_dir, Which::Best, device)?;
+        policy.deployed.config.experiment.method = method;
+        Ok(policy)
+    };
+    let (fm, msfm) = (&load(Method::Fm)?, &load(Method::Msfm)?);
+    let deployed = &msfm.deployed;
+    let n = deployed.dim();
+    let split = deployed.config.sample.split;
+    let (plans, conditions, width) = match msfm.split_rows(split)? {
+        Some(rows) => {
+            let plans = plans.min(rows.len());
+            (plans, Some(&rows.conditions[..plans * rows.cond_dim]), rows.cond_dim)
+        }
+        None => (plans, None, 0),
+    };
+    let x0 = deployed.prior.sample(&mut ChaCha8Rng::seed_from_u64(deployed.config.sample.seed), plans);
+    let solvers = [fm.deployed.default_solver()?, msfm.deployed.default_solver()?];
+    let mut report = serde_json::json!({
+        "checkpoint": run_dir.display().to_string(),
+        "split": format!("{split:?}").to_lowercase(),
+        "plans_per_round": plans,
+        "field_evaluations_per_plan": solvers[1].steps * solvers[1].method.evaluations(),
+    });
+    for batch in PLAN_BATCHES {
+        let times = Rounds::interleaved(rounds, |method| {
+            let (policy, solver) = match method {
+                Method::Fm => (fm, &solvers[0]),
+                Method::Msfm => (msfm, &solvers[1]),
+            };
+            let start = Instant::now();
+            for (k, sources) in x0.chunks(batch * n).enumerate() {
+                let rows = sources.len() / n;
+                let condition = conditions.map(|c| c[k * batch * width..(k * batch + rows) * width].to_vec());
+                let end = policy.deployed.integrate(sources.to_vec(), condition.clone(), solver, |_, _, _| {})?;
+                policy.deployed.geometry.as_dyn().distances(&end, condition.as_deref())?;
+            }
+            Ok(start.elapsed().as_secs_f64())
+        })?;
+        report[format!("batch_{batch}")] = times.report(plans);
+    }
+    Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_median_of_an_even_count_is_the_mean_of_the_middle_two() {
+        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&[4.0, 1.0, 3.0, 2.0]), 2.5);
+    }
+
+    #[test]
+    fn rounds_alternate_which_method_goes_first() {
+        let mut order = Vec::new();
+        let rounds = Rounds::interleaved(3, |method| {
+            order.push(method);
+            Ok(if method == Method::Msfm { 2.0 } else { 1.0 })
+        })
+        .unwrap();
+        assert_eq!(order, [Method::Fm, Method::Msfm, Method::Msfm, Method::Fm, Method::Fm, Method::Msfm]);
+        let report = rounds.report(4);
+        assert_eq!(report["fm_ms"], 250.0);
+        assert_eq!(report["msfm_over_fm"], 2.0);
+        assert_eq!(report["fastest_msfm_over_fm"], 2.0);
+    }
+}
