@@ -115,11 +115,14 @@ impl KeyIndex {
 const CACHE_MAGIC: &[u8; 8] = b"MSFMATL1";
 
 /// Fewest rows a search splits across the pool.
-const PARALLEL_ROWS: usize = 64;
+const PARALLEL_ROWS: usize = 32;
 
 /// Whether a search of `rows` rows splits them across the pool. A closed loop's few rows (a
 /// plan's batch, at each of its evaluations) cost less than waking the pool: on two threads,
-/// splitting ten rows made a Push-T evaluation 1.6× slower than one thread.
+/// splitting ten rows made a Push-T evaluation 1.6× slower than one thread. Fifty rows are
+/// worth it: the planner already runs their network pass as two calls side by side, and a
+/// serial search left the second core idle (`msfm --threads 2 bench methods`, plans of 50
+/// rows: MSFM ÷ FM 1.27 with the split from 64 rows, 1.15 with it from 32).
 pub(crate) fn search_in_parallel(rows: usize) -> bool {
     rayon::current_num_threads() > 1 && rows >= PARALLEL_ROWS
 }

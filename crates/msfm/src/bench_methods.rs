@@ -1,8 +1,8 @@
 //! `msfm bench methods`: what MSFM costs over FM on one config. Training updates of the config
 //! under both methods, and plans of one checkpoint's network with MSFM's field and with FM's,
-//! measured in one process with the two methods' rounds interleaved: this machine's speed
-//! drifts between minutes by more than the difference being measured, and the ratio within a
-//! round does not.
+//! measured in one process with the two methods interleaved update by update and call by
+//! call: this machine's speed drifts by more than the difference being measured, and an
+//! interleaved ratio does not see the drift.
 
 use std::path::Path;
 use std::time::Instant;
@@ -27,36 +27,42 @@ struct Rounds {
 }
 
 impl Rounds {
-    /// Runs `measure(method)` `rounds` times for each method, alternating which goes first, so
-    /// that a drift of the machine's speed falls on both.
-    fn interleaved(rounds: usize, mut measure: impl FnMut(Method) -> Result<f64>) -> Result<Self> {
+    /// Times `rounds` rounds of `units` units of work (`work(method, unit)`: one update, or
+    /// one planning call) for each method. The methods alternate unit by unit, the first of
+    /// each pair alternating too, so a drift of the machine's speed on any time scale longer
+    /// than a unit falls on both alike.
+    fn interleaved(rounds: usize, units: usize, mut work: impl FnMut(Method, usize) -> Result<()>) -> Result<Self> {
         let mut times = Self::default();
         for round in 0..rounds {
-            let order = if round % 2 == 0 { [Method::Fm, Method::Msfm] } else { [Method::Msfm, Method::Fm] };
-            for method in order {
-                let seconds = measure(method)?;
-                match method {
-                    Method::Fm => times.fm.push(seconds),
-                    Method::Msfm => times.msfm.push(seconds),
+            let (mut fm, mut msfm) = (0.0, 0.0);
+            for unit in 0..units {
+                let order = if (round + unit) % 2 == 0 { [Method::Fm, Method::Msfm] } else { [Method::Msfm, Method::Fm] };
+                for method in order {
+                    let start = Instant::now();
+                    work(method, unit)?;
+                    let seconds = start.elapsed().as_secs_f64();
+                    match method {
+                        Method::Fm => fm += seconds,
+                        Method::Msfm => msfm += seconds,
+                    }
                 }
             }
+            times.fm.push(fm);
+            times.msfm.push(msfm);
         }
         Ok(times)
     }
 
-    /// Milliseconds per unit (update or plan) of each round, their medians, MSFM ÷ FM (the
-    /// median of the rounds' ratios) and the ratio of the two fastest rounds (other work on the
-    /// machine only ever slows a round down, so the fastest is the least disturbed).
-    fn report(&self, units: usize) -> serde_json::Value {
-        let per_unit = |seconds: &[f64]| seconds.iter().map(|s| s * 1e3 / units as f64).collect::<Vec<_>>();
+    /// Milliseconds per `per` (update or plan) of each round, their medians, and MSFM ÷ FM:
+    /// the median of the rounds' ratios.
+    fn report(&self, per: usize) -> serde_json::Value {
+        let per_unit = |seconds: &[f64]| seconds.iter().map(|s| s * 1e3 / per as f64).collect::<Vec<_>>();
         let ratios: Vec<f64> = self.msfm.iter().zip(&self.fm).map(|(m, f)| m / f).collect();
         let (fm, msfm) = (per_unit(&self.fm), per_unit(&self.msfm));
-        let fastest = |values: &[f64]| values.iter().copied().fold(f64::INFINITY, f64::min);
         serde_json::json!({
             "fm_ms": median(&fm),
             "msfm_ms": median(&msfm),
             "msfm_over_fm": median(&ratios),
-            "fastest_msfm_over_fm": fastest(&msfm) / fastest(&fm),
             "rounds": {"fm_ms": fm, "msfm_ms": msfm, "msfm_over_fm": ratios},
         })
     }
@@ -131,16 +137,12 @@ pub fn run(
         fm.step()?;
         msfm.step()?;
     }
-    let training = Rounds::interleaved(rounds, |method| {
-        let trainer = match method {
-            Method::Fm => &mut fm,
-            Method::Msfm => &mut msfm,
+    let training = Rounds::interleaved(rounds, steps, |method, _| {
+        match method {
+            Method::Fm => fm.step()?,
+            Method::Msfm => msfm.step()?,
         };
-        let start = Instant::now();
-        for _ in 0..steps {
-            trainer.step()?;
-        }
-        Ok(start.elapsed().as_secs_f64())
+        Ok(())
     })?;
     // The last update validates and saves the checkpoint planned from below.
     fm.step()?;
@@ -191,19 +193,18 @@ fn plan_rounds(run_dir: &Path, rounds: usize, plans: usize, device: &Device) -> 
         "field_evaluations_per_plan": solvers[1].steps * solvers[1].method.evaluations(),
     });
     for batch in PLAN_BATCHES {
-        let times = Rounds::interleaved(rounds, |method| {
+        let calls = plans.div_ceil(batch);
+        let times = Rounds::interleaved(rounds, calls, |method, call| {
             let (policy, solver) = match method {
                 Method::Fm => (fm, &solvers[0]),
                 Method::Msfm => (msfm, &solvers[1]),
             };
-            let start = Instant::now();
-            for (k, sources) in x0.chunks(batch * n).enumerate() {
-                let rows = sources.len() / n;
-                let condition = conditions.map(|c| c[k * batch * width..(k * batch + rows) * width].to_vec());
-                let end = policy.deployed.integrate(sources.to_vec(), condition.clone(), solver, |_, _, _| {})?;
-                policy.deployed.geometry.as_dyn().distances(&end, condition.as_deref())?;
-            }
-            Ok(start.elapsed().as_secs_f64())
+            let rows = batch.min(plans - call * batch);
+            let sources = x0[call * batch * n..(call * batch + rows) * n].to_vec();
+            let condition = conditions.map(|c| c[call * batch * width..(call * batch + rows) * width].to_vec());
+            let end = policy.deployed.integrate(sources, condition.clone(), solver, |_, _, _| {})?;
+            policy.deployed.geometry.as_dyn().distances(&end, condition.as_deref())?;
+            Ok(())
         })?;
         report[format!("batch_{batch}")] = times.report(plans);
     }
@@ -221,17 +222,26 @@ mod tests {
     }
 
     #[test]
-    fn rounds_alternate_which_method_goes_first() {
+    fn units_alternate_which_method_goes_first() {
         let mut order = Vec::new();
-        let rounds = Rounds::interleaved(3, |method| {
-            order.push(method);
-            Ok(if method == Method::Msfm { 2.0 } else { 1.0 })
+        let rounds = Rounds::interleaved(2, 3, |method, unit| {
+            order.push((method, unit));
+            Ok(())
         })
         .unwrap();
-        assert_eq!(order, [Method::Fm, Method::Msfm, Method::Msfm, Method::Fm, Method::Fm, Method::Msfm]);
+        use Method::{Fm, Msfm};
+        let expected = [(Fm, 0), (Msfm, 0), (Msfm, 1), (Fm, 1), (Fm, 2), (Msfm, 2), (Msfm, 0), (Fm, 0), (Fm, 1), (Msfm, 1), (Msfm, 2), (Fm, 2)];
+        assert_eq!(order, expected);
+        assert_eq!((rounds.fm.len(), rounds.msfm.len()), (2, 2));
+    }
+
+    #[test]
+    fn the_report_is_per_unit_with_the_ratios_of_each_round() {
+        let rounds = Rounds { fm: vec![1.0, 2.0, 1.0], msfm: vec![2.0, 3.0, 2.5] };
         let report = rounds.report(4);
         assert_eq!(report["fm_ms"], 250.0);
+        assert_eq!(report["msfm_ms"], 625.0);
         assert_eq!(report["msfm_over_fm"], 2.0);
-        assert_eq!(report["fastest_msfm_over_fm"], 2.0);
+        assert_eq!(report["rounds"]["msfm_over_fm"], serde_json::json!([2.0, 1.5, 2.5]));
     }
 }

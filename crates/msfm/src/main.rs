@@ -302,22 +302,24 @@ enum Command {
         #[command(subcommand)]
         command: SimCommand,
     },
-    /// Measure throughput: the ellipse experiment, the U-Net presets, or the Push-T simulator.
+    /// Measure throughput: the ellipse experiment, the U-Net presets, the Push-T simulator,
+    /// serving, or MSFM against FM on a config.
     Bench {
         /// What to measure.
         #[arg(value_enum, default_value = "ellipse")]
         target: BenchTarget,
-        /// U-Net and sim: timed repetitions per figure (the median is reported).
+        /// U-Net and sim: timed repetitions per figure (the median is reported); methods:
+        /// rounds per method.
         #[arg(long, value_parser = at_least_one, default_value_t = 10)]
         reps: usize,
         /// U-Net and ellipse/config: measure only this backend (default: flex and ndarray,
         /// with ratios); serve: the backend.
         #[arg(long, value_enum)]
         device: Option<DeviceKind>,
-        /// Training steps per measurement.
+        /// Training steps per measurement (methods: per round).
         #[arg(long, value_parser = at_least_one, default_value_t = 200)]
         steps: usize,
-        /// Samples per sampling measurement.
+        /// Samples per sampling measurement (methods: plans per round and batch size).
         #[arg(long, value_parser = at_least_one, default_value_t = 700)]
         samples: usize,
         /// The config to measure.

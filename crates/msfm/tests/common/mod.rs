@@ -113,9 +113,6 @@ pub fn bench_methods(dir: &Path, args: &[&str], rounds: usize, plans: usize) -> 
         }
         let ratio = figure["msfm_over_fm"].as_f64().unwrap();
         assert!(ratios.iter().any(|r| *r <= ratio) && ratios.iter().any(|r| *r >= ratio), "the median lies among the rounds: {figure}");
-        let fastest = |values: &[f64]| values.iter().copied().fold(f64::INFINITY, f64::min);
-        let best = figure["fastest_msfm_over_fm"].as_f64().unwrap();
-        assert!((best - fastest(&msfm) / fastest(&fm)).abs() < 1e-9 * best, "{figure}");
     }
     report
 }
