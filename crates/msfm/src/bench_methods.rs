@@ -230,7 +230,8 @@ mod tests {
         })
         .unwrap();
         use Method::{Fm, Msfm};
-        let expected = [(Fm, 0), (Msfm, 0), (Msfm, 1), (Fm, 1), (Fm, 2), (Msfm, 2), (Msfm, 0), (Fm, 0), (Fm, 1), (Msfm, 1), (Msfm, 2), (Fm, 2)];
+        let expected =
+            [(Fm, 0), (Msfm, 0), (Msfm, 1), (Fm, 1), (Fm, 2), (Msfm, 2), (Msfm, 0), (Fm, 0), (Fm, 1), (Msfm, 1), (Msfm, 2), (Fm, 2)];
         assert_eq!(order, expected);
         assert_eq!((rounds.fm.len(), rounds.msfm.len()), (2, 2));
     }
