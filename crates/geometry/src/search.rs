@@ -315,17 +315,34 @@ impl KeyTree {
         let mut bounds = [0.0f32; LEAF_KEYS];
         let block = &self.features[leaf * self.width * LEAF_KEYS..(leaf + 1) * self.width * LEAF_KEYS];
         let (sums, _) = S::as_mut_simd_f32s(&mut bounds);
-        for (values, &q) in block.chunks_exact(LEAF_KEYS).zip(query) {
+        let threshold = best.threshold_f32(scale);
+        let add = |sums: &mut [S::f32s], values: &[f32], q: f32| {
             let q = simd.splat_f32s(q);
             for (sum, &v) in sums.iter_mut().zip(S::as_simd_f32s(values).0) {
                 let d = simd.sub_f32s(v, q);
                 *sum = simd.mul_add_f32s(d, d, *sum);
             }
+        };
+        let (conditions, actions) = block.split_at(self.cond_dim * LEAF_KEYS);
+        for (values, &q) in conditions.chunks_exact(LEAF_KEYS).zip(query) {
+            add(sums, values, q);
+        }
+        // The condition features of the leaf's keys are the first rows of its block: when they
+        // alone rule out every key, the action rows are never loaded.
+        let least = sums.iter().fold(f32::INFINITY, |least, &sum| least.min(simd.reduce_min_f32s(sum)));
+        if least > threshold {
+            if TRACK {
+                // Partial sums bound the keys' full bounds from below.
+                others.bound = others.bound.min(least);
+            }
+            return;
+        }
+        for (values, &q) in actions.chunks_exact(LEAF_KEYS).zip(&query[self.cond_dim..]) {
+            add(sums, values, q);
         }
         // The keys to measure, as a bit mask, so the loop below runs only over them (a few
         // per leaf) rather than branching on every slot. The threshold of the leaf's start is
         // looser than the running one, never tighter.
-        let threshold = best.threshold_f32(scale);
         let mut survivors = bounds.iter().enumerate().fold(0u64, |mask, (k, &bound)| mask | (u64::from(bound <= threshold) << k));
         let key_len = self.cond_dim + x.len();
         if TRACK {
