@@ -76,7 +76,8 @@ fn median(values: &[f64]) -> f64 {
 }
 
 /// The config under `method`, for `steps` updates with one validation, at the end, and no
-/// score: the timed updates are updates only.
+/// score: the timed updates are updates only. The learning-rate warmup is dropped (its length
+/// may exceed the bench's updates, and the rate does not change what an update costs).
 fn twin(config_path: &Path, overrides: &[String], method: Method, steps: usize) -> Result<ExperimentConfig> {
     let name = match method {
         Method::Fm => "fm",
@@ -88,10 +89,11 @@ fn twin(config_path: &Path, overrides: &[String], method: Method, steps: usize) 
         format!("train.steps={steps}"),
         format!("train.val_every={steps}"),
         format!("train.log_every={steps}"),
+        "train.warmup_steps=0".into(),
         "train.track_score=false".into(),
         "train.select=velocity".into(),
     ]);
-    Ok(ExperimentConfig::load(config_path, &all)?)
+    ExperimentConfig::load(config_path, &all).with_context(|| format!("{}, as its {name} twin", config_path.display()))
 }
 
 /// Measures `config_path` (with `overrides`) under both methods on `device`: `rounds` rounds of

@@ -167,6 +167,10 @@ fn bench_methods_times_both_methods_round_by_round() {
     let out = msfm(&["bench", "methods", "--config", &config("ellipse_msfm.toml"), "--run", &missing]);
     assert_ne!(out.status.code(), Some(0));
     assert!(stderr(&out).contains(&missing), "{}", stderr(&out));
+    // A config the other method cannot run says which twin and which key.
+    let out = msfm(&["bench", "methods", "--config", &config("ellipse_fm.toml"), "--set", "sample.delta=0"]);
+    assert_ne!(out.status.code(), Some(0));
+    assert!(stderr(&out).contains("as its msfm twin") && stderr(&out).contains("sample.delta"), "{}", stderr(&out));
 }
 
 /// The ellipse with a one-level U-Net (2 channels × 1 step) in place of the MLP.
