@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use burn::tensor::Device;
-use msfm_train::{ATLAS_CACHE, ExperimentConfig, Manifest, Method, Policy, Trainer, Which, existing_dir};
+use msfm_train::{ATLAS_CACHE, ExperimentConfig, Manifest, Method, Policy, Summary, Trainer, Which, existing_dir};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -69,20 +69,22 @@ impl Rounds {
 }
 
 fn median(values: &[f64]) -> f64 {
-    let mut sorted = values.to_vec();
-    sorted.sort_by(f64::total_cmp);
-    let mid = sorted.len() / 2;
-    if sorted.len() % 2 == 1 { sorted[mid] } else { (sorted[mid - 1] + sorted[mid]) / 2.0 }
+    Summary::of(values).median
+}
+
+/// `fm` or `msfm`, as configs and directories spell it.
+fn method_name(method: Method) -> &'static str {
+    match method {
+        Method::Fm => "fm",
+        Method::Msfm => "msfm",
+    }
 }
 
 /// The config under `method`, for `steps` updates with one validation, at the end, and no
 /// score: the timed updates are updates only. The learning-rate warmup is dropped (its length
 /// may exceed the bench's updates, and the rate does not change what an update costs).
 fn twin(config_path: &Path, overrides: &[String], method: Method, steps: usize) -> Result<ExperimentConfig> {
-    let name = match method {
-        Method::Fm => "fm",
-        Method::Msfm => "msfm",
-    };
+    let name = method_name(method);
     let mut all = overrides.to_vec();
     all.extend([
         format!("experiment.method={name}"),
@@ -111,7 +113,7 @@ pub fn run(
 ) -> Result<serde_json::Value> {
     let total = WARMUP_STEPS + rounds * steps + 1;
     let scratch = tempfile::tempdir().context("a scratch directory for the two training runs")?;
-    let dir = |method: Method| scratch.path().join(format!("{method:?}").to_lowercase());
+    let dir = |method: Method| scratch.path().join(method_name(method));
     let msfm_config = twin(config_path, overrides, Method::Msfm, total)?;
     let fm_config = twin(config_path, overrides, Method::Fm, total)?;
     // Both methods use the same atlas (FM scores its plans against it): `run`'s cache, when it

@@ -118,7 +118,8 @@ enum BenchTarget {
     Serve,
     /// MSFM's cost over FM on `--config`: training updates under both methods, and plans of
     /// one network (`--run`'s best, or the bench's own MSFM weights) with each method's field,
-    /// rounds interleaved (`--reps` rounds, `--steps` updates and `--samples` plans a round).
+    /// the methods alternating update by update and call by call (`--reps` rounds, `--steps`
+    /// updates and `--samples` plans a round).
     Methods,
 }
 
