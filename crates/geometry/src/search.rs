@@ -3,18 +3,19 @@
 //! The joint selector picks the anchor minimizing `D_i = ‖c − c_i‖² + w‖x − x_i*‖²`, the
 //! nearest-anchor selector the one minimizing `‖x − x_i*‖²`. Both run at every `x_t` of every
 //! training batch and at every field evaluation of a plan, against every key of the training
-//! set. Each key gets a short feature vector `f_i = [c_i, √w p_i, √w ρ_i]` (the condition, and
-//! the anchor in the [`ActionSketch`] frame) with `‖f(c, x) − f_i‖² ≤ D_i`, and the keys are
-//! grouped into the leaves of a k-d tree over the features. A search bounds every leaf's box,
-//! scans only the leaves whose bound does not exceed the best `D` found, and in them measures
-//! only the keys whose own feature bound survives. The answer is the exact argmin of `D`
-//! (ties to the lowest index), the one a scan of every key returns.
+//! set. Each key `k_i = [c_i, √w x_i*]` gets a short feature vector `f_i = [p_i, ρ_i]` (its
+//! coordinates in the [`KeySketch`] frame) with `‖f(c, x) − f_i‖² ≤ D_i`, and the keys are
+//! grouped into the leaves of a k-d tree over the features, the leaves into groups. A search
+//! bounds every group's box, then the leaf boxes of the groups whose bound does not exceed the
+//! best `D` found, scans only the leaves whose own bound does not, and in them measures only
+//! the keys whose feature bound survives. The answer is the exact argmin of `D` (ties to the
+//! lowest index), the one a scan of every key returns.
 //!
 //! Why it prunes: near the data the query's leaf holds the winner and its `D` is small. Far
-//! from it (Gaussian `x₀`) the state's component outside the anchors' principal directions
-//! dominates `‖x − x_i*‖²` alike for every key, and `ρ(x)` carries it into every bound; what
-//! is left to decide is mostly the condition term, which the leaves split well. On the Push-T
-//! training set a query measures about 30 of 19,232 keys.
+//! from it (Gaussian `x₀`) the state's component outside the keys' principal directions
+//! dominates `‖x − x_i*‖²` alike for every key, and `ρ(x)` carries it into every bound. On the
+//! Push-T training set a query measures about 15 of 19,232 keys, in 4 (near the data) to 58
+//! (at `t` near 0) of 601 leaves.
 
 use nalgebra::DMatrix;
 use pulp::Simd;
@@ -22,7 +23,7 @@ use pulp::Simd;
 use crate::atlas::leading_directions;
 
 /// Keys per leaf: a leaf's feature bounds are a few vector operations per feature, and a
-/// training set of 20,000 keys has a few hundred leaves to bound per search.
+/// training set of 20,000 keys has a few hundred leaves in a few dozen groups.
 const LEAF_KEYS: usize = 32;
 const _: () = assert!(LEAF_KEYS <= 64, "a leaf's survivors are a 64-bit mask");
 
@@ -31,7 +32,12 @@ const _: () = assert!(LEAF_KEYS <= 64, "a leaf's survivors are a 64-bit mask");
 const BOX_LANES: usize = 16;
 const _: () = assert!(LEAF_KEYS.is_multiple_of(BOX_LANES), "a leaf's slots are whole vectors");
 
-/// Principal directions of the anchors kept by the sketch (fewer when `n` is smaller).
+/// Leaves per group: a group's box bounds all of its leaves' boxes, and its leaves' boxes are
+/// one vector of [`BOX_LANES`] per feature.
+const GROUP_LEAVES: usize = BOX_LANES;
+
+/// Principal directions of the keys kept by the sketch beyond the condition width (fewer
+/// when the key is shorter).
 const SKETCH_RANK: usize = 8;
 
 /// Relative slack of every bound, far above its rounding error in f64 (about 1e-15) and far
@@ -43,52 +49,63 @@ const BOUND_MARGIN: f64 = 1e-9;
 /// most about `1e-7 (‖f‖² + D)`.
 const F32_SLACK: f64 = 1e-5;
 
-/// The anchors in the frame of their leading principal directions `U` (`n × r`, orthonormal):
-/// `p_i = Uᵀ(x_i* − μ)` and the length `ρ_i = ‖(I − UUᵀ)(x_i* − μ)‖` of the rest. Since
-/// `‖x − x_i*‖² = ‖p(x) − p_i‖² + ‖r(x) − r_i‖² ≥ ‖p(x) − p_i‖² + (ρ(x) − ρ_i)²`, `r + 1` numbers
-/// per key bound the distance from below; far from the data, where the state's own component
-/// outside the anchors' span dominates, the bound is nearly tight.
+/// The keys `k_i = [c_i, √w x_i*]` in the frame of their leading principal directions `U`
+/// (`r` orthonormal rows): `p_i = U(k_i − μ)` and the length `ρ_i = ‖(I − UᵀU)(k_i − μ)‖` of
+/// the rest. Since `D_i = ‖k − k_i‖² = ‖p − p_i‖² + ‖r − r_i‖² ≥ ‖p − p_i‖² + (ρ − ρ_i)²`,
+/// `r + 1` numbers per key bound the distance from below; far from the data, where the
+/// state's own component outside the keys' span dominates, the bound is nearly tight. The
+/// directions are those of the whole key, not of the action beside the raw condition: an
+/// action follows its condition (a Push-T action is where the agent goes next), and boxes in
+/// the joint frame are tighter.
 #[derive(Clone, Debug, Default)]
-pub(crate) struct ActionSketch {
+struct KeySketch {
     mean: Vec<f64>,
-    /// `r` rows of `n`: the principal directions.
+    /// `r` rows of the key width: the principal directions.
     directions: Vec<f64>,
+    /// `√w`, the scale of the action part of a key.
+    scale: f64,
 }
 
-impl ActionSketch {
-    /// The sketch of `anchors` (`N` rows of `dim`).
-    pub(crate) fn new(anchors: &[f64], dim: usize) -> Self {
-        let count = anchors.len() / dim.max(1);
+impl KeySketch {
+    /// The sketch of `distance`'s keys.
+    fn new(distance: &KeyDistance<'_>) -> Self {
+        let (c, n, count) = (distance.cond_dim, distance.dim, distance.len());
+        let scale = distance.weight.sqrt();
         if count == 0 {
-            return Self::default();
+            return Self { scale, ..Self::default() };
         }
-        let mut mean = vec![0.0; dim];
-        for a in anchors.chunks(dim) {
-            mean.iter_mut().zip(a).for_each(|(m, v)| *m += v / count as f64);
+        let width = c + n;
+        let mut mean = vec![0.0; width];
+        let key = |i: usize, d: usize| if d < c { distance.conditions[i * c + d] } else { scale * distance.anchors[i * n + d - c] };
+        for i in 0..count {
+            mean.iter_mut().enumerate().for_each(|(d, m)| *m += key(i, d) / count as f64);
         }
-        let centred = DMatrix::from_fn(dim, count, |r, c| anchors[c * dim + r] - mean[r]);
+        let centred = DMatrix::from_fn(width, count, |d, i| key(i, d) - mean[d]);
         let (_, mut directions) = leading_directions(&centred);
-        directions.truncate(SKETCH_RANK.min(dim) * dim);
-        Self { mean, directions }
+        directions.truncate((c + SKETCH_RANK).min(width) * width);
+        Self { mean, directions, scale }
     }
 
-    /// `r + 1`, the numbers [`ActionSketch::project`] gives per state.
+    /// `r + 1`, the numbers [`KeySketch::project`] gives per key.
     fn width(&self) -> usize {
         self.directions.len() / self.mean.len().max(1) + 1
     }
 
-    /// `[s p(x), s ρ(x)]` appended to `out`; the rest is formed as a vector, not as
-    /// `‖x − μ‖² − ‖p‖²`, which would lose its digits to cancellation when `ρ` is small.
+    /// `[p, ρ]` of the key of `(condition, x)` into `out`, with `rest` for scratch. Each
+    /// coordinate is taken from what the earlier directions left, and the rest is formed as a
+    /// vector, not as `‖k − μ‖² − ‖p‖²`, which would lose its digits to cancellation when `ρ`
+    /// is small.
     #[inline(always)]
-    fn project(&self, x: &[f64], scale: f64, out: &mut Vec<f64>) {
-        let mut rest: Vec<f64> = x.iter().zip(&self.mean).map(|(v, m)| v - m).collect();
-        let centred = rest.clone();
+    fn project(&self, condition: &[f64], x: &[f64], rest: &mut Vec<f64>, out: &mut Vec<f64>) {
+        rest.clear();
+        rest.extend(condition.iter().copied().chain(x.iter().map(|v| self.scale * v)).zip(&self.mean).map(|(v, m)| v - m));
+        out.clear();
         for u in self.directions.chunks(self.mean.len()) {
-            let p: f64 = u.iter().zip(&centred).map(|(a, b)| a * b).sum();
+            let p: f64 = u.iter().zip(rest.iter()).map(|(a, b)| a * b).sum();
             rest.iter_mut().zip(u).for_each(|(r, u)| *r -= p * u);
-            out.push(scale * p);
+            out.push(p);
         }
-        out.push(scale * rest.iter().map(|v| v * v).sum::<f64>().sqrt());
+        out.push(rest.iter().map(|v| v * v).sum::<f64>().sqrt());
     }
 }
 
@@ -126,26 +143,26 @@ fn joint_distance(condition: &[f64], key_condition: &[f64], x: &[f64], anchor: &
 }
 
 /// The keys in leaves of a k-d tree over their lower-bounding features (see the module's
-/// doc), stored flat: a search bounds every leaf's box in one vectorised pass, then scans the
-/// leaves whose bound survives in tree order (neighbours in memory are neighbours in feature
-/// space). On Push-T a tree walk visited fewer keys and took longer than these few hundred
-/// branch-free bounds, and sorting the open leaves by bound saved no time.
+/// doc), stored flat, and the leaves in groups of [`GROUP_LEAVES`] consecutive ones: a search
+/// bounds every group's box in one vectorised pass, then in tree order bounds the leaves of
+/// the groups whose bound survives and scans the leaves whose own bound survives (neighbours
+/// in memory are neighbours in feature space). On Push-T a tree walk visited fewer keys and
+/// took longer than these few dozen branch-free group bounds, bounding every leaf's box
+/// instead was half of a search near the data, and sorting the open leaves by bound saved no
+/// time.
 ///
 /// Features and boxes are f32: the bounds only filter, so half the bytes and twice the lanes
 /// cost nothing but a wider margin ([`F32_SLACK`]); every distance that decides is f64, from
 /// a copy of the key kept in its leaf so that a scan reads one stretch of memory.
 #[derive(Clone, Debug, Default)]
 pub(crate) struct KeyTree {
-    sketch: ActionSketch,
-    /// `√w`, the scale of the action features.
-    scale: f64,
-    /// Feature width: the condition width plus the sketch's `r + 1`.
+    sketch: KeySketch,
+    /// Feature width: the sketch's `r + 1`.
     width: usize,
     leaves: usize,
-    /// Leaf boxes, feature-major: `lows[d · stride + l]`, the stride a whole number of
-    /// [`BOX_LANES`] (empty boxes after the last leaf).
-    lows: Vec<f32>,
-    highs: Vec<f32>,
+    /// The leaves' boxes, then their groups' (empty boxes after the last leaf).
+    leaf_boxes: Boxes,
+    group_boxes: Boxes,
     /// Features by leaf and feature: `features[(l · width + d) · LEAF_KEYS + k]`; padding slots
     /// hold infinity.
     features: Vec<f32>,
@@ -158,29 +175,28 @@ pub(crate) struct KeyTree {
 }
 
 impl KeyTree {
-    /// The leaves of `distance`'s keys, with the action sketch of its anchors.
+    /// The leaves of `distance`'s keys, with the sketch of its keys.
     pub(crate) fn new(distance: KeyDistance<'_>) -> Self {
-        let sketch = ActionSketch::new(distance.anchors, distance.dim);
-        let scale = distance.weight.sqrt();
         let (c, n) = (distance.cond_dim, distance.dim);
-        let width = c + sketch.width();
         let count = distance.len();
+        let sketch = KeySketch::new(&distance);
+        let width = sketch.width();
         let mut features = Vec::with_capacity(count * width);
+        let (mut rest, mut key_features) = (Vec::new(), Vec::new());
         for i in 0..count {
-            features.extend_from_slice(&distance.conditions[i * c..(i + 1) * c]);
-            sketch.project(&distance.anchors[i * n..(i + 1) * n], scale, &mut features);
+            sketch.project(&distance.conditions[i * c..(i + 1) * c], &distance.anchors[i * n..(i + 1) * n], &mut rest, &mut key_features);
+            features.extend_from_slice(&key_features);
         }
         let mut order: Vec<u32> = (0..count as u32).collect();
         split(&mut order, &features, width);
         let leaves = count.div_ceil(LEAF_KEYS);
-        let stride = leaves.next_multiple_of(BOX_LANES);
+        let groups = leaves.div_ceil(GROUP_LEAVES);
         let mut tree = Self {
             sketch,
-            scale,
             width,
             leaves,
-            lows: vec![f32::INFINITY; width * stride],
-            highs: vec![f32::NEG_INFINITY; width * stride],
+            leaf_boxes: Boxes::empty(groups * GROUP_LEAVES, width),
+            group_boxes: Boxes::empty(groups, width),
             features: vec![f32::INFINITY; leaves * width * LEAF_KEYS],
             keys: vec![u32::MAX; leaves * LEAF_KEYS],
             slot_keys: vec![0.0; leaves * LEAF_KEYS * (c + n)],
@@ -196,20 +212,11 @@ impl KeyTree {
             for d in 0..width {
                 let v = features[i * width + d] as f32;
                 tree.features[(leaf * width + d) * LEAF_KEYS + k] = v;
-                tree.lows[d * stride + leaf] = tree.lows[d * stride + leaf].min(v);
-                tree.highs[d * stride + leaf] = tree.highs[d * stride + leaf].max(v);
+                tree.leaf_boxes.include(leaf, d, v);
+                tree.group_boxes.include(leaf / GROUP_LEAVES, d, v);
             }
         }
         tree
-    }
-
-    /// The query's features `[c, √w p(x), √w ρ(x)]`.
-    #[inline(always)]
-    fn query(&self, condition: &[f64], x: &[f64]) -> Vec<f64> {
-        let mut features = Vec::with_capacity(self.width);
-        features.extend_from_slice(condition);
-        self.sketch.project(x, self.scale, &mut features);
-        features
     }
 
     /// The key nearest to `(condition, x)` under the distance the tree was built for, starting
@@ -234,71 +241,127 @@ impl KeyTree {
     /// With `TRACK`, `others` learns what [`KeyTree::nearest_with_others`] reports; without, the
     /// bookkeeping compiles away.
     #[inline(always)]
-    fn search<S: Simd, const TRACK: bool>(&self, simd: S, condition: &[f64], x: &[f64], mut best: Best, others: &mut Others) -> Best {
+    fn search<S: Simd, const TRACK: bool>(&self, simd: S, condition: &[f64], x: &[f64], best: Best, others: &mut Others) -> Best {
         if self.leaves == 0 {
             return best;
         }
-        let query = self.query(condition, x);
-        let scale = 1.0 + query.iter().map(|v| v * v).sum::<f64>();
-        let query: Vec<f32> = query.iter().map(|&v| v as f32).collect();
-        let mut bounds = self.leaf_bounds(simd, &query);
-        let mut first = None;
+        // Taken out and put back rather than borrowed in a closure, which would compile the
+        // search without the vector extension.
+        let mut scratch = SCRATCH.take();
+        let best = self.search_with::<S, TRACK>(simd, &mut scratch, condition, x, best, others);
+        SCRATCH.set(scratch);
+        best
+    }
+
+    /// [`KeyTree::search`] in `scratch`'s buffers.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn search_with<S: Simd, const TRACK: bool>(
+        &self,
+        simd: S,
+        scratch: &mut Scratch,
+        condition: &[f64],
+        x: &[f64],
+        mut best: Best,
+        others: &mut Others,
+    ) -> Best {
+        let Scratch { rest, features, query, group_bounds, pending, leaf_bounds, bounded } = scratch;
+        self.sketch.project(condition, x, rest, features);
+        let scale = 1.0 + features.iter().map(|v| v * v).sum::<f64>();
+        query.clear();
+        query.extend(features.iter().map(|&v| v as f32));
+        let query = query.as_slice();
+        let groups = self.leaves.div_ceil(GROUP_LEAVES);
+        group_bounds.resize(self.group_boxes.stride, 0.0);
+        self.group_boxes.bounds(simd, query, 0, group_bounds);
+        // Leaf bounds, a group's at a time when first needed.
+        leaf_bounds.resize(groups * GROUP_LEAVES, 0.0);
+        bounded.clear();
+        bounded.resize(groups, false);
         if best.key == usize::MAX {
-            // No start key: the query's own leaf (the least bound) gives a tight first `best`.
-            let own = bounds.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1)).map_or(0, |(leaf, _)| leaf);
-            self.scan_leaf::<S, TRACK>(simd, own, &query, scale, condition, x, &mut best, others);
-            first = Some(own);
+            // No start key: the query's own leaf (the least leaf bound, found group by group
+            // from the least group bound) gives a tight first `best`.
+            pending.clear();
+            pending.extend_from_slice(group_bounds);
+            let (mut own, mut least) = (0, f32::INFINITY);
+            loop {
+                let g = least_position(simd, pending);
+                // No leaf of a group bounded at or above the least leaf bound (or by NaN) is
+                // below it.
+                if pending[g].partial_cmp(&least) != Some(std::cmp::Ordering::Less) {
+                    break;
+                }
+                self.bound_group(simd, query, g, bounded, leaf_bounds);
+                pending[g] = f32::INFINITY;
+                let j = least_position(simd, &leaf_bounds[g * GROUP_LEAVES..(g + 1) * GROUP_LEAVES]);
+                if leaf_bounds[g * GROUP_LEAVES + j] < least {
+                    (own, least) = (g * GROUP_LEAVES + j, leaf_bounds[g * GROUP_LEAVES + j]);
+                }
+            }
+            self.scan_leaf::<S, TRACK>(simd, own, query, scale, best.threshold_f32(scale), condition, x, &mut best, others);
+            // Its keys spoke for themselves.
+            leaf_bounds[own] = f32::INFINITY;
         }
-        // The leaves the best so far leaves open, as bit masks (one compare per leaf, no
-        // branch), visited in tree order; each is checked again against the best by then.
-        let threshold = best.threshold_f32(scale);
-        for (chunk, bounds) in bounds.chunks_mut(64).enumerate() {
-            let mut open = bounds.iter().enumerate().fold(0u64, |mask, (k, &bound)| mask | (u64::from(bound <= threshold) << k));
+        // The groups and then the leaves the best so far leaves open, as bit masks (one
+        // compare each, no branch), visited in tree order; each is checked again against the
+        // best by then (its threshold changes only with a scan).
+        let mut threshold = best.threshold_f32(scale);
+        for (chunk, bounds) in group_bounds.chunks_mut(64).enumerate() {
+            let mut open = at_most(simd, bounds, threshold);
             while open != 0 {
                 let k = open.trailing_zeros() as usize;
                 open &= open - 1;
-                let leaf = chunk * 64 + k;
-                if Some(leaf) != first && bounds[k] <= best.threshold_f32(scale) {
-                    self.scan_leaf::<S, TRACK>(simd, leaf, &query, scale, condition, x, &mut best, others);
-                    if TRACK {
-                        // Its keys spoke for themselves.
-                        bounds[k] = f32::INFINITY;
+                let g = chunk * 64 + k;
+                if bounds[k] > threshold {
+                    continue;
+                }
+                self.bound_group(simd, query, g, bounded, leaf_bounds);
+                let leaves = &mut leaf_bounds[g * GROUP_LEAVES..(g + 1) * GROUP_LEAVES];
+                let mut open_leaves = at_most(simd, leaves, threshold);
+                while open_leaves != 0 {
+                    let j = open_leaves.trailing_zeros() as usize;
+                    open_leaves &= open_leaves - 1;
+                    if leaves[j] <= threshold {
+                        self.scan_leaf::<S, TRACK>(simd, g * GROUP_LEAVES + j, query, scale, threshold, condition, x, &mut best, others);
+                        threshold = best.threshold_f32(scale);
+                        leaves[j] = f32::INFINITY;
                     }
+                }
+                if TRACK {
+                    others.bound = leaves.iter().fold(others.bound, |least, &b| least.min(b));
+                    // Its leaves are accounted for.
+                    bounds[k] = f32::INFINITY;
                 }
             }
         }
         if TRACK {
             others.scale = scale;
-            if let Some(own) = first {
-                bounds[own] = f32::INFINITY;
+            // A group left closed lowers the bound only through leaves below it.
+            for (g, &bound) in group_bounds.iter().enumerate() {
+                if bound < others.bound {
+                    self.bound_group(simd, query, g, bounded, leaf_bounds);
+                    others.bound =
+                        leaf_bounds[g * GROUP_LEAVES..(g + 1) * GROUP_LEAVES].iter().fold(others.bound, |least, &b| least.min(b));
+                }
             }
-            others.bound = bounds.iter().fold(others.bound, |least, &b| least.min(b));
         }
         best
     }
 
-    /// `‖f − box‖²` of every leaf's box: no key of a leaf has a smaller feature distance.
+    /// The bounds of group `g`'s leaves into their places in `leaf_bounds`, unless `bounded`
+    /// says they are there already (a method, not a closure, so that it compiles with the
+    /// search's vector extension).
     #[inline(always)]
-    fn leaf_bounds<S: Simd>(&self, simd: S, query: &[f32]) -> Vec<f32> {
-        let stride = self.lows.len() / self.width;
-        let mut bounds = vec![0.0f32; stride];
-        let zero = simd.splat_f32s(0.0);
-        let (sums, _) = S::as_mut_simd_f32s(&mut bounds);
-        for (d, &q) in query.iter().enumerate() {
-            let range = d * stride..(d + 1) * stride;
-            let (lows, highs) = (S::as_simd_f32s(&self.lows[range.clone()]).0, S::as_simd_f32s(&self.highs[range]).0);
-            let q = simd.splat_f32s(q);
-            for ((sum, &low), &high) in sums.iter_mut().zip(lows).zip(highs) {
-                let gap = simd.max_f32s(simd.max_f32s(simd.sub_f32s(low, q), simd.sub_f32s(q, high)), zero);
-                *sum = simd.mul_add_f32s(gap, gap, *sum);
-            }
+    fn bound_group<S: Simd>(&self, simd: S, query: &[f32], g: usize, bounded: &mut [bool], leaf_bounds: &mut [f32]) {
+        if !std::mem::replace(&mut bounded[g], true) {
+            let range = g * GROUP_LEAVES..(g + 1) * GROUP_LEAVES;
+            self.leaf_boxes.bounds(simd, query, range.start, &mut leaf_bounds[range]);
         }
-        bounds.truncate(self.leaves);
-        bounds
     }
 
-    /// Offers every key of `leaf` whose feature bound does not rule it out; `others` learns the
-    /// distances that lose and the bounds of the keys not measured.
+    /// Offers every key of `leaf` whose feature bound does not rule it out, `threshold` being
+    /// the best's [`Best::threshold_f32`]; `others` learns the distances that lose and the
+    /// bounds of the keys not measured.
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
     fn scan_leaf<S: Simd, const TRACK: bool>(
@@ -307,6 +370,7 @@ impl KeyTree {
         leaf: usize,
         query: &[f32],
         scale: f64,
+        threshold: f32,
         condition: &[f64],
         x: &[f64],
         best: &mut Best,
@@ -315,7 +379,6 @@ impl KeyTree {
         let mut bounds = [0.0f32; LEAF_KEYS];
         let block = &self.features[leaf * self.width * LEAF_KEYS..(leaf + 1) * self.width * LEAF_KEYS];
         let (sums, _) = S::as_mut_simd_f32s(&mut bounds);
-        let threshold = best.threshold_f32(scale);
         let add = |sums: &mut [S::f32s], values: &[f32], q: f32| {
             let q = simd.splat_f32s(q);
             for (sum, &v) in sums.iter_mut().zip(S::as_simd_f32s(values).0) {
@@ -323,12 +386,12 @@ impl KeyTree {
                 *sum = simd.mul_add_f32s(d, d, *sum);
             }
         };
-        let (conditions, actions) = block.split_at(self.cond_dim * LEAF_KEYS);
-        for (values, &q) in conditions.chunks_exact(LEAF_KEYS).zip(query) {
+        // The leading rows of the leaf's features first: when they alone rule out every key,
+        // the rest are never loaded.
+        let (leading, trailing) = block.split_at(self.width * 2 / 3 * LEAF_KEYS);
+        for (values, &q) in leading.chunks_exact(LEAF_KEYS).zip(query) {
             add(sums, values, q);
         }
-        // The condition features of the leaf's keys are the first rows of its block: when they
-        // alone rule out every key, the action rows are never loaded.
         let least = sums.iter().fold(f32::INFINITY, |least, &sum| least.min(simd.reduce_min_f32s(sum)));
         if least > threshold {
             if TRACK {
@@ -337,34 +400,146 @@ impl KeyTree {
             }
             return;
         }
-        for (values, &q) in actions.chunks_exact(LEAF_KEYS).zip(&query[self.cond_dim..]) {
+        for (values, &q) in trailing.chunks_exact(LEAF_KEYS).zip(&query[self.width * 2 / 3..]) {
             add(sums, values, q);
         }
         // The keys to measure, as a bit mask, so the loop below runs only over them (a few
         // per leaf) rather than branching on every slot. The threshold of the leaf's start is
         // looser than the running one, never tighter.
-        let mut survivors = bounds.iter().enumerate().fold(0u64, |mask, (k, &bound)| mask | (u64::from(bound <= threshold) << k));
-        let key_len = self.cond_dim + x.len();
+        let mut measured = 0u64;
+        let mut threshold = threshold;
+        if best.key == usize::MAX {
+            // Nothing to beat yet (a search's first leaf): the key of least bound first, whose
+            // distance then rules out most of the others before they are measured.
+            let k = least_position(simd, &bounds);
+            self.measure::<TRACK>(leaf * LEAF_KEYS + k, condition, x, best, others);
+            measured = 1 << k;
+            threshold = best.threshold_f32(scale);
+        }
+        let mut survivors = !measured & at_most(simd, &bounds, threshold);
         if TRACK {
-            let unmeasured =
-                bounds.iter().enumerate().filter(|&(k, _)| survivors & (1 << k) == 0).fold(f32::INFINITY, |least, (_, &b)| least.min(b));
+            let unmeasured = bounds
+                .iter()
+                .enumerate()
+                .filter(|&(k, _)| (survivors | measured) & (1 << k) == 0)
+                .fold(f32::INFINITY, |least, (_, &b)| least.min(b));
             others.bound = others.bound.min(unmeasured);
         }
         while survivors != 0 {
-            let slot = leaf * LEAF_KEYS + survivors.trailing_zeros() as usize;
+            let k = survivors.trailing_zeros() as usize;
             survivors &= survivors - 1;
-            let key = self.keys[slot] as usize;
-            // A start key met again in its leaf is the best already (at the same distance), not
-            // another key.
-            if key == u32::MAX as usize || (TRACK && key == best.key) {
-                continue;
+            self.measure::<TRACK>(leaf * LEAF_KEYS + k, condition, x, best, others);
+        }
+    }
+}
+
+/// A search's buffers, kept by each thread between its searches, so that a search allocates
+/// nothing.
+#[derive(Debug, Default)]
+struct Scratch {
+    rest: Vec<f64>,
+    features: Vec<f64>,
+    query: Vec<f32>,
+    group_bounds: Vec<f32>,
+    pending: Vec<f32>,
+    leaf_bounds: Vec<f32>,
+    bounded: Vec<bool>,
+}
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::default();
+}
+
+/// Axis-aligned boxes in feature space, feature-major: `lows[d · stride + b]`, the stride a
+/// whole number of [`BOX_LANES`] (empty boxes, bounded by infinity, after the last).
+#[derive(Clone, Debug, Default)]
+struct Boxes {
+    lows: Vec<f32>,
+    highs: Vec<f32>,
+    stride: usize,
+}
+
+impl Boxes {
+    /// `count` empty boxes of `width` features.
+    fn empty(count: usize, width: usize) -> Self {
+        let stride = count.next_multiple_of(BOX_LANES);
+        Self { lows: vec![f32::INFINITY; width * stride], highs: vec![f32::NEG_INFINITY; width * stride], stride }
+    }
+
+    /// Grows box `b` to hold `v` in feature `d`.
+    fn include(&mut self, b: usize, d: usize, v: f32) {
+        let at = d * self.stride + b;
+        self.lows[at] = self.lows[at].min(v);
+        self.highs[at] = self.highs[at].max(v);
+    }
+
+    /// `‖f − box‖²` of the boxes from `first` on, one per value of `out` (whole vectors): no
+    /// point of a box has a smaller feature distance from `query`. The sums run feature by
+    /// feature in the same order for every box, so a box inside another never gets the larger
+    /// bound.
+    #[inline(always)]
+    fn bounds<S: Simd>(&self, simd: S, query: &[f32], first: usize, out: &mut [f32]) {
+        out.fill(0.0);
+        let count = out.len();
+        let zero = simd.splat_f32s(0.0);
+        let (sums, _) = S::as_mut_simd_f32s(out);
+        for (d, &q) in query.iter().enumerate() {
+            let range = d * self.stride + first..d * self.stride + first + count;
+            let (lows, highs) = (S::as_simd_f32s(&self.lows[range.clone()]).0, S::as_simd_f32s(&self.highs[range]).0);
+            let q = simd.splat_f32s(q);
+            for ((sum, &low), &high) in sums.iter_mut().zip(lows).zip(highs) {
+                let gap = simd.max_f32s(simd.max_f32s(simd.sub_f32s(low, q), simd.sub_f32s(q, high)), zero);
+                *sum = simd.mul_add_f32s(gap, gap, *sum);
             }
-            let (c, a) = self.slot_keys[slot * key_len..(slot + 1) * key_len].split_at(self.cond_dim);
-            let (before, distance) = (*best, joint_distance(condition, c, x, a, self.weight));
-            best.offer(distance, key);
-            if TRACK {
-                others.measured = others.measured.min(if best.key == key { before.distance } else { distance });
-            }
+        }
+    }
+}
+
+/// Powers of two, one per vector lane.
+const LANE_BITS: [f32; 16] = [1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0, 1024.0, 2048.0, 4096.0, 8192.0, 16384.0, 32768.0];
+const _: () = assert!(BOX_LANES <= LANE_BITS.len(), "a lane's bit is a power of two below 2^16");
+
+/// Bit `k` set where `values[k] <= threshold`, for at most 64 values in whole vectors: one
+/// compare per vector, its lanes summed as distinct powers of two (exact in f32), where a
+/// fold over the values compiled to a sequence of shifts and inserts per value.
+#[inline(always)]
+fn at_most<S: Simd>(simd: S, values: &[f32], threshold: f32) -> u64 {
+    let lanes = size_of::<S::f32s>() / size_of::<f32>();
+    let (vectors, tail) = S::as_simd_f32s(values);
+    debug_assert!(tail.is_empty() && values.len() <= 64);
+    let (bits, zero, threshold) = (S::as_simd_f32s(&LANE_BITS[..lanes]).0[0], simd.splat_f32s(0.0), simd.splat_f32s(threshold));
+    vectors.iter().enumerate().fold(0u64, |mask, (v, &value)| {
+        let set = simd.select_f32s(simd.less_than_or_equal_f32s(value, threshold), bits, zero);
+        mask | ((simd.reduce_sum_f32s(set) as u64) << (v * lanes))
+    })
+}
+
+/// The position of the first least value of `values` (0 when every value is NaN): the
+/// minimum in vector lanes, then its first occurrence.
+#[inline(always)]
+fn least_position<S: Simd>(simd: S, values: &[f32]) -> usize {
+    let (head, tail) = S::as_simd_f32s(values);
+    let lanes = head.iter().fold(simd.splat_f32s(f32::INFINITY), |least, &v| simd.min_f32s(least, v));
+    let least = tail.iter().fold(simd.reduce_min_f32s(lanes), |least, &v| least.min(v));
+    values.iter().position(|&v| v == least).unwrap_or(0)
+}
+
+/// Offers the key of `slot` (none for padding), its distance measured in f64.
+impl KeyTree {
+    #[inline(always)]
+    fn measure<const TRACK: bool>(&self, slot: usize, condition: &[f64], x: &[f64], best: &mut Best, others: &mut Others) {
+        let key = self.keys[slot] as usize;
+        // A start key met again in its leaf is the best already (at the same distance), not
+        // another key.
+        if key == u32::MAX as usize || (TRACK && key == best.key) {
+            return;
+        }
+        let key_len = self.cond_dim + x.len();
+        let (c, a) = self.slot_keys[slot * key_len..(slot + 1) * key_len].split_at(self.cond_dim);
+        let (before, distance) = (*best, joint_distance(condition, c, x, a, self.weight));
+        best.offer(distance, key);
+        if TRACK {
+            others.measured = others.measured.min(if best.key == key { before.distance } else { distance });
         }
     }
 }
@@ -411,18 +586,20 @@ impl<const TRACK: bool> pulp::WithSimd for Nearest<'_, TRACK> {
 }
 
 /// Orders `keys` so that every run of [`LEAF_KEYS`] is a leaf of a k-d tree: split at the
-/// median of the widest feature (ties by key, so the order is a pure function of the keys),
-/// with the left part a whole number of leaves.
+/// median of the feature of largest variance (ties by key, so the order is a pure function of
+/// the keys), with the left part a whole number of leaves. The variance, not the range: a few
+/// outlying keys widen a feature's range without making its boxes loose for the rest (on
+/// Push-T the range's tree left 8 % more leaves to scan per search).
 fn split(keys: &mut [u32], features: &[f64], width: usize) {
     if keys.len() <= LEAF_KEYS {
         return;
     }
     let feature = |key: u32, d: usize| features[key as usize * width + d];
-    let spread = |d: usize| {
-        let (low, high) = keys.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &k| (l.min(feature(k, d)), h.max(feature(k, d))));
-        high - low
+    let variance = |d: usize| {
+        let mean = keys.iter().map(|&k| feature(k, d)).sum::<f64>() / keys.len() as f64;
+        keys.iter().map(|&k| (feature(k, d) - mean).powi(2)).sum::<f64>()
     };
-    let widest = (0..width).max_by(|&a, &b| spread(a).total_cmp(&spread(b))).unwrap_or(0);
+    let widest = (0..width).max_by(|&a, &b| variance(a).total_cmp(&variance(b))).unwrap_or(0);
     let middle = keys.len().div_ceil(LEAF_KEYS).div_ceil(2) * LEAF_KEYS;
     keys.select_nth_unstable_by(middle, |&a, &b| feature(a, widest).total_cmp(&feature(b, widest)).then(a.cmp(&b)));
     let (left, right) = keys.split_at_mut(middle);
@@ -579,6 +756,55 @@ mod tests {
     }
 
     #[test]
+    fn a_tree_of_more_than_64_groups_finds_the_brute_force_argmin() {
+        // 65 groups of 16 leaves: the groups' open masks take two 64-bit words.
+        let (dim, cond_dim) = (3, 1);
+        let count = 64 * GROUP_LEAVES * LEAF_KEYS + 1;
+        let (anchors, conditions) = keys(count, dim, cond_dim, 31);
+        let distance = KeyDistance { conditions: &conditions, cond_dim, anchors: &anchors, dim, weight: 0.5 };
+        let tree = KeyTree::new(distance);
+        assert_eq!(tree.leaves.div_ceil(GROUP_LEAVES), 65);
+        let mut rng = ChaCha8Rng::seed_from_u64(32);
+        for scale in [0.0, 0.05, 5.0] {
+            for _ in 0..12 {
+                let i = rng.random_range(0..count);
+                let x: Vec<f64> = anchors[i * dim..(i + 1) * dim].iter().map(|v| v + scale * rng.random_range(-1.0..1.0)).collect();
+                let c = [rng.random_range(-0.2..1.7)];
+                assert_eq!(tree.nearest(&c, &x, Best::NONE).key, brute_force(&distance, &c, &x));
+                let (best, others) = tree.nearest_with_others(&c, &x, Best::NONE);
+                let second = (0..count).filter(|&k| k != best.key).map(|k| distance.of_key(k, &c, &x)).fold(f64::INFINITY, f64::min);
+                assert!(others <= second, "{others} above the second distance {second}");
+            }
+        }
+    }
+
+    #[test]
+    fn masks_and_least_positions_agree_with_a_plain_scan_on_every_vector_extension() {
+        let mut rng = ChaCha8Rng::seed_from_u64(41);
+        for _ in 0..50 {
+            // Ties, infinities and values at the threshold.
+            let values: Vec<f32> =
+                (0..64).map(|_| [0.5, 1.0, 2.0, f32::INFINITY, rng.random_range(0.0..3.0)][rng.random_range(0..5)]).collect();
+            let threshold = [1.0, 0.25, 2.5][rng.random_range(0..3)];
+            for len in [16, 32, 64] {
+                let values = &values[..len];
+                let mask = values.iter().enumerate().fold(0u64, |m, (k, &v)| m | (u64::from(v <= threshold) << k));
+                let least = values.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1)).unwrap().0;
+                struct Check<'a>(&'a [f32], f32);
+                impl pulp::WithSimd for Check<'_> {
+                    type Output = (u64, usize);
+                    fn with_simd<S: Simd>(self, simd: S) -> (u64, usize) {
+                        (at_most(simd, self.0, self.1), least_position(simd, self.0))
+                    }
+                }
+                assert_eq!(pulp::Arch::new().dispatch(Check(values, threshold)), (mask, least));
+                assert_eq!(pulp::WithSimd::with_simd(Check(values, threshold), pulp::Scalar), (mask, least));
+            }
+        }
+        assert_eq!(least_position(pulp::Scalar, &[f32::NAN; 16]), 0);
+    }
+
+    #[test]
     fn the_features_bound_every_distance_from_below_and_are_tight_far_away() {
         let (dim, cond_dim) = (9, 2);
         let (anchors, conditions) = keys(400, dim, cond_dim, 11);
@@ -588,7 +814,9 @@ mod tests {
         for scale in [0.5, 10.0] {
             let x: Vec<f64> = (0..dim).map(|_| rng.random_range(-scale..scale)).collect();
             let c = [0.25, 1.0];
-            let query: Vec<f32> = tree.query(&c, &x).iter().map(|&v| v as f32).collect();
+            let mut features = Vec::new();
+            tree.sketch.project(&c, &x, &mut Vec::new(), &mut features);
+            let query: Vec<f32> = features.iter().map(|&v| v as f32).collect();
             for (slot, &key) in tree.keys.iter().enumerate().filter(|&(_, &key)| key != u32::MAX) {
                 let bound = f64::from(squared_distance_f32(&query, &slot_features(&tree, slot)));
                 let exact = distance.of_key(key as usize, &c, &x);
@@ -600,7 +828,12 @@ mod tests {
         }
         // Every leaf's box holds its keys' features, and every key is in one leaf.
         for (slot, &key) in tree.keys.iter().enumerate().filter(|&(_, &key)| key != u32::MAX) {
-            assert_eq!(tree.leaf_bounds(pulp::Scalar, &slot_features(&tree, slot))[slot / LEAF_KEYS], 0.0, "key {key}");
+            let (leaf, features) = (slot / LEAF_KEYS, slot_features(&tree, slot));
+            let mut bounds = [1.0f32; GROUP_LEAVES];
+            tree.leaf_boxes.bounds(pulp::Scalar, &features, leaf / GROUP_LEAVES * GROUP_LEAVES, &mut bounds);
+            assert_eq!(bounds[leaf % GROUP_LEAVES], 0.0, "key {key}");
+            tree.group_boxes.bounds(pulp::Scalar, &features, leaf / GROUP_LEAVES, &mut bounds[..1]);
+            assert_eq!(bounds[0], 0.0, "key {key}'s group");
         }
         let mut keys: Vec<u32> = tree.keys.iter().copied().filter(|&k| k != u32::MAX).collect();
         keys.sort_unstable();
