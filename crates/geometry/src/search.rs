@@ -386,8 +386,8 @@ impl KeyTree {
                 *sum = simd.mul_add_f32s(d, d, *sum);
             }
         };
-        // The leading rows of the leaf's features first: when they alone rule out every key,
-        // the rest are never loaded.
+        // The leading two thirds of the leaf's feature rows first (the directions of most
+        // variance): when they alone rule out every key, the rest are never loaded.
         let (leading, trailing) = block.split_at(self.width * 2 / 3 * LEAF_KEYS);
         for (values, &q) in leading.chunks_exact(LEAF_KEYS).zip(query) {
             add(sums, values, q);
