@@ -147,9 +147,8 @@ fn joint_distance(condition: &[f64], key_condition: &[f64], x: &[f64], anchor: &
 /// bounds every group's box in one vectorised pass, then in tree order bounds the leaves of
 /// the groups whose bound survives and scans the leaves whose own bound survives (neighbours
 /// in memory are neighbours in feature space). On Push-T a tree walk visited fewer keys and
-/// took longer than these few dozen branch-free group bounds, bounding every leaf's box
-/// instead was half of a search near the data, and sorting the open leaves by bound saved no
-/// time.
+/// took longer than branch-free bounds of every leaf, those bounds were in turn a third of a
+/// search near the data, and sorting the open leaves by bound saved no time.
 ///
 /// Features and boxes are f32: the bounds only filter, so half the bytes and twice the lanes
 /// cost nothing but a wider margin ([`F32_SLACK`]); every distance that decides is f64, from
