@@ -387,7 +387,8 @@ impl KeyTree {
         };
         // The leading two thirds of the leaf's feature rows first (the directions of most
         // variance): when they alone rule out every key, the rest are never loaded.
-        let (leading, trailing) = block.split_at(self.width * 2 / 3 * LEAF_KEYS);
+        let leading_rows = self.width * 2 / 3;
+        let (leading, trailing) = block.split_at(leading_rows * LEAF_KEYS);
         for (values, &q) in leading.chunks_exact(LEAF_KEYS).zip(query) {
             add(sums, values, q);
         }
@@ -399,7 +400,7 @@ impl KeyTree {
             }
             return;
         }
-        for (values, &q) in trailing.chunks_exact(LEAF_KEYS).zip(&query[self.width * 2 / 3..]) {
+        for (values, &q) in trailing.chunks_exact(LEAF_KEYS).zip(&query[leading_rows..]) {
             add(sums, values, q);
         }
         // The keys to measure, as a bit mask, so the loop below runs only over them (a few
@@ -428,6 +429,24 @@ impl KeyTree {
             let k = survivors.trailing_zeros() as usize;
             survivors &= survivors - 1;
             self.measure::<TRACK>(leaf * LEAF_KEYS + k, condition, x, best, others);
+        }
+    }
+
+    /// Offers the key of `slot` (none for padding), its distance measured in f64.
+    #[inline(always)]
+    fn measure<const TRACK: bool>(&self, slot: usize, condition: &[f64], x: &[f64], best: &mut Best, others: &mut Others) {
+        let key = self.keys[slot] as usize;
+        // A start key met again in its leaf is the best already (at the same distance), not
+        // another key.
+        if key == u32::MAX as usize || (TRACK && key == best.key) {
+            return;
+        }
+        let key_len = self.cond_dim + x.len();
+        let (c, a) = self.slot_keys[slot * key_len..(slot + 1) * key_len].split_at(self.cond_dim);
+        let (before, distance) = (*best, joint_distance(condition, c, x, a, self.weight));
+        best.offer(distance, key);
+        if TRACK {
+            others.measured = others.measured.min(if best.key == key { before.distance } else { distance });
         }
     }
 }
@@ -521,26 +540,6 @@ fn least_position<S: Simd>(simd: S, values: &[f32]) -> usize {
     let lanes = head.iter().fold(simd.splat_f32s(f32::INFINITY), |least, &v| simd.min_f32s(least, v));
     let least = tail.iter().fold(simd.reduce_min_f32s(lanes), |least, &v| least.min(v));
     values.iter().position(|&v| v == least).unwrap_or(0)
-}
-
-/// Offers the key of `slot` (none for padding), its distance measured in f64.
-impl KeyTree {
-    #[inline(always)]
-    fn measure<const TRACK: bool>(&self, slot: usize, condition: &[f64], x: &[f64], best: &mut Best, others: &mut Others) {
-        let key = self.keys[slot] as usize;
-        // A start key met again in its leaf is the best already (at the same distance), not
-        // another key.
-        if key == u32::MAX as usize || (TRACK && key == best.key) {
-            return;
-        }
-        let key_len = self.cond_dim + x.len();
-        let (c, a) = self.slot_keys[slot * key_len..(slot + 1) * key_len].split_at(self.cond_dim);
-        let (before, distance) = (*best, joint_distance(condition, c, x, a, self.weight));
-        best.offer(distance, key);
-        if TRACK {
-            others.measured = others.measured.min(if best.key == key { before.distance } else { distance });
-        }
-    }
 }
 
 /// One search as a [`pulp::WithSimd`] operation: pulp compiles it once per vector extension
