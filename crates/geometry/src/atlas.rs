@@ -642,6 +642,31 @@ impl ProxyGeometry {
         Ok(v)
     }
 
+    /// `Qu + αr` of each row of `points` under the proxies `indices` (rows of `u` alike, one
+    /// `α` per row), as `u − (P u − α r)`: [`AffineProxyAtlas::proxy_velocity`] with `w = u`,
+    /// `c = 1`, `a = α` taken from `u`, with no projector formed.
+    pub fn normal_mismatch_at(&self, points: &[f64], indices: &[usize], u: &[f64], alpha: &[f64]) -> Result<Vec<f64>, GeometryError> {
+        let n = self.atlas.dim();
+        if u.len() != points.len() || points.len() != indices.len() * n {
+            return Err(GeometryError::Shape { what: "u", expected: indices.len() * n, got: u.len() });
+        }
+        if alpha.len() != indices.len() {
+            return Err(GeometryError::Shape { what: "alpha", expected: indices.len(), got: alpha.len() });
+        }
+        let mut mismatch = Vec::with_capacity(u.len());
+        for (((x, ur), &i), &a) in points.chunks(n).zip(u.chunks(n)).zip(indices).zip(alpha) {
+            let start = mismatch.len();
+            self.atlas.proxy_velocity(i, x, ur, 1.0, a, &mut mismatch);
+            mismatch[start..].iter_mut().zip(ur).for_each(|(v, u)| *v = u - *v);
+        }
+        Ok(mismatch)
+    }
+
+    /// The tangent projectors `P_i` of `indices`, `indices.len() × n × n`.
+    pub fn projectors_at(&self, indices: &[usize]) -> Vec<f64> {
+        indices.iter().flat_map(|&i| self.atlas.tangent_projector(i).iter().copied()).collect()
+    }
+
     /// The frames of `points` (rows of `n`) under the proxies `indices`, however they were
     /// selected.
     pub fn frames_at(&self, points: &[f64], indices: &[usize]) -> Frames {
@@ -667,6 +692,11 @@ impl Geometry for ProxyGeometry {
     fn velocity(&self, points: &[f64], conditions: Option<&[f64]>, w: &[f64], c: f64, a: f64) -> Result<Vec<f64>, GeometryError> {
         let indices = self.atlas.select(points, conditions, self.selector)?;
         self.velocity_at(points, &indices, w, c, a)
+    }
+
+    fn normal_mismatch(&self, points: &[f64], conditions: Option<&[f64]>, u: &[f64], alpha: &[f64]) -> Result<Vec<f64>, GeometryError> {
+        let indices = self.atlas.select(points, conditions, self.selector)?;
+        self.normal_mismatch_at(points, &indices, u, alpha)
     }
 
     fn plan(&self, conditions: Option<Vec<f64>>) -> Result<Box<dyn PlanGeometry + '_>, GeometryError> {
@@ -740,7 +770,7 @@ mod tests {
     }
 
     #[test]
-    fn the_field_through_the_basis_is_the_dense_projectors_field() {
+    fn the_field_and_normal_mismatch_through_the_basis_are_the_dense_projectors_ones() {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         // Curved data, so that the energy rule keeps ranks that differ between anchors.
         let points: Vec<f64> = (0..150)
@@ -754,13 +784,19 @@ mod tests {
         let geometry = ProxyGeometry { atlas: std::sync::Arc::new(atlas), selector: Selector::NearestAnchor };
         let x: Vec<f64> = (0..40 * 5).map(|_| rng.random_range(-2.0..2.0)).collect();
         let w: Vec<f64> = (0..40 * 5).map(|_| rng.random_range(-3.0..3.0)).collect();
-        let dense = geometry.frames(&x, None).unwrap().velocity(&w, 0.7, 2.5);
-        let factored = geometry.velocity(&x, None, &w, 0.7, 2.5).unwrap();
-        for (a, b) in dense.iter().zip(&factored) {
-            assert!((a - b).abs() < 1e-12 * (1.0 + a.abs()), "{a} against {b}");
-        }
-        assert_eq!(dense.len(), factored.len());
+        let frames = geometry.frames(&x, None).unwrap();
+        let alpha: Vec<f64> = (0..40).map(|_| rng.random_range(0.0..20.0)).collect();
+        let close = |dense: &[f64], factored: &[f64]| {
+            assert_eq!(dense.len(), factored.len());
+            for (a, b) in dense.iter().zip(factored) {
+                assert!((a - b).abs() < 1e-12 * (1.0 + a.abs()), "{a} against {b}");
+            }
+        };
+        close(&frames.velocity(&w, 0.7, 2.5), &geometry.velocity(&x, None, &w, 0.7, 2.5).unwrap());
+        close(&frames.normal_mismatch(&w, &alpha), &geometry.normal_mismatch(&x, None, &w, &alpha).unwrap());
+        close(&frames.projectors, &geometry.projectors_at(&frames.proxies));
         assert!(geometry.velocity(&x, None, &w[..195], 0.7, 2.5).unwrap_err().to_string().contains('w'));
+        assert!(geometry.normal_mismatch(&x, None, &w, &alpha[..39]).unwrap_err().to_string().contains("alpha"));
     }
 
     #[test]

@@ -271,8 +271,10 @@ impl KeyTree {
         query.extend(features.iter().map(|&v| v as f32));
         let query = query.as_slice();
         let groups = self.leaves.div_ceil(GROUP_LEAVES);
-        group_bounds.resize(self.group_boxes.stride, 0.0);
-        self.group_boxes.bounds(simd, query, 0, group_bounds);
+        group_bounds.resize(self.group_boxes.len(), 0.0);
+        for (block, out) in group_bounds.as_chunks_mut::<BOX_LANES>().0.iter_mut().enumerate() {
+            self.group_boxes.bounds(simd, query, block, out);
+        }
         // Leaf bounds, a group's at a time when first needed.
         leaf_bounds.resize(groups * GROUP_LEAVES, 0.0);
         bounded.clear();
@@ -353,8 +355,7 @@ impl KeyTree {
     #[inline(always)]
     fn bound_group<S: Simd>(&self, simd: S, query: &[f32], g: usize, bounded: &mut [bool], leaf_bounds: &mut [f32]) {
         if !std::mem::replace(&mut bounded[g], true) {
-            let range = g * GROUP_LEAVES..(g + 1) * GROUP_LEAVES;
-            self.leaf_boxes.bounds(simd, query, range.start, &mut leaf_bounds[range]);
+            self.leaf_boxes.bounds(simd, query, g, &mut leaf_bounds.as_chunks_mut::<GROUP_LEAVES>().0[g]);
         }
     }
 
@@ -375,34 +376,24 @@ impl KeyTree {
         best: &mut Best,
         others: &mut Others,
     ) {
-        let mut bounds = [0.0f32; LEAF_KEYS];
+        let (mut bounds, mut odd_rows) = ([0.0f32; LEAF_KEYS], [0.0f32; LEAF_KEYS]);
         let block = &self.features[leaf * self.width * LEAF_KEYS..(leaf + 1) * self.width * LEAF_KEYS];
         let (sums, _) = S::as_mut_simd_f32s(&mut bounds);
-        let add = |sums: &mut [S::f32s], values: &[f32], q: f32| {
-            let q = simd.splat_f32s(q);
-            for (sum, &v) in sums.iter_mut().zip(S::as_simd_f32s(values).0) {
-                let d = simd.sub_f32s(v, q);
-                *sum = simd.mul_add_f32s(d, d, *sum);
-            }
-        };
+        let (odd_sums, _) = S::as_mut_simd_f32s(&mut odd_rows);
         // The leading two thirds of the leaf's feature rows first (the directions of most
         // variance): when they alone rule out every key, the rest are never loaded.
         let leading_rows = self.width * 2 / 3;
         let (leading, trailing) = block.split_at(leading_rows * LEAF_KEYS);
-        for (values, &q) in leading.chunks_exact(LEAF_KEYS).zip(query) {
-            add(sums, values, q);
-        }
-        let least = sums.iter().fold(f32::INFINITY, |least, &sum| least.min(simd.reduce_min_f32s(sum)));
-        if least > threshold {
+        add_squared_gaps(simd, sums, odd_sums, leading, &query[..leading_rows]);
+        if at_most(simd, &bounds, threshold) == 0 {
             if TRACK {
                 // Partial sums bound the keys' full bounds from below.
-                others.bound = others.bound.min(least);
+                others.bound = bounds.iter().fold(others.bound, |least, &b| least.min(b));
             }
             return;
         }
-        for (values, &q) in trailing.chunks_exact(LEAF_KEYS).zip(&query[leading_rows..]) {
-            add(sums, values, q);
-        }
+        let (sums, _) = S::as_mut_simd_f32s(&mut bounds);
+        add_squared_gaps(simd, sums, odd_sums, trailing, &query[leading_rows..]);
         // The keys to measure, as a bit mask, so the loop below runs only over them (a few
         // per leaf) rather than branching on every slot. The threshold of the leaf's start is
         // looser than the running one, never tighter.
@@ -468,48 +459,86 @@ thread_local! {
     static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::default();
 }
 
-/// Axis-aligned boxes in feature space, feature-major: `lows[d · stride + b]`, the stride a
-/// whole number of [`BOX_LANES`] (empty boxes, bounded by infinity, after the last).
+/// Axis-aligned boxes in feature space, in blocks of [`BOX_LANES`] boxes (empty boxes, bounded
+/// by infinity, after the last): a block's lows and highs of each feature side by side,
+/// `values[((block · width + d) · 2 + h) · BOX_LANES + lane]` (`h` 0 for the lows, 1 for the
+/// highs), so that bounding a block reads one stretch of memory.
 #[derive(Clone, Debug, Default)]
 struct Boxes {
-    lows: Vec<f32>,
-    highs: Vec<f32>,
-    stride: usize,
+    values: Vec<f32>,
+    width: usize,
 }
 
 impl Boxes {
     /// `count` empty boxes of `width` features.
     fn empty(count: usize, width: usize) -> Self {
-        let stride = count.next_multiple_of(BOX_LANES);
-        Self { lows: vec![f32::INFINITY; width * stride], highs: vec![f32::NEG_INFINITY; width * stride], stride }
+        let block = [[f32::INFINITY; BOX_LANES], [f32::NEG_INFINITY; BOX_LANES]].concat();
+        Self { values: block.repeat(count.div_ceil(BOX_LANES) * width), width }
+    }
+
+    /// The number of boxes, empty ones included: whole blocks.
+    fn len(&self) -> usize {
+        self.values.len() / (2 * self.width.max(1))
     }
 
     /// Grows box `b` to hold `v` in feature `d`.
     fn include(&mut self, b: usize, d: usize, v: f32) {
-        let at = d * self.stride + b;
-        self.lows[at] = self.lows[at].min(v);
-        self.highs[at] = self.highs[at].max(v);
+        let at = ((b / BOX_LANES * self.width + d) * 2) * BOX_LANES + b % BOX_LANES;
+        self.values[at] = self.values[at].min(v);
+        self.values[at + BOX_LANES] = self.values[at + BOX_LANES].max(v);
     }
 
-    /// `‖f − box‖²` of the boxes from `first` on, one per value of `out` (whole vectors): no
-    /// point of a box has a smaller feature distance from `query`. The sums run feature by
-    /// feature in the same order for every box, so a box inside another never gets the larger
-    /// bound.
+    /// `‖f − box‖²` of the boxes of `block` into `out`: no point of a box has a smaller feature
+    /// distance from `query`. The sums run feature by feature in the same order for every
+    /// box, so a box inside another never gets the larger bound; they are kept in a local
+    /// array that stays in registers (sums kept in memory made every feature's multiply-add
+    /// wait on a store and a load).
     #[inline(always)]
-    fn bounds<S: Simd>(&self, simd: S, query: &[f32], first: usize, out: &mut [f32]) {
-        out.fill(0.0);
-        let count = out.len();
+    fn bounds<S: Simd>(&self, simd: S, query: &[f32], block: usize, out: &mut [f32; BOX_LANES]) {
         let zero = simd.splat_f32s(0.0);
-        let (sums, _) = S::as_mut_simd_f32s(out);
-        for (d, &q) in query.iter().enumerate() {
-            let range = d * self.stride + first..d * self.stride + first + count;
-            let (lows, highs) = (S::as_simd_f32s(&self.lows[range.clone()]).0, S::as_simd_f32s(&self.highs[range]).0);
+        let mut sums = [0.0f32; BOX_LANES];
+        let (vectors, _) = S::as_mut_simd_f32s(&mut sums);
+        let size = 2 * BOX_LANES * self.width;
+        for (sides, &q) in self.values[block * size..(block + 1) * size].chunks_exact(2 * BOX_LANES).zip(query) {
+            let (lows, highs) = sides.split_at(BOX_LANES);
             let q = simd.splat_f32s(q);
-            for ((sum, &low), &high) in sums.iter_mut().zip(lows).zip(highs) {
+            for ((sum, &low), &high) in vectors.iter_mut().zip(S::as_simd_f32s(lows).0).zip(S::as_simd_f32s(highs).0) {
                 let gap = simd.max_f32s(simd.max_f32s(simd.sub_f32s(low, q), simd.sub_f32s(q, high)), zero);
                 *sum = simd.mul_add_f32s(gap, gap, *sum);
             }
         }
+        *out = sums;
+    }
+}
+
+/// `Σ_d (v_d − q_d)²` over rows of [`LEAF_KEYS`] values (`rows` holds one row per value of
+/// `query`) added into `sums`: two rows per step, even rows into `sums` and odd ones into
+/// `odd` (left zero), so that a step's loop overhead is shared and two chains of
+/// multiply-adds run side by side.
+#[inline(always)]
+fn add_squared_gaps<S: Simd>(simd: S, sums: &mut [S::f32s], odd: &mut [S::f32s], rows: &[f32], query: &[f32]) {
+    debug_assert_eq!(rows.len(), query.len() * LEAF_KEYS);
+    #[inline(always)]
+    fn add_row<S: Simd>(simd: S, sums: &mut [S::f32s], values: &[f32], q: f32) {
+        let q = simd.splat_f32s(q);
+        for (sum, &v) in sums.iter_mut().zip(S::as_simd_f32s(values).0) {
+            let d = simd.sub_f32s(v, q);
+            *sum = simd.mul_add_f32s(d, d, *sum);
+        }
+    }
+    let (pairs, last) = rows.as_chunks::<{ 2 * LEAF_KEYS }>();
+    let (query_pairs, query_last) = query.as_chunks::<2>();
+    for (values, q) in pairs.iter().zip(query_pairs) {
+        let (even_row, odd_row) = values.split_at(LEAF_KEYS);
+        add_row(simd, sums, even_row, q[0]);
+        add_row(simd, odd, odd_row, q[1]);
+    }
+    if let (false, Some(&q)) = (last.is_empty(), query_last.first()) {
+        add_row(simd, sums, last, q);
+    }
+    for (sum, odd) in sums.iter_mut().zip(odd.iter_mut()) {
+        *sum = simd.add_f32s(*sum, *odd);
+        *odd = simd.splat_f32s(0.0);
     }
 }
 
@@ -517,29 +546,60 @@ impl Boxes {
 const LANE_BITS: [f32; 16] = [1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0, 1024.0, 2048.0, 4096.0, 8192.0, 16384.0, 32768.0];
 const _: () = assert!(BOX_LANES <= LANE_BITS.len(), "a lane's bit is a power of two below 2^16");
 
+/// Bit `k` set where lane `k` of `mask` is set. AVX-512 masks are such bits already, AVX2's
+/// give theirs up in one instruction; any other mask held as a vector of lanes has its lanes
+/// summed as distinct powers of two (exact in f32), where a fold over the lanes compiled to a
+/// sequence of shifts and inserts per lane.
+#[inline(always)]
+fn mask_bits<S: Simd>(simd: S, mask: S::m32s) -> u64 {
+    if const { size_of::<S::m32s>() == size_of::<u16>() } {
+        u64::from(pulp::bytemuck::cast::<S::m32s, u16>(mask))
+    } else if const { size_of::<S::m32s>() == size_of::<u8>() } {
+        u64::from(pulp::bytemuck::cast::<S::m32s, u8>(mask))
+    } else {
+        #[cfg(target_arch = "x86_64")]
+        if let Some(v3) = (&simd as &dyn std::any::Any).downcast_ref::<pulp::x86::V3>() {
+            // AVX2's masks are vectors of lanes, read by one instruction that the generic
+            // vector operations do not offer.
+            let mask: std::arch::x86_64::__m256 = pulp::bytemuck::cast(mask);
+            return u64::from(v3.avx._mm256_movemask_ps(mask) as u32);
+        }
+        let lanes = size_of::<S::f32s>() / size_of::<f32>();
+        let bits = S::as_simd_f32s(&LANE_BITS[..lanes]).0[0];
+        simd.reduce_sum_f32s(simd.select_f32s(mask, bits, simd.splat_f32s(0.0))) as u64
+    }
+}
+
 /// Bit `k` set where `values[k] <= threshold`, for at most 64 values in whole vectors: one
-/// compare per vector, its lanes summed as distinct powers of two (exact in f32), where a
-/// fold over the values compiled to a sequence of shifts and inserts per value.
+/// compare per vector.
 #[inline(always)]
 fn at_most<S: Simd>(simd: S, values: &[f32], threshold: f32) -> u64 {
     let lanes = size_of::<S::f32s>() / size_of::<f32>();
     let (vectors, tail) = S::as_simd_f32s(values);
     debug_assert!(tail.is_empty() && values.len() <= 64);
-    let (bits, zero, threshold) = (S::as_simd_f32s(&LANE_BITS[..lanes]).0[0], simd.splat_f32s(0.0), simd.splat_f32s(threshold));
-    vectors.iter().enumerate().fold(0u64, |mask, (v, &value)| {
-        let set = simd.select_f32s(simd.less_than_or_equal_f32s(value, threshold), bits, zero);
-        mask | ((simd.reduce_sum_f32s(set) as u64) << (v * lanes))
-    })
+    let threshold = simd.splat_f32s(threshold);
+    vectors
+        .iter()
+        .enumerate()
+        .fold(0u64, |mask, (v, &value)| mask | (mask_bits(simd, simd.less_than_or_equal_f32s(value, threshold)) << (v * lanes)))
 }
 
 /// The position of the first least value of `values` (0 when every value is NaN): the
-/// minimum in vector lanes, then its first occurrence.
+/// minimum in vector lanes, then the first vector holding it, by one compare per vector.
 #[inline(always)]
 fn least_position<S: Simd>(simd: S, values: &[f32]) -> usize {
+    let lanes = size_of::<S::f32s>() / size_of::<f32>();
     let (head, tail) = S::as_simd_f32s(values);
-    let lanes = head.iter().fold(simd.splat_f32s(f32::INFINITY), |least, &v| simd.min_f32s(least, v));
-    let least = tail.iter().fold(simd.reduce_min_f32s(lanes), |least, &v| least.min(v));
-    values.iter().position(|&v| v == least).unwrap_or(0)
+    let least_lanes = head.iter().fold(simd.splat_f32s(f32::INFINITY), |least, &v| simd.min_f32s(least, v));
+    let least = tail.iter().fold(simd.reduce_min_f32s(least_lanes), |least, &v| least.min(v));
+    let wanted = simd.splat_f32s(least);
+    for (v, &value) in head.iter().enumerate() {
+        let equal = mask_bits(simd, simd.equal_f32s(value, wanted));
+        if equal != 0 {
+            return v * lanes + equal.trailing_zeros() as usize;
+        }
+    }
+    tail.iter().position(|&v| v == least).map_or(0, |k| head.len() * lanes + k)
 }
 
 /// One search as a [`pulp::WithSimd`] operation: pulp compiles it once per vector extension
@@ -797,6 +857,16 @@ mod tests {
                 }
                 assert_eq!(pulp::Arch::new().dispatch(Check(values, threshold)), (mask, least));
                 assert_eq!(pulp::WithSimd::with_simd(Check(values, threshold), pulp::Scalar), (mask, least));
+                // AVX2 and AVX-512 read their masks in different ways: each where the CPU has it.
+                #[cfg(target_arch = "x86_64")]
+                {
+                    if let Some(v3) = pulp::x86::V3::try_new() {
+                        assert_eq!(v3.vectorize(|| pulp::WithSimd::with_simd(Check(values, threshold), v3)), (mask, least));
+                    }
+                    if let Some(v4) = pulp::x86::V4::try_new() {
+                        assert_eq!(v4.vectorize(|| pulp::WithSimd::with_simd(Check(values, threshold), v4)), (mask, least));
+                    }
+                }
             }
         }
         assert_eq!(least_position(pulp::Scalar, &[f32::NAN; 16]), 0);
@@ -827,11 +897,11 @@ mod tests {
         // Every leaf's box holds its keys' features, and every key is in one leaf.
         for (slot, &key) in tree.keys.iter().enumerate().filter(|&(_, &key)| key != u32::MAX) {
             let (leaf, features) = (slot / LEAF_KEYS, slot_features(&tree, slot));
-            let mut bounds = [1.0f32; GROUP_LEAVES];
-            tree.leaf_boxes.bounds(pulp::Scalar, &features, leaf / GROUP_LEAVES * GROUP_LEAVES, &mut bounds);
+            let (group, mut bounds) = (leaf / GROUP_LEAVES, [1.0f32; BOX_LANES]);
+            tree.leaf_boxes.bounds(pulp::Scalar, &features, group, &mut bounds);
             assert_eq!(bounds[leaf % GROUP_LEAVES], 0.0, "key {key}");
-            tree.group_boxes.bounds(pulp::Scalar, &features, leaf / GROUP_LEAVES, &mut bounds[..1]);
-            assert_eq!(bounds[0], 0.0, "key {key}'s group");
+            tree.group_boxes.bounds(pulp::Scalar, &features, group / BOX_LANES, &mut bounds);
+            assert_eq!(bounds[group % BOX_LANES], 0.0, "key {key}'s group");
         }
         let mut keys: Vec<u32> = tree.keys.iter().copied().filter(|&k| k != u32::MAX).collect();
         keys.sort_unstable();

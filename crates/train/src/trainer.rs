@@ -11,7 +11,6 @@ use burn::tensor::{Device, Tensor, TensorData};
 use msfm_data::TargetSet;
 use msfm_flow::tensor::{matrix, projectors};
 use msfm_flow::{LossWeights, PathGeometry, TrainingPath, flow_matching_loss, normal_residual, parallel_loss, rotation_parallel_loss};
-use msfm_geometry::Geometry;
 use rand::seq::SliceRandom;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -106,9 +105,7 @@ fn draw_batch(
     let conditions: Vec<f64> = index.iter().flat_map(|&i| source.condition(i).to_vec()).collect();
     // Only the affine-compatible path needs the targets' own proxies (training rows only).
     let target_projectors: Option<Vec<f64>> = match (exp.path, &exp.geometry) {
-        (TrainingPath::AffineProxy, ExperimentGeometry::Proxies(proxies)) => {
-            Some(index.iter().flat_map(|&i| proxies.atlas.tangent_projector(i).to_vec()).collect())
-        }
+        (TrainingPath::AffineProxy, ExperimentGeometry::Proxies(proxies)) => Some(proxies.projectors_at(&index)),
         _ => None,
     };
     let path = exp.path.sample(
@@ -126,15 +123,13 @@ fn draw_batch(
     let (tangent, normal) = match (exp.config.experiment.method, &exp.geometry) {
         (Method::Fm, _) => (Tangent::Full, 0.0),
         (Method::Msfm, ExperimentGeometry::Proxies(proxies)) => {
-            let frames = match selection {
-                Some((search, device)) => {
-                    let active = search.select(proxies, &path.xt, &conditions, device)?;
-                    proxies.frames_at(&path.xt, &active)
-                }
-                None => proxies.frames(&path.xt, (source.cond_dim > 0).then_some(conditions.as_slice()))?,
+            let active = match selection {
+                Some((search, device)) => search.select(proxies, &path.xt, &conditions, device)?,
+                None => proxies.atlas.select(&path.xt, (source.cond_dim > 0).then_some(conditions.as_slice()), proxies.selector)?,
             };
-            let normal = normal_residual(&frames.normal_mismatch(&path.ut, &alpha), n, &weights);
-            (Tangent::Dense(frames.projectors), normal)
+            // The mismatch through the proxies' bases; only the loss needs their dense projectors.
+            let mismatch = proxies.normal_mismatch_at(&path.xt, &active, &path.ut, &alpha)?;
+            (Tangent::Dense(proxies.projectors_at(&active)), normal_residual(&mismatch, n, &weights))
         }
         (Method::Msfm, ExperimentGeometry::Rotations(blocks)) => {
             let rotations = blocks.rotations(&path.xt)?;
