@@ -17,7 +17,7 @@ pub fn is_cpu(device: &Device) -> bool {
 
 /// `f(0), …, f(count − 1)`: in turn on a one-thread pool (where a parallel call gains nothing
 /// and each task would cost a hand-off and a wake-up), on the thread pool otherwise.
-fn map_calls<T: Send>(count: usize, f: impl Fn(usize) -> T + Sync + Send) -> Vec<T> {
+pub(crate) fn map_calls<T: Send>(count: usize, f: impl Fn(usize) -> T + Sync + Send) -> Vec<T> {
     if rayon::current_num_threads() == 1 { (0..count).map(f).collect() } else { (0..count).into_par_iter().map(f).collect() }
 }
 
@@ -243,9 +243,21 @@ pub struct Planner<'a> {
 
 /// Rows per network call when a plan's batch is split across threads. Fixed, not derived from
 /// the thread count, so that the same batch gives the same bits however many threads run it.
-const ROWS_PER_CALL: usize = 25;
+pub(crate) const ROWS_PER_CALL: usize = 25;
 
 impl Planner<'_> {
+    /// Whether the network runs as the host pass (a CPU device), where whole plans of
+    /// [`ROWS_PER_CALL`] rows side by side beat fork-joins inside each field evaluation.
+    pub(crate) fn is_host(&self) -> bool {
+        matches!(self.engine, Engine::Host(_))
+    }
+
+    /// `w_θ` of the plan's rows from `start` on: a call of [`Planner::evaluate`]'s own split,
+    /// for one of the row blocks a plan is split into.
+    pub(crate) fn rows_from(&self, start: usize) -> impl Network + '_ {
+        move |x: &[f64], t: f64| self.evaluate_rows(x, t, start, x.len() / self.dim)
+    }
+
     /// `w_θ` for the rows `start..start + rows` of the plan.
     fn evaluate_rows(&self, x: &[f64], t: f64, start: usize, rows: usize) -> Result<Vec<f64>, FlowError> {
         let (kernels, cond) = match &self.engine {

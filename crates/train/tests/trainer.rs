@@ -5,9 +5,11 @@ use std::path::{Path, PathBuf};
 
 use burn::tensor::Device;
 use msfm_train::{
-    ATLAS_CACHE, ExperimentConfig, MANIFEST_FILE, Manifest, MetricsLog, Quiet, RecordSplit, STATE_FILE, Trainer, TrainerState, Which,
-    existing_dir, train,
+    ATLAS_CACHE, ExperimentConfig, MANIFEST_FILE, Manifest, MetricsLog, Policy, Quiet, RecordSplit, STATE_FILE, Split, Trainer,
+    TrainerState, Which, existing_dir, train,
 };
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 
 #[allow(deprecated)]
 fn device() -> Device {
@@ -94,6 +96,39 @@ fn a_batch_drawn_beside_the_update_is_the_batch_drawn_after_it() {
     let one = run(1, "one");
     assert_eq!(one.len(), 12);
     assert_eq!(one, run(2, "two"));
+}
+
+#[test]
+fn a_plan_split_into_row_blocks_integrates_each_row_as_alone_and_ignores_the_thread_count() {
+    // 53 rows: blocks of 25, 25 and 3 integrated side by side, each with its rows' conditions.
+    let dir = tempfile::tempdir().unwrap();
+    let device = device();
+    let run = dir.path().join("run");
+    train(&pusht(false), &run, &device, false, None, &mut Quiet).unwrap();
+    let policy = Policy::load(&run, Which::Last, &device).unwrap();
+    let (deployed, rows) = (&policy.deployed, policy.split_rows(Split::Test).unwrap().unwrap());
+    let (count, n, c) = (53, rows.dim, rows.cond_dim);
+    let solver = deployed.default_solver().unwrap();
+    let x0 = deployed.prior.sample(&mut ChaCha8Rng::seed_from_u64(3), count);
+    let plan = |x0: &[f64], conditions: &[f64]| {
+        let mut states = Vec::new();
+        let end = deployed.integrate(x0.to_vec(), Some(conditions.to_vec()), &solver, |_, _, x| states.push(x.to_vec())).unwrap();
+        (end, states)
+    };
+    let conditions = &rows.conditions[..count * c];
+    let (end, states) = plan(&x0, conditions);
+    let one_thread = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    assert_eq!(one_thread.install(|| plan(&x0, conditions)), (end.clone(), states.clone()), "the same bits on one thread");
+    // Every state is observed whole, the last one being the plans' end.
+    assert_eq!(states.len(), deployed.config.sample.steps + 1);
+    assert!(states.iter().all(|x| x.len() == count * n));
+    assert_eq!(states.last(), Some(&end));
+    for b in [0, 24, 25, 52] {
+        let (alone, _) = plan(&x0[b * n..(b + 1) * n], &conditions[b * c..(b + 1) * c]);
+        for (a, e) in alone.iter().zip(&end[b * n..(b + 1) * n]) {
+            assert!((a - e).abs() <= 1e-5 * (1.0 + e.abs()), "row {b}: alone {a}, in the batch {e}");
+        }
+    }
 }
 
 fn manifest_step(run: &Path, which: Which) -> usize {
