@@ -533,7 +533,8 @@ fn add_squared_gaps<S: Simd>(simd: S, sums: &mut [S::f32s], odd: &mut [S::f32s],
         add_row(simd, sums, even_row, q[0]);
         add_row(simd, odd, odd_row, q[1]);
     }
-    if let (false, Some(&q)) = (last.is_empty(), query_last.first()) {
+    // An odd row count leaves one row and its query value.
+    if let Some(&q) = query_last.first() {
         add_row(simd, sums, last, q);
     }
     for (sum, odd) in sums.iter_mut().zip(odd.iter_mut()) {
