@@ -94,6 +94,8 @@ fn measure(config: &TemporalUnetConfig, device: &Device, reps: usize) -> Result<
 
     // Planning: the policy sampler (host f64 state, RK4 in t), condition encoded once per plan.
     let net = model.valid();
+    // Made once, as a policy does: a plan pays for its conditions, not for copying weights.
+    let host = net.host_copy(device);
     let solver = Solver::new(StepRule::Rk4, PLAN_STEPS, TimeGrid::Flow { end: 1.0 })?;
     let (mut plan_ms, mut burn_plan_ms) = (Vec::new(), Vec::new());
     for batch in PLAN_BATCHES {
@@ -101,12 +103,12 @@ fn measure(config: &TemporalUnetConfig, device: &Device, reps: usize) -> Result<
         let x0: Vec<f64> = gaussian(&mut rng, batch * n).into_iter().map(f64::from).collect();
         let cond = || tensor(cond_values.clone(), [batch, config.cond_dim], device);
         plan_ms.push(time_ms(reps, || {
-            solver.integrate(&FlowMatchingField::new(net.planner(n, Some(cond()), device)?), x0.clone(), |_, _, _| {})?;
+            solver.integrate(&FlowMatchingField::new(net.planner(n, Some(cond()), device, host.as_ref())?), x0.clone(), |_, _, _| {})?;
             Ok(())
         })?);
         if on_cpu {
             burn_plan_ms.push(time_ms(reps, || {
-                solver.integrate(&FlowMatchingField::new(net.burn_planner(n, Some(cond()), device)), x0.clone(), |_, _, _| {})?;
+                solver.integrate(&FlowMatchingField::new(net.planner(n, Some(cond()), device, None)?), x0.clone(), |_, _, _| {})?;
                 Ok(())
             })?);
         }

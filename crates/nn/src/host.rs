@@ -441,8 +441,9 @@ impl HostUnet {
 
     /// Fixes the plan's already encoded conditions (`[rows, c]`, row-major) for every
     /// evaluation of one solve; `None` for an unconditional network, whose plans take any
-    /// number of rows.
-    pub fn plan(self, encoded_cond: Option<&[f32]>) -> HostPlan {
+    /// number of rows. The weights stay here, so that a policy copies them once for all of
+    /// its plans.
+    pub fn plan(&self, encoded_cond: Option<&[f32]>) -> HostPlan<'_> {
         let time_dim = self.time_output.outputs;
         let rows = encoded_cond.map(|c| c.len() / self.cond_width.max(1));
         let mut activated = encoded_cond.map_or_else(Vec::new, <[f32]>::to_vec);
@@ -469,8 +470,8 @@ impl HostUnet {
 }
 
 /// A [`HostUnet`] with one plan's conditions applied (see [`HostUnet::plan`]).
-pub struct HostPlan {
-    net: HostUnet,
+pub struct HostPlan<'a> {
+    net: &'a HostUnet,
     /// The plan's rows, if it has conditions.
     rows: Option<usize>,
     /// Per residual block in [`HostUnet::blocks`] order: `[rows, 2C]` (one row without
@@ -478,14 +479,14 @@ pub struct HostPlan {
     film_of_condition: Vec<Vec<f32>>,
 }
 
-impl HostPlan {
+impl HostPlan<'_> {
     /// `w_θ(x, t, c)` for the plan's rows `start..start + rows`, on flattened action sequences
     /// (as [`TemporalUnet::forward_rows`]).
     ///
     /// # Shapes
     /// - `x`: `[rows, horizon · input_channels]` → `[rows, horizon · output_channels]`
     pub fn forward(&self, x: &[f32], t: f32, start: usize) -> Vec<f32> {
-        let net = &self.net;
+        let net = self.net;
         let rows = x.len() / (net.horizon * net.input_channels);
         if let Some(total) = self.rows {
             assert!(start + rows <= total, "rows {start}..{} outside the plan's {total}", start + rows);

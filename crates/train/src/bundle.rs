@@ -13,6 +13,7 @@ use burn::tensor::Device;
 use msfm_data::Normalization;
 use msfm_flow::{ContractionSchedule, Solver, StepRule};
 use msfm_geometry::{AffineProxyAtlas, ProxyGeometry};
+use msfm_nn::HostUnet;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
@@ -256,6 +257,8 @@ pub struct Deployed {
     /// The normalisation it was trained under, for demonstration data.
     pub normalization: Option<Normalization>,
     network: VelocityNet,
+    /// `network`'s host copy, made once for all plans ([`VelocityNet::host_copy`]).
+    host: Option<HostUnet>,
     device: Device,
 }
 
@@ -315,6 +318,7 @@ impl Deployed {
         let weights = dir.join(&manifest.weights);
         let template = init_network(&config, device, config.experiment.seed)?;
         let network = crate::checkpoint::load_weights(template, &weights)?;
+        let host = network.host_copy(device);
         let schedule = ContractionSchedule::new(config.schedule.alpha0, config.schedule.beta)?;
         Ok(Self {
             prior: Prior::of(&config),
@@ -326,6 +330,7 @@ impl Deployed {
             deployment,
             normalization,
             network,
+            host,
             device: device.clone(),
         })
     }
@@ -360,8 +365,14 @@ impl Deployed {
         solver: &Solver,
         observe: impl FnMut(usize, f64, &[f64]),
     ) -> Result<Vec<f64>, TrainError> {
-        let flow =
-            Flow { config: &self.config, network: &self.network, geometry: &self.geometry, schedule: self.schedule, device: &self.device };
+        let flow = Flow {
+            config: &self.config,
+            network: &self.network,
+            host: self.host.as_ref(),
+            geometry: &self.geometry,
+            schedule: self.schedule,
+            device: &self.device,
+        };
         flow.integrate(x0, conditions, solver, observe)
     }
 

@@ -7,7 +7,7 @@ use burn::tensor::Device;
 use msfm_data::TargetSet;
 use msfm_flow::tensor::matrix;
 use msfm_flow::{ContractionSchedule, LossWeights, Solver, StepRule, TrainingPath};
-use msfm_nn::{MlpConfig, init_seeded};
+use msfm_nn::{HostUnet, MlpConfig, init_seeded};
 use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -158,7 +158,9 @@ impl Experiment {
         device: &Device,
         observe: impl FnMut(usize, f64, &[f64]),
     ) -> Result<Vec<f64>, TrainError> {
-        let flow = Flow { config: &self.config, network, geometry: &self.geometry, schedule: self.schedule, device };
+        // Weights that change between calls (the score during training) get a fresh host copy.
+        let host = network.host_copy(device);
+        let flow = Flow { config: &self.config, network, host: host.as_ref(), geometry: &self.geometry, schedule: self.schedule, device };
         flow.integrate(x0, conditions, solver, observe)
     }
 
@@ -188,6 +190,8 @@ impl Experiment {
 pub(crate) struct Flow<'a> {
     pub config: &'a ExperimentConfig,
     pub network: &'a VelocityNet,
+    /// `network`'s host copy, on a CPU device ([`VelocityNet::host_copy`]).
+    pub host: Option<&'a HostUnet>,
     pub geometry: &'a ExperimentGeometry,
     pub schedule: ContractionSchedule,
     pub device: &'a Device,
@@ -206,7 +210,7 @@ impl Flow<'_> {
         let (n, width) = (self.config.data.state_dim(), self.config.data.cond_dim());
         let rows = x0.len() / n;
         let cond_tensor = conditions.as_ref().map(|c| matrix(c, rows, width, self.device));
-        let planner = self.network.planner(n, cond_tensor, self.device)?;
+        let planner = self.network.planner(n, cond_tensor, self.device, self.host)?;
         let method = self.config.experiment.method;
         if rows <= ROWS_PER_CALL || !planner.is_host() {
             let field = method.field(planner, self.geometry.as_dyn(), self.schedule, conditions)?;

@@ -194,31 +194,39 @@ impl VelocityNet {
         (value, GradientsParams::from_grads(loss.backward(), self))
     }
 
-    /// The network as a solver sees it for one batch of plans: the raw condition `[rows, c]` is
-    /// encoded once and the U-Net's kernels are prepared once, for every evaluation of the solve.
-    /// On a CPU device the U-Net plans on the host ([`HostUnet`]), elsewhere through Burn.
-    /// Use it on weights that no longer change (`valid()`).
-    pub fn planner(&self, dim: usize, cond: Option<Tensor<2>>, device: &Device) -> Result<Planner<'_>, FlowError> {
+    /// The U-Net's weights on the host, for planning on a CPU device ([`HostUnet`]); `None` for
+    /// the MLP or another device, which plan through Burn. Copying them takes about a sixth of
+    /// a one-row Push-T plan's time, so whoever plans many times with the same weights (a
+    /// policy) makes one and hands it to every [`Self::planner`].
+    pub fn host_copy(&self, device: &Device) -> Option<HostUnet> {
         match self {
-            Self::Unet(u) if is_cpu(device) => {
-                let cond = cond.map(|c| self.encode_condition(c));
-                let host_cond = cond.map(|c| c.try_into_vec_as::<f32>().map_err(|e| FlowError::Readback(format!("{e:?}")))).transpose()?;
-                let engine = Engine::Host(HostUnet::new(u).plan(host_cond.as_deref()));
-                Ok(Planner { net: self, engine, dim, device: device.clone() })
-            }
-            _ => Ok(self.burn_planner(dim, cond, device)),
+            Self::Unet(u) if is_cpu(device) => Some(HostUnet::new(u)),
+            _ => None,
         }
     }
 
-    /// [`Self::planner`] through Burn's pass on any device: on a CPU, the baseline the host pass
-    /// is measured against (`msfm bench unet`).
-    pub fn burn_planner(&self, dim: usize, cond: Option<Tensor<2>>, device: &Device) -> Planner<'_> {
-        let kernels = match self {
-            Self::Unet(u) => Some(u.inference_kernels()),
-            Self::Mlp(_) => None,
+    /// The network as a solver sees it for one batch of plans: the raw condition `[rows, c]` is
+    /// encoded once and the U-Net's kernels are prepared once, for every evaluation of the solve.
+    /// With `host`, this network's [`Self::host_copy`], the U-Net plans on the host; without,
+    /// through Burn (on a CPU, the baseline the host pass is measured against in `msfm bench
+    /// unet`). Use it on weights that no longer change (`valid()`).
+    pub fn planner<'a>(
+        &'a self,
+        dim: usize,
+        cond: Option<Tensor<2>>,
+        device: &Device,
+        host: Option<&'a HostUnet>,
+    ) -> Result<Planner<'a>, FlowError> {
+        let cond = cond.map(|c| self.encode_condition(c));
+        let engine = match (self, host) {
+            (Self::Unet(_), Some(host)) => {
+                let host_cond = cond.map(|c| c.try_into_vec_as::<f32>().map_err(|e| FlowError::Readback(format!("{e:?}")))).transpose()?;
+                Engine::Host(host.plan(host_cond.as_deref()))
+            }
+            (Self::Unet(u), None) => Engine::Burn { kernels: Some(u.inference_kernels()), cond },
+            (Self::Mlp(_), _) => Engine::Burn { kernels: None, cond },
         };
-        let engine = Engine::Burn { kernels, cond: cond.map(|c| self.encode_condition(c)) };
-        Planner { net: self, engine, dim, device: device.clone() }
+        Ok(Planner { net: self, engine, dim, device: device.clone() })
     }
 }
 
@@ -226,17 +234,17 @@ impl VelocityNet {
 // One per plan, so its size does not matter; which variant is the larger depends on the
 // backends compiled in (the host plan without wgpu, Burn's tensors with it).
 #[allow(clippy::large_enum_variant)]
-enum Engine {
+enum Engine<'a> {
     /// Burn's pass with the condition encoded once (and the U-Net's kernels prepared).
     Burn { kernels: Option<InferenceKernels>, cond: Option<Tensor<2>> },
     /// The U-Net's host pass with the plan's conditions applied.
-    Host(HostPlan),
+    Host(HostPlan<'a>),
 }
 
 /// `w_θ(·, ·, c)` for fixed conditions, on host rows (see [`VelocityNet::planner`]).
 pub struct Planner<'a> {
     net: &'a VelocityNet,
-    engine: Engine,
+    engine: Engine<'a>,
     dim: usize,
     device: Device,
 }
@@ -374,10 +382,12 @@ mod tests {
             Some(net.encode_condition(matrix(&cond, rows, c, &device))),
         ))
         .unwrap();
-        // The host pass (`planner` on a CPU device) and Burn's.
-        let host = net.planner(n, Some(matrix(&cond, rows, c, &device)), &device).unwrap();
-        assert!(matches!(host.engine, Engine::Host(_)), "a CPU device plans on the host");
-        let burn = net.burn_planner(n, Some(matrix(&cond, rows, c, &device)), &device);
+        // The host pass (a CPU device's host copy) and Burn's.
+        let copy = net.host_copy(&device);
+        assert!(copy.is_some(), "a CPU device plans on the host");
+        let host = net.planner(n, Some(matrix(&cond, rows, c, &device)), &device, copy.as_ref()).unwrap();
+        assert!(matches!(host.engine, Engine::Host(_)));
+        let burn = net.planner(n, Some(matrix(&cond, rows, c, &device)), &device, None).unwrap();
         for planner in [host, burn] {
             // The calls in turn on one thread, in parallel on more: the same bits.
             let alone = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(|| planner.evaluate(&x, 0.3).unwrap());
