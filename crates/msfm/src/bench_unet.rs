@@ -103,12 +103,14 @@ fn measure(config: &TemporalUnetConfig, device: &Device, reps: usize) -> Result<
         let x0: Vec<f64> = gaussian(&mut rng, batch * n).into_iter().map(f64::from).collect();
         let cond = || tensor(cond_values.clone(), [batch, config.cond_dim], device);
         plan_ms.push(time_ms(reps, || {
-            solver.integrate(&FlowMatchingField::new(net.planner(n, Some(cond()), device, host.as_ref())?), x0.clone(), |_, _, _| {})?;
+            let planner = net.planner(n, Some(cond()), device, host.as_ref())?;
+            planner.integrate(&solver, x0.clone(), |rows, _| Ok(Box::new(FlowMatchingField::new(rows))), |_, _, _| {})?;
             Ok(())
         })?);
         if on_cpu {
             burn_plan_ms.push(time_ms(reps, || {
-                solver.integrate(&FlowMatchingField::new(net.planner(n, Some(cond()), device, None)?), x0.clone(), |_, _, _| {})?;
+                let planner = net.planner(n, Some(cond()), device, None)?;
+                planner.integrate(&solver, x0.clone(), |rows, _| Ok(Box::new(FlowMatchingField::new(rows))), |_, _, _| {})?;
                 Ok(())
             })?);
         }

@@ -14,7 +14,7 @@ use rand_distr::{Distribution, StandardNormal};
 
 use crate::config::{ExperimentConfig, GeometrySection, ModelSection, PriorSection, invalid};
 use crate::error::TrainError;
-use crate::network::{ROWS_PER_CALL, VelocityNet, map_calls};
+use crate::network::VelocityNet;
 use crate::task::{ExperimentGeometry, Task};
 
 /// The source distribution `p₀`.
@@ -205,34 +205,19 @@ impl Flow<'_> {
         x0: Vec<f64>,
         conditions: Option<Vec<f64>>,
         solver: &Solver,
-        mut observe: impl FnMut(usize, f64, &[f64]),
+        observe: impl FnMut(usize, f64, &[f64]),
     ) -> Result<Vec<f64>, TrainError> {
         let (n, width) = (self.config.data.state_dim(), self.config.data.cond_dim());
         let rows = x0.len() / n;
         let cond_tensor = conditions.as_ref().map(|c| matrix(c, rows, width, self.device));
         let planner = self.network.planner(n, cond_tensor, self.device, self.host)?;
         let method = self.config.experiment.method;
-        if rows <= ROWS_PER_CALL || !planner.is_host() {
-            let field = method.field(planner, self.geometry.as_dyn(), self.schedule, conditions)?;
-            return Ok(solver.integrate(field.as_ref(), x0, observe)?);
-        }
-        // Rows are independent, so blocks of the network's own call size integrate as plans of
-        // their own, side by side, each with its rows' geometry: the same calls and the same
-        // bits as the whole batch, without a fork-join for the network and another for the
-        // proxy search at every field evaluation.
-        let blocks = map_calls(rows.div_ceil(ROWS_PER_CALL), |b| {
-            let (start, end) = (b * ROWS_PER_CALL, ((b + 1) * ROWS_PER_CALL).min(rows));
-            let conditions = conditions.as_ref().map(|all| all[start * width..end * width].to_vec());
-            let field = method.field(planner.rows_from(start), self.geometry.as_dyn(), self.schedule, conditions)?;
-            let mut states = Vec::new();
-            let x = solver.integrate(field.as_ref(), x0[start * n..end * n].to_vec(), |step, s, x| states.push((step, s, x.to_vec())))?;
-            Ok::<_, TrainError>((x, states))
-        });
-        let blocks = blocks.into_iter().collect::<Result<Vec<_>, _>>()?;
-        for (k, &(step, s, _)) in blocks[0].1.iter().enumerate() {
-            observe(step, s, &blocks.iter().flat_map(|(_, states)| states[k].2.iter().copied()).collect::<Vec<f64>>());
-        }
-        Ok(blocks.into_iter().flat_map(|(x, _)| x).collect())
+        let geometry = self.geometry.as_dyn();
+        let field_of = |network, block: std::ops::Range<usize>| {
+            let conditions = conditions.as_ref().map(|all| all[block.start * width..block.end * width].to_vec());
+            method.field(network, geometry, self.schedule, conditions)
+        };
+        Ok(planner.integrate(solver, x0, field_of, observe)?)
     }
 }
 

@@ -32,7 +32,7 @@ pub use error::TrainError;
 pub use experiment::{Experiment, Prior, init_network};
 pub use export::{Exported, export_run, load_safetensors, save_safetensors};
 pub use metrics::{MetricsLog, MetricsRecord, RecordSplit, nullable, read_json, read_jsonl, write_atomic};
-pub use network::{Planner, RegressionInputs, VelocityNet, is_cpu};
+pub use network::{PlanRows, Planner, RegressionInputs, VelocityNet, is_cpu};
 pub use optim::{clip_global_norm, learning_rate, update_ema};
 pub use policy::{Evaluation, Policy, Samples, Summary};
 pub use score::{ScoreSet, integrated_score, token_score};

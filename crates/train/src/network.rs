@@ -5,7 +5,9 @@ use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
 use msfm_flow::tensor::{matrix, to_host};
-use msfm_flow::{FlowError, Network};
+use std::ops::Range;
+
+use msfm_flow::{FlowError, Network, Solver, VelocityField};
 use msfm_nn::{HostGradients, HostPlan, HostTape, HostUnet, InferenceKernels, Mlp, TemporalUnet};
 use rayon::prelude::*;
 
@@ -17,7 +19,7 @@ pub fn is_cpu(device: &Device) -> bool {
 
 /// `f(0), …, f(count − 1)`: in turn on a one-thread pool (where a parallel call gains nothing
 /// and each task would cost a hand-off and a wake-up), on the thread pool otherwise.
-pub(crate) fn map_calls<T: Send>(count: usize, f: impl Fn(usize) -> T + Sync + Send) -> Vec<T> {
+fn map_calls<T: Send>(count: usize, f: impl Fn(usize) -> T + Sync + Send) -> Vec<T> {
     if rayon::current_num_threads() == 1 { (0..count).map(f).collect() } else { (0..count).into_par_iter().map(f).collect() }
 }
 
@@ -251,22 +253,63 @@ pub struct Planner<'a> {
 
 /// Rows per network call when a plan's batch is split across threads. Fixed, not derived from
 /// the thread count, so that the same batch gives the same bits however many threads run it.
-pub(crate) const ROWS_PER_CALL: usize = 25;
+const ROWS_PER_CALL: usize = 25;
 
-impl Planner<'_> {
-    /// Whether the network runs as the host pass (a CPU device), where whole plans of
-    /// [`ROWS_PER_CALL`] rows side by side beat fork-joins inside each field evaluation.
-    pub(crate) fn is_host(&self) -> bool {
-        matches!(self.engine, Engine::Host(_))
+impl<'a> Planner<'a> {
+    /// Integrates the plan's rows from `x0` (`[rows, dim]`) with the field `field_of` builds
+    /// over some of its rows (a network of rows `rows`, with those rows' part of whatever else
+    /// the field needs); `observe` sees every solver state of all rows.
+    ///
+    /// On a CPU device plans of more than [`ROWS_PER_CALL`] rows integrate as blocks of that
+    /// many rows side by side on the thread pool, each a plan of its own, their states put
+    /// back in row order: rows are independent, so these are the same network calls and the
+    /// same bits as the whole batch, without the fork-joins of splitting every field
+    /// evaluation (the network's calls, then the proxy search of all rows). A GPU engine
+    /// integrates the whole batch.
+    pub fn integrate<'p>(
+        &'p self,
+        solver: &Solver,
+        x0: Vec<f64>,
+        field_of: impl Fn(PlanRows<'p, 'a>, Range<usize>) -> Result<Box<dyn VelocityField + 'p>, FlowError> + Sync + Send,
+        mut observe: impl FnMut(usize, f64, &[f64]),
+    ) -> Result<Vec<f64>, FlowError> {
+        let (dim, rows) = (self.dim, x0.len() / self.dim);
+        if rows <= ROWS_PER_CALL || !matches!(self.engine, Engine::Host(_)) {
+            let field = field_of(PlanRows { planner: self, start: 0 }, 0..rows)?;
+            return solver.integrate(field.as_ref(), x0, observe);
+        }
+        let blocks = map_calls(rows.div_ceil(ROWS_PER_CALL), |b| {
+            let block = b * ROWS_PER_CALL..((b + 1) * ROWS_PER_CALL).min(rows);
+            let field = field_of(PlanRows { planner: self, start: block.start }, block.clone())?;
+            let mut states = Vec::new();
+            let x = solver.integrate(field.as_ref(), x0[block.start * dim..block.end * dim].to_vec(), |step, s, x| {
+                states.push((step, s, x.to_vec()));
+            })?;
+            Ok::<_, FlowError>((x, states))
+        });
+        let blocks = blocks.into_iter().collect::<Result<Vec<_>, _>>()?;
+        for (k, &(step, s, _)) in blocks[0].1.iter().enumerate() {
+            observe(step, s, &blocks.iter().flat_map(|(_, states)| states[k].2.iter().copied()).collect::<Vec<f64>>());
+        }
+        Ok(blocks.into_iter().flat_map(|(x, _)| x).collect())
     }
 
-    /// `w_θ` of the plan's rows from `start` on: a call of [`Planner::evaluate`]'s own split,
-    /// for one of the row blocks a plan is split into.
-    pub(crate) fn rows_from(&self, start: usize) -> impl Network + '_ {
-        move |x: &[f64], t: f64| self.evaluate_rows(x, t, start, x.len() / self.dim)
+    /// `w_θ` of the plan's rows from `start` on. Burn's engine runs more than
+    /// [`ROWS_PER_CALL`] rows as calls of that many side by side on the thread pool: a batch-50
+    /// plan's small operations leave Flex's own threads mostly idle, whole calls side by side
+    /// do not (the host engine gets blocks of at most that many rows from
+    /// [`Planner::integrate`]).
+    fn evaluate_from(&self, x: &[f64], t: f64, start: usize) -> Result<Vec<f64>, FlowError> {
+        let rows = x.len() / self.dim;
+        if rows <= ROWS_PER_CALL {
+            return self.evaluate_rows(x, t, start, rows);
+        }
+        let chunks: Vec<&[f64]> = x.chunks(ROWS_PER_CALL * self.dim).collect();
+        let parts = map_calls(chunks.len(), |i| self.evaluate_rows(chunks[i], t, start + i * ROWS_PER_CALL, chunks[i].len() / self.dim));
+        Ok(parts.into_iter().collect::<Result<Vec<_>, _>>()?.concat())
     }
 
-    /// `w_θ` for the rows `start..start + rows` of the plan.
+    /// `w_θ` for the rows `start..start + rows` of the plan, in one call.
     fn evaluate_rows(&self, x: &[f64], t: f64, start: usize, rows: usize) -> Result<Vec<f64>, FlowError> {
         let (kernels, cond) = match &self.engine {
             Engine::Host(plan) => {
@@ -287,18 +330,17 @@ impl Planner<'_> {
     }
 }
 
-impl Network for Planner<'_> {
-    /// Batches of more than [`ROWS_PER_CALL`] rows run as independent calls on the thread pool:
-    /// a batch-50 plan's small operations leave Flex's own threads mostly idle (a closed-loop
-    /// run keeps one core busy), whole calls side by side do not.
+/// The rows of a plan from `start` on, as a network of their own: the whole plan, or one of
+/// the row blocks of [`Planner::integrate`].
+#[derive(Clone, Copy)]
+pub struct PlanRows<'p, 'a> {
+    planner: &'p Planner<'a>,
+    start: usize,
+}
+
+impl Network for PlanRows<'_, '_> {
     fn evaluate(&self, x: &[f64], t: f64) -> Result<Vec<f64>, FlowError> {
-        let rows = x.len() / self.dim;
-        if rows <= ROWS_PER_CALL {
-            return self.evaluate_rows(x, t, 0, rows);
-        }
-        let chunks: Vec<&[f64]> = x.chunks(ROWS_PER_CALL * self.dim).collect();
-        let parts = map_calls(chunks.len(), |i| self.evaluate_rows(chunks[i], t, i * ROWS_PER_CALL, chunks[i].len() / self.dim));
-        Ok(parts.into_iter().collect::<Result<Vec<_>, _>>()?.concat())
+        self.planner.evaluate_from(x, t, self.start)
     }
 }
 
@@ -390,8 +432,9 @@ mod tests {
         let burn = net.planner(n, Some(matrix(&cond, rows, c, &device)), &device, None).unwrap();
         for planner in [host, burn] {
             // The calls in turn on one thread, in parallel on more: the same bits.
-            let alone = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(|| planner.evaluate(&x, 0.3).unwrap());
-            let split = planner.evaluate(&x, 0.3).unwrap();
+            let rows = PlanRows { planner: &planner, start: 0 };
+            let alone = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(|| rows.evaluate(&x, 0.3).unwrap());
+            let split = rows.evaluate(&x, 0.3).unwrap();
             assert_eq!(alone, split);
             assert_eq!(split.len(), whole.len());
             for (a, b) in split.iter().zip(&whole) {
