@@ -14,7 +14,7 @@ use burn::optim::AdamWConfig;
 use burn::tensor::{Device, Tensor, TensorData};
 use msfm_flow::{FlowMatchingField, Solver, StepRule, TimeGrid};
 use msfm_nn::{TemporalUnetConfig, init_seeded};
-use msfm_train::{RegressionInputs, VelocityNet};
+use msfm_train::{RegressionInputs, Summary, VelocityNet};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -31,12 +31,6 @@ fn tensor(values: Vec<f32>, shape: [usize; 2], device: &Device) -> Tensor<2> {
     Tensor::from_data(TensorData::new(values, shape), device)
 }
 
-fn median_ms(mut samples: Vec<f64>) -> f64 {
-    samples.sort_by(f64::total_cmp);
-    let mid = samples.len() / 2;
-    if samples.len() % 2 == 1 { samples[mid] } else { 0.5 * (samples[mid - 1] + samples[mid]) }
-}
-
 /// Times `run` `reps` times after one warm-up call; returns the median in milliseconds.
 fn time_ms(reps: usize, mut run: impl FnMut() -> Result<()>) -> Result<f64> {
     run()?;
@@ -46,7 +40,7 @@ fn time_ms(reps: usize, mut run: impl FnMut() -> Result<()>) -> Result<f64> {
         run()?;
         samples.push(start.elapsed().as_secs_f64() * 1e3);
     }
-    Ok(median_ms(samples))
+    Ok(Summary::of(&samples).median)
 }
 
 struct Figures {
