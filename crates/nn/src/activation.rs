@@ -35,7 +35,14 @@ impl Activation {
     /// The same activation on host values, in place (the host sampling pass, `host.rs`). Every
     /// one maps 0 to 0, which lets that pass skip zero-fed inputs.
     pub fn apply_slice(self, values: &mut [f32]) {
-        // One loop per activation, so that each compiles to vector code.
+        pulp::Arch::new().dispatch(Pointwise { activation: self, values, pass: Pass::Forward });
+    }
+
+    /// [`Activation::apply_slice`], compiled into each vector extension's copy of
+    /// [`Pointwise`]: one loop per activation, so that each compiles to vector code (bar the
+    /// libm calls of tanh and Mish).
+    #[inline(always)]
+    fn apply_in_place(self, values: &mut [f32]) {
         match self {
             Self::Tanh => values.iter_mut().for_each(|v| *v = v.tanh()),
             Self::Silu => values.iter_mut().for_each(|v| *v = *v / (1.0 + exp(-*v))),
@@ -53,6 +60,12 @@ impl Activation {
     /// Multiplies `grad` by the activation's derivative, in place, at inputs `pre` whose
     /// activations are `post` (the host training pass, `host_training.rs`).
     pub(crate) fn backward_slice(self, pre: &[f32], post: &[f32], grad: &mut [f32]) {
+        pulp::Arch::new().dispatch(Pointwise { activation: self, values: grad, pass: Pass::Backward { pre, post } });
+    }
+
+    /// [`Activation::backward_slice`], compiled as [`Activation::apply_in_place`] is.
+    #[inline(always)]
+    fn backward_in_place(self, pre: &[f32], post: &[f32], grad: &mut [f32]) {
         let sigmoid = |v: f32| 1.0 / (1.0 + exp(-v));
         let values = grad.iter_mut().zip(pre).zip(post);
         match self {
@@ -71,6 +84,40 @@ impl Activation {
             // `eˣ = a + 1` where `x ≤ 0`, 1 elsewhere: `a ≤ 0` exactly where `x ≤ 0`, so it is
             // `1 + min(a, 0)`, a form that vectorises (a select compiled to a branch).
             Self::Elu => grad.iter_mut().zip(post).for_each(|(g, a)| *g *= 1.0 + a.min(0.0)),
+        }
+    }
+}
+
+/// One activation pass as a [`pulp::WithSimd`] operation: pulp compiles it once per vector
+/// extension and runs the widest the CPU has, so the plain loops above vectorise in AVX2 or
+/// AVX-512 lanes rather than the baseline build's four SSE lanes (a `perf` profile of a Push-T
+/// closed loop put 12 % of it in the activations, all in 4-lane code). Every value is computed
+/// alone, with the same operations in the same order on every extension (no fused
+/// multiply-adds), so every CPU gets the same bits.
+struct Pointwise<'a> {
+    activation: Activation,
+    /// The values to activate, or the gradient to multiply.
+    values: &'a mut [f32],
+    pass: Pass<'a>,
+}
+
+enum Pass<'a> {
+    Forward,
+    /// At inputs `pre` whose activations are `post`.
+    Backward {
+        pre: &'a [f32],
+        post: &'a [f32],
+    },
+}
+
+impl pulp::WithSimd for Pointwise<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        match self.pass {
+            Pass::Forward => self.activation.apply_in_place(self.values),
+            Pass::Backward { pre, post } => self.activation.backward_in_place(pre, post, self.values),
         }
     }
 }
