@@ -157,6 +157,34 @@ mod tests {
     }
 
     #[test]
+    fn every_vector_extension_gives_the_same_bits() {
+        let inputs: Vec<f32> = (-3600..=3600).map(|i| i as f32 / 40.0 + 1.3e-3).chain([0.0, -0.0, 1e-30, -1e-30, 25.0, -100.0]).collect();
+        let grad: Vec<f32> = inputs.iter().map(|x| 0.5 - x.sin()).collect();
+        for activation in [Activation::Tanh, Activation::Silu, Activation::Mish, Activation::Elu] {
+            let mut post = inputs.clone();
+            activation.apply_in_place(&mut post);
+            let run = |simd: &dyn Fn(Pointwise<'_>)| {
+                let mut forward = inputs.clone();
+                simd(Pointwise { activation, values: &mut forward, pass: Pass::Forward });
+                let mut backward = grad.clone();
+                simd(Pointwise { activation, values: &mut backward, pass: Pass::Backward { pre: &inputs, post: &post } });
+                [forward, backward].map(|values| values.iter().map(|v| v.to_bits()).collect::<Vec<u32>>())
+            };
+            let scalar = run(&|op| pulp::WithSimd::with_simd(op, pulp::Scalar));
+            assert_eq!(run(&|op| pulp::Arch::new().dispatch(op)), scalar, "{activation:?}, dispatched");
+            #[cfg(target_arch = "x86_64")]
+            {
+                if let Some(v3) = pulp::x86::V3::try_new() {
+                    assert_eq!(run(&|op| v3.vectorize(|| pulp::WithSimd::with_simd(op, v3))), scalar, "{activation:?}, AVX2");
+                }
+                if let Some(v4) = pulp::x86::V4::try_new() {
+                    assert_eq!(run(&|op| v4.vectorize(|| pulp::WithSimd::with_simd(op, v4))), scalar, "{activation:?}, AVX-512");
+                }
+            }
+        }
+    }
+
+    #[test]
     fn host_activations_match_burn() {
         let device = crate::test_device();
         let inputs: Vec<f32> = (-60..=60).map(|i| i as f32 / 4.0).chain([25.0, -30.0, 0.0]).collect();
