@@ -95,18 +95,15 @@ fn measure(config: &TemporalUnetConfig, device: &Device, reps: usize) -> Result<
     for batch in PLAN_BATCHES {
         let cond_values = gaussian(&mut rng, batch * config.cond_dim);
         let x0: Vec<f64> = gaussian(&mut rng, batch * n).into_iter().map(f64::from).collect();
-        let cond = || tensor(cond_values.clone(), [batch, config.cond_dim], device);
-        plan_ms.push(time_ms(reps, || {
-            let planner = net.planner(n, Some(cond()), device, host.as_ref())?;
+        // With the host copy the host pass, without it Burn's.
+        let plan = |host| {
+            let planner = net.planner(n, Some(tensor(cond_values.clone(), [batch, config.cond_dim], device)), device, host)?;
             planner.integrate(&solver, x0.clone(), |rows, _| Ok(Box::new(FlowMatchingField::new(rows))), |_, _, _| {})?;
             Ok(())
-        })?);
+        };
+        plan_ms.push(time_ms(reps, || plan(host.as_ref()))?);
         if on_cpu {
-            burn_plan_ms.push(time_ms(reps, || {
-                let planner = net.planner(n, Some(cond()), device, None)?;
-                planner.integrate(&solver, x0.clone(), |rows, _| Ok(Box::new(FlowMatchingField::new(rows))), |_, _, _| {})?;
-                Ok(())
-            })?);
+            burn_plan_ms.push(time_ms(reps, || plan(None))?);
         }
     }
     let burn_plan_ms = on_cpu.then_some(burn_plan_ms);

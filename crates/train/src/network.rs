@@ -1,12 +1,12 @@
 //! The velocity network of a run, whichever architecture the config names.
 
+use std::ops::Range;
+
 use burn::backend::DispatchDevice;
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
 use msfm_flow::tensor::{matrix, to_host};
-use std::ops::Range;
-
 use msfm_flow::{FlowError, Network, Solver, VelocityField};
 use msfm_nn::{HostGradients, HostPlan, HostTape, HostUnet, InferenceKernels, Mlp, TemporalUnet};
 use rayon::prelude::*;
