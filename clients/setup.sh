@@ -3,7 +3,9 @@
 # clients/requirements/<name>.txt (gym-pusht and robosuite need different numpy majors, so they
 # cannot share one). Every file is a complete pip freeze, installed with --no-deps so that
 # nothing is resolved. Idempotent: a venv whose requirements stamp matches is kept.
-# `setup.sh pusht` or `setup.sh robosuite` makes only that one.
+# `setup.sh pusht` or `setup.sh robosuite` makes only that one. `setup.sh pytorch` makes the PyTorch
+# reference of `msfm bench unet` (clients/pytorch_unet_bench.py, about 3 GB), which a plain
+# `setup.sh` leaves out.
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 venvs="${MSFM_CLIENT_VENVS:-$here/.venv}"
@@ -11,7 +13,8 @@ names=("$@")
 if [[ ${#names[@]} -eq 0 ]]; then
   names=()
   for file in "$here"/requirements/*.txt; do
-    names+=("$(basename "$file" .txt)")
+    name="$(basename "$file" .txt)"
+    [[ "$name" == pytorch ]] || names+=("$name")
   done
 fi
 for name in "${names[@]}"; do
