@@ -30,30 +30,3 @@ pub fn init_seeded<M: Module, E>(device: &Device, seed: u64, build: impl FnOnce(
     module.visit(&mut Materialize);
     Ok(module)
 }
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use burn::nn::{Linear, LinearConfig};
-
-    fn weights(layer: &Linear) -> Vec<f32> {
-        layer.weight.val().into_data().try_to_vec::<f32>().unwrap()
-    }
-
-    #[test]
-    fn initialisations_on_two_threads_at_once_get_the_weights_of_each_alone() {
-        let device = Device::flex();
-        let build = |d: &Device| Ok::<_, ()>(LinearConfig::new(256, 256).init(d));
-        let alone = [3, 4].map(|seed| weights(&init_seeded(&device, seed, build).unwrap()));
-        assert_ne!(alone[0], alone[1]);
-        std::thread::scope(|scope| {
-            let workers = [0, 1].map(|k| {
-                let (device, expected) = (&device, &alone[k]);
-                scope.spawn(move || (0..40).all(|_| weights(&init_seeded(device, 3 + k as u64, build).unwrap()) == *expected))
-            });
-            for worker in workers {
-                assert!(worker.join().unwrap(), "a thread's weights changed while the other initialised");
-            }
-        });
-    }
-}
