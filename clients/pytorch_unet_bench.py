@@ -71,7 +71,9 @@ class TemporalUnet(nn.Module):
         act, k, g, w = p["act"], p["kernel"], p["groups"], p["widths"]
         d = p["time_dim"]
         self.act = act()
-        self.register_buffer("frequencies", torch.exp(-math.log(1e4) * torch.arange(d // 2) / (d // 2 - 1)))
+        # Not persistent: an export holds parameters only.
+        frequencies = torch.exp(-math.log(1e4) * torch.arange(d // 2) / (d // 2 - 1))
+        self.register_buffer("frequencies", frequencies, persistent=False)
         self.time_mlp = nn.Sequential(nn.Linear(d, 2 * d), act(), nn.Linear(2 * d, d))
         self.cond_encoder = nn.Linear(p["cond"], p["cond_embed"]) if p["cond_embed"] else None
         film = d + (p["cond_embed"] or p["cond"])
@@ -176,9 +178,8 @@ def check_weights(path):
         sys.exit(f"{path}: {e}")
     for name, p in PRESETS.items():
         net = TemporalUnet(p)
-        wanted = {k: v.shape for k, v in net.state_dict().items() if k != "frequencies"}
-        if {k: v.shape for k, v in tensors.items()} == wanted:
-            net.load_state_dict({**tensors, "frequencies": net.frequencies}, strict=True)
+        if {k: v.shape for k, v in tensors.items()} == {k: v.shape for k, v in net.state_dict().items()}:
+            net.load_state_dict(tensors, strict=True)
             return name
     sys.exit(f"{path}: its tensors match neither preset's names and shapes")
 
