@@ -101,11 +101,11 @@ impl KeySketch {
         rest.extend(condition.iter().copied().chain(x.iter().map(|v| self.scale * v)).zip(&self.mean).map(|(v, m)| v - m));
         out.clear();
         for u in self.directions.chunks(self.mean.len()) {
-            let p: f64 = u.iter().zip(rest.iter()).map(|(a, b)| a * b).sum();
+            let p = dot(u, rest);
             rest.iter_mut().zip(u).for_each(|(r, u)| *r -= p * u);
             out.push(p);
         }
-        out.push(rest.iter().map(|v| v * v).sum::<f64>().sqrt());
+        out.push(dot(rest, rest).sqrt());
     }
 }
 
@@ -380,20 +380,11 @@ impl KeyTree {
         let block = &self.features[leaf * self.width * LEAF_KEYS..(leaf + 1) * self.width * LEAF_KEYS];
         let (sums, _) = S::as_mut_simd_f32s(&mut bounds);
         let (odd_sums, _) = S::as_mut_simd_f32s(&mut odd_rows);
-        // The leading two thirds of the leaf's feature rows first (the directions of most
-        // variance): when they alone rule out every key, the rest are never loaded.
-        let leading_rows = self.width * 2 / 3;
-        let (leading, trailing) = block.split_at(leading_rows * LEAF_KEYS);
-        add_squared_gaps(simd, sums, odd_sums, leading, &query[..leading_rows]);
-        if at_most(simd, &bounds, threshold) == 0 {
-            if TRACK {
-                // Partial sums bound the keys' full bounds from below.
-                others.bound = bounds.iter().fold(others.bound, |least, &b| least.min(b));
-            }
-            return;
-        }
-        let (sums, _) = S::as_mut_simd_f32s(&mut bounds);
-        add_squared_gaps(simd, sums, odd_sums, trailing, &query[leading_rows..]);
+        // Every row at once: stopping after the leading rows (the directions of most variance)
+        // when they alone ruled out every key paid for its extra compare less often than it
+        // saved the rest (a leaf is opened by a bound its keys' bounds mostly share), and
+        // searches on Push-T took 0.95 × the time without it.
+        add_squared_gaps(simd, sums, odd_sums, block, query);
         // The keys to measure, as a bit mask, so the loop below runs only over them (a few
         // per leaf) rather than branching on every slot. The threshold of the leaf's start is
         // looser than the running one, never tighter.
@@ -692,17 +683,30 @@ impl Best {
     }
 }
 
-/// `‖a − b‖²`, summed in four interleaved lanes so the compiler can keep them in one vector
-/// register.
+/// `‖a − b‖²`, summed as [`lane_sum`] sums.
 #[inline(always)]
 pub(crate) fn squared_distance(a: &[f64], b: &[f64]) -> f64 {
+    lane_sum(a, b, |x, y| (x - y) * (x - y))
+}
+
+/// `a · b`, summed as [`lane_sum`] sums: a sum taken in order is a chain of dependent adds
+/// that kept a query's projection onto the sketch (14 directions of 22 coordinates on
+/// Push-T) at a tenth of a search.
+#[inline(always)]
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    lane_sum(a, b, |x, y| x * y)
+}
+
+/// `Σ_k term(a_k, b_k)`, summed in four interleaved lanes so the compiler can keep them in
+/// one vector register, in the same order on every CPU.
+#[inline(always)]
+fn lane_sum(a: &[f64], b: &[f64], term: impl Fn(f64, f64) -> f64) -> f64 {
     let mut lanes = [0.0f64; 4];
     let (a4, b4) = (a.chunks_exact(4), b.chunks_exact(4));
-    let tail: f64 = a4.remainder().iter().zip(b4.remainder()).map(|(x, y)| (x - y) * (x - y)).sum();
+    let tail: f64 = a4.remainder().iter().zip(b4.remainder()).map(|(&x, &y)| term(x, y)).sum();
     for (x, y) in a4.zip(b4) {
         for lane in 0..4 {
-            let d = x[lane] - y[lane];
-            lanes[lane] += d * d;
+            lanes[lane] += term(x[lane], y[lane]);
         }
     }
     (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]) + tail
