@@ -74,7 +74,6 @@ pub struct AffineProxyAtlas {
     /// Row `j` of anchor `i`'s block is the `j`-th tangent direction (`T_iᵀ`).
     bases: Vec<f64>,
     basis_offsets: Vec<usize>,
-    projectors: Vec<f64>,
     /// The exact searches of the nearest-anchor and (with conditions) the joint selector.
     action_tree: KeyTree,
     joint_tree: KeyTree,
@@ -175,7 +174,6 @@ impl AffineProxyAtlas {
             ranks: Vec::new(),
             bases: Vec::new(),
             basis_offsets: Vec::new(),
-            projectors: Vec::new(),
             action_tree: KeyTree::default(),
             joint_tree: KeyTree::default(),
         };
@@ -224,7 +222,7 @@ impl AffineProxyAtlas {
         }
     }
 
-    /// Derives the basis offsets and projectors from `ranks` and `bases`.
+    /// Derives the basis offsets from `ranks`.
     fn finish(&mut self) {
         self.basis_offsets = std::iter::once(0)
             .chain(self.ranks.iter().scan(0, |offset, &r| {
@@ -232,7 +230,6 @@ impl AffineProxyAtlas {
                 Some(*offset)
             }))
             .collect();
-        self.projectors = (0..self.len()).flat_map(|i| self.projector(i)).collect();
     }
 
     /// FNV-1a over the inputs of [`AffineProxyAtlas::build`]: a cache written for other data or
@@ -314,7 +311,6 @@ impl AffineProxyAtlas {
             ranks,
             bases,
             basis_offsets: Vec::new(),
-            projectors: Vec::new(),
             action_tree: KeyTree::default(),
             joint_tree: KeyTree::default(),
         };
@@ -353,10 +349,11 @@ impl AffineProxyAtlas {
         &self.ranks
     }
 
-    /// `P_i` as a row-major `n × n` matrix.
-    pub fn tangent_projector(&self, i: usize) -> &[f64] {
-        let n2 = self.dim * self.dim;
-        &self.projectors[i * n2..(i + 1) * n2]
+    /// `P_i = T_iT_iᵀ` as a row-major `n × n` matrix.
+    pub fn tangent_projector(&self, i: usize) -> Vec<f64> {
+        let mut p = Vec::with_capacity(self.dim * self.dim);
+        self.push_projector(i, &mut p);
+        p
     }
 
     /// Statistics of the retained dimensions.
@@ -530,9 +527,14 @@ impl AffineProxyAtlas {
         &self.bases[self.basis_offsets[i]..self.basis_offsets[i + 1]]
     }
 
-    fn projector(&self, i: usize) -> Vec<f64> {
+    /// Appends `P_i` to `out`, formed from the basis when asked for: stored for every anchor,
+    /// the projectors took 39 MB at Push-T scale, and gathering a training batch's 256 of
+    /// them from it read 2 KB per row where the basis is 0.4 KB.
+    fn push_projector(&self, i: usize, out: &mut Vec<f64>) {
         let n = self.dim;
-        let mut p = vec![0.0; n * n];
+        let start = out.len();
+        out.resize(start + n * n, 0.0);
+        let p = &mut out[start..];
         for t in self.basis(i).chunks(n) {
             for r in 0..n {
                 for c in 0..n {
@@ -540,7 +542,6 @@ impl AffineProxyAtlas {
                 }
             }
         }
-        p
     }
 
     /// Leading left singular vectors of `Y_i = [x_j − x_i]_j` via the eigenvectors of `Y_iY_iᵀ`.
@@ -664,7 +665,9 @@ impl ProxyGeometry {
 
     /// The tangent projectors `P_i` of `indices`, `indices.len() × n × n`.
     pub fn projectors_at(&self, indices: &[usize]) -> Vec<f64> {
-        indices.iter().flat_map(|&i| self.atlas.tangent_projector(i).iter().copied()).collect()
+        let mut projectors = Vec::with_capacity(indices.len() * self.atlas.dim().pow(2));
+        indices.iter().for_each(|&i| self.atlas.push_projector(i, &mut projectors));
+        projectors
     }
 
     /// The frames of `points` (rows of `n`) under the proxies `indices`, however they were
@@ -673,7 +676,7 @@ impl ProxyGeometry {
         let n = self.atlas.dim();
         let mut frames = Frames::with_capacity(n, indices.len());
         for (row, &i) in points.chunks(n).zip(indices) {
-            frames.push(self.atlas.tangent_projector(i), &self.atlas.residual(i, row), i);
+            frames.push(&self.atlas.tangent_projector(i), &self.atlas.residual(i, row), i);
         }
         frames
     }
@@ -835,7 +838,7 @@ mod tests {
         atlas.save(&path, print).unwrap();
         let loaded = AffineProxyAtlas::load(&path, print).unwrap().unwrap();
         assert_eq!(loaded.ranks, atlas.ranks);
-        assert_eq!(loaded.projectors, atlas.projectors);
+        assert_eq!((&loaded.bases, &loaded.basis_offsets), (&atlas.bases, &atlas.basis_offsets));
         let query: Vec<f64> = points[..50].iter().map(|v| v + 0.01).collect();
         let query_conditions = &conditions[..10];
         let (keys, width) = atlas.selection_keys(Selector::Joint).unwrap();

@@ -70,10 +70,10 @@ pub fn estimate(config: &ExperimentConfig) -> Result<Vec<MemoryNeed>, TrainError
         let plans = t.score_examples.saturating_mul(t.score_draws);
         needs.push(MemoryNeed { key: "train.score_examples", value: t.score_examples, bytes: times(plans, planned) });
     }
-    // The generated ellipse: its points and their atlas (anchor, basis, projector per point),
-    // and the neighbour search's block of distances.
+    // The generated ellipse: its points and their atlas (anchor and basis per point), and the
+    // neighbour search's block of distances.
     if let DataSection::Ellipse(ellipse) = &config.data {
-        let per_point = (dim + dim * dim + dim * dim + 2 * dim) * 8 + 256 * 8;
+        let per_point = (dim + dim * dim + 2 * dim) * 8 + 256 * 8;
         needs.push(MemoryNeed { key: "data.count", value: ellipse.count, bytes: times(ellipse.count, per_point) });
     }
     Ok(needs)
