@@ -536,10 +536,8 @@ impl AffineProxyAtlas {
         out.resize(start + n * n, 0.0);
         let p = &mut out[start..];
         for t in self.basis(i).chunks(n) {
-            for r in 0..n {
-                for c in 0..n {
-                    p[r * n + c] += t[r] * t[c];
-                }
+            for (row, &tr) in p.chunks_exact_mut(n).zip(t) {
+                row.iter_mut().zip(t).for_each(|(entry, &tc)| *entry += tr * tc);
             }
         }
     }
