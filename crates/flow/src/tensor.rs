@@ -16,8 +16,8 @@ pub fn projectors(values: &[f64], rows: usize, n: usize, device: &Device) -> Ten
 
 /// `values` as a tensor of `shape` in the device's float dtype. For an f32 device they are
 /// rounded here, in one pass, as Burn's own cast rounds them (`as f32`): handed over as f64,
-/// they were copied and then cast in a second pass, which for a training batch's 256 dense
-/// projectors took about a tenth of a millisecond.
+/// they were copied and then cast in a second pass, which cost a training batch's parallel
+/// loss (its 256 dense projectors) about 0.05 ms.
 fn upload<const D: usize>(values: &[f64], shape: [usize; D], device: &Device) -> Tensor<D> {
     let data = if device.settings().float_dtype == FloatDType::F32 {
         TensorData::new(values.iter().map(|&v| v as f32).collect::<Vec<f32>>(), shape)
