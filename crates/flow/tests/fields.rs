@@ -191,3 +191,18 @@ fn rotation_blocks_converge_to_so3_as_theorem_1() {
         assert!(*e <= 1.1 * bound * s + 1e-12, "{e} > {bound} × {s}");
     }
 }
+
+#[test]
+fn uploads_hold_the_values_burns_own_cast_gives() {
+    // Ordinary values, ones that round to a tie, subnormals, overflow and NaN.
+    let mut host = values(60, 7);
+    host.extend([0.1, 1.0 + f64::EPSILON, f64::from(f32::MAX) * 1.5, -1e300, 1e-40, -1e-46, f64::NAN, 0.0, -0.0, f64::INFINITY]);
+    host.extend(std::iter::repeat_n(0.3, 2));
+    let bits = |t: Tensor<2>| t.into_data().try_to_vec::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+    for device in [device(), device().autodiff()] {
+        let cast = Tensor::<2>::from_data(burn::tensor::TensorData::new(host.clone(), [8, 9]), &device);
+        assert_eq!(bits(matrix(&host, 8, 9, &device)), bits(cast.clone()));
+        let cube = projectors(&host, 8, 3, &device).reshape([8, 9]);
+        assert_eq!(bits(cube), bits(cast));
+    }
+}
