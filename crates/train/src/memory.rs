@@ -8,7 +8,7 @@
 
 use msfm_nn::MlpConfig;
 
-use crate::config::{DataSection, ExperimentConfig, ModelSection, Selection, invalid};
+use crate::config::{DataSection, ExperimentConfig, GeometrySection, ModelSection, Selection, invalid};
 use crate::error::TrainError;
 
 /// Fixed costs: the binary, the loaded dataset, parameters and optimizer state.
@@ -51,6 +51,14 @@ pub fn estimate(config: &ExperimentConfig) -> Result<Vec<MemoryNeed>, TrainError
     let row = (4 * dim + cond) * (8 + 4);
     // Forward activations (f32), as many gradients, and as much again in temporaries.
     let trained = 3 * activations * 4;
+    // The batches drawn ahead of their steps on one thread: x_t, u_t, the condition and what
+    // the loss projects with per row (f64), a dense `n × n` projector or at most `n` rotation
+    // entries.
+    let projection = match config.geometry {
+        GeometrySection::AffineProxies(_) => dim * dim,
+        GeometrySection::RotationBlocks(_) => dim,
+    };
+    let ahead = crate::trainer::DRAWN_AHEAD as u64 * (2 * dim + cond + projection) * 8;
     // RK4 keeps the state and four stages per plan (f64 host, f32 device), and one forward.
     let planned = 6 * dim * (8 + 4) + inference * 4;
     let t = &config.train;
@@ -58,7 +66,7 @@ pub fn estimate(config: &ExperimentConfig) -> Result<Vec<MemoryNeed>, TrainError
     let times = |count: usize, bytes: u64| (count as u64).saturating_mul(bytes);
     let trajectories = times(config.sample.trajectories, times(config.sample.steps.saturating_add(1), dim * 8));
     let mut needs = vec![
-        MemoryNeed { key: "train.batch_size", value: t.batch_size, bytes: times(t.batch_size, trained + row) },
+        MemoryNeed { key: "train.batch_size", value: t.batch_size, bytes: times(t.batch_size, trained + row + ahead) },
         MemoryNeed { key: "train.val_size", value: t.val_size, bytes: times(t.val_size, row + inference * 4) },
         MemoryNeed {
             key: "sample.count",

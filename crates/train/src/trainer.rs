@@ -10,7 +10,9 @@ use burn::optim::{AdamWConfig, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
 use msfm_data::TargetSet;
 use msfm_flow::tensor::{matrix, projectors};
-use msfm_flow::{LossWeights, PathGeometry, TrainingPath, flow_matching_loss, normal_residual, parallel_loss, rotation_parallel_loss};
+use msfm_flow::{
+    LossWeights, PathGeometry, PathSample, TrainingPath, flow_matching_loss, normal_residual, parallel_loss, rotation_parallel_loss,
+};
 use rand::seq::SliceRandom;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -86,16 +88,26 @@ struct Batch {
     normal: f64,
 }
 
-/// A regression batch of `rows` rows of `source`: sources, then the rows `pick` chooses, then
-/// times, all from `rng` in that order.
-fn draw_batch(
+/// A batch's draws and the path through them, before the geometry at its `x_t`.
+struct Drawn {
+    rows: usize,
+    t: Vec<f64>,
+    path: PathSample,
+    conditions: Vec<f64>,
+    cond_dim: usize,
+    weights: LossWeights,
+    alpha: Vec<f64>,
+}
+
+/// `rows` rows of `source` and their path: sources, then the rows `pick` chooses, then times,
+/// all from `rng` in that order (nothing after this takes from `rng`).
+fn draw_rows(
     exp: &Experiment,
-    selection: Option<&(TrainingSearch, Device)>,
     source: &TargetSet,
     rows: usize,
     rng: &mut ChaCha8Rng,
     pick: impl FnOnce(&mut ChaCha8Rng) -> Vec<usize>,
-) -> Result<Batch, TrainError> {
+) -> Result<Drawn, TrainError> {
     let n = exp.dim();
     let x0 = exp.prior.sample(rng, rows);
     let index = pick(rng);
@@ -118,26 +130,56 @@ fn draw_batch(
     )?;
     let weights = exp.loss_weights(source, &index);
     let alpha: Vec<f64> = t.iter().map(|&ti| exp.schedule.alpha(ti)).collect();
-    // Algorithm 2: the geometry is evaluated at x_t (and the observed condition) with the
-    // sampling selector, never at the target.
-    let (tangent, normal) = match (exp.config.experiment.method, &exp.geometry) {
-        (Method::Fm, _) => (Tangent::Full, 0.0),
-        (Method::Msfm, ExperimentGeometry::Proxies(proxies)) => {
-            let active = match selection {
-                Some((search, device)) => search.select(proxies, &path.xt, &conditions, device)?,
-                None => proxies.atlas.select(&path.xt, (source.cond_dim > 0).then_some(conditions.as_slice()), proxies.selector)?,
-            };
+    Ok(Drawn { rows, t, path, conditions, cond_dim: source.cond_dim, weights, alpha })
+}
+
+/// The proxies active at a drawn batch's `x_t` (and observed conditions) under the sampling
+/// selector, for MSFM on proxies; `None` otherwise.
+fn active_proxies(exp: &Experiment, selection: Option<&(TrainingSearch, Device)>, drawn: &Drawn) -> Result<Option<Vec<usize>>, TrainError> {
+    let (Method::Msfm, ExperimentGeometry::Proxies(proxies)) = (exp.config.experiment.method, &exp.geometry) else {
+        return Ok(None);
+    };
+    let (xt, conditions) = (&drawn.path.xt, &drawn.conditions);
+    Ok(Some(match selection {
+        Some((search, device)) => search.select(proxies, xt, conditions, device)?,
+        None => proxies.atlas.select(xt, (drawn.cond_dim > 0).then_some(conditions.as_slice()), proxies.selector)?,
+    }))
+}
+
+/// The regression batch of `drawn`, with the geometry evaluated at its `x_t` (Algorithm 2: with
+/// the sampling selector, never at the target); `active` is what [`active_proxies`] found.
+fn with_geometry(exp: &Experiment, drawn: Drawn, active: Option<Vec<usize>>) -> Result<Batch, TrainError> {
+    let n = exp.dim();
+    let Drawn { rows, t, path, conditions, weights, alpha, .. } = drawn;
+    let (tangent, normal) = match (exp.config.experiment.method, &exp.geometry, active) {
+        (Method::Fm, _, _) => (Tangent::Full, 0.0),
+        (Method::Msfm, ExperimentGeometry::Proxies(proxies), Some(active)) => {
             // The mismatch through the proxies' bases; only the loss needs their dense projectors.
             let mismatch = proxies.normal_mismatch_at(&path.xt, &active, &path.ut, &alpha)?;
             (Tangent::Dense(proxies.projectors_at(&active)), normal_residual(&mismatch, n, &weights))
         }
-        (Method::Msfm, ExperimentGeometry::Rotations(blocks)) => {
+        (Method::Msfm, ExperimentGeometry::Rotations(blocks), _) => {
             let rotations = blocks.rotations(&path.xt)?;
             let mismatch = blocks.normal_mismatch_at(&path.xt, &rotations, &path.ut, &alpha)?;
             (Tangent::Rotations(rotations), normal_residual(&mismatch, n, &weights))
         }
+        (Method::Msfm, ExperimentGeometry::Proxies(_), None) => unreachable!("active_proxies selects for MSFM on proxies"),
     };
     Ok(Batch { rows, xt: path.xt, t, ut: path.ut, conditions, tangent, weights, normal })
+}
+
+/// A regression batch of `rows` rows of `source` ([`draw_rows`]) with its geometry.
+fn draw_batch(
+    exp: &Experiment,
+    selection: Option<&(TrainingSearch, Device)>,
+    source: &TargetSet,
+    rows: usize,
+    rng: &mut ChaCha8Rng,
+    pick: impl FnOnce(&mut ChaCha8Rng) -> Vec<usize>,
+) -> Result<Batch, TrainError> {
+    let drawn = draw_rows(exp, source, rows, rng, pick)?;
+    let active = active_proxies(exp, selection, &drawn)?;
+    with_geometry(exp, drawn, active)
 }
 
 /// The training batch of `step`: its rows under the batch order, and its draws from `rng`.
@@ -151,7 +193,45 @@ fn draw_step_batch(
     draw_batch(exp, selection, exp.training(), indices.rows_at(step), rng, |r| indices.at(step, r))
 }
 
-/// A step's batch drawn during the step before it, with the RNG as it is after the draw.
+/// Batches drawn together, one after another, when no idle core can draw the next batch beside
+/// an update: a batch's proxy search right after another batch's took 0.74 × the time of one
+/// right after an update (0.96 against 1.29 ms on Push-T, one thread), since the atlas it
+/// reads is still in cache. Eight batches of 256 Push-T rows hold about 5 MB.
+pub(crate) const DRAWN_AHEAD: usize = 8;
+
+/// The batches of `steps`, drawn one after another from a copy of `rng`, each with the RNG as
+/// it is after it; the draws stop at the first that fails. Their proxy searches run back to
+/// back, after every draw and before the rest of any batch's geometry, whose projectors would
+/// push the atlas out of cache between them.
+fn draw_ahead(
+    exp: &Experiment,
+    selection: Option<&(TrainingSearch, Device)>,
+    indices: &mut BatchIndices,
+    steps: std::ops::Range<usize>,
+    rng: &ChaCha8Rng,
+) -> Vec<Prefetched> {
+    let mut rng = rng.clone();
+    let mut drawn = Vec::with_capacity(steps.len());
+    for step in steps {
+        let rows = draw_rows(exp, exp.training(), indices.rows_at(step), &mut rng, |r| indices.at(step, r));
+        let failed = rows.is_err();
+        drawn.push((step, rows, rng.clone()));
+        if failed {
+            break;
+        }
+    }
+    let active: Vec<_> = drawn.iter().map(|(_, rows, _)| rows.as_ref().ok().map(|rows| active_proxies(exp, selection, rows))).collect();
+    drawn
+        .into_iter()
+        .zip(active)
+        .map(|((step, rows, rng), active)| {
+            let batch = rows.and_then(|rows| with_geometry(exp, rows, active.transpose()?.flatten()));
+            Prefetched { step, batch, rng }
+        })
+        .collect()
+}
+
+/// A step's batch drawn before its step, with the RNG as it is after the draw.
 struct Prefetched {
     step: usize,
     batch: Result<Batch, TrainError>,
@@ -297,7 +377,8 @@ pub struct Trainer {
     validation: Batch,
     score_set: Option<ScoreSet>,
     indices: BatchIndices,
-    prefetched: Option<Prefetched>,
+    /// Batches drawn ahead of their steps, in step order.
+    prefetched: std::collections::VecDeque<Prefetched>,
     bundle: BundleFiles,
     window: Window,
     summary: String,
@@ -422,7 +503,7 @@ impl Trainer {
             validation,
             score_set,
             indices,
-            prefetched: None,
+            prefetched: std::collections::VecDeque::new(),
             bundle,
             window: Window::default(),
             summary: String::new(),
@@ -450,13 +531,21 @@ impl Trainer {
         let exp = &self.exp;
         let train_cfg = &exp.config.train;
         let step = self.state.step;
-        let batch = match self.prefetched.take() {
-            Some(next) if next.step == step => {
-                self.rng = next.rng;
-                next.batch?
-            }
-            _ => draw_step_batch(exp, self.selection.as_ref(), &mut self.indices, step, &mut self.rng)?,
-        };
+        // The next batch does not depend on the weights. With an idle core it is drawn while
+        // the optimizer updates them (below), its geometry (MSFM's proxy search) on the core
+        // the serial update leaves idle; without one (a one-thread pool, or a GPU search,
+        // which stays on the calling thread) the next [`DRAWN_AHEAD`] are drawn now, back to
+        // back. Each is drawn from a copy of the RNG, so a checkpoint holds the position after
+        // its own step's batch, and a resumed run draws the same batches again.
+        let overlap = self.selection.is_none() && rayon::current_num_threads() > 1;
+        if self.prefetched.front().is_none_or(|next| next.step != step) {
+            let ahead = if overlap { 1 } else { DRAWN_AHEAD };
+            let steps = step..(step + ahead).min(train_cfg.steps).max(step + 1);
+            self.prefetched = draw_ahead(exp, self.selection.as_ref(), &mut self.indices, steps, &self.rng).into();
+        }
+        let next = self.prefetched.pop_front().expect("a batch is drawn for every step");
+        self.rng = next.rng;
+        let batch = next.batch?;
         // The weights are taken for the update and put back on every path out, failures included.
         let model = self.model.take().expect("the weights are back after every update");
         let autodiff = &self.autodiff;
@@ -483,13 +572,7 @@ impl Trainer {
             }
             model
         };
-        // The next batch does not depend on the weights: drawn while the optimizer updates
-        // them, its geometry (MSFM's proxy search) takes a core the serial update leaves idle.
-        // It is drawn from a copy of the RNG, so a checkpoint written at this step holds the
-        // position before it, and a resumed run draws the same batch again. A GPU search
-        // stays on the calling thread, and a one-thread pool has no idle core to lend.
-        let overlap = self.selection.is_none() && rayon::current_num_threads() > 1;
-        let (model, prefetched) = if step + 1 < train_cfg.steps && overlap {
+        let (model, prefetched) = if step + 1 < train_cfg.steps && overlap && self.prefetched.is_empty() {
             let (rng, indices) = (&self.rng, &mut self.indices);
             let next = || {
                 let mut rng = rng.clone();
@@ -501,7 +584,7 @@ impl Trainer {
         } else {
             (update(), None)
         };
-        self.prefetched = prefetched;
+        self.prefetched.extend(prefetched);
         self.model = Some(model);
         self.state.step += 1;
         self.window.normal += batch.normal;
