@@ -673,8 +673,11 @@ impl ProxyGeometry {
     pub fn frames_at(&self, points: &[f64], indices: &[usize]) -> Frames {
         let n = self.atlas.dim();
         let mut frames = Frames::with_capacity(n, indices.len());
+        let mut projector = Vec::with_capacity(n * n);
         for (row, &i) in points.chunks(n).zip(indices) {
-            frames.push(&self.atlas.tangent_projector(i), &self.atlas.residual(i, row), i);
+            projector.clear();
+            self.atlas.push_projector(i, &mut projector);
+            frames.push(&projector, &self.atlas.residual(i, row), i);
         }
         frames
     }

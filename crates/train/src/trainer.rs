@@ -182,17 +182,6 @@ fn draw_batch(
     with_geometry(exp, drawn, active)
 }
 
-/// The training batch of `step`: its rows under the batch order, and its draws from `rng`.
-fn draw_step_batch(
-    exp: &Experiment,
-    selection: Option<&(TrainingSearch, Device)>,
-    indices: &mut BatchIndices,
-    step: usize,
-    rng: &mut ChaCha8Rng,
-) -> Result<Batch, TrainError> {
-    draw_batch(exp, selection, exp.training(), indices.rows_at(step), rng, |r| indices.at(step, r))
-}
-
 /// Batches drawn together, one after another, when no idle core can draw the next batch beside
 /// an update: a batch's proxy search right after another batch's took 0.74 × the time of one
 /// right after an update (0.96 against 1.29 ms on Push-T, one thread), since the atlas it
@@ -572,17 +561,11 @@ impl Trainer {
             }
             model
         };
-        let (model, prefetched) = if step + 1 < train_cfg.steps && overlap && self.prefetched.is_empty() {
+        let (model, prefetched) = if step + 1 < train_cfg.steps && overlap {
             let (rng, indices) = (&self.rng, &mut self.indices);
-            let next = || {
-                let mut rng = rng.clone();
-                let batch = draw_step_batch(exp, None, indices, step + 1, &mut rng);
-                Prefetched { step: step + 1, batch, rng }
-            };
-            let (model, next) = rayon::join(update, next);
-            (model, Some(next))
+            rayon::join(update, || draw_ahead(exp, None, indices, step + 1..step + 2, rng))
         } else {
-            (update(), None)
+            (update(), Vec::new())
         };
         self.prefetched.extend(prefetched);
         self.model = Some(model);
