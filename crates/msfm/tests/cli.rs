@@ -113,10 +113,9 @@ fn resume_continues_exactly_where_it_stopped() {
     assert!(out.status.success(), "{}", stderr(&out));
     assert_eq!(json(&split.join("checkpoints/last/state.json"))["step"], 60);
 
-    let val = |run: &Path| -> Vec<String> {
-        std::fs::read_to_string(run.join("metrics.jsonl")).unwrap().lines().filter(|l| l.contains("\"val\"")).map(String::from).collect()
-    };
-    assert_eq!(val(&whole), val(&split));
+    // Paused five updates into a logging window: the record at step 30 still averages all ten.
+    let log = |run: &Path| std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    assert_eq!(log(&whole), log(&split));
     let strip = |mut v: Value| {
         v.as_object_mut().unwrap().remove("sampling_seconds");
         v

@@ -56,6 +56,23 @@ pub struct TrainerState {
     /// `train.track_score`: the best integrated score so far and the step it was reached at.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub best_score: Option<(f64, usize)>,
+    /// The train record's sums so far, when the run was paused (`--until-step`) between two
+    /// records: the resumed run's record then averages the same steps as an unpaused run's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub window: Option<WindowSums>,
+}
+
+/// The sums behind a train record, over the updates since the last one.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct WindowSums {
+    /// Sum of the updates' training losses, as the device's float type summed them.
+    pub loss: f64,
+    /// Sum of their normal residuals.
+    pub normal: f64,
+    /// Sum of their gradient norms before clipping.
+    pub grad: f64,
+    /// How many updates.
+    pub steps: usize,
 }
 
 /// Path of a run's checkpoint: `checkpoints/<best|last>`, a symbolic link to the version

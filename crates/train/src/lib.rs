@@ -26,7 +26,7 @@ pub mod task;
 mod trainer;
 
 pub use bundle::{BUNDLE_FORMAT, CONFIG_FILE, Deployed, ExportedBundle, FileDigest, MANIFEST_FILE, Manifest, STATE_FILE, export_bundle};
-pub use checkpoint::{TrainerState, Which, checkpoint_dir, existing_dir};
+pub use checkpoint::{TrainerState, Which, WindowSums, checkpoint_dir, existing_dir};
 pub use config::*;
 pub use error::TrainError;
 pub use experiment::{Experiment, Prior, init_network};

@@ -18,7 +18,7 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::bundle::{BundleFiles, MANIFEST_FILE, Manifest};
-use crate::checkpoint::{self, TrainerState, Which};
+use crate::checkpoint::{self, TrainerState, Which, WindowSums};
 use crate::config::{BatchOrder, ExperimentConfig, Method, Selection};
 use crate::error::TrainError;
 use crate::experiment::Experiment;
@@ -335,6 +335,36 @@ struct Window {
     steps: usize,
 }
 
+impl Window {
+    /// A window a paused run left part-way, continued on `device`: the loss sum goes back
+    /// into a tensor of the device's float type, which holds it exactly (it was read from one),
+    /// so the next additions round as an unpaused run's do.
+    fn resumed(sums: Option<WindowSums>, device: &Device) -> Self {
+        let Some(sums) = sums else { return Self::default() };
+        Self {
+            loss: Some(Tensor::from_data(TensorData::from([sums.loss]), device)),
+            normal: sums.normal,
+            grad: sums.grad,
+            steps: sums.steps,
+        }
+    }
+
+    /// The sums to save with a checkpoint; none when the window is empty. A sum that is not
+    /// finite would not survive JSON, and the next record would stop the run for it anyway.
+    fn sums(&self, step: usize) -> Result<Option<WindowSums>, TrainError> {
+        if self.steps == 0 {
+            return Ok(None);
+        }
+        let loss = self.loss.clone().map_or(0.0, |w| w.into_scalar::<f64>());
+        for (metric, value) in [("train loss", loss), ("normal residual", self.normal), ("gradient norm", self.grad)] {
+            if !value.is_finite() {
+                return Err(TrainError::Diverged { step, metric, value });
+            }
+        }
+        Ok(Some(WindowSums { loss, normal: self.normal, grad: self.grad, steps: self.steps }))
+    }
+}
+
 /// What one [`Trainer::step`] did.
 #[derive(Clone, Debug, PartialEq)]
 pub struct StepReport {
@@ -428,6 +458,7 @@ impl Trainer {
             stopped_early: false,
             select_metric: selection_metric(config).into(),
             best_score: None,
+            window: None,
         };
         if resume {
             let last = checkpoint::existing_dir(run_dir, Which::Last);
@@ -477,6 +508,7 @@ impl Trainer {
             }
         }
         let saved_at = state.step;
+        let window = Window::resumed(state.window.take(), device);
         Ok(Self {
             exp,
             run_dir: run_dir.to_path_buf(),
@@ -494,7 +526,7 @@ impl Trainer {
             indices,
             prefetched: std::collections::VecDeque::new(),
             bundle,
-            window: Window::default(),
+            window,
             summary: String::new(),
             saved_at,
             _lock: lock,
@@ -669,7 +701,8 @@ impl Trainer {
     fn save_last(&mut self) -> Result<(), TrainError> {
         self.state.rng_word_pos = self.rng.get_word_pos().to_string();
         let epoch = self.indices.epoch_of(self.state.step);
-        checkpoint::save(&self.run_dir, Which::Last, self.live(), self.ema.as_ref(), Some(&self.optim), &self.state, &self.bundle, epoch)?;
+        let state = TrainerState { window: self.window.sums(self.state.step)?, ..self.state.clone() };
+        checkpoint::save(&self.run_dir, Which::Last, self.live(), self.ema.as_ref(), Some(&self.optim), &state, &self.bundle, epoch)?;
         self.saved_at = self.state.step;
         Ok(())
     }

@@ -62,6 +62,30 @@ fn stepping_the_trainer_equals_one_training_call() {
     assert!(Trainer::resume(&config, &stepped, &device).unwrap().done());
 }
 
+#[test]
+fn a_run_paused_between_train_records_logs_what_an_unpaused_run_logs() {
+    let dir = tempfile::tempdir().unwrap();
+    let (config, device) = (config(), device());
+    let whole = dir.path().join("whole");
+    train(&config, &whole, &device, false, None, &mut Quiet).unwrap();
+
+    // Paused three updates into the window of the record at step 15.
+    let paused = dir.path().join("paused");
+    let outcome = Trainer::start(&config, &paused, &device).unwrap().run(Some(13), &mut Quiet).unwrap();
+    assert_eq!((outcome.steps, outcome.finished), (13, false));
+    let text = std::fs::read_to_string(existing_dir(&paused, Which::Last).join(STATE_FILE)).unwrap();
+    let state: TrainerState = serde_json::from_str(&text).unwrap();
+    assert_eq!(state.window.map(|w| w.steps), Some(3), "{text}");
+    assert!(metrics(&paused).iter().all(|r| r.step <= 10));
+
+    let outcome = Trainer::resume(&config, &paused, &device).unwrap().run(None, &mut Quiet).unwrap();
+    assert!(outcome.finished);
+    assert_eq!(metrics(&paused), metrics(&whole));
+    // The validation checkpoints in between held no window.
+    let text = std::fs::read_to_string(existing_dir(&paused, Which::Last).join(STATE_FILE)).unwrap();
+    assert!(serde_json::from_str::<TrainerState>(&text).unwrap().window.is_none(), "{text}");
+}
+
 /// A tiny Push-T MSFM run, with or without `train.track_score`.
 fn pusht(track_score: bool) -> ExperimentConfig {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pusht_msfm.toml");
