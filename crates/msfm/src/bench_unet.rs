@@ -31,8 +31,17 @@ fn tensor(values: Vec<f32>, shape: [usize; 2], device: &Device) -> Tensor<2> {
     Tensor::from_data(TensorData::new(values, shape), device)
 }
 
-/// Times `run` `reps` times after one warm-up call; returns the median in milliseconds.
-fn time_ms(reps: usize, mut run: impl FnMut() -> Result<()>) -> Result<f64> {
+/// Milliseconds of the timed repetitions.
+#[derive(Clone, Copy)]
+struct Timed {
+    median: f64,
+    /// The fastest: on a machine shared with other tenants the median moves with their load,
+    /// the fastest far less, so the two together tell the code's speed from the hour's.
+    fastest: f64,
+}
+
+/// Times `run` `reps` times after one warm-up call.
+fn time_ms(reps: usize, mut run: impl FnMut() -> Result<()>) -> Result<Timed> {
     run()?;
     let mut samples = Vec::with_capacity(reps);
     for _ in 0..reps {
@@ -40,18 +49,19 @@ fn time_ms(reps: usize, mut run: impl FnMut() -> Result<()>) -> Result<f64> {
         run()?;
         samples.push(start.elapsed().as_secs_f64() * 1e3);
     }
-    Ok(Summary::of(&samples).median)
+    let fastest = samples.iter().copied().fold(f64::INFINITY, f64::min);
+    Ok(Timed { median: Summary::of(&samples).median, fastest })
 }
 
 struct Figures {
-    train_step_ms: f64,
+    train_step_ms: Timed,
     /// On a CPU device, where training steps take the host pass: the same steps through Burn's
     /// autodiff, measured in the same process.
     burn_train_step_ms: Option<f64>,
     /// The process's resident high-water mark once the training steps ran (it only grows, so
     /// a later preset's figure includes the earlier ones' peak when that was larger).
     peak_resident_bytes: Option<u64>,
-    plan_ms: Vec<f64>,
+    plan_ms: Vec<Timed>,
     /// On a CPU device, where plans take the host pass: the same plans through Burn's pass,
     /// the baseline measured in the same process.
     burn_plan_ms: Option<Vec<f64>>,
@@ -82,7 +92,7 @@ fn measure(config: &TemporalUnetConfig, device: &Device, reps: usize) -> Result<
         Ok(())
     };
     let train_step_ms = time_ms(reps, || step(false))?;
-    let burn_train_step_ms = on_cpu.then(|| time_ms(reps, || step(true))).transpose()?;
+    let burn_train_step_ms = on_cpu.then(|| time_ms(reps, || step(true)).map(|t| t.median)).transpose()?;
     let peak_resident_bytes = msfm_train::memory::resident().map(|r| r.peak);
     let model = model.expect("the weights are back after every step");
 
@@ -103,7 +113,7 @@ fn measure(config: &TemporalUnetConfig, device: &Device, reps: usize) -> Result<
         };
         plan_ms.push(time_ms(reps, || plan(host.as_ref()))?);
         if on_cpu {
-            burn_plan_ms.push(time_ms(reps, || plan(None))?);
+            burn_plan_ms.push(time_ms(reps, || plan(None))?.median);
         }
     }
     let burn_plan_ms = on_cpu.then_some(burn_plan_ms);
@@ -126,20 +136,24 @@ fn train_gflops(config: &TemporalUnetConfig, step_ms: f64) -> f64 {
 }
 
 fn figures_json(config: &TemporalUnetConfig, f: &Figures) -> serde_json::Value {
+    let step = f.train_step_ms.median;
     let mut figures = serde_json::json!({
-        "train_step_ms": f.train_step_ms,
-        "train_gflops": train_gflops(config, f.train_step_ms),
+        "train_step_ms": step,
+        "train_step_fastest_ms": f.train_step_ms.fastest,
+        "train_gflops": train_gflops(config, step),
+        "train_gflops_fastest": train_gflops(config, f.train_step_ms.fastest),
         "peak_resident_bytes_after_training": f.peak_resident_bytes,
-        "plan_ms": per_batch(f.plan_ms.iter().copied()),
+        "plan_ms": per_batch(f.plan_ms.iter().map(|t| t.median)),
+        "plan_fastest_ms": per_batch(f.plan_ms.iter().map(|t| t.fastest)),
     });
     if let Some(burn) = f.burn_train_step_ms {
         figures["burn_train_step_ms"] = burn.into();
         figures["burn_train_gflops"] = train_gflops(config, burn).into();
-        figures["train_step_over_burn_train_step_time"] = (f.train_step_ms / burn).into();
+        figures["train_step_over_burn_train_step_time"] = (step / burn).into();
     }
     if let Some(burn) = &f.burn_plan_ms {
         figures["burn_plan_ms"] = per_batch(burn.iter().copied());
-        figures["plan_over_burn_plan_time"] = per_batch(f.plan_ms.iter().zip(burn).map(|(ours, burn)| ours / burn));
+        figures["plan_over_burn_plan_time"] = per_batch(f.plan_ms.iter().zip(burn).map(|(ours, burn)| ours.median / burn));
     }
     figures
 }
@@ -162,11 +176,11 @@ pub fn run(reps: usize, only: Option<(String, Device)>) -> Result<serde_json::Va
                 let flex = measure(&config, &Device::flex(), reps)?;
                 #[allow(deprecated)]
                 let ndarray = measure(&config, &Device::ndarray(), reps)?;
-                let plan_ratios = per_batch(flex.plan_ms.iter().zip(&ndarray.plan_ms).map(|(f, nd)| nd / f));
+                let plan_ratios = per_batch(flex.plan_ms.iter().zip(&ndarray.plan_ms).map(|(f, nd)| nd.median / f.median));
                 entry["flex"] = figures_json(&config, &flex);
                 entry["ndarray"] = figures_json(&config, &ndarray);
                 entry["ndarray_over_flex_time"] =
-                    serde_json::json!({"train_step": ndarray.train_step_ms / flex.train_step_ms, "plan": plan_ratios});
+                    serde_json::json!({"train_step": ndarray.train_step_ms.median / flex.train_step_ms.median, "plan": plan_ratios});
             }
         }
         presets.insert(name.into(), entry);
@@ -175,7 +189,7 @@ pub fn run(reps: usize, only: Option<(String, Device)>) -> Result<serde_json::Va
         "train_batch": TRAIN_BATCH,
         "plan": {"solver": "rk4", "steps": PLAN_STEPS, "network_evaluations": PLAN_STEPS * 4},
         "repetitions": reps,
-        "statistic": "median milliseconds after one warm-up run",
+        "statistic": "median milliseconds after one warm-up run (and the fastest repetition, `_fastest`)",
         "threads": rayon::current_num_threads(),
         "presets": presets,
     });

@@ -228,3 +228,24 @@ fn export_writes_pytorch_named_safetensors_for_model_and_ema() {
     assert_eq!(out.status.code(), Some(2));
     assert!(stderr(&out).contains("nothing"), "{}", stderr(&out));
 }
+
+#[test]
+fn bench_unet_reports_each_figure_as_median_and_fastest() {
+    let device = std::env::var("MSFM_DEVICE").unwrap_or_else(|_| "flex".into());
+    let out = msfm(&["bench", "unet", "--device", &device, "--reps", "2"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    for preset in ["pusht", "square"] {
+        let figures = &report["presets"][preset][device.as_str()];
+        let pairs = [
+            (&figures["train_step_ms"], &figures["train_step_fastest_ms"]),
+            (&figures["plan_ms"]["batch_1"], &figures["plan_fastest_ms"]["batch_1"]),
+            (&figures["plan_ms"]["batch_50"], &figures["plan_fastest_ms"]["batch_50"]),
+        ];
+        for (median, fastest) in pairs.map(|(m, f)| (m.as_f64().unwrap(), f.as_f64().unwrap())) {
+            assert!(0.0 < fastest && fastest <= median, "{preset}: fastest {fastest}, median {median}");
+        }
+        let rate = |key: &str| figures[key].as_f64().unwrap();
+        assert!(rate("train_gflops_fastest") >= rate("train_gflops"), "{figures}");
+    }
+}
