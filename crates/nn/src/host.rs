@@ -254,7 +254,8 @@ impl NormAct {
     /// Each channel's group mean and biased group variance over one sample.
     ///
     /// Sums per channel first (vector code across channels), then per group, each group's
-    /// figure written back to all its channels.
+    /// figure written back to all its channels. The per-channel sums are kept in `mean` and
+    /// `variance` themselves: a scratch buffer here cost an allocation per sample and layer.
     ///
     /// # Shapes
     /// - `sample`: `[length, C]`; `mean`, `variance`: `[C]`
@@ -262,21 +263,22 @@ impl NormAct {
         let channels = self.channels();
         let per_group = channels / self.groups;
         let count = (sample.len() / channels * per_group) as f32;
-        let group_means = |sums: &[f32], means: &mut [f32]| {
-            for (s, m) in sums.chunks_exact(per_group).zip(means.chunks_exact_mut(per_group)) {
-                m.fill(s.iter().sum::<f32>() / count);
+        let group_means = |sums: &mut [f32]| {
+            for group in sums.chunks_exact_mut(per_group) {
+                let m = group.iter().sum::<f32>() / count;
+                group.fill(m);
             }
         };
-        let mut sums = vec![0.0f32; channels];
+        mean.fill(0.0);
         for step in sample.chunks_exact(channels) {
-            sums.iter_mut().zip(step).for_each(|(s, v)| *s += v);
+            mean.iter_mut().zip(step).for_each(|(s, v)| *s += v);
         }
-        group_means(&sums, mean);
-        sums.fill(0.0);
+        group_means(mean);
+        variance.fill(0.0);
         for step in sample.chunks_exact(channels) {
-            sums.iter_mut().zip(step).zip(&*mean).for_each(|((s, v), m)| *s += (v - m) * (v - m));
+            variance.iter_mut().zip(step).zip(&*mean).for_each(|((s, v), m)| *s += (v - m) * (v - m));
         }
-        group_means(&sums, variance);
+        group_means(variance);
     }
 
     /// `act(GroupNorm(h))` in place, then, with `film = [scale, shift]` per row, `scale·h + shift`.
@@ -286,16 +288,20 @@ impl NormAct {
     fn apply(&self, h: &mut [f32], rows: usize, activation: Activation, film: Option<&[f32]>) {
         let channels = self.channels();
         let length = h.len() / (rows * channels);
-        let (mut mean, mut variance) = (vec![0.0f32; channels], vec![0.0f32; channels]);
-        let (mut scale, mut shift) = (vec![0.0f32; channels], vec![0.0f32; channels]);
+        // One allocation per call, not four: each sample's moments are replaced by the
+        // affine map `scale·h + shift` they give, the variance by the scale, the mean by the
+        // shift.
+        let mut buffer = vec![0.0f32; 2 * channels];
+        let (mean, variance) = buffer.split_at_mut(channels);
         for (b, sample) in h.chunks_exact_mut(length * channels).enumerate() {
-            self.moments(sample, &mut mean, &mut variance);
+            self.moments(sample, mean, variance);
             for c in 0..channels {
-                scale[c] = self.gamma[c] / (variance[c] + self.epsilon).sqrt();
-                shift[c] = self.beta[c] - mean[c] * scale[c];
+                let scale = self.gamma[c] / (variance[c] + self.epsilon).sqrt();
+                (variance[c], mean[c]) = (scale, self.beta[c] - mean[c] * scale);
             }
+            let (scale, shift) = (&*variance, &*mean);
             for step in sample.chunks_exact_mut(channels) {
-                for ((v, a), b) in step.iter_mut().zip(&scale).zip(&shift) {
+                for ((v, a), b) in step.iter_mut().zip(scale).zip(shift) {
                     *v = *v * a + b;
                 }
             }
