@@ -355,13 +355,18 @@ impl Window {
         if self.steps == 0 {
             return Ok(None);
         }
-        let loss = self.loss.clone().map_or(0.0, |w| w.into_scalar::<f64>());
+        let loss = self.loss_sum();
         for (metric, value) in [("train loss", loss), ("normal residual", self.normal), ("gradient norm", self.grad)] {
             if !value.is_finite() {
                 return Err(TrainError::Diverged { step, metric, value });
             }
         }
         Ok(Some(WindowSums { loss, normal: self.normal, grad: self.grad, steps: self.steps }))
+    }
+
+    /// The training losses summed on the device, read back (one sync).
+    fn loss_sum(&self) -> f64 {
+        self.loss.clone().map_or(0.0, |w| w.into_scalar::<f64>())
     }
 }
 
@@ -621,7 +626,7 @@ impl Trainer {
     fn record_train(&mut self, lr: f64) -> Result<MetricsRecord, TrainError> {
         let window = std::mem::take(&mut self.window);
         let steps = window.steps as f64;
-        let mean = window.loss.map_or(0.0, |w| w.into_scalar::<f64>()) / steps;
+        let mean = window.loss_sum() / steps;
         if !mean.is_finite() {
             return Err(TrainError::Diverged { step: self.state.step, metric: "train loss", value: mean });
         }
