@@ -36,9 +36,9 @@ import robosuite
 
 from msfm_client import Server, new_record, parse_range, plan_seed, refuse_overwrite, result_name, write_results
 
-# The protocol: 50 reset seeds no demonstration starts from, 400 steps at most.
+# The protocol: 50 reset seeds no demonstration starts from, the paper's 500-step limit (Appendix H).
 PROTOCOL_SEEDS = range(1000, 1050)
-PROTOCOL_STEPS = 400
+PROTOCOL_STEPS = 500
 
 # robomimic's name for robosuite's object observable.
 OBS_NAMES = {"object": "object-state"}

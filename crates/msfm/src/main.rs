@@ -32,6 +32,7 @@ mod bench_unet;
 mod eval;
 mod report;
 mod report_eval;
+mod robosuite;
 mod serve;
 mod sim;
 mod study;
@@ -78,6 +79,9 @@ enum ClosedLoopArg {
     None,
     /// The native Push-T simulator (`msfm eval pusht`).
     Pusht,
+    /// Square in robosuite 1.4.1: the policy served on a free loopback port, driven by
+    /// `clients/robosuite_square.py`.
+    Robosuite,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
@@ -182,9 +186,13 @@ enum Command {
         /// Checkpoints evaluated closed loop.
         #[arg(long, value_enum, value_delimiter = ',', default_value = "best,last")]
         checkpoints: Vec<CheckpointKind>,
-        /// Protocol seeds of the closed-loop episodes, `a..b` (end excluded).
-        #[arg(long, default_value = "0..50")]
-        episodes: String,
+        /// Episodes, `a..b` (end excluded): Push-T protocol seeds (default 0..50) or robosuite
+        /// reset seeds (default 1000..1050, which no demonstration starts from).
+        #[arg(long)]
+        episodes: Option<String>,
+        /// The checkpoint's `clients/` folder, with the robosuite client and its venv.
+        #[arg(long, default_value = "clients")]
+        clients: PathBuf,
         #[command(flatten)]
         protocol: eval::ProtocolArgs,
         /// Train the first seed in stages of this many updates, evaluating its last checkpoint
@@ -555,21 +563,36 @@ fn run(cli: Cli) -> Result<()> {
             closed_loop,
             checkpoints,
             episodes,
+            clients,
             protocol: p,
             curve_every,
             device: kind,
             max_memory,
         } => {
+            let checkpoints = checkpoints.into_iter().map(Which::from).collect();
+            let episodes = |default: std::ops::Range<usize>| match &episodes {
+                Some(text) => sim::parse_range("--episodes", text, usize::MAX),
+                None => Ok(default),
+            };
             let closed_loop = match closed_loop {
                 ClosedLoopArg::None => None,
                 ClosedLoopArg::Pusht => Some(study::ClosedLoop {
-                    checkpoints: checkpoints.into_iter().map(Which::from).collect(),
-                    episodes: sim::parse_range("--episodes", &episodes, usize::MAX)?,
-                    init: p.init.into(),
-                    disturb: p.disturb,
+                    checkpoints,
+                    episodes: episodes(0..50)?,
                     max_steps: p.max_steps,
-                    protocol: p.protocol,
+                    simulator: study::Simulator::Pusht { init: p.init.into(), disturb: p.disturb, protocol: p.protocol },
                 }),
+                ClosedLoopArg::Robosuite => {
+                    if p.disturb || p.protocol.is_some() || p.init != eval::InitArg::Legacy {
+                        bail!("--disturb, --protocol and --init are Push-T protocol flags; --closed-loop robosuite takes none of them");
+                    }
+                    Some(study::ClosedLoop {
+                        checkpoints,
+                        episodes: episodes(robosuite::PROTOCOL_SEEDS)?,
+                        max_steps: p.max_steps,
+                        simulator: study::Simulator::Robosuite(robosuite::Client::find(&clients)?),
+                    })
+                }
             };
             let request = study::StudyRequest { config, overrides, seeds: parse_seeds(&seeds)?, dir, closed_loop, curve_every, max_memory };
             let mut bar = progress_bar();

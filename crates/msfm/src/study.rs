@@ -12,29 +12,41 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
-use msfm_eval::pusht::{EvalRequest, EvalTotals, InitMapping, Protocol, evaluate, protocol_name};
+use msfm_eval::pusht::{EvalRequest, InitMapping, Protocol, SuccessTotals, evaluate, protocol_name};
 use msfm_eval::{mean_interval, wilson};
 use msfm_train::{
-    Deployed, ExperimentConfig, MANIFEST_FILE, Manifest, MetricsLog, TrainObserver, Which, existing_dir, memory, read_json, train,
-    write_atomic,
+    DataSection, Deployed, ExperimentConfig, MANIFEST_FILE, Manifest, MetricsLog, STATE_FILE, Summary, TrainObserver, TrainerState, Which,
+    existing_dir, export_bundle, memory, read_json, train, write_atomic,
 };
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
-use crate::{SampleRequest, emit};
+use crate::{SampleRequest, emit, robosuite};
 
 /// The closed-loop part of a study.
 #[derive(Clone, Debug)]
 pub struct ClosedLoop {
     /// Checkpoints to evaluate in each run.
     pub checkpoints: Vec<Which>,
-    /// Protocol seeds (episodes).
+    /// Episodes: protocol seeds (Push-T) or reset seeds (robosuite).
     pub episodes: std::ops::Range<usize>,
-    pub init: InitMapping,
-    pub disturb: bool,
+    /// Step limit per episode (default: the protocol's).
     pub max_steps: Option<usize>,
-    /// The protocol file (default: under the config's data root).
-    pub protocol: Option<PathBuf>,
+    pub simulator: Simulator,
+}
+
+/// Where the episodes run.
+#[derive(Clone, Debug)]
+pub enum Simulator {
+    /// The native Push-T simulator (`msfm eval pusht`).
+    Pusht {
+        init: InitMapping,
+        disturb: bool,
+        /// The protocol file (default: under the config's data root).
+        protocol: Option<PathBuf>,
+    },
+    /// Square in robosuite 1.4.1, through the policy served on a loopback port.
+    Robosuite(robosuite::Client),
 }
 
 /// What `msfm study` was asked for.
@@ -160,9 +172,14 @@ pub fn run(request: &StudyRequest, device: &Device, observer: &mut dyn TrainObse
     let dir = request.dir.clone().unwrap_or_else(|| Path::new("runs").join(format!("study-{}", base.experiment.name)));
     let curve = match (request.curve_every, &request.closed_loop) {
         (Some(every), Some(spec)) => Some((every, spec)),
-        (Some(_), None) => bail!("--curve-every needs a closed-loop evaluation (--closed-loop pusht)"),
+        (Some(_), None) => bail!("--curve-every needs a closed-loop evaluation (--closed-loop pusht or robosuite)"),
         (None, _) => None,
     };
+    if let Some(ClosedLoop { simulator: Simulator::Robosuite(_), .. }) = &request.closed_loop
+        && !matches!(base.data, DataSection::Square(_))
+    {
+        bail!("--closed-loop robosuite: {} is not a Square config (data.kind = \"square\")", request.config.display());
+    }
     if let Some(spec) = &request.closed_loop
         && spec.checkpoints.contains(&Which::BestScore)
         && !base.train.track_score
@@ -212,9 +229,8 @@ pub fn run(request: &StudyRequest, device: &Device, observer: &mut dyn TrainObse
 
 /// Trains one seed's run to the end unless it finished before (its `metrics.json`, written
 /// after the final evaluation, is there), resuming a partial one. With `curve` it trains in
-/// stages and evaluates the last checkpoint after each; a stage whose evaluation exists is
-/// done. A new run reuses the first run's atlas cache, which depends on the data and geometry
-/// only.
+/// stages first ([`train_curve`]). A new run reuses the first run's atlas cache, which depends
+/// on the data and geometry only.
 fn train_seed(
     config: &ExperimentConfig,
     run_dir: &Path,
@@ -235,64 +251,101 @@ fn train_seed(
             );
         }
     }
-    if run_dir.join("metrics.json").exists() {
-        if let Some((every, spec)) = curve {
-            let last = last_step(run_dir)?;
-            for stop in curve_stops(every, config.train.steps) {
-                if !evaluation_file(config, &curve_point(run_dir, stop), Which::Last, spec)?.exists() {
-                    bail!(
-                        "{}: finished without a curve point at step {stop}; a curve needs a run trained in stages (use another --dir)",
-                        run_dir.display()
-                    );
-                }
-                if stop >= last {
-                    break; // the stage the run stopped in (early, by patience, or at its end)
-                }
-            }
+    let finished_before = run_dir.join("metrics.json").exists();
+    if !finished_before {
+        memory::check(config, max_memory)?;
+        if let Some(first) = first_run
+            && !run_dir.join("atlas.bin").exists()
+            && first.join("atlas.bin").exists()
+        {
+            std::fs::create_dir_all(run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+            std::fs::copy(first.join("atlas.bin"), run_dir.join("atlas.bin"))
+                .with_context(|| format!("copying the atlas into {}", run_dir.display()))?;
         }
+    }
+    if let Some((every, spec)) = curve {
+        train_curve(config, run_dir, every, spec, device, observer)?;
+    }
+    if finished_before {
         say!("{}: finished before, reusing it", run_dir.display());
         return Ok(());
     }
-    memory::check(config, max_memory)?;
-    if let Some(first) = first_run
-        && !run_dir.join("atlas.bin").exists()
-        && first.join("atlas.bin").exists()
-    {
-        std::fs::create_dir_all(run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
-        std::fs::copy(first.join("atlas.bin"), run_dir.join("atlas.bin"))
-            .with_context(|| format!("copying the atlas into {}", run_dir.display()))?;
-    }
-    let mut finished = false;
-    if let Some((every, spec)) = curve {
-        for stop in curve_stops(every, config.train.steps) {
-            let point = curve_point(run_dir, stop);
-            if evaluation_file(config, &point, Which::Last, spec)?.exists() {
-                continue;
-            }
-            say!("{}: training to step {stop} (seed {}, curve)", run_dir.display(), config.experiment.seed);
-            let outcome = train(config, run_dir, device, true, Some(stop), observer)?;
-            evaluated(run_dir, &point, Which::Last, spec, device)?;
-            if outcome.finished {
-                finished = true;
-                break;
-            }
-        }
-    }
-    if !finished {
-        say!("{}: training (seed {})", run_dir.display(), config.experiment.seed);
-        let outcome = train(config, run_dir, device, true, None, observer)?;
-        if !outcome.finished {
-            bail!("{}: training stopped before its last step", run_dir.display());
-        }
+    say!("{}: training (seed {})", run_dir.display(), config.experiment.seed);
+    let outcome = train(config, run_dir, device, true, None, observer)?;
+    if !outcome.finished {
+        bail!("{}: training stopped before its last step", run_dir.display());
     }
     crate::sample_and_write(run_dir, Which::Best, SampleRequest::default(), device, true)?;
     Ok(())
 }
 
+/// The curve: trains to each stage's last step, keeps the `last` checkpoint of that moment as a
+/// bundle (`curve/step<N>/bundle/`) and evaluates it closed loop. A stage with its evaluation is
+/// done; one with its bundle only (a session stopped during the evaluation, or training
+/// driven stage by stage outside the study) is evaluated without training again.
+fn train_curve(
+    config: &ExperimentConfig,
+    run_dir: &Path,
+    every: usize,
+    spec: &ClosedLoop,
+    device: &Device,
+    observer: &mut dyn TrainObserver,
+) -> Result<()> {
+    for stop in curve_stops(every, config.train.steps) {
+        let point = curve_point(run_dir, stop);
+        let bundle = point.join(CURVE_BUNDLE);
+        if !evaluation_file(config, &point, Which::Last, spec)?.exists() {
+            if !bundle.join(MANIFEST_FILE).exists() {
+                if let Some(state) = last_state(run_dir)?
+                    && state.step > stop
+                {
+                    bail!(
+                        "{}: trained to step {} without keeping step {stop}; a curve needs a run trained in stages (use another --dir)",
+                        run_dir.display(),
+                        state.step
+                    );
+                }
+                say!("{}: training to step {stop} (seed {}, curve)", run_dir.display(), config.experiment.seed);
+                train(config, run_dir, device, true, Some(stop), observer)?;
+                export_bundle(&existing_dir(run_dir, Which::Last), &bundle)?;
+            }
+            evaluated(run_dir, &point, Which::Last, spec, Some(&bundle), device)?;
+        }
+        // A run that ended inside this stage (early, by patience, or at its last step) has no later one.
+        if let Some(state) = last_state(run_dir)?
+            && state.step <= stop
+            && (state.stopped_early || state.step >= config.train.steps)
+        {
+            break;
+        }
+    }
+    Ok(())
+}
+
+/// The bundle a curve point keeps of the `last` checkpoint it evaluated.
+const CURVE_BUNDLE: &str = "bundle";
+
+/// The state of a run's `last` checkpoint, if it has one.
+fn last_state(run: &Path) -> Result<Option<TrainerState>> {
+    let file = existing_dir(run, Which::Last).join(STATE_FILE);
+    Ok(if file.exists() { Some(read_json(&file)?) } else { None })
+}
+
+/// What a study reads of an evaluation's totals, in `msfm eval pusht`'s schema, which the
+/// robosuite client writes too.
+#[derive(Debug, Deserialize)]
+struct Outcome {
+    episodes: usize,
+    success: SuccessTotals,
+    mean_max_reward: f64,
+    mean_final_coverage: f64,
+    off_proxy_per_plan: Summary,
+}
+
 /// One checkpoint's closed-loop evaluation in every run (read from its file when it exists).
 fn closed_loop_across(runs: &[PathBuf], which: Which, spec: &ClosedLoop, device: &Device) -> Result<ClosedLoopSummary> {
-    let totals: Vec<(PathBuf, EvalTotals)> = runs.iter().map(|run| evaluated(run, run, which, spec, device)).collect::<Result<_>>()?;
-    let across = |figure: fn(&EvalTotals) -> f64| AcrossSeeds::of(totals.iter().map(|(_, t)| figure(t)).collect());
+    let totals: Vec<(PathBuf, Outcome)> = runs.iter().map(|run| evaluated(run, run, which, spec, None, device)).collect::<Result<_>>()?;
+    let across = |figure: fn(&Outcome) -> f64| AcrossSeeds::of(totals.iter().map(|(_, t)| figure(t)).collect());
     let (successes, episodes) = totals.iter().fold((0, 0), |(k, n), (_, t)| (k + t.success.count, n + t.episodes));
     let (low, high) = wilson(successes, episodes);
     let epochs: Option<Vec<f64>> = runs
@@ -311,34 +364,71 @@ fn closed_loop_across(runs: &[PathBuf], which: Which, spec: &ClosedLoop, device:
     })
 }
 
-/// The closed-loop evaluation of `run`'s `which` checkpoint, written under `output` (a run, or
-/// one of its curve points), or read back when its file exists: the file and its totals.
-fn evaluated(run: &Path, output: &Path, which: Which, spec: &ClosedLoop, device: &Device) -> Result<(PathBuf, EvalTotals)> {
-    let file = evaluation_file(&ExperimentConfig::load_resolved(&run.join("config.toml"))?, output, which, spec)?;
-    if file.exists() {
-        return Ok((file.clone(), read_json(&file)?));
+/// The closed-loop evaluation of `run`'s `which` checkpoint (or of `bundle`, a copy of it),
+/// written under `output` (a run, or one of its curve points), or read back when its file
+/// exists: the file and its totals.
+fn evaluated(
+    run: &Path,
+    output: &Path,
+    which: Which,
+    spec: &ClosedLoop,
+    bundle: Option<&Path>,
+    device: &Device,
+) -> Result<(PathBuf, Outcome)> {
+    let config = ExperimentConfig::load_resolved(&run.join("config.toml"))?;
+    let file = evaluation_file(&config, output, which, spec)?;
+    if !file.exists() {
+        say!("{}: closed loop, {} checkpoint", output.display(), which.name());
+        let policy = match bundle {
+            Some(dir) => Deployed::open(dir, device)?,
+            None => Deployed::open_checkpoint(run, which, device)?,
+        };
+        match &spec.simulator {
+            Simulator::Pusht { init, disturb, protocol } => {
+                let request = EvalRequest {
+                    run: output.to_path_buf(),
+                    which,
+                    seeds: spec.episodes.clone(),
+                    init: *init,
+                    disturb: *disturb,
+                    max_steps: spec.max_steps,
+                    protocol: protocol.clone(),
+                    force: false,
+                };
+                evaluate(&policy, &request)?;
+            }
+            Simulator::Robosuite(client) => {
+                let DataSection::Square(square) = &config.data else {
+                    bail!("{}: --closed-loop robosuite needs a Square run", run.display());
+                };
+                let evaluation = robosuite::Evaluation {
+                    output,
+                    checkpoint: which.name(),
+                    seeds: spec.episodes.clone(),
+                    max_steps: spec.max_steps.unwrap_or(robosuite::PROTOCOL_STEPS),
+                    hdf5: &square.file(),
+                };
+                robosuite::evaluate(policy, &evaluation, client)?;
+            }
+        }
     }
-    say!("{}: closed loop, {} checkpoint", output.display(), which.name());
-    let policy = Deployed::open_checkpoint(run, which, device)?;
-    let request = EvalRequest {
-        run: output.to_path_buf(),
-        which,
-        seeds: spec.episodes.clone(),
-        init: spec.init,
-        disturb: spec.disturb,
-        max_steps: spec.max_steps,
-        protocol: spec.protocol.clone(),
-        force: false,
-    };
-    Ok((file, evaluate(&policy, &request)?))
+    let totals = read_json(&file)?;
+    Ok((file, totals))
 }
 
-/// Where [`evaluated`] writes: `eval pusht`'s file name under `output`.
+/// Where [`evaluated`] writes: `eval pusht`'s or the robosuite client's file name under `output`.
 fn evaluation_file(config: &ExperimentConfig, output: &Path, which: Which, spec: &ClosedLoop) -> Result<PathBuf> {
-    let protocol_path = spec.protocol.clone().unwrap_or_else(|| Protocol::path(&config.data.data_root()));
-    let protocol = Protocol::read(&protocol_path)?;
-    let max_steps = spec.max_steps.unwrap_or(protocol.max_steps);
-    let name = protocol_name(spec.init, spec.disturb, which, &spec.episodes, max_steps, &protocol);
+    let name = match &spec.simulator {
+        Simulator::Pusht { init, disturb, protocol } => {
+            let protocol_path = protocol.clone().unwrap_or_else(|| Protocol::path(&config.data.data_root()));
+            let protocol = Protocol::read(&protocol_path)?;
+            let max_steps = spec.max_steps.unwrap_or(protocol.max_steps);
+            protocol_name(*init, *disturb, which, &spec.episodes, max_steps, &protocol)
+        }
+        Simulator::Robosuite(_) => {
+            robosuite::result_name(which.name(), &spec.episodes, spec.max_steps.unwrap_or(robosuite::PROTOCOL_STEPS))
+        }
+    };
     Ok(output.join("eval").join(format!("{name}.json")))
 }
 
@@ -367,7 +457,7 @@ fn read_curve(run: &Path, seed: u64, every: usize, config: &ExperimentConfig, sp
         if !file.exists() {
             break; // the run stopped early before this stage
         }
-        let totals: EvalTotals = read_json(&file)?;
+        let totals: Outcome = read_json(&file)?;
         points.push(CurvePoint {
             step: stop.min(last_step),
             successes: totals.success.count,

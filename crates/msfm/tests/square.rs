@@ -203,3 +203,71 @@ fn a_demonstrations_absolute_goals_succeed_in_robosuite_as_the_demo_did() {
     let (ours, demo) = (result["steps_to_success"].as_i64().unwrap(), result["demo_steps_to_success"].as_i64().unwrap());
     assert!((ours - demo).abs() <= 3, "replayed goals succeed at step {ours}, the demo at {demo}");
 }
+
+#[test]
+fn a_study_draws_its_curve_in_robosuite_from_the_kept_stages() {
+    common::client_python("robosuite");
+    let dir = tempfile::tempdir().unwrap();
+    let (cfg, study_dir, clients) = (config("msfm"), dir.path().display().to_string(), workspace().join("clients").display().to_string());
+    let mut args = vec!["study", "--config", &cfg, "--dir", &study_dir, "--seeds", "0", "--clients", &clients];
+    args.extend(SHORT);
+    args.extend([
+        "--closed-loop",
+        "robosuite",
+        "--episodes",
+        "1000..1001",
+        "--max-steps",
+        "8",
+        "--checkpoints",
+        "best",
+        "--curve-every",
+        "20",
+    ]);
+    let out = msfm(&args);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let report = json(&dir.path().join("study.json"));
+    let points = report["curve"]["points"].as_array().unwrap();
+    assert_eq!(points.iter().map(|p| p["step"].as_u64().unwrap()).collect::<Vec<_>>(), [20, 40]);
+    assert!(points.iter().all(|p| p["episodes"] == 1), "{report}");
+    let run = dir.path().join("seed0");
+    let name = "eval/robosuite-square-last-seeds1000-1001-steps8";
+    for step in [20, 40] {
+        let point = run.join(format!("curve/step{step}"));
+        let manifest = json(&point.join("bundle/manifest.json"));
+        assert_eq!(manifest["step"], step, "the bundle keeps the checkpoint of its stage");
+        let totals = json(&point.join(format!("{name}.json")));
+        assert_eq!((totals["episodes"].as_u64(), totals["max_steps"].as_u64()), (Some(1), Some(8)));
+    }
+    let best = &report["closed_loop"][0];
+    assert_eq!((best["checkpoint"].as_str(), best["pooled"]["episodes"].as_u64()), (Some("best"), Some(1)));
+    assert!(run.join("eval/robosuite-square-best-seeds1000-1001-steps8.json").exists());
+    let off = best["off_proxy_per_plan"]["mean"].as_f64().unwrap();
+    assert!(off < 1e-3, "MSFM's executed plans are rotations: {off}");
+
+    // A stage whose evaluation is lost is evaluated again from its bundle, not from the final
+    // weights, and nothing trains: the same episode, action for action.
+    let first = point_episode(&run, name);
+    std::fs::remove_file(run.join(format!("curve/step20/{name}.json"))).unwrap();
+    std::fs::remove_file(run.join(format!("curve/step20/{name}.jsonl"))).unwrap();
+    let log = std::fs::read(run.join("metrics.jsonl")).unwrap();
+    let out = msfm(&args);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(stderr(&out).contains("finished before, reusing it"), "{}", stderr(&out));
+    assert_eq!(point_episode(&run, name), first);
+    assert_eq!(std::fs::read(run.join("metrics.jsonl")).unwrap(), log);
+
+    // robosuite evaluates Square policies only.
+    let push = common::config("pusht_msfm.toml");
+    let out = msfm(&["study", "--config", &push, "--dir", &study_dir, "--closed-loop", "robosuite", "--clients", &clients]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("is not a Square config"), "{}", stderr(&out));
+    let out = msfm(&["study", "--config", &cfg, "--dir", &study_dir, "--closed-loop", "robosuite", "--disturb", "--clients", &clients]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("--disturb"), "{}", stderr(&out));
+}
+
+/// The actions of the step-20 curve point's one episode.
+fn point_episode(run: &Path, name: &str) -> Value {
+    let text = std::fs::read_to_string(run.join(format!("curve/step20/{name}.jsonl"))).unwrap();
+    serde_json::from_str::<Value>(text.lines().next().unwrap()).unwrap()["actions"].clone()
+}

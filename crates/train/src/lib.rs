@@ -35,7 +35,7 @@ pub use metrics::{MetricsLog, MetricsRecord, RecordSplit, nullable, read_json, r
 pub use network::{PlanRows, Planner, RegressionInputs, VelocityNet, is_cpu};
 pub use optim::{clip_global_norm, learning_rate, update_ema};
 pub use policy::{Evaluation, Policy, Samples, Summary};
-pub use score::{ScoreSet, integrated_score, token_score};
+pub use score::{ScoreSet, ScoreTerms, integrated_score, token_score};
 pub use task::{
     ATLAS_CACHE, ActionFormat, Deployment, ExperimentGeometry, ObservationKey, PlanView, SplitRows, Task, TaskMetrics, TaskSection,
 };

@@ -14,6 +14,7 @@ use crate::bundle::Deployed;
 use crate::checkpoint::{self, Which};
 use crate::config::{Method, Split};
 use crate::error::TrainError;
+use crate::score::ScoreTerms;
 use crate::task::{ExperimentGeometry, Task};
 use crate::trainer::NORMALIZATION_FILE;
 
@@ -106,9 +107,18 @@ pub struct Evaluation {
     /// Square: the integrated score of the plans (one draw per horizon) against the split's
     /// demonstrations, over the decoded leading actions.
     pub integrated_score: Option<f64>,
+    /// Square: the integrated score's position, rotation and gripper terms.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub score_terms: Option<ScoreTerms>,
     /// Known manifold: the pre-projection rotation deviation `‖M − Π(M)‖_F` over every token
     /// of every plan.
     pub rotation_deviation: Option<Summary>,
+    /// Its mean over the valid tokens.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rotation_deviation_valid: Option<f64>,
+    /// Its mean over the padded tokens, which no loss trains.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rotation_deviation_padded: Option<f64>,
     /// Wall time of the sampling, kept apart from the metrics above, which do not depend on
     /// the machine.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -219,7 +229,10 @@ impl Policy {
             action_mse: task.action_mse,
             action_mse_normalized: task.action_mse_normalized,
             integrated_score: task.integrated_score,
+            score_terms: task.score_terms,
             rotation_deviation: (!samples.rotation_deviation.is_empty()).then(|| Summary::of(&samples.rotation_deviation)),
+            rotation_deviation_valid: task.rotation_deviation_valid,
+            rotation_deviation_padded: task.rotation_deviation_padded,
             sampling_seconds: None,
         })
     }

@@ -22,6 +22,7 @@ use serde::Serialize;
 use crate::config::{DataSection, ExperimentConfig, GeometrySection, ProxySection, Split, invalid};
 use crate::error::TrainError;
 use crate::policy::Samples;
+use crate::score::ScoreTerms;
 
 /// A task's `[data]` keys: what the config needs to know before any data is read.
 pub trait TaskSection {
@@ -127,6 +128,13 @@ pub struct TaskMetrics {
     pub action_mse_normalized: Option<f64>,
     /// The integrated score of the plans against the demonstrations.
     pub integrated_score: Option<f64>,
+    /// Its three terms.
+    pub score_terms: Option<ScoreTerms>,
+    /// Known manifold with padded horizons: the mean pre-projection rotation deviation over
+    /// the valid tokens.
+    pub rotation_deviation_valid: Option<f64>,
+    /// The same over the padded tokens, which no loss trains.
+    pub rotation_deviation_padded: Option<f64>,
 }
 
 /// How `msfm report` can draw a task's samples.

@@ -14,7 +14,7 @@ use super::{ActionFormat, Deployment, ExperimentGeometry, ObservationKey, PlanVi
 use crate::config::{DataSection, ExperimentConfig, GeometrySection, SampleSection, Split, invalid, nonzero, positive};
 use crate::error::TrainError;
 use crate::policy::{Samples, Summary};
-use crate::score::integrated_score;
+use crate::score::{ScoreTerms, integrated_score};
 
 /// `[data] kind = "square"`.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
@@ -62,7 +62,8 @@ impl SquareSection {
         self.root.clone().unwrap_or_else(msfm_data::default_root)
     }
 
-    fn file(&self) -> PathBuf {
+    /// The HDF5 file: `path` under the data root unless absolute.
+    pub fn file(&self) -> PathBuf {
         if self.path.is_absolute() { self.path.clone() } else { self.data_root().join(&self.path) }
     }
 
@@ -355,8 +356,22 @@ impl Task for Square {
         let Some(split) = samples.split else { return Ok(TaskMetrics::default()) };
         let plans: Vec<f64> = samples.points.concat();
         let rows: Vec<usize> = (0..samples.points.len()).collect();
-        let score = integrated_score(&plans, &self.rows(split)?.0.raw, &rows, self.decoder.actions)?;
-        Ok(TaskMetrics { integrated_score: Some(score), ..TaskMetrics::default() })
+        let truth = &self.rows(split)?.0.raw;
+        let score = integrated_score(&plans, truth, &rows, self.decoder.actions)?;
+        let terms = ScoreTerms::of_plans(&plans, truth, &rows, self.decoder.actions)?;
+        // One deviation per token, in plan order, beside the tokens' validity flags.
+        let valid = &truth.mask[..samples.rotation_deviation.len().min(truth.mask.len())];
+        let mean_where = |want: bool| {
+            let picked: Vec<f64> = samples.rotation_deviation.iter().zip(valid).filter(|(_, m)| **m == want).map(|(d, _)| *d).collect();
+            (!picked.is_empty()).then(|| picked.iter().sum::<f64>() / picked.len() as f64)
+        };
+        Ok(TaskMetrics {
+            integrated_score: Some(score),
+            score_terms: Some(terms),
+            rotation_deviation_valid: mean_where(true),
+            rotation_deviation_padded: mean_where(false),
+            ..TaskMetrics::default()
+        })
     }
 
     fn score(&self, plans: &[f64], truth: &TargetSet, rows: &[usize]) -> Result<f64, TrainError> {
