@@ -1,12 +1,11 @@
 //! Repository automation: `cargo xtask ci` (exactly what CI runs), `cargo xtask ellipse` and
 //! `cargo xtask pusht` (an experiment end to end: MSFM, the FM baseline, and their figures;
 //! for Push-T also the disturbed closed-loop evaluation of both in the native simulator), and
-//! `cargo xtask square` (the CPU protocol of both methods, each evaluated in robosuite through
-//! `msfm serve`). Training steps resume a run that is already there.
+//! `cargo xtask square` (the paper's protocol of both methods on the scripted set, a study each,
+//! evaluated in robosuite along training). Training steps resume a run that is already there.
 
-use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Command, ExitCode, Stdio};
+use std::process::{Command, ExitCode};
 
 const MSFM: &str = "target/release/msfm";
 
@@ -45,31 +44,6 @@ fn train_both(name: &str, suffix: &str) -> Result<(), String> {
     Ok(())
 }
 
-/// Serves `run_dir`'s best checkpoint on a free loopback port while `client` runs against it.
-fn with_server(run_dir: &str, client: impl FnOnce(&str) -> Result<(), String>) -> Result<(), String> {
-    eprintln!("+ {MSFM} serve --run {run_dir} --addr 127.0.0.1:0");
-    let mut server = Command::new(MSFM)
-        .args(["serve", "--run", run_dir, "--addr", "127.0.0.1:0"])
-        .stderr(Stdio::piped())
-        .spawn()
-        .map_err(|e| format!("{MSFM} serve: {e}"))?;
-    let mut lines = BufReader::new(server.stderr.take().ok_or("msfm serve: no stderr")?).lines();
-    let url = lines.by_ref().map_while(Result::ok).find_map(|l| {
-        let addr = l.split("http://").nth(1)?.split_whitespace().next()?.to_string();
-        Some(format!("http://{addr}"))
-    });
-    // Keep draining the request log so the server never blocks on a full pipe.
-    let drain = std::thread::spawn(move || lines.map_while(Result::ok).count());
-    let result = match url {
-        Some(url) => client(&url),
-        None => Err(format!("msfm serve --run {run_dir} printed no address")),
-    };
-    let _ = server.kill();
-    let _ = server.wait();
-    let _ = drain.join();
-    result
-}
-
 fn experiment(name: &str) -> Result<(), String> {
     build()?;
     match name {
@@ -81,15 +55,36 @@ fn experiment(name: &str) -> Result<(), String> {
             msfm(&["report", "--run", "runs/pusht_msfm", "--baseline", "runs/pusht_fm"])
         }
         "square" => {
+            // The paper's protocol on the scripted set, one study per method: the curve every
+            // 5,000 updates and the score-selected checkpoint in robosuite; rerun to resume.
+            // `MSFM_STUDIES` puts the studies outside the checkout (a run of hours).
             run("bash", &["clients/setup.sh", "robosuite"])?;
-            train_both("square", "_cpu")?;
-            for method in ["fm", "msfm"] {
-                let run_dir = format!("runs/square_{method}_cpu");
-                with_server(&run_dir, |url| {
-                    run("clients/.venv/robosuite/bin/python", &["clients/robosuite_square.py", "--url", url, "--run", &run_dir])
-                })?;
+            let root = std::env::var("MSFM_STUDIES").unwrap_or_else(|_| "runs".into());
+            for method in ["msfm", "fm"] {
+                let (config, dir) = (format!("configs/square_{method}_scripted.toml"), format!("{root}/study-square_{method}_scripted"));
+                msfm(&[
+                    "study",
+                    "--config",
+                    &config,
+                    "--seeds",
+                    "0",
+                    "--dir",
+                    &dir,
+                    "--closed-loop",
+                    "robosuite",
+                    "--checkpoints",
+                    "best",
+                    "--curve-every",
+                    "5000",
+                ])?;
             }
-            msfm(&["report", "--run", "runs/square_msfm_cpu", "--baseline", "runs/square_fm_cpu"])
+            msfm(&[
+                "report",
+                "--study",
+                &format!("{root}/study-square_msfm_scripted"),
+                "--baseline",
+                &format!("{root}/study-square_fm_scripted"),
+            ])
         }
         _ => train_both(name, ""),
     }

@@ -49,6 +49,15 @@ pub enum Simulator {
     Robosuite(robosuite::Client),
 }
 
+impl Simulator {
+    fn name(&self) -> &'static str {
+        match self {
+            Self::Pusht { .. } => "pusht",
+            Self::Robosuite(_) => "robosuite",
+        }
+    }
+}
+
 /// What `msfm study` was asked for.
 pub struct StudyRequest {
     pub config: PathBuf,
@@ -135,6 +144,8 @@ struct StudyReport {
     /// The selected checkpoint's sampled-plan figures.
     samples: Vec<SampleFigure>,
     closed_loop: Vec<ClosedLoopSummary>,
+    /// Where the episodes ran: `pusht` or `robosuite` (whose reward is the shaped task progress).
+    simulator: Option<String>,
     curve: Option<Curve>,
 }
 
@@ -216,6 +227,7 @@ pub fn run(request: &StudyRequest, device: &Device, observer: &mut dyn TrainObse
         runs: runs.iter().map(|r| r.display().to_string()).collect(),
         samples,
         closed_loop,
+        simulator: request.closed_loop.as_ref().map(|spec| spec.simulator.name().into()),
         curve: match curve {
             Some((every, spec)) => Some(read_curve(&runs[0], request.seeds[0], every, &base, spec)?),
             None => None,
@@ -547,6 +559,8 @@ fn readable(value: f64) -> String {
 struct StudyCurve {
     method: String,
     runs: Vec<PathBuf>,
+    #[serde(default)]
+    simulator: Option<String>,
     curve: Option<Curve>,
 }
 
@@ -555,9 +569,11 @@ struct StudyCurve {
 /// (the update where the runs have no epochs), the velocity-selected epoch dashed.
 pub fn curve_figure(dir: &Path, baseline: Option<&Path>) -> Result<PathBuf> {
     let mut series = Vec::new();
+    let mut shaped_progress = false;
     for study in baseline.into_iter().chain([dir]) {
         let file = study.join("study.json");
         let report: StudyCurve = read_json(&file)?;
+        shaped_progress |= report.simulator.as_deref() == Some("robosuite");
         let (Some(curve), Some(run)) = (report.curve, report.runs.first()) else {
             bail!("{}: this study has no curve (run it with --curve-every)", file.display());
         };
@@ -591,7 +607,12 @@ pub fn curve_figure(dir: &Path, baseline: Option<&Path>) -> Result<PathBuf> {
     }
     let panels = [
         msfm_plot::Panel { y_label: "closed-loop success rate".into(), top: 1.0, curves: success },
-        msfm_plot::Panel { y_label: "mean max reward".into(), top: 1.0, curves: reward },
+        // robosuite's reward is the task's shaped progress (reach, grasp, lift, hover; 1 at success).
+        msfm_plot::Panel {
+            y_label: if shaped_progress { "mean max shaped progress" } else { "mean max reward" }.into(),
+            top: 1.0,
+            curves: reward,
+        },
     ];
     let figures = dir.join("figures");
     std::fs::create_dir_all(&figures).with_context(|| format!("creating {}", figures.display()))?;

@@ -243,6 +243,10 @@ fn a_study_draws_its_curve_in_robosuite_from_the_kept_stages() {
     assert!(run.join("eval/robosuite-square-best-seeds1000-1001-steps8.json").exists());
     let off = best["off_proxy_per_plan"]["mean"].as_f64().unwrap();
     assert!(off < 1e-3, "MSFM's executed plans are rotations: {off}");
+    assert_eq!(report["simulator"], "robosuite");
+    let out = msfm(&["report", "--study", &study_dir]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(dir.path().join("figures/curve.png").exists());
 
     // A stage whose evaluation is lost is evaluated again from its bundle, not from the final
     // weights, and nothing trains: the same episode, action for action.
