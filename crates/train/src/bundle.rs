@@ -275,7 +275,9 @@ impl Deployed {
         loop {
             let dir = existing_dir(run_dir, which);
             match Self::open(&dir, device) {
-                Err(_) if !dir.exists() && attempts < REOPEN_ATTEMPTS => attempts += 1,
+                // The version may still be there half-deleted: what shows the save is that the
+                // link has moved on.
+                Err(_) if existing_dir(run_dir, which) != dir && attempts < REOPEN_ATTEMPTS => attempts += 1,
                 opened => return opened,
             }
         }

@@ -1,6 +1,7 @@
 //! A trained policy: a checkpoint's evaluation weights with the sampler of its method, and the
 //! geometric metrics of its samples.
 
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use burn::tensor::Device;
@@ -41,6 +42,25 @@ pub struct Samples {
     /// projection.
     #[serde(deserialize_with = "crate::metrics::nullable::vec")]
     pub rotation_deviation: Vec<f64>,
+    /// [`source_retention`] of the plans, per coordinate group of the task.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub source_retention: BTreeMap<String, f64>,
+}
+
+/// How much of its Gaussian source a sample keeps, per coordinate group:
+/// `Σ x₀ᵢ x₁ᵢ / Σ x₀ᵢ²` over the group's coordinates of every plan. A field that turns the
+/// source into data cancels it (≈ 0, since the source is independent of the condition and
+/// centred); a field that carries part `c` of it through to `t = 1` leaves `c`.
+pub fn source_retention(x0: &[f64], x1: &[f64], n: usize, group: impl Fn(usize) -> &'static str) -> BTreeMap<String, f64> {
+    let mut sums: BTreeMap<&str, (f64, f64)> = BTreeMap::new();
+    for (start, end) in x0.chunks(n).zip(x1.chunks(n)) {
+        for (i, (a, b)) in start.iter().zip(end).enumerate() {
+            let sum = sums.entry(group(i)).or_default();
+            sum.0 += a * b;
+            sum.1 += a * a;
+        }
+    }
+    sums.into_iter().map(|(name, (cross, square))| (name.to_string(), cross / square)).collect()
 }
 
 /// Summary statistics of a set of errors.
@@ -113,6 +133,9 @@ pub struct Evaluation {
     /// Known manifold: the pre-projection rotation deviation `‖M − Π(M)‖_F` over every token
     /// of every plan.
     pub rotation_deviation: Option<Summary>,
+    /// How much of the Gaussian source the plans keep, per coordinate group ([`source_retention`]).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub source_retention: BTreeMap<String, f64>,
     /// Its mean over the valid tokens.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rotation_deviation_valid: Option<f64>,
@@ -172,6 +195,7 @@ impl Policy {
         };
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let x0 = deployed.prior.sample(&mut rng, count);
+        let sources = x0.clone();
         let keep = keep.min(count);
         let mut trajectories = vec![Vec::new(); keep];
         let end = deployed.integrate(x0, conditions.clone(), solver, |_, _, x| {
@@ -188,7 +212,16 @@ impl Policy {
             Some(split) => self.task.decode(&end, split)?,
             None => Vec::new(),
         };
-        Ok(Samples { points: end.chunks(n).map(<[f64]>::to_vec).collect(), trajectories, off_proxy, split, decoded, rotation_deviation })
+        let source_retention = source_retention(&sources, &end, n, |i| self.task.coordinate_group(i));
+        Ok(Samples {
+            points: end.chunks(n).map(<[f64]>::to_vec).collect(),
+            trajectories,
+            off_proxy,
+            split,
+            decoded,
+            rotation_deviation,
+            source_retention,
+        })
     }
 
     /// The horizons of `split` in normalised units (targets and conditions); `None` for data
@@ -231,9 +264,34 @@ impl Policy {
             integrated_score: task.integrated_score,
             score_terms: task.score_terms,
             rotation_deviation: (!samples.rotation_deviation.is_empty()).then(|| Summary::of(&samples.rotation_deviation)),
+            source_retention: samples.source_retention.clone(),
             rotation_deviation_valid: task.rotation_deviation_valid,
             rotation_deviation_padded: task.rotation_deviation_padded,
             sampling_seconds: None,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::{RngExt, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use rand_distr::StandardNormal;
+
+    use super::*;
+
+    #[test]
+    fn retention_is_the_share_of_the_source_a_sample_keeps() {
+        // Coordinate 0 keeps a quarter of its source beside data of its own; coordinate 1 is
+        // data alone, as a field that cancels its source leaves it.
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let plans = 100_000;
+        let mut normal = || -> f64 { rng.sample(StandardNormal) };
+        let x0: Vec<f64> = (0..2 * plans).map(|_| normal()).collect();
+        let x1: Vec<f64> = x0.chunks(2).flat_map(|s| [0.25 * s[0] + 3.0 + 0.5 * normal(), 1.0 + normal()]).collect();
+        let retention = source_retention(&x0, &x1, 2, |i| if i == 0 { "kept" } else { "cancelled" });
+        assert_eq!(retention.len(), 2);
+        assert!((retention["kept"] - 0.25).abs() < 0.04, "{retention:?}");
+        assert!(retention["cancelled"].abs() < 0.04, "{retention:?}");
     }
 }

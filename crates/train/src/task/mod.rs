@@ -232,6 +232,11 @@ pub trait Task: Send + Sync {
 
     /// How `msfm report` draws the samples.
     fn plan_view(&self) -> PlanView;
+
+    /// The name of state coordinate `i`'s group, for figures reported per group.
+    fn coordinate_group(&self, _i: usize) -> &'static str {
+        "all"
+    }
 }
 
 /// The proxy atlas of `targets` with the section's selector, from the cache in `cache_dir` when

@@ -425,6 +425,14 @@ impl Task for Square {
         }
     }
 
+    fn coordinate_group(&self, i: usize) -> &'static str {
+        match i % TOKEN_DIM {
+            j if j < ROTATION_OFFSET => "position",
+            j if j < ROTATION_OFFSET + 9 => "rotation",
+            _ => "gripper",
+        }
+    }
+
     fn plan_view(&self) -> PlanView {
         PlanView::Commands
     }
