@@ -81,7 +81,7 @@ const SAMPLE_FIGURES: [(&str, &str); 8] = [
     ("analytic_residual_mean", "/analytic_residual_mean"),
     ("action_mse_normalized", "/action_mse_normalized"),
     ("integrated_score", "/integrated_score"),
-    ("rotation_deviation", "/rotation_deviation"),
+    ("rotation_deviation", "/rotation_deviation/mean"),
 ];
 
 /// A sampled-plan figure across seeds.
