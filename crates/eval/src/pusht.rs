@@ -31,6 +31,9 @@ impl InitMapping {
     }
 }
 
+/// The largest pose coordinate or translation a protocol may hold: the arena is 512 px wide.
+pub const PROTOCOL_POSE_LIMIT: f64 = 1e4;
+
 /// `eval_protocol.json`.
 #[derive(Clone, Debug, Deserialize)]
 pub struct Protocol {
@@ -66,7 +69,34 @@ pub struct Disturbance {
 impl Protocol {
     /// Reads the protocol; errors name the file.
     pub fn read(path: &Path) -> Result<Self, EvalError> {
-        read_json(path).map_err(|e| EvalError::Format { path: path.to_path_buf(), message: format!("not an evaluation protocol: {e}") })
+        let format = |message: String| EvalError::Format { path: path.to_path_buf(), message };
+        let protocol: Self = read_json(path).map_err(|e| format(format!("not an evaluation protocol: {e}")))?;
+        protocol.check().map_err(format)?;
+        Ok(protocol)
+    }
+
+    /// Each seed once, every pose and translation within [`PROTOCOL_POSE_LIMIT`], a step limit
+    /// of at least one: a protocol that breaks any of these would report episodes that do not
+    /// mean what their seeds say.
+    fn check(&self) -> Result<(), String> {
+        if self.max_steps == 0 {
+            return Err("max_steps = 0: an episode needs at least one step".into());
+        }
+        let mut seen = std::collections::HashMap::new();
+        for (i, entry) in self.seeds.iter().enumerate() {
+            if let Some(first) = seen.insert(entry.seed, i) {
+                return Err(format!("seeds[{i}].seed = {} repeats seeds[{first}]: each seed is one episode", entry.seed));
+            }
+            let values = [("init_legacy_randomstate", &entry.init_legacy_randomstate[..]), ("init_gym_pusht_0.1.8", &entry.init_gym[..])]
+                .into_iter()
+                .chain(entry.disturbances.iter().map(|d| ("disturbances.delta", &d.delta[..])));
+            for (field, values) in values {
+                if let Some(v) = values.iter().find(|v| !(v.abs() <= PROTOCOL_POSE_LIMIT)) {
+                    return Err(format!("seeds[{i}].{field} holds {v}: poses lie within ±{PROTOCOL_POSE_LIMIT} (px, rad)"));
+                }
+            }
+        }
+        Ok(())
     }
 
     /// Where the protocol lives under a data root.
@@ -279,4 +309,39 @@ pub fn evaluate(policy: &Deployed, request: &EvalRequest) -> Result<EvalTotals, 
     let text = serde_json::to_string_pretty(&totals).map_err(|e| EvalError::io(&dir, e))?;
     write_atomic(&dir.join(format!("{name}.json")), text.as_bytes())?;
     Ok(totals)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn entry(seed: u64, pose: [f64; 5]) -> serde_json::Value {
+        serde_json::json!({"seed": seed, "init_legacy_randomstate": pose, "init_gym_pusht_0.1.8": pose,
+                           "disturbances": [{"step": 3, "delta": [1.0, -2.0]}]})
+    }
+
+    fn read(seeds: Vec<serde_json::Value>, max_steps: usize) -> Result<Protocol, String> {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("eval_protocol.json");
+        std::fs::write(&path, serde_json::json!({"max_steps": max_steps, "seeds": seeds}).to_string()).unwrap();
+        Protocol::read(&path).map_err(|e| {
+            let message = e.to_string();
+            assert!(message.contains("eval_protocol.json"), "{message}");
+            message
+        })
+    }
+
+    #[test]
+    fn a_protocol_with_a_repeated_seed_a_far_pose_or_no_steps_is_refused_by_name() {
+        let pose = [222.0, 97.0, 223.0, 381.6, 3.0];
+        assert_eq!(read(vec![entry(0, pose), entry(4, pose)], 300).unwrap().seeds.len(), 2);
+        let repeated = read(vec![entry(0, pose), entry(4, pose), entry(0, pose)], 300).unwrap_err();
+        assert!(repeated.contains("seeds[2].seed = 0 repeats seeds[0]"), "{repeated}");
+        let far = read(vec![entry(0, [1e30, 97.0, 223.0, 381.6, 3.0])], 300).unwrap_err();
+        assert!(far.contains("seeds[0].init_legacy_randomstate holds 1000000000000000000000000000000"), "{far}");
+        let mut moved = entry(1, pose);
+        moved["disturbances"][0]["delta"][1] = serde_json::json!(-2e9);
+        assert!(read(vec![moved], 300).unwrap_err().contains("seeds[0].disturbances.delta holds -2000000000"));
+        assert!(read(vec![entry(0, pose)], 0).unwrap_err().contains("max_steps = 0"));
+    }
 }

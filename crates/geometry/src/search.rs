@@ -49,6 +49,11 @@ const BOUND_MARGIN: f64 = 1e-9;
 /// most about `1e-7 (‖f‖² + D)`.
 const F32_SLACK: f64 = 1e-5;
 
+/// The largest query feature the f32 bounds take: the squared gaps of a sketch's features stay
+/// far below `f32::MAX` (about 3.4e38). A query beyond it (a coordinate of about 1e18 or more,
+/// NaN included) is answered by measuring every key.
+const F32_QUERY_LIMIT: f64 = 1e18;
+
 /// The keys `k_i = [c_i, √w x_i*]` in the frame of their leading principal directions `U`
 /// (`r` orthonormal rows): `p_i = U(k_i − μ)` and the length `ρ_i = ‖(I − UᵀU)(k_i − μ)‖` of
 /// the rest. Since `D_i = ‖k − k_i‖² = ‖p − p_i‖² + ‖r − r_i‖² ≥ ‖p − p_i‖² + (ρ − ρ_i)²`,
@@ -267,6 +272,17 @@ impl KeyTree {
         let Scratch { rest, features, query, group_bounds, pending, leaf_bounds, bounded } = scratch;
         self.sketch.project(condition, x, rest, features);
         let scale = 1.0 + features.iter().map(|v| v * v).sum::<f64>();
+        if !features.iter().all(|v| v.abs() <= F32_QUERY_LIMIT) {
+            // Its f32 bounds would overflow into infinities and NaNs that rule out nothing, or
+            // the wrong leaves (padding among them): every key is measured in f64 instead.
+            if TRACK {
+                others.scale = scale;
+            }
+            for slot in 0..self.keys.len() {
+                self.measure::<TRACK>(slot, condition, x, &mut best, others);
+            }
+            return best;
+        }
         query.clear();
         query.extend(features.iter().map(|&v| v as f32));
         let query = query.as_slice();
@@ -816,6 +832,38 @@ mod tests {
         }
         let nan = vec![f64::NAN; dim];
         assert_eq!(tree.nearest(&c, &nan, Best::NONE).key, usize::MAX);
+    }
+
+    #[test]
+    fn every_finite_query_finds_a_key_however_large_tiny_or_subnormal() {
+        let (dim, cond_dim) = (5, 2);
+        let (anchors, conditions) = keys(700, dim, cond_dim, 51);
+        let distance = KeyDistance { conditions: &conditions, cond_dim, anchors: &anchors, dim, weight: 0.1 };
+        let tree = KeyTree::new(distance);
+        let extremes = [1e25, -1e32, 1e200, f64::MAX, -f64::MAX, 1e-300, f64::MIN_POSITIVE / 4.0, -5e-324, 0.0];
+        for (k, &v) in extremes.iter().enumerate() {
+            for coordinate in 0..dim + cond_dim {
+                let mut query: Vec<f64> = anchors[(3 * k) * dim..(3 * k + 1) * dim].to_vec();
+                let mut c = conditions[(3 * k) * cond_dim..(3 * k + 1) * cond_dim].to_vec();
+                if coordinate < dim {
+                    query[coordinate] = v
+                } else {
+                    c[coordinate - dim] = v
+                }
+                let want = brute_force(&distance, &c, &query);
+                for (found, _) in [(tree.nearest(&c, &query, Best::NONE), 0.0), tree.nearest_with_others(&c, &query, Best::NONE)] {
+                    assert!(found.key < distance.len(), "{v:e} in coordinate {coordinate}: no key");
+                    let (got, wanted) = (found.distance, distance.of_key(want, &c, &query));
+                    assert_eq!(got, distance.of_key(found.key, &c, &query), "{v:e} in coordinate {coordinate}");
+                    // Where the distances overflow every key ties at infinity; otherwise the argmin.
+                    if wanted.is_finite() {
+                        assert_eq!(found.key, want, "{v:e} in coordinate {coordinate}");
+                    } else {
+                        assert_eq!(got, f64::INFINITY);
+                    }
+                }
+            }
+        }
     }
 
     #[test]

@@ -43,7 +43,7 @@ struct Cli {
     /// Worker threads of the CPU backends and the atlas search (default: every core rayon
     /// sees). Two jobs side by side on a 2-core machine should take 1 each, so that their
     /// workers do not compete for the same cores.
-    #[arg(long, global = true, env = "MSFM_THREADS", value_parser = at_least_one)]
+    #[arg(long, global = true, env = "MSFM_THREADS", value_parser = thread_count)]
     threads: Option<usize>,
     #[command(subcommand)]
     command: Command,
@@ -227,7 +227,7 @@ enum Command {
         #[arg(long, value_enum)]
         split: Option<SplitArg>,
         /// Solver steps (default: the config's `sample.steps`).
-        #[arg(long, value_parser = at_least_one)]
+        #[arg(long, value_parser = solver_steps)]
         steps: Option<usize>,
         /// Refuse a sample count whose estimated memory exceeds this (e.g. `8G`; default: the
         /// memory the system has available).
@@ -450,6 +450,29 @@ fn at_least_one(text: &str) -> Result<usize, String> {
         Ok(n) => Ok(n),
         Err(e) => Err(e.to_string()),
     }
+}
+
+/// `--steps` of `msfm sample`: as `sample.steps`, from 1 to [`msfm_train::STEPS_LIMIT`].
+fn solver_steps(text: &str) -> Result<usize, String> {
+    let steps = at_least_one(text)?;
+    if steps > msfm_train::STEPS_LIMIT {
+        return Err(format!("must be at most {}", msfm_train::STEPS_LIMIT));
+    }
+    Ok(steps)
+}
+
+/// Threads per core beyond which more workers only contend (and a typo such as 100000 would
+/// spawn threads until the system stops it).
+const THREADS_PER_CORE: usize = 4;
+
+/// `--threads`: from 1 to [`THREADS_PER_CORE`] × the cores this process may use.
+fn thread_count(text: &str) -> Result<usize, String> {
+    let threads = at_least_one(text)?;
+    let cores = std::thread::available_parallelism().map_or(1, std::num::NonZero::get);
+    if threads > THREADS_PER_CORE * cores {
+        return Err(format!("{threads} threads on {cores} cores; at most {} ({THREADS_PER_CORE} per core)", THREADS_PER_CORE * cores));
+    }
+    Ok(threads)
 }
 
 /// `--seeds` of a study: `a..b` (end excluded) or a comma list, each seed once.
@@ -694,7 +717,13 @@ fn run(cli: Cli) -> Result<()> {
                 (None, Some(run)) => existing_dir(&run, Which::from(checkpoint)),
                 (None, None) => bail!("give --run <RUN_DIR> or --bundle <DIR>"),
             };
-            let token = token.or_else(|| std::env::var("MSFM_TOKEN").ok()).filter(|t| !t.is_empty());
+            let (token, given) = match token {
+                Some(token) => (Some(token), "--token ''"),
+                None => (std::env::var("MSFM_TOKEN").ok(), "MSFM_TOKEN is set but empty"),
+            };
+            if token.as_deref() == Some("") {
+                bail!("{given}: an empty token would turn authentication off; leave it out to serve without one");
+            }
             let options = msfm_serve::ServeOptions { addr, token, max_batch, ..Default::default() };
             serve::run(&dir, &options, &device(kind)?)
         }

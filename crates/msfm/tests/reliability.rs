@@ -241,3 +241,38 @@ fn killed_at_random_moments_and_resumed_a_run_ends_as_if_never_stopped() {
     }
     assert_eq!(metrics[0], metrics[1]);
 }
+
+#[test]
+fn hostile_flags_and_absurd_sizes_are_refused_naming_themselves() {
+    let dir = tempfile::tempdir().unwrap();
+    let ellipse = config("ellipse_msfm.toml");
+    let square = config("square_msfm.toml");
+    let run = dir.path().join("run");
+    let run_s = run.display().to_string();
+    for (cfg, set, key) in [
+        (&ellipse, "model.hidden=[4611686018427387904]", "model.hidden"),
+        (&square, "model.widths=[32, 60, 1000000]", "model.widths"),
+        (&square, "model.time_dim=1000000", "model.time_dim"),
+        (&square, "data.horizon=4611686018427387904", "data.horizon"),
+        (&square, "sample.steps=100000000", "sample.steps"),
+        (&square, "train.score_draws=100000", "train.score_draws"),
+    ] {
+        let out = msfm(&["train", "--config", cfg, "--run-dir", &run_s, "--set", set]);
+        assert_eq!(out.status.code(), Some(2), "{set}: {}", stderr(&out));
+        let err = stderr(&out);
+        assert!(err.contains(key) && !err.contains("train.batch_size") && !err.contains("panicked"), "{set}: {err}");
+        assert!(!run.exists(), "{set} left {} behind", run.display());
+    }
+    let threads = msfm(&["--threads", "100000", "inspect", "--config", &ellipse]);
+    assert_eq!(threads.status.code(), Some(2));
+    assert!(stderr(&threads).contains("--threads") && stderr(&threads).contains("per core"), "{}", stderr(&threads));
+    let steps = msfm(&["sample", "--run", &run_s, "--steps", "100000000"]);
+    assert_eq!(steps.status.code(), Some(2));
+    assert!(stderr(&steps).contains("--steps") && stderr(&steps).contains("at most"), "{}", stderr(&steps));
+    // An empty token would serve without authentication: refused, from the flag or the environment.
+    let bundle = dir.path().join("no-bundle").display().to_string();
+    let empty = msfm(&["serve", "--bundle", &bundle, "--token", ""]);
+    assert!(!empty.status.success() && stderr(&empty).contains("--token ''"), "{}", stderr(&empty));
+    let empty = Command::new(env!("CARGO_BIN_EXE_msfm")).args(["serve", "--bundle", &bundle]).env("MSFM_TOKEN", "").output().unwrap();
+    assert!(!empty.status.success() && stderr(&empty).contains("MSFM_TOKEN is set but empty"), "{}", stderr(&empty));
+}

@@ -4,6 +4,8 @@ use msfm_flow::Solver;
 use msfm_train::{ActionFormat, Deployed, ExperimentGeometry, Method, ObservationKey};
 use serde::Serialize;
 
+use crate::request::OBSERVATION_LIMIT;
+
 /// The sampler, as the server runs it.
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct SolverInfo {
@@ -48,6 +50,8 @@ pub struct Info {
     pub solver: SolverInfo,
     /// The most observations one request may carry.
     pub max_batch: usize,
+    /// Every observation value must lie in `[−observation_limit, observation_limit]`.
+    pub observation_limit: f64,
 }
 
 impl Info {
@@ -77,6 +81,7 @@ impl Info {
                 field_evaluations: solver.steps * solver.method.evaluations(),
             },
             max_batch,
+            observation_limit: OBSERVATION_LIMIT,
         }
     }
 }

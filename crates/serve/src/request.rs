@@ -55,6 +55,11 @@ impl RequestError {
     }
 }
 
+/// The declared range of every observation value, `[−OBSERVATION_LIMIT, OBSERVATION_LIMIT]`
+/// (`GET /info`'s `observation_limit`): far beyond any pose in pixels, metres or radians, and
+/// far below where a plan's arithmetic would lose its meaning.
+pub const OBSERVATION_LIMIT: f64 = 1e6;
+
 const SINGLE: [&str; 3] = ["observation", "previous_observation", "seed"];
 const BATCH: [&str; 3] = ["observations", "previous_observations", "seeds"];
 
@@ -158,7 +163,15 @@ fn observation_values(value: &Value, field: &str, schema: &Schema) -> Result<Vec
         }
         for (k, item) in items.iter().enumerate() {
             match item.as_f64() {
-                Some(v) if v.is_finite() => values.push(v),
+                Some(v) if v.abs() <= OBSERVATION_LIMIT => values.push(v),
+                Some(v) if v.is_finite() => {
+                    return Err(RequestError::bad(
+                        format!("{path}[{k}]"),
+                        format!(
+                            "{item} is outside the declared range [-{OBSERVATION_LIMIT:e}, {OBSERVATION_LIMIT:e}] (GET /info: observation_limit)"
+                        ),
+                    ));
+                }
                 _ => return Err(RequestError::bad(format!("{path}[{k}]"), format!("{item} is not a finite number"))),
             }
         }
@@ -200,13 +213,15 @@ mod tests {
 
     #[test]
     fn bad_requests_name_the_field() {
-        let cases: [(&str, Schema, u16, &str); 13] = [
+        let cases: [(&str, Schema, u16, &str); 15] = [
             ("{not json", pusht(), 400, ""),
             ("[1, 2]", pusht(), 400, ""),
             ("{}", pusht(), 400, "observation"),
             (r#"{"observation": {"state": [1, 2, 3, 4]}}"#, pusht(), 400, "observation.state"),
             (r#"{"observation": {"state": [1, 2, 3, 4, "x"]}}"#, pusht(), 400, "observation.state[4]"),
             (r#"{"observation": {"state": [1, 2, 3, 4, 1e999]}}"#, pusht(), 400, ""),
+            (r#"{"observation": {"state": [1e32, 1, 2, 3, 4]}}"#, pusht(), 400, "observation.state[0]"),
+            (r#"{"observation": {"state": [1, 2, -1000001, 3, 4]}}"#, pusht(), 400, "observation.state[2]"),
             (r#"{"observation": {"stat": [1, 2, 3, 4, 5]}}"#, pusht(), 400, "observation.stat"),
             (r#"{"observation": {"state": [1, 2, 3, 4, 5]}, "seed": -1}"#, pusht(), 400, "seed"),
             (r#"{"observation": {"state": [1, 2, 3, 4, 5]}, "extra": 1}"#, pusht(), 400, "extra"),

@@ -562,6 +562,20 @@ pub(crate) fn nonzero(key: &str, v: usize) -> Result<(), TrainError> {
     if v > 0 { Ok(()) } else { Err(invalid(key, v, "must be at least 1")) }
 }
 
+/// The largest layer width, time width or horizon a config may ask for: 64 times the widest
+/// preset, and small enough that no product of two such sizes can overflow.
+pub const SHAPE_LIMIT: usize = 1 << 16;
+
+/// The most solver steps per plan (`sample.steps`, `msfm sample --steps`).
+pub const STEPS_LIMIT: usize = 1 << 20;
+
+/// The most Gaussian draws per scored example.
+const DRAWS_LIMIT: usize = 1 << 10;
+
+pub(crate) fn at_most(key: &str, v: usize, limit: usize) -> Result<(), TrainError> {
+    if v <= limit { Ok(()) } else { Err(invalid(key, v, &format!("must be at most {limit}"))) }
+}
+
 fn nonneg(key: &str, v: f64) -> Result<(), TrainError> {
     if v >= 0.0 && v.is_finite() { Ok(()) } else { Err(invalid(key, v, "must be >= 0 and finite")) }
 }
@@ -610,6 +624,8 @@ impl ExperimentConfig {
         if name.is_empty() || name.starts_with('.') || !name.chars().all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c)) {
             return Err(invalid("experiment.name", name, "use letters, digits, '_', '-' or '.', not starting with '.'"));
         }
+        // Before anything multiplies them: a product of absurd sizes would wrap around.
+        at_most("data.horizon", self.data.section().horizon(), SHAPE_LIMIT)?;
         let dim = self.data.state_dim();
         match &self.prior {
             PriorSection::Uniform(u) => {
@@ -657,6 +673,7 @@ impl ExperimentConfig {
             }
             nonzero("train.score_examples", self.train.score_examples)?;
             nonzero("train.score_draws", self.train.score_draws)?;
+            at_most("train.score_draws", self.train.score_draws, DRAWS_LIMIT)?;
             nonzero("train.score_actions", self.train.score_actions)?;
             if self.train.score_actions > self.data.section().horizon() {
                 return Err(invalid("train.score_actions", self.train.score_actions, "must not exceed data.horizon"));
@@ -672,9 +689,14 @@ impl ExperimentConfig {
                 if m.hidden.is_empty() || m.hidden.contains(&0) {
                     return Err(invalid("model.hidden", format!("{:?}", m.hidden), "needs at least one layer, all widths >= 1"));
                 }
+                m.hidden.iter().try_for_each(|&h| at_most("model.hidden", h, SHAPE_LIMIT))?;
             }
             ModelSection::Unet(u) => {
-                u.unet_config(dim, self.data.cond_dim())?;
+                let unet = u.unet_config(dim, self.data.cond_dim())?;
+                unet.widths.iter().try_for_each(|&w| at_most("model.widths", w, SHAPE_LIMIT))?;
+                at_most("model.time_dim", unet.time_dim, SHAPE_LIMIT)?;
+                at_most("model.time_hidden", unet.time_hidden, SHAPE_LIMIT)?;
+                at_most("model.cond_embed", unet.cond_embed.unwrap_or(0), SHAPE_LIMIT)?;
             }
         }
         positive("optimizer.lr", self.optimizer.lr)?;
@@ -708,6 +730,7 @@ impl ExperimentConfig {
         let s = &self.sample;
         nonzero("sample.count", s.count)?;
         nonzero("sample.steps", s.steps)?;
+        at_most("sample.steps", s.steps, STEPS_LIMIT)?;
         let delta_ok = match self.experiment.method {
             Method::Msfm => s.delta > 0.0 && s.delta < 1.0,
             Method::Fm => (0.0..1.0).contains(&s.delta),

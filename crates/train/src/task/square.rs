@@ -42,6 +42,10 @@ pub struct SquareSection {
     /// The filter key of the validation demos.
     #[serde(default = "default_val_mask")]
     pub val_mask: String,
+    /// The loss weight of each rotation-matrix entry against 1 for the position and gripper
+    /// entries: the paper's canonical ½ unless set (an ablation key, not a tuning knob).
+    #[serde(default = "default_rotation_weight", skip_serializing_if = "is_canonical_rotation_weight")]
+    pub rotation_weight: f64,
 }
 
 fn default_path() -> PathBuf {
@@ -55,6 +59,13 @@ fn default_train_mask() -> String {
 }
 fn default_val_mask() -> String {
     "valid".into()
+}
+fn default_rotation_weight() -> f64 {
+    CANONICAL_ROTATION_WEIGHT
+}
+// Kept out of the resolved config at its default, so runs from before the key resume unchanged.
+fn is_canonical_rotation_weight(weight: &f64) -> bool {
+    *weight == CANONICAL_ROTATION_WEIGHT
 }
 
 impl SquareSection {
@@ -99,6 +110,7 @@ impl SquareSection {
 
     fn check(&self, sample: &SampleSection) -> Result<(), TrainError> {
         nonzero("data.horizon", self.horizon)?;
+        positive("data.rotation_weight", self.rotation_weight)?;
         if let Some(sigma) = self.sigma_p {
             positive("data.sigma_p", sigma)?;
         }
@@ -256,9 +268,17 @@ impl Deployment for SquareDeployment {
     }
 }
 
-/// Loss weights of one token `(u, vec(M), g)`: equal position, rotation and gripper weights,
-/// rotation-matrix errors times the canonical ½ (Appendix H).
-pub const TOKEN_LOSS_WEIGHTS: [f64; TOKEN_DIM] = [1.0, 1.0, 1.0, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 1.0];
+/// The canonical factor on rotation-matrix errors (Appendix H): `½‖ΔM‖²_F` is the squared
+/// geodesic distance to first order.
+pub const CANONICAL_ROTATION_WEIGHT: f64 = 0.5;
+
+/// Loss weights of one token `(u, vec(M), g)`: 1 for position and gripper, `rotation` for each of
+/// the nine matrix entries.
+pub fn token_loss_weights(rotation: f64) -> [f64; TOKEN_DIM] {
+    let mut weights = [1.0; TOKEN_DIM];
+    weights[ROTATION_OFFSET..ROTATION_OFFSET + 9].fill(rotation);
+    weights
+}
 
 /// Where the rotation block starts within a token `(u, vec(M), g)`.
 const ROTATION_OFFSET: usize = 3;
@@ -342,10 +362,10 @@ impl Task for Square {
         }
     }
 
-    /// [`TOKEN_LOSS_WEIGHTS`] on valid tokens, nothing on padding.
+    /// [`token_loss_weights`] on valid tokens, nothing on padding.
     fn loss_weights(&self, source: &TargetSet, index: &[usize]) -> LossWeights {
         let mask: Vec<bool> = index.iter().flat_map(|&i| source.row_mask(i).to_vec()).collect();
-        LossWeights::tokens(index.len(), &mask, &TOKEN_LOSS_WEIGHTS)
+        LossWeights::tokens(index.len(), &mask, &token_loss_weights(self.section.rotation_weight))
     }
 
     fn decode(&self, plans: &[f64], split: Split) -> Result<Vec<Vec<f64>>, TrainError> {
