@@ -34,6 +34,8 @@ pub const MANIFEST_FILE: &str = "manifest.json";
 pub const CONFIG_FILE: &str = "config.toml";
 /// The trainer state's file name.
 pub const STATE_FILE: &str = "state.json";
+/// The file of the training data's digests (SHA-256 by path).
+pub const DATA_FILE: &str = "data.json";
 
 /// Size and SHA-256 of one file of a bundle.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Eq)]
@@ -104,6 +106,35 @@ impl Manifest {
         hex(&hasher.finalize())
     }
 
+    /// A bundle is a closed box: every name the manifest lists is a plain file name of a
+    /// regular file in `dir` (no path, no link), and `dir` holds nothing it does not list. Checked
+    /// before any listed file is read, so a manifest cannot point msfm at a file elsewhere.
+    fn check_confined(&self, dir: &Path) -> Result<(), TrainError> {
+        let refuse = |path: PathBuf, message: String| Err(TrainError::Checkpoint { path, message });
+        let manifest_path = dir.join(MANIFEST_FILE);
+        for name in self.files.keys() {
+            let plain =
+                matches!(Path::new(name).components().collect::<Vec<_>>()[..], [std::path::Component::Normal(n)] if n == name.as_str());
+            if !plain || name == MANIFEST_FILE {
+                return refuse(manifest_path, format!("files lists {name:?}: a bundle lists plain file names of its own directory"));
+            }
+            let file = dir.join(name);
+            match std::fs::symlink_metadata(&file) {
+                Ok(meta) if meta.file_type().is_file() => {}
+                Ok(_) => return refuse(file, "a link or directory where the manifest lists a file: a bundle holds its own files".into()),
+                Err(e) => return Err(TrainError::io(&file, e)),
+            }
+        }
+        for entry in std::fs::read_dir(dir).map_err(|e| TrainError::io(dir, e))? {
+            let entry = entry.map_err(|e| TrainError::io(dir, e))?;
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if name != MANIFEST_FILE && !self.files.contains_key(&name) {
+                return refuse(entry.path(), "not listed in manifest.json: a bundle holds only the files it vouches for".into());
+            }
+        }
+        Ok(())
+    }
+
     /// Reads `dir/manifest.json` and checks its format and every file it lists; errors name the
     /// file at fault.
     pub fn verify(dir: &Path) -> Result<Self, TrainError> {
@@ -111,7 +142,8 @@ impl Manifest {
         if !path.exists() {
             return Err(TrainError::Checkpoint {
                 path,
-                message: "no manifest: not a policy bundle (checkpoints of msfm before 0.1 have none; `msfm train --resume` rewrites them)"
+                message: "no manifest: not a policy bundle, and nothing vouches for its files (msfm writes a manifest only over \
+                          weights it holds itself, so a checkpoint without one is not read)"
                     .into(),
             });
         }
@@ -127,6 +159,7 @@ impl Manifest {
                 return Err(TrainError::Checkpoint { path: path.clone(), message: format!("files does not list {required}") });
             }
         }
+        manifest.check_confined(dir)?;
         for (name, expected) in &manifest.files {
             let file = dir.join(name);
             let bytes = std::fs::read(&file).map_err(|e| TrainError::io(&file, e))?;
@@ -141,8 +174,70 @@ impl Manifest {
                 });
             }
         }
+        // The step is the manifest's own claim; state.json's, digested above, must agree.
+        let state: TrainerState = read_json(&dir.join(STATE_FILE))?;
+        if state.step != manifest.step {
+            return Err(TrainError::Checkpoint {
+                path,
+                message: format!("step = {}, but the state.json it vouches for is at step {}", manifest.step, state.step),
+            });
+        }
         Ok(manifest)
     }
+}
+
+/// The digests of the files `config`'s data comes from, by path; a directory (the Push-T
+/// zarr store) by each file under it.
+fn data_digests(config: &ExperimentConfig) -> Result<BTreeMap<String, FileDigest>, TrainError> {
+    let mut digests = BTreeMap::new();
+    let mut pending = config.data.section().data_files();
+    while let Some(path) = pending.pop() {
+        if path.is_dir() {
+            for entry in std::fs::read_dir(&path).map_err(|e| TrainError::io(&path, e))? {
+                pending.push(entry.map_err(|e| TrainError::io(&path, e))?.path());
+            }
+        } else {
+            let bytes = std::fs::read(&path).map_err(|e| TrainError::io(&path, e))?;
+            digests.insert(path.display().to_string(), FileDigest::of(&bytes));
+        }
+    }
+    Ok(digests)
+}
+
+/// Refuses data that is not what a run trained on (`recorded`), naming the first file that
+/// changed, went missing or is new.
+fn same_data(recorded: &BTreeMap<String, FileDigest>, now: &BTreeMap<String, FileDigest>) -> Result<(), TrainError> {
+    let changed = |name: &str, message: String| Err(TrainError::RunFile { path: PathBuf::from(name), message });
+    for (name, then) in recorded {
+        match now.get(name) {
+            Some(found) if found == then => {}
+            Some(found) => {
+                return changed(
+                    name,
+                    format!(
+                        "changed since the run trained on it ({} bytes with SHA-256 {} then, {} bytes with {} now); restore it, or \
+                         train on it in a new run",
+                        then.bytes, then.sha256, found.bytes, found.sha256
+                    ),
+                );
+            }
+            None => return changed(name, "the run trained on this data file, which is gone".into()),
+        }
+    }
+    match now.keys().find(|name| !recorded.contains_key(*name)) {
+        Some(name) => changed(name, "a data file the run did not train on; restore the data it did, or start a new run".into()),
+        None => Ok(()),
+    }
+}
+
+/// Refuses to measure a policy on data other than what its run trained on: the checkpoint in
+/// `dir` with `manifest` records the data's digests ([`DATA_FILE`], absent in runs from before
+/// them), and `config` says where the data is now.
+pub(crate) fn check_data(dir: &Path, manifest: &Manifest, config: &ExperimentConfig) -> Result<(), TrainError> {
+    if !manifest.files.contains_key(DATA_FILE) {
+        return Ok(());
+    }
+    same_data(&read_json(&dir.join(DATA_FILE))?, &data_digests(config)?)
 }
 
 fn hex(bytes: &[u8]) -> String {
@@ -159,6 +254,8 @@ pub(crate) struct BundleFiles {
     digests: BTreeMap<String, FileDigest>,
     /// The resolved config, as `config.toml` holds it.
     resolved: ExperimentConfig,
+    /// The digests of the data files, as [`DATA_FILE`] holds them.
+    data: BTreeMap<String, FileDigest>,
 }
 
 impl BundleFiles {
@@ -176,8 +273,12 @@ impl BundleFiles {
             let path = run_dir.join(ATLAS_CACHE);
             files.push((ATLAS_CACHE, std::fs::read(&path).map_err(|e| TrainError::io(&path, e))?));
         }
+        let data = data_digests(config)?;
+        if !data.is_empty() {
+            files.push((DATA_FILE, serde_json::to_string_pretty(&data).unwrap_or_default().into_bytes()));
+        }
         let digests = files.iter().map(|(name, bytes)| ((*name).to_string(), FileDigest::of(bytes))).collect();
-        Ok(Self { files, digests, resolved })
+        Ok(Self { files, digests, resolved, data })
     }
 
     /// Writes the files into `dir` and the manifest over them, the state and every weight file
@@ -217,6 +318,9 @@ impl BundleFiles {
                     theirs.experiment.method, ours.experiment.method
                 ),
             });
+        }
+        if manifest.files.contains_key(DATA_FILE) {
+            same_data(&read_json(&dir.join(DATA_FILE))?, &self.data)?;
         }
         for name in [NORMALIZATION_FILE, ATLAS_CACHE] {
             if let (Some(theirs), Some(ours)) = (manifest.files.get(name), self.digests.get(name))

@@ -12,8 +12,9 @@ use burn::store::ModuleRecord;
 use burn::tensor::Bytes;
 use serde::{Deserialize, Serialize};
 
-use crate::bundle::{BundleFiles, MANIFEST_FILE, STATE_FILE};
+use crate::bundle::{BundleFiles, STATE_FILE};
 use crate::error::TrainError;
+use crate::metrics::LogDigest;
 use crate::network::VelocityNet;
 
 /// Which checkpoint.
@@ -60,6 +61,10 @@ pub struct TrainerState {
     /// records: the resumed run's record then averages the same steps as an unpaused run's.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub window: Option<WindowSums>,
+    /// The `metrics.jsonl` records written up to this checkpoint (absent in checkpoints from
+    /// before log digests): a resume refuses a log that no longer holds them whole.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub log: Option<LogDigest>,
 }
 
 /// The sums behind a train record, over the updates since the last one.
@@ -180,25 +185,48 @@ pub(crate) fn is_complete(run_dir: &Path, which: Which) -> bool {
     existing_dir(run_dir, which).join(STATE_FILE).is_file()
 }
 
-/// Makes a checkpoint written before bundles one: writes the run's bundle files and a manifest
-/// into it (the manifest last, so an interrupted upgrade is redone). `epoch_of` gives the
-/// epoch a step completes. Checkpoints that have a manifest, or do not exist, are left alone.
-pub(crate) fn upgrade(
-    run_dir: &Path,
-    which: Which,
-    bundle: &BundleFiles,
-    epoch_of: impl Fn(usize) -> Option<usize>,
-) -> Result<(), TrainError> {
-    let dir = checkpoint_dir(run_dir, which);
-    if !dir.join(STATE_FILE).exists() || dir.join(MANIFEST_FILE).exists() {
-        return Ok(());
+/// The saved versions of `which` (`checkpoints/<name>.<step>` and the older layouts' copies),
+/// oldest first: anything a save finished, however damaged since. An interrupted first save
+/// leaves only its temporary directory, which is not one.
+pub(crate) fn versions(run_dir: &Path, which: Which) -> Vec<PathBuf> {
+    let root = run_dir.join("checkpoints");
+    let prefix = format!("{}.", which.name());
+    let mut found: Vec<PathBuf> = std::fs::read_dir(&root)
+        .into_iter()
+        .flatten()
+        .filter_map(Result::ok)
+        .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+        .map(|e| e.path())
+        .collect();
+    found.sort();
+    let link = checkpoint_dir(run_dir, which);
+    if link.is_dir() && std::fs::read_link(&link).is_err() {
+        found.push(link);
     }
-    let state_path = dir.join(STATE_FILE);
-    let text = std::fs::read_to_string(&state_path).map_err(|e| TrainError::io(&state_path, e))?;
-    let state: TrainerState =
-        serde_json::from_str(&text).map_err(|e| TrainError::Checkpoint { path: state_path.clone(), message: e.to_string() })?;
-    let weights = if dir.join("ema.bpk").exists() { "ema.bpk" } else { "model.bpk" };
-    bundle.write(&dir, weights, state.step, epoch_of(state.step))
+    found.extend([legacy_backup_dir(run_dir, which)].into_iter().filter(|b| b.exists()));
+    found
+}
+
+/// The refusal for a run whose `which` checkpoint is damaged while versions of it remain: the
+/// versions that still verify are named, and nothing is deleted.
+pub(crate) fn damaged(run_dir: &Path, which: Which, versions: &[PathBuf]) -> TrainError {
+    let intact: Vec<String> = versions
+        .iter()
+        .filter(|v| crate::bundle::Manifest::verify(v).is_ok())
+        .map(|v| v.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default())
+        .collect();
+    let advice = match intact.last() {
+        Some(name) => format!(
+            "intact: {}; continue from the newest with `ln -sfn {name} {}` and --resume",
+            intact.join(", "),
+            checkpoint_dir(run_dir, which).display()
+        ),
+        None => "no version of it verifies; start a new run in another --run-dir".into(),
+    };
+    TrainError::Checkpoint {
+        path: checkpoint_dir(run_dir, which),
+        message: format!("damaged (no whole checkpoint behind the link), and nothing was deleted; {advice}"),
+    }
 }
 
 /// A burnpack file's bytes, read now. Burn's file loaders keep the path and read each tensor

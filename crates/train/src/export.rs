@@ -12,7 +12,7 @@ use burn::store::{BurnToPyTorchAdapter, ModuleSnapshot, PyTorchToBurnAdapter, Sa
 use burn::tensor::Device;
 use serde::Serialize;
 
-use crate::bundle::{CONFIG_FILE, MANIFEST_FILE, Manifest};
+use crate::bundle::{CONFIG_FILE, Manifest};
 use crate::checkpoint::{self, Which};
 use crate::config::ExperimentConfig;
 use crate::error::TrainError;
@@ -116,10 +116,7 @@ pub struct Exported {
 /// `ema.safetensors`).
 pub fn export_run(run_dir: &Path, which: Which, out_dir: &Path, device: &Device) -> Result<Exported, TrainError> {
     let dir = checkpoint::existing_dir(run_dir, which);
-    // Checkpoints from before manifests have nothing to verify against.
-    if dir.join(MANIFEST_FILE).exists() {
-        Manifest::verify(&dir)?;
-    }
+    Manifest::verify(&dir)?;
     let config = ExperimentConfig::load_resolved(&dir.join(CONFIG_FILE))?;
     let template = init_network(&config, device, config.experiment.seed)?;
     let loaded = checkpoint::load(run_dir, which, template, None)?;

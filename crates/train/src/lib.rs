@@ -25,13 +25,15 @@ mod selection;
 pub mod task;
 mod trainer;
 
-pub use bundle::{BUNDLE_FORMAT, CONFIG_FILE, Deployed, ExportedBundle, FileDigest, MANIFEST_FILE, Manifest, STATE_FILE, export_bundle};
+pub use bundle::{
+    BUNDLE_FORMAT, CONFIG_FILE, DATA_FILE, Deployed, ExportedBundle, FileDigest, MANIFEST_FILE, Manifest, STATE_FILE, export_bundle,
+};
 pub use checkpoint::{TrainerState, Which, WindowSums, checkpoint_dir, existing_dir};
 pub use config::*;
 pub use error::TrainError;
 pub use experiment::{Experiment, Prior, init_network};
 pub use export::{Exported, export_run, load_safetensors, save_safetensors};
-pub use metrics::{MetricsLog, MetricsRecord, RecordSplit, nullable, read_json, read_jsonl, write_atomic};
+pub use metrics::{LogDigest, MetricsLog, MetricsRecord, RecordSplit, nullable, read_json, read_jsonl, write_atomic};
 pub use network::{PlanRows, Planner, RegressionInputs, VelocityNet, is_cpu};
 pub use optim::{clip_global_norm, learning_rate, update_ema};
 pub use policy::{Evaluation, Policy, Samples, Summary};

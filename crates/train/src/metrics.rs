@@ -88,17 +88,42 @@ impl MetricsRecord {
 }
 
 /// Appends records to a run's `metrics.jsonl`.
+#[derive(Debug)]
 pub struct MetricsLog {
     path: PathBuf,
 }
 
 impl MetricsLog {
-    /// Opens the log of a run; with `keep_until = Some(step)` (a resume) drops records written
-    /// after that step (and a line a kill cut short), so a resumed run's log reads as if it had
-    /// never stopped.
-    pub fn open(path: &Path, keep_until: Option<usize>) -> Result<Self, TrainError> {
-        match keep_until {
-            Some(step) if path.exists() => {
+    /// Opens the log of a run. A fresh run (`resume = None`) starts it empty. A resume at
+    /// `step` keeps the records the checkpoint's [`LogDigest`] vouches for and drops what was
+    /// written after it (and a line a kill cut short), so a resumed run's log reads as if it
+    /// had never stopped; a log that no longer holds them whole is refused. A checkpoint from
+    /// before log digests keeps the records up to its step.
+    pub fn open(path: &Path, resume: Option<(usize, Option<&LogDigest>)>) -> Result<Self, TrainError> {
+        match resume {
+            Some((_, Some(digest))) => {
+                let text = std::fs::read(path).map_err(|e| TrainError::io(path, e))?;
+                let ends = text.iter().enumerate().filter(|(_, b)| **b == b'\n').map(|(i, _)| i + 1);
+                let kept = match digest.records {
+                    0 => Some(0),
+                    n => ends.clone().nth(n - 1),
+                };
+                let found = kept.map(|end| LogDigest::of(&text[..end]));
+                if found.as_ref() != Some(digest) {
+                    return Err(TrainError::RunFile {
+                        path: path.to_path_buf(),
+                        message: format!(
+                            "holds {} whole records where the checkpoint vouches for the first {} (SHA-256 {}): it was truncated or \
+                             edited; restore it, or start a new run",
+                            ends.count(),
+                            digest.records,
+                            digest.sha256
+                        ),
+                    });
+                }
+                write_atomic(path, &text[..kept.unwrap_or(0)])?;
+            }
+            Some((step, None)) if path.exists() => {
                 let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
                 let kept: String = text
                     .lines()
@@ -113,6 +138,11 @@ impl MetricsLog {
         Ok(Self { path: path.to_path_buf() })
     }
 
+    /// The digest of every record written so far, for the checkpoint saved now.
+    pub fn digest(&self) -> Result<LogDigest, TrainError> {
+        Ok(LogDigest::of(&std::fs::read(&self.path).map_err(|e| TrainError::io(&self.path, e))?))
+    }
+
     /// Appends one record.
     pub fn record(&self, record: &MetricsRecord) -> Result<(), TrainError> {
         let line = serde_json::to_string(record).map_err(|e| TrainError::io(&self.path, e))?;
@@ -124,6 +154,23 @@ impl MetricsLog {
     /// Every record of the log at `path`; a malformed line is an error naming its number.
     pub fn read(path: &Path) -> Result<Vec<MetricsRecord>, TrainError> {
         read_jsonl(path)
+    }
+}
+
+/// How many records of `metrics.jsonl` a checkpoint follows, and the SHA-256 of their lines.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Eq)]
+pub struct LogDigest {
+    /// Whole lines.
+    pub records: usize,
+    /// Lowercase hex SHA-256 of those lines, newlines included.
+    pub sha256: String,
+}
+
+impl LogDigest {
+    fn of(lines: &[u8]) -> Self {
+        use sha2::Digest;
+        let sha256 = sha2::Sha256::digest(lines).iter().map(|b| format!("{b:02x}")).collect();
+        Self { records: lines.iter().filter(|b| **b == b'\n').count(), sha256 }
     }
 }
 
@@ -206,8 +253,23 @@ mod tests {
         train.normal = None; // NaN is written as null
         assert_eq!(read, [train.clone(), val]);
         std::fs::write(&path, format!("{text}{{\"step\":30,\"spl")).unwrap();
-        MetricsLog::open(&path, Some(10)).unwrap();
-        assert_eq!(MetricsLog::read(&path).unwrap(), [train]);
+        MetricsLog::open(&path, Some((10, None))).unwrap();
+        assert_eq!(MetricsLog::read(&path).unwrap(), [train.clone()]);
+        // With a digest, the records it covers must be there whole; later ones go.
+        let log = MetricsLog::open(&path, None).unwrap();
+        log.record(&train).unwrap();
+        let digest = log.digest().unwrap();
+        assert_eq!(digest.records, 1);
+        log.record(&MetricsRecord::new(20, RecordSplit::Train)).unwrap();
+        MetricsLog::open(&path, Some((10, Some(&digest)))).unwrap();
+        assert_eq!(MetricsLog::read(&path).unwrap(), [train.clone()]);
+        for damaged in ["", "{\"step\":10,\"split\":\"train\"}\n"] {
+            std::fs::write(&path, damaged).unwrap();
+            let err = MetricsLog::open(&path, Some((10, Some(&digest)))).unwrap_err().to_string();
+            assert!(err.contains("metrics.jsonl") && err.contains("vouches for the first 1"), "{err}");
+        }
+        std::fs::remove_file(&path).unwrap();
+        assert!(MetricsLog::open(&path, Some((10, Some(&digest)))).unwrap_err().to_string().contains("metrics.jsonl"));
         std::fs::write(&path, "{\"step\": 1}\n").unwrap();
         assert!(MetricsLog::read(&path).unwrap_err().to_string().contains("line 1"));
     }

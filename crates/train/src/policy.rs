@@ -168,6 +168,7 @@ impl Policy {
     /// Loads `which` checkpoint of the run in `run_dir` onto `device`, and its data.
     pub fn load(run_dir: &Path, which: Which, device: &Device) -> Result<Self, TrainError> {
         let deployed = Deployed::open_checkpoint(run_dir, which, device)?;
+        crate::bundle::check_data(&checkpoint::existing_dir(run_dir, which), &deployed.manifest, &deployed.config)?;
         let task = deployed.config.data.section().load(&deployed.config)?;
         if task.normalization() != deployed.normalization.as_ref() {
             // Sampling must measure with the normalisation the network was trained under.

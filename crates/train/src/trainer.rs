@@ -437,7 +437,12 @@ impl Trainer {
                     message: "already holds a run; resume it with --resume or choose another --run-dir".into(),
                 });
             }
-            // A start that stopped before its first checkpoint left nothing to continue.
+            // A start that stopped before its first checkpoint left nothing to continue; a
+            // run with a saved version, however damaged, is never cleared to start again.
+            let versions = checkpoint::versions(run_dir, Which::Last);
+            if !versions.is_empty() {
+                return Err(checkpoint::damaged(run_dir, Which::Last, &versions));
+            }
             let partial = run_dir.join("checkpoints");
             if partial.exists() {
                 std::fs::remove_dir_all(&partial).map_err(|e| TrainError::io(&partial, e))?;
@@ -464,14 +469,19 @@ impl Trainer {
             select_metric: selection_metric(config).into(),
             best_score: None,
             window: None,
+            log: None,
         };
+        let mut resumed = None;
         if resume {
-            let last = checkpoint::existing_dir(run_dir, Which::Last);
-            // Checkpoints written before manifests are upgraded below; every other one is
-            // checked byte for byte and against this run before anything continues from it.
-            if last.join(MANIFEST_FILE).exists() {
-                let manifest = Manifest::verify(&last)?;
-                bundle.check_same_run(&last, &manifest)?;
+            // Every checkpoint is checked byte for byte and against this run before anything
+            // continues from it; the best too, which the run's last evaluation reads.
+            for which in [Which::Best, Which::Last] {
+                let dir = checkpoint::existing_dir(run_dir, which);
+                if which == Which::Last || dir.exists() {
+                    let manifest = Manifest::verify(&dir)?;
+                    bundle.check_same_run(&dir, &manifest)?;
+                    resumed = Some(manifest);
+                }
             }
             let loaded = checkpoint::load(run_dir, Which::Last, model.clone(), Some(optim.clone()))?;
             model = loaded.model;
@@ -487,7 +497,7 @@ impl Trainer {
             })?;
             rng.set_word_pos(pos);
         }
-        let log = MetricsLog::open(&run_dir.join("metrics.jsonl"), resume.then_some(state.step))?;
+        let log = MetricsLog::open(&run_dir.join("metrics.jsonl"), resume.then_some((state.step, state.log.as_ref())))?;
 
         let mut val_rng = ChaCha8Rng::seed_from_u64(config.experiment.seed ^ VALIDATION_SEED_SALT);
         let selection = match (config.experiment.method, &exp.geometry) {
@@ -507,10 +517,19 @@ impl Trainer {
             seed: config.experiment.seed,
             epoch: None,
         };
-        if resume {
-            for which in [Which::Best, Which::Last] {
-                checkpoint::upgrade(run_dir, which, &bundle, |step| indices.epoch_of(step))?;
-            }
+        // The last checkpoint's manifest (verified above) claims an epoch no digest covers.
+        if let Some(manifest) = resumed
+            && manifest.epoch != indices.epoch_of(state.step)
+        {
+            return Err(TrainError::Checkpoint {
+                path: checkpoint::existing_dir(run_dir, Which::Last).join(MANIFEST_FILE),
+                message: format!(
+                    "epoch = {:?}, but step {} of this run completes epoch {:?}",
+                    manifest.epoch,
+                    state.step,
+                    indices.epoch_of(state.step)
+                ),
+            });
         }
         let saved_at = state.step;
         let window = Window::resumed(state.window.take(), device);
@@ -684,6 +703,7 @@ impl Trainer {
         };
         let state = &mut self.state;
         state.rng_word_pos = self.rng.get_word_pos().to_string();
+        state.log = Some(self.log.digest()?);
         let epoch = self.indices.epoch_of(state.step);
         if state.best_metric.is_none_or(|best| value < best) {
             state.best_metric = Some(value);
@@ -705,6 +725,7 @@ impl Trainer {
 
     fn save_last(&mut self) -> Result<(), TrainError> {
         self.state.rng_word_pos = self.rng.get_word_pos().to_string();
+        self.state.log = Some(self.log.digest()?);
         let epoch = self.indices.epoch_of(self.state.step);
         let state = TrainerState { window: self.window.sums(self.state.step)?, ..self.state.clone() };
         checkpoint::save(&self.run_dir, Which::Last, self.live(), self.ema.as_ref(), Some(&self.optim), &state, &self.bundle, epoch)?;
@@ -772,6 +793,8 @@ pub fn train(
     observer: &mut dyn TrainObserver,
 ) -> Result<TrainOutcome, TrainError> {
     let created = !run_dir.exists();
+    // A run resumed before its first checkpoint starts over; one whose checkpoint is damaged
+    // is refused by `Trainer::start`, which names the versions that remain.
     let resume = resume && checkpoint::is_complete(run_dir, Which::Last);
     let outcome = if resume { Trainer::resume(config, run_dir, device) } else { Trainer::start(config, run_dir, device) }
         .and_then(|mut trainer| trainer.run(until_step, observer));

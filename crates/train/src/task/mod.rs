@@ -11,7 +11,7 @@ pub mod ellipse;
 pub mod pusht;
 pub mod square;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use msfm_data::{Normalization, TargetSet};
@@ -49,6 +49,11 @@ pub trait TaskSection {
     /// and `train.track_score` can use it.
     fn has_integrated_score(&self) -> bool {
         false
+    }
+    /// The files (or directories of files) the task reads its data from; a run records their
+    /// digests so that neither a resume nor a sample trains or measures on changed data.
+    fn data_files(&self) -> Vec<PathBuf> {
+        Vec::new()
     }
     /// The known SO(3) blocks of the task's states, for `geometry.kind = "rotation_blocks"`.
     fn rotation_blocks(&self) -> Result<RotationBlocks, TrainError> {

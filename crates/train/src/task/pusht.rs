@@ -63,6 +63,10 @@ impl PushtSection {
     fn data_root(&self) -> PathBuf {
         self.root.clone().unwrap_or_else(msfm_data::default_root)
     }
+
+    fn split_path(&self, root: &Path) -> PathBuf {
+        if self.split_file.is_absolute() { self.split_file.clone() } else { root.join(&self.split_file) }
+    }
 }
 
 impl TaskSection for PushtSection {
@@ -93,6 +97,15 @@ impl TaskSection for PushtSection {
 
     fn has_integrated_score(&self) -> bool {
         true
+    }
+
+    fn data_files(&self) -> Vec<PathBuf> {
+        let root = self.data_root();
+        let mut files = vec![pusht::replay_path(&root)];
+        if self.split == SplitKind::File {
+            files.push(self.split_path(&root));
+        }
+        files
     }
 
     fn load(&self, config: &ExperimentConfig) -> Result<Box<dyn Task>, TrainError> {
@@ -182,10 +195,7 @@ impl Pusht {
         let root = section.data_root();
         let replay = PushtReplay::open(&pusht::replay_path(&root))?;
         let split = match section.split {
-            SplitKind::File => {
-                let file = if section.split_file.is_absolute() { section.split_file.clone() } else { root.join(&section.split_file) };
-                EpisodeSplit::from_file(&file, replay.episodes())?
-            }
+            SplitKind::File => EpisodeSplit::from_file(&section.split_path(&root), replay.episodes())?,
             SplitKind::Random => EpisodeSplit::random(replay.episodes(), section.val_episodes, section.test_episodes, section.split_seed)?,
         };
         let train = replay.horizons(&split.train, section.horizon);

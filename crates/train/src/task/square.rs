@@ -138,6 +138,10 @@ pub struct DemoGoals {
 }
 
 impl TaskSection for SquareSection {
+    fn data_files(&self) -> Vec<PathBuf> {
+        vec![self.file()]
+    }
+
     fn state_dim(&self) -> usize {
         self.horizon * TOKEN_DIM
     }
