@@ -91,7 +91,7 @@ impl Protocol {
                 .into_iter()
                 .chain(entry.disturbances.iter().map(|d| ("disturbances.delta", &d.delta[..])));
             for (field, values) in values {
-                if let Some(v) = values.iter().find(|v| !(v.abs() <= PROTOCOL_POSE_LIMIT)) {
+                if let Some(v) = values.iter().find(|v| v.is_nan() || v.abs() > PROTOCOL_POSE_LIMIT) {
                     return Err(format!("seeds[{i}].{field} holds {v}: poses lie within ±{PROTOCOL_POSE_LIMIT} (px, rad)"));
                 }
             }
@@ -343,5 +343,60 @@ mod tests {
         moved["disturbances"][0]["delta"][1] = serde_json::json!(-2e9);
         assert!(read(vec![moved], 300).unwrap_err().contains("seeds[0].disturbances.delta holds -2000000000"));
         assert!(read(vec![entry(0, pose)], 0).unwrap_err().contains("max_steps = 0"));
+    }
+
+    /// Seeded edits of the real protocol (extreme numbers, repeated seeds, wrong types, cut
+    /// text): reading never panics, and whatever is accepted keeps every rule of `check`.
+    #[test]
+    fn mutated_protocols_never_panic_and_what_is_read_keeps_the_rules() {
+        use rand::{RngExt, SeedableRng};
+        let real = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/pusht/eval_protocol.json");
+        let original: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(real).unwrap()).unwrap();
+        let extremes = [
+            serde_json::json!(1e30),
+            serde_json::json!(-1e300),
+            serde_json::json!(5e-324),
+            serde_json::json!(0),
+            serde_json::json!("7"),
+            serde_json::json!(null),
+            serde_json::json!(-1),
+            serde_json::json!(18446744073709551615u64),
+        ];
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(38);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("eval_protocol.json");
+        let (mut accepted, mut refused) = (0, 0);
+        for _ in 0..400 {
+            let mut protocol = original.clone();
+            for _ in 0..rng.random_range(1..4) {
+                let seeds = protocol["seeds"].as_array_mut().unwrap();
+                let n = seeds.len();
+                let i = rng.random_range(0..n);
+                let extreme = extremes[rng.random_range(0..extremes.len())].clone();
+                match rng.random_range(0..5) {
+                    0 => seeds[i]["init_legacy_randomstate"][rng.random_range(0..5)] = extreme,
+                    1 => seeds[i]["init_gym_pusht_0.1.8"][rng.random_range(0..5)] = extreme,
+                    2 => seeds[i]["disturbances"][0]["delta"][rng.random_range(0..2)] = extreme,
+                    3 => seeds[i]["seed"] = seeds[rng.random_range(0..n)]["seed"].clone(),
+                    _ => protocol["max_steps"] = extreme,
+                }
+            }
+            let mut text = protocol.to_string();
+            if rng.random_bool(0.05) {
+                text.truncate(rng.random_range(0..text.len()));
+            }
+            std::fs::write(&path, &text).unwrap();
+            match Protocol::read(&path) {
+                Ok(read) => {
+                    accepted += 1;
+                    assert!(read.check().is_ok() && read.max_steps > 0);
+                }
+                Err(e) => {
+                    refused += 1;
+                    assert!(e.to_string().contains("eval_protocol.json"), "{e}");
+                }
+            }
+        }
+        assert!(accepted > 20 && refused > 200, "{accepted} accepted, {refused} refused");
     }
 }

@@ -240,4 +240,62 @@ mod tests {
             assert_eq!((err.status, err.field.as_str()), (status, field), "{body}: {err}");
         }
     }
+
+    /// Seeded mutations of good bodies (huge, tiny and subnormal finite numbers, wrong types,
+    /// missing and extra keys, cut text): every body parses to rows within the declared range
+    /// or is refused with a 4xx; none panics.
+    #[test]
+    fn mutated_bodies_never_panic_and_every_accepted_value_is_in_range() {
+        use rand::{RngExt, SeedableRng};
+        type Rng = rand_chacha::ChaCha8Rng;
+        let mut rng = Rng::seed_from_u64(38);
+        let numbers =
+            ["1e32", "-1e200", "1.7976931348623157e308", "5e-324", "1e-300", "0", "-0.0", "999999", "1000001", "1e999", "\"1\"", "null"];
+        let schemas = [pusht(), square()];
+        let (mut accepted, mut refused) = (0, 0);
+        for _ in 0..3000 {
+            let schema = &schemas[rng.random_range(0..2)];
+            let mut value = |rng: &mut Rng| {
+                if rng.random_bool(0.3) {
+                    numbers[rng.random_range(0..numbers.len())].to_string()
+                } else {
+                    format!("{}", rng.random_range(-600.0..600.0))
+                }
+            };
+            let observation = |rng: &mut Rng, value: &mut dyn FnMut(&mut Rng) -> String| {
+                let mut keys = Vec::new();
+                for k in schema.keys.iter().filter(|_| rng.random_bool(0.95)).collect::<Vec<_>>() {
+                    let width = if rng.random_bool(0.95) { k.width } else { rng.random_range(0..8) };
+                    let values: Vec<String> = (0..width).map(|_| value(rng)).collect();
+                    keys.push(format!("\"{}\": [{}]", k.key, values.join(", ")));
+                }
+                format!("{{{}}}", keys.join(", "))
+            };
+            let mut body = if rng.random_bool(0.5) {
+                format!("{{\"observation\": {}, \"seed\": {}}}", observation(&mut rng, &mut value), rng.random_range(0..5u8))
+            } else {
+                let count = rng.random_range(0..6);
+                let list: Vec<String> = (0..count).map(|_| observation(&mut rng, &mut value)).collect();
+                format!("{{\"observations\": [{}]}}", list.join(", "))
+            };
+            if rng.random_bool(0.05) {
+                body.truncate(rng.random_range(0..body.len()));
+            }
+            match parse(body.as_bytes(), schema) {
+                Ok(request) => {
+                    accepted += 1;
+                    for row in &request.rows {
+                        let width: usize = schema.keys.iter().map(|k| k.width).sum();
+                        assert_eq!(row.current.len(), width, "{body}");
+                        assert!(row.current.iter().all(|v| v.abs() <= OBSERVATION_LIMIT), "{body}");
+                    }
+                }
+                Err(e) => {
+                    refused += 1;
+                    assert!(e.status == 400 || e.status == 413, "{body}: {e}");
+                }
+            }
+        }
+        assert!(accepted > 300 && refused > 300, "{accepted} accepted, {refused} refused");
+    }
 }

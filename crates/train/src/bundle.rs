@@ -19,7 +19,7 @@ use sha2::{Digest, Sha256};
 
 use crate::checkpoint::{TrainerState, Which, existing_dir};
 use crate::config::{ExperimentConfig, GeometrySection};
-use crate::error::TrainError;
+use crate::error::{TrainError, pretty_json};
 use crate::experiment::{Flow, Prior, init_network};
 use crate::metrics::{read_json, write_atomic};
 use crate::network::VelocityNet;
@@ -265,9 +265,9 @@ impl BundleFiles {
         let mut resolved = config.clone();
         resolved.data = task.resolved(&config.data);
         resolved.model = config.model.expanded(config.data.state_dim(), config.data.cond_dim())?;
-        let mut files = vec![(CONFIG_FILE, resolved.to_toml().into_bytes())];
+        let mut files = vec![(CONFIG_FILE, resolved.to_toml()?.into_bytes())];
         if let Some(normalization) = task.normalization() {
-            files.push((NORMALIZATION_FILE, serde_json::to_string_pretty(normalization).unwrap_or_default().into_bytes()));
+            files.push((NORMALIZATION_FILE, pretty_json(&run_dir.join(NORMALIZATION_FILE), normalization)?.into_bytes()));
         }
         if let ExperimentGeometry::Proxies(_) = geometry {
             let path = run_dir.join(ATLAS_CACHE);
@@ -275,7 +275,7 @@ impl BundleFiles {
         }
         let data = data_digests(config)?;
         if !data.is_empty() {
-            files.push((DATA_FILE, serde_json::to_string_pretty(&data).unwrap_or_default().into_bytes()));
+            files.push((DATA_FILE, pretty_json(&run_dir.join(DATA_FILE), &data)?.into_bytes()));
         }
         let digests = files.iter().map(|(name, bytes)| ((*name).to_string(), FileDigest::of(bytes))).collect();
         Ok(Self { files, digests, resolved, data })
@@ -291,7 +291,7 @@ impl BundleFiles {
         let mut names = vec![STATE_FILE, weights];
         names.extend(WEIGHT_FILES.iter().filter(|name| **name != weights && dir.join(name).is_file()));
         let manifest = Manifest::of(dir, weights, step, epoch, self.digests.clone(), &names)?;
-        let text = serde_json::to_string_pretty(&manifest).unwrap_or_default();
+        let text = pretty_json(&dir.join(MANIFEST_FILE), &manifest)?;
         std::fs::write(dir.join(MANIFEST_FILE), text).map_err(|e| TrainError::io(dir.join(MANIFEST_FILE), e))
     }
 
@@ -531,7 +531,7 @@ pub fn export_bundle(checkpoint: &Path, out: &Path) -> Result<ExportedBundle, Tr
     for file in manifest.files.keys() {
         std::fs::copy(checkpoint.join(file), tmp.join(file)).map_err(|e| TrainError::io(checkpoint.join(file), e))?;
     }
-    let text = serde_json::to_string_pretty(&manifest).unwrap_or_default();
+    let text = pretty_json(&tmp.join(MANIFEST_FILE), &manifest)?;
     write_atomic(&tmp.join(MANIFEST_FILE), text.as_bytes())?;
     std::fs::rename(&tmp, out).map_err(|e| TrainError::io(out, e))?;
     Ok(ExportedBundle {

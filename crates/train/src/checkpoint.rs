@@ -13,7 +13,7 @@ use burn::tensor::Bytes;
 use serde::{Deserialize, Serialize};
 
 use crate::bundle::{BundleFiles, STATE_FILE};
-use crate::error::TrainError;
+use crate::error::{TrainError, pretty_json};
 use crate::metrics::LogDigest;
 use crate::network::VelocityNet;
 
@@ -139,7 +139,7 @@ pub(crate) fn save(
         let path = tmp.join("optimizer.bpk");
         optimizer.save(&path).map_err(|e| record_err(&path, &e))?;
     }
-    let state_json = serde_json::to_string_pretty(state).unwrap_or_default();
+    let state_json = pretty_json(&tmp.join(STATE_FILE), state)?;
     std::fs::write(tmp.join(STATE_FILE), state_json).map_err(|e| TrainError::io(tmp.join(STATE_FILE), e))?;
     bundle.write(&tmp, if ema.is_some() { "ema.bpk" } else { "model.bpk" }, state.step, epoch)?;
 

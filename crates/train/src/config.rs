@@ -612,9 +612,13 @@ impl ExperimentConfig {
         Ok(config)
     }
 
-    /// The config as TOML.
-    pub fn to_toml(&self) -> String {
-        toml::to_string_pretty(self).unwrap_or_default()
+    /// The config as TOML; a value TOML cannot hold is an error, never an empty file.
+    pub fn to_toml(&self) -> Result<String, TrainError> {
+        toml::to_string_pretty(self).map_err(|e| TrainError::Config {
+            key: "experiment".into(),
+            value: self.experiment.name.clone(),
+            reason: format!("the config cannot be written as TOML: {e}"),
+        })
     }
 
     /// Checks every value; the error names the key, the value and the rule.
@@ -964,7 +968,7 @@ delta = 1e-6
             assert_eq!(expanded.preset, None);
             let as_table = |u: &UnetSection| toml::Table::try_from(u.unet_config(2, 0).unwrap()).unwrap();
             assert_eq!(as_table(expanded), as_table(&original), "{m}");
-            let (_d2, again) = write(&c.to_toml());
+            let (_d2, again) = write(&c.to_toml().unwrap());
             assert_eq!(ExperimentConfig::load(&again, &[]).unwrap(), c, "{m}");
         }
     }
@@ -973,7 +977,7 @@ delta = 1e-6
     fn resolved_config_round_trips() {
         let (_d, path) = write(MINIMAL);
         let c = ExperimentConfig::load(&path, &[]).unwrap();
-        let (_d2, again) = write(&c.to_toml());
+        let (_d2, again) = write(&c.to_toml().unwrap());
         assert_eq!(ExperimentConfig::load(&again, &[]).unwrap(), c);
     }
 

@@ -1,6 +1,6 @@
 //! Errors of the training crate.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use msfm_data::DataError;
 use msfm_flow::FlowError;
@@ -77,4 +77,11 @@ impl TrainError {
     pub(crate) fn io(path: impl Into<PathBuf>, e: impl std::fmt::Display) -> Self {
         Self::Io { path: path.into(), message: e.to_string() }
     }
+}
+
+/// `value` as pretty JSON for the file `path`: a value serde cannot write is an error naming the
+/// file, never an empty file in its place.
+pub(crate) fn pretty_json<T: serde::Serialize + ?Sized>(path: &Path, value: &T) -> Result<String, TrainError> {
+    serde_json::to_string_pretty(value)
+        .map_err(|e| TrainError::RunFile { path: path.to_path_buf(), message: format!("cannot be written as JSON: {e}") })
 }

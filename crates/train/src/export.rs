@@ -121,7 +121,7 @@ pub fn export_run(run_dir: &Path, which: Which, out_dir: &Path, device: &Device)
     let template = init_network(&config, device, config.experiment.seed)?;
     let loaded = checkpoint::load(run_dir, which, template, None)?;
     std::fs::create_dir_all(out_dir).map_err(|e| TrainError::io(out_dir, e))?;
-    let toml = config.to_toml();
+    let toml = config.to_toml()?;
     let model = out_dir.join("model.safetensors");
     let tensors = save_safetensors(&loaded.model, &model, &toml)?;
     let ema = match &loaded.ema {

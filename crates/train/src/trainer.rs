@@ -20,7 +20,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::bundle::{BundleFiles, MANIFEST_FILE, Manifest};
 use crate::checkpoint::{self, TrainerState, Which, WindowSums};
 use crate::config::{BatchOrder, ExperimentConfig, Method, Selection};
-use crate::error::TrainError;
+use crate::error::{TrainError, pretty_json};
 use crate::experiment::Experiment;
 use crate::memory;
 use crate::metrics::{MetricsLog, MetricsRecord, RecordSplit, write_atomic};
@@ -448,11 +448,11 @@ impl Trainer {
                 std::fs::remove_dir_all(&partial).map_err(|e| TrainError::io(&partial, e))?;
             }
         }
-        write_atomic(&run_dir.join("config.toml"), config.to_toml().as_bytes())?;
+        write_atomic(&run_dir.join("config.toml"), config.to_toml()?.as_bytes())?;
         let exp = Experiment::build(config, Some(run_dir))?;
         if let Some(normalization) = exp.task.normalization() {
-            let json = serde_json::to_string_pretty(normalization).unwrap_or_default();
-            write_atomic(&run_dir.join(NORMALIZATION_FILE), json.as_bytes())?;
+            let path = run_dir.join(NORMALIZATION_FILE);
+            write_atomic(&path, pretty_json(&path, normalization)?.as_bytes())?;
         }
         let bundle = BundleFiles::of(config, exp.task.as_ref(), &exp.geometry, run_dir)?;
 

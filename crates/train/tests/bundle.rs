@@ -4,7 +4,7 @@
 //! manifest is never read, a bundle reads nothing outside itself, and a resume neither takes a
 //! cut log nor deletes an intact version.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use burn::tensor::Device;
 use msfm_train::{Deployed, ExperimentConfig, MANIFEST_FILE, Manifest, Policy, Quiet, Which, checkpoint_dir, export_bundle, train};
@@ -91,7 +91,7 @@ fn short_run(run: &Path) -> ExperimentConfig {
 }
 
 fn resume_error(config: &ExperimentConfig, run: &Path) -> String {
-    train(config, run, &device(), true, None, &mut Quiet).err().expect("the resume is refused").to_string()
+    train(config, run, &device(), true, None, &mut Quiet).map(|_| ()).expect_err("the resume is refused").to_string()
 }
 
 fn flip_last_byte(path: &Path) {
@@ -162,7 +162,7 @@ fn a_resume_refuses_a_cut_log_and_never_deletes_an_intact_version() {
     assert_eq!(versions(), ["last.00000020", "last.00000030"]);
     std::fs::remove_file(checkpoint_dir(&run, Which::Last).join("state.json")).unwrap();
     for resume in [true, false] {
-        let err = train(&config, &run, &device, resume, None, &mut Quiet).err().expect("refused").to_string();
+        let err = train(&config, &run, &device, resume, None, &mut Quiet).map(|_| ()).expect_err("refused").to_string();
         assert!(err.contains("intact: last.00000020") && err.contains("nothing was deleted"), "{err}");
         assert_eq!(versions(), ["last.00000020", "last.00000030"]);
     }
@@ -175,14 +175,20 @@ fn a_resume_refuses_a_cut_log_and_never_deletes_an_intact_version() {
     assert_eq!(outcome.steps, 40);
 }
 
+/// A short run's `best` checkpoint exported as `dir/bundle`.
+fn short_run_bundle(dir: &Path) -> PathBuf {
+    let run = dir.join("run");
+    short_run(&run);
+    let exported = dir.join("bundle");
+    export_bundle(&checkpoint_dir(&run, Which::Best), &exported).unwrap();
+    exported
+}
+
 #[test]
 fn a_bundle_is_a_closed_box() {
     let dir = tempfile::tempdir().unwrap();
-    let run = dir.path().join("run");
-    short_run(&run);
+    let exported = short_run_bundle(dir.path());
     let device = device();
-    let exported = dir.path().join("bundle");
-    export_bundle(&checkpoint_dir(&run, Which::Best), &exported).unwrap();
     let outside = dir.path().join("outside");
     std::fs::create_dir_all(&outside).unwrap();
     std::fs::copy(exported.join("model.bpk"), outside.join("model.bpk")).unwrap();
@@ -240,5 +246,63 @@ fn neither_a_resume_nor_a_sample_reads_data_that_changed_since_training() {
     let resumed = resume_error(&config, &run);
     for err in [sampled, resumed] {
         assert!(err.contains("square.hdf5") && err.contains("changed since the run trained on it"), "{err}");
+    }
+}
+
+/// Seeded damage to an exported bundle's manifest and files (names with paths, links and odd
+/// characters, false steps and epochs, lost entries, flipped and cut bytes, extra files): every
+/// damaged copy is refused with an error, none panics, and the untouched one opens.
+#[test]
+fn damaged_bundles_are_refused_without_a_panic() {
+    use rand::{RngExt, SeedableRng};
+    let dir = tempfile::tempdir().unwrap();
+    let exported = short_run_bundle(dir.path());
+    let device = device();
+    assert!(Deployed::open(&exported, &device).is_ok());
+    let mut rng = ChaCha8Rng::seed_from_u64(38);
+    let names = ["../model.bpk", "/dev/zero", "a/b", "..", ".", "", "model.bpk\0", "x".repeat(300).leak(), "ünïcode.bpk", "manifest.json"];
+    for case in 0..120 {
+        let copy = dir.path().join(format!("case{case}"));
+        export_bundle(&exported, &copy).unwrap();
+        let path = copy.join(MANIFEST_FILE);
+        let mut manifest: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        let files: Vec<String> = manifest["files"].as_object().unwrap().keys().cloned().collect();
+        let file = files[rng.random_range(0..files.len())].clone();
+        match rng.random_range(0..8) {
+            0 => {
+                let digest = manifest["files"].as_object_mut().unwrap().remove(&file).unwrap();
+                manifest["files"][names[rng.random_range(0..names.len())]] = digest;
+            }
+            1 => manifest["step"] = serde_json::json!(rng.random_range(0..u32::MAX) as u64 * 4_000_000_001),
+            2 => {
+                manifest["epoch"] =
+                    serde_json::json!([serde_json::json!(-1), serde_json::json!(1e300), serde_json::json!("x")][rng.random_range(0..3)])
+            }
+            3 => {
+                manifest["files"].as_object_mut().unwrap().remove(&file);
+            }
+            4 => manifest["files"][&file]["bytes"] = serde_json::json!(rng.random_range(0..1u64 << 40)),
+            5 => {
+                let target = copy.join(&file);
+                let mut bytes = std::fs::read(&target).unwrap();
+                let at = rng.random_range(0..bytes.len());
+                if rng.random_bool(0.5) {
+                    bytes[at] ^= 1 << rng.random_range(0..8)
+                } else {
+                    bytes.truncate(at)
+                }
+                std::fs::write(&target, bytes).unwrap();
+            }
+            6 => {
+                std::fs::remove_file(copy.join(&file)).unwrap();
+                std::os::unix::fs::symlink(exported.join(&file), copy.join(&file)).unwrap();
+            }
+            _ => std::fs::write(copy.join(format!("extra{case}")), b"?").unwrap(),
+        }
+        let text = serde_json::to_string(&manifest).unwrap();
+        let text = if rng.random_bool(0.1) { &text[..rng.random_range(0..text.len())] } else { &text[..] };
+        std::fs::write(&path, text).unwrap();
+        let result = std::panic::catch_unwind(|| Deployed::open(&copy, &device).map(|_| ()));
+        assert!(matches!(result, Ok(Err(_))), "case {case}: {file} was damaged and the bundle opened (or panicked)");
     }
 }

@@ -5,6 +5,7 @@
 
 use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
+use std::ops::{Deref, DerefMut};
 use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStderr, Command, Output, Stdio};
 
@@ -57,7 +58,7 @@ pub fn train(run: &Path, name: &str, overrides: &[&str]) -> Value {
 }
 
 /// `msfm serve` in `cwd`, and the address it printed.
-pub fn serve(cwd: &Path, args: &[&str]) -> (Child, SocketAddr, BufReader<ChildStderr>) {
+pub fn serve(cwd: &Path, args: &[&str]) -> (Server, SocketAddr, BufReader<ChildStderr>) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_msfm"))
         .arg("serve")
         .args(args)
@@ -70,13 +71,39 @@ pub fn serve(cwd: &Path, args: &[&str]) -> (Child, SocketAddr, BufReader<ChildSt
     while lines.read_line(&mut line).unwrap() > 0 {
         if let Some(addr) = line.split("http://").nth(1) {
             let addr = addr.split_whitespace().next().unwrap().parse().unwrap();
-            return (child, addr, lines);
+            return (Server(child), addr, lines);
         }
         line.clear();
     }
     let _ = child.kill();
     let status = child.wait();
     panic!("msfm serve printed no address ({status:?})");
+}
+
+/// A running `msfm serve` that is killed when dropped, so a test that fails while the server
+/// runs leaves no server behind holding the test harness's pipes.
+pub struct Server(Child);
+
+impl Deref for Server {
+    type Target = Child;
+    fn deref(&self) -> &Child {
+        &self.0
+    }
+}
+
+impl DerefMut for Server {
+    fn deref_mut(&mut self) -> &mut Child {
+        &mut self.0
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        if matches!(self.0.try_wait(), Ok(None)) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
 }
 
 /// The interpreter of client venv `name`, made by `clients/setup.sh` (under
