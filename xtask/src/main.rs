@@ -1,4 +1,6 @@
-//! Repository automation: `cargo xtask ci` (exactly what CI runs), `cargo xtask ellipse` and
+//! Repository automation: `cargo xtask test` (the test command: the pinned client venvs, then
+//! the workspace tests on flex and on ndarray), `cargo xtask ci` (exactly what CI runs: the
+//! lint gates, then `cargo xtask test`), `cargo xtask ellipse` and
 //! `cargo xtask pusht` (an experiment end to end: MSFM, the FM baseline, and their figures;
 //! for Push-T also the disturbed closed-loop evaluation of both in the native simulator), and
 //! `cargo xtask square` (the paper's protocol of both methods on the scripted set, a study each,
@@ -90,12 +92,41 @@ fn experiment(name: &str) -> Result<(), String> {
     }
 }
 
+/// Crates that never meet a burn backend: the ndarray pass leaves them out, since running them
+/// again would repeat the flex pass exactly.
+const BACKEND_FREE: [&str; 6] = ["msfm-data", "msfm-eval", "msfm-geometry", "msfm-plot", "msfm-sim", "xtask"];
+
+/// The test command: the serve and Square tests drive the Python clients, so their pinned venvs
+/// are made first (kept when up to date); then the workspace tests on each backend asked for
+/// (`flex`, `ndarray`; both when none is named).
+fn test(backends: &[String]) -> Result<(), String> {
+    let backends: Vec<&str> = if backends.is_empty() { vec!["flex", "ndarray"] } else { backends.iter().map(String::as_str).collect() };
+    if let Some(unknown) = backends.iter().find(|b| !matches!(**b, "flex" | "ndarray")) {
+        return Err(format!("unknown backend {unknown:?} for `cargo xtask test`; backends: flex, ndarray"));
+    }
+    run("bash", &["clients/setup.sh"])?;
+    for backend in backends {
+        let mut args = vec!["test", "--release", "--workspace"];
+        if backend == "ndarray" {
+            args.extend(BACKEND_FREE.iter().flat_map(|name| ["--exclude", name]));
+        }
+        eprintln!("+ MSFM_DEVICE={backend}");
+        let status = Command::new("cargo").args(&args).env("MSFM_DEVICE", backend).status().map_err(|e| format!("cargo: {e}"))?;
+        if !status.success() {
+            return Err(format!("MSFM_DEVICE={backend} cargo {} failed with {status}", args.join(" ")));
+        }
+    }
+    Ok(())
+}
+
 fn main() -> ExitCode {
-    let task = std::env::args().nth(1).unwrap_or_default();
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let task = args.first().cloned().unwrap_or_default();
     let result = match task.as_str() {
+        "test" => test(&args[1..]),
         "ci" => run("bash", &[".ci/run"]),
         "ellipse" | "pusht" | "square" => experiment(&task),
-        _ => Err(format!("unknown task {task:?}; tasks: ci, ellipse, pusht, square")),
+        _ => Err(format!("unknown task {task:?}; tasks: test, ci, ellipse, pusht, square")),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
