@@ -117,6 +117,19 @@ class TemporalUnet(nn.Module):
         return self.head(x)
 
 
+def integrate_rk4(field, x0, steps):
+    """Classic RK4 of dx/ds = field(s, x) from s = 0 to 1 in `steps` uniform steps."""
+    x, h = x0.clone(), 1.0 / steps
+    for k in range(steps):
+        s = k * h
+        k1 = field(s, x)
+        k2 = field(s + h / 2, x + h / 2 * k1)
+        k3 = field(s + h / 2, x + h / 2 * k2)
+        k4 = field(s + h, x + h * k3)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
 def median_ms(reps, run):
     run()
     times = []
@@ -155,15 +168,7 @@ def measure(p, reps, generator):
         def plan():
             encoded = net.encode(cond)
             field = lambda s, x: net(x.float(), torch.full((batch, 1), s), encoded).double()
-            x, h = x0.clone(), 1.0 / PLAN_STEPS
-            for k in range(PLAN_STEPS):
-                s = k * h
-                k1 = field(s, x)
-                k2 = field(s + h / 2, x + h / 2 * k1)
-                k3 = field(s + h / 2, x + h / 2 * k2)
-                k4 = field(s + h, x + h * k3)
-                x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-            return x
+            return integrate_rk4(field, x0, PLAN_STEPS)
 
         figures["plan_ms"][f"batch_{batch}"] = median_ms(reps, plan)
     return figures

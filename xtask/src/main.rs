@@ -6,8 +6,9 @@
 //! `cargo xtask square` (the paper's protocol of both methods on the scripted set, a study each,
 //! evaluated in robosuite along training). Training steps resume a run that is already there.
 
-use std::path::Path;
 use std::process::{Command, ExitCode};
+
+use msfm_run::RunDir;
 
 const MSFM: &str = "target/release/msfm";
 
@@ -29,7 +30,7 @@ fn msfm(args: &[&str]) -> Result<(), String> {
 
 /// Trains `config` into `run_dir`, or resumes the run already there.
 fn train(config: &str, run_dir: &str) -> Result<(), String> {
-    if Path::new(run_dir).join("config.toml").exists() {
+    if RunDir::new(run_dir).is_started() {
         msfm(&["train", "--resume", run_dir])
     } else {
         msfm(&["train", "--config", config, "--run-dir", run_dir])

@@ -3,6 +3,7 @@
 mod ellipse;
 mod error;
 mod normalize;
+pub mod npy;
 pub mod pusht;
 pub mod robomimic;
 mod targets;

@@ -4,6 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
+use msfm_run::RunDir;
 use msfm_train::{Deployed, Method, Summary, Which, read_json, read_jsonl, write_atomic};
 use serde::{Deserialize, Serialize};
 
@@ -241,7 +242,7 @@ pub fn evaluate(policy: &Deployed, request: &EvalRequest) -> Result<EvalTotals, 
     }
     let max_steps = request.max_steps.unwrap_or(protocol.max_steps);
     let name = protocol_name(request.init, request.disturb, request.which, &request.seeds, max_steps, &protocol);
-    let dir = request.run.join("eval");
+    let dir = RunDir::new(&request.run).eval_dir();
     let totals_file = dir.join(format!("{name}.json"));
     if totals_file.exists() && !request.force {
         return Err(EvalError::invalid(

@@ -6,11 +6,7 @@ use msfm_flow::tensor::{matrix, projectors, to_host};
 use msfm_flow::*;
 use msfm_geometry::{AffineProxyAtlas, AtlasConfig, Geometry, ProxyGeometry, RankRule, RotationBlocks, Selector};
 
-/// The device under test: `MSFM_DEVICE=ndarray` selects ndarray, anything else flex.
-#[allow(deprecated)]
-fn device() -> Device {
-    if std::env::var("MSFM_DEVICE").as_deref() == Ok("ndarray") { Device::ndarray() } else { Device::flex() }
-}
+use msfm_nn::cpu_device_from_env as device;
 
 /// Deterministic pseudo-random values in [-1, 1).
 fn values(count: usize, seed: u64) -> Vec<f64> {

@@ -8,6 +8,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use burn::tensor::Device;
 use msfm_geometry::{AffineProxyAtlas, AtlasConfig, Geometry, ProxyGeometry, RankRule, Selector};
+use msfm_run::RunDir;
 use msfm_train::{ExperimentConfig, Policy, Quiet, Which, read_json, train, write_atomic};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -24,7 +25,7 @@ fn measure(config: &ExperimentConfig, device: &Device, name: &str) -> Result<Fig
     let _ = std::fs::remove_dir_all(&dir);
     train(config, &dir, device, false, None, &mut Quiet)?;
     // The trainer's own clock covers the update loop only, not data loading or the atlas build.
-    let timing: serde_json::Value = read_json(&dir.join("timing.json"))?;
+    let timing: serde_json::Value = read_json(&RunDir::new(&dir).timing())?;
     let steps_per_second = timing["steps_per_second"].as_f64().context("timing.json: steps_per_second")?;
     let policy = Policy::load(&dir, Which::Best, device)?;
     let s = &config.sample;

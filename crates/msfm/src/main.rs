@@ -12,6 +12,7 @@ use burn::tensor::Device;
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use msfm_eval::pusht::EvalRequest;
+use msfm_run::{RunDir, SampleName};
 use msfm_train::{
     DataSection, Experiment, ExperimentConfig, Policy, Split, TrainObserver, Which, existing_dir, export_bundle, export_run, memory,
     read_json, train, write_atomic,
@@ -246,6 +247,11 @@ enum Command {
         /// `clients/robosuite_square.py --replay` executes).
         #[arg(long)]
         demo: Option<String>,
+        /// Also write the rows training sees, normalised, as NumPy arrays in this directory:
+        /// `<split>_targets.npy` (`[rows, state_dim]`, f32), `<split>_conditions.npy` and, for
+        /// token sequences, `<split>_mask.npy` (`[rows, tokens]`, 1 where a token is valid).
+        #[arg(long, conflicts_with = "demo")]
+        rows: Option<PathBuf>,
     },
     /// Draw the run's figures as PNG: losses, trajectories or plans, terminal errors, and the
     /// closed-loop results beside a baseline run.
@@ -545,7 +551,7 @@ fn run(cli: Cli) -> Result<()> {
             let device = device(kind)?;
             let (config, run_dir, resuming) = match resume {
                 Some(dir) => {
-                    let path = dir.join("config.toml");
+                    let path = RunDir::new(&dir).config();
                     if !path.exists() {
                         bail!("--resume {}: no config.toml there, so it is not a run directory", dir.display());
                     }
@@ -645,7 +651,7 @@ fn run(cli: Cli) -> Result<()> {
             };
             eval::run(request, &device(kind)?)
         }
-        Command::Inspect { config: path, overrides, demo: Some(demo) } => {
+        Command::Inspect { config: path, overrides, demo: Some(demo), .. } => {
             let config = ExperimentConfig::load(&path, &overrides)?;
             let DataSection::Square(square) = &config.data else {
                 bail!(
@@ -657,11 +663,14 @@ fn run(cli: Cli) -> Result<()> {
             emit(serde_json::to_string(&square.demo_goals(&demo)?)?)?;
             Ok(())
         }
-        Command::Inspect { config, overrides, demo: None } => {
+        Command::Inspect { config, overrides, demo: None, rows } => {
             let config = ExperimentConfig::load(&config, &overrides)?;
             memory::check(&config, None)?;
             let experiment = Experiment::build(&config, None)?;
             let mut summary = experiment.summary();
+            if let Some(dir) = rows {
+                summary["rows"] = write_rows(&experiment, &dir)?;
+            }
             let needs = memory::estimate(&config)?;
             summary["memory_estimate_bytes"] = needs.iter().map(|n| (n.key.to_string(), serde_json::json!(n.bytes))).collect();
             emit(serde_json::to_string_pretty(&summary)?)?;
@@ -740,6 +749,43 @@ pub(crate) struct SampleRequest {
     max_memory: Option<u64>,
 }
 
+/// Writes each split's normalised rows as `.npy` arrays into `dir` (`msfm inspect --rows`) and
+/// returns what it wrote, split by split: file name and shape.
+fn write_rows(experiment: &Experiment, dir: &Path) -> Result<serde_json::Value> {
+    fn save<T: msfm_data::npy::NpyElement>(
+        dir: &Path,
+        file: String,
+        shape: [usize; 2],
+        values: &[T],
+        files: &mut serde_json::Map<String, serde_json::Value>,
+    ) -> Result<()> {
+        msfm_data::npy::write_npy(&dir.join(&file), &shape, values)?;
+        files.insert(file, serde_json::json!(shape));
+        Ok(())
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    let mut written = serde_json::Map::new();
+    // The rows the flow trains and validates on; a test split where the data has one (Square
+    // has none and says so, which here only means there is nothing more to write).
+    let test = experiment.task.split(Split::Test).ok().flatten().map(|rows| &rows.normalized);
+    let splits = [("train", Some(experiment.task.training())), ("val", Some(experiment.task.validation())), ("test", test)];
+    for (name, set) in splits {
+        let Some(set) = set else { continue };
+        let mut files = serde_json::Map::new();
+        let f32s = |values: &[f64]| values.iter().map(|&v| v as f32).collect::<Vec<_>>();
+        save(dir, format!("{name}_targets.npy"), [set.len(), set.dim], &f32s(&set.targets), &mut files)?;
+        if set.cond_dim > 0 {
+            save(dir, format!("{name}_conditions.npy"), [set.len(), set.cond_dim], &f32s(&set.conditions), &mut files)?;
+        }
+        if !set.mask.is_empty() {
+            let mask: Vec<u8> = set.mask.iter().map(|&m| u8::from(m)).collect();
+            save(dir, format!("{name}_mask.npy"), [set.len(), mask.len() / set.len().max(1)], &mask, &mut files)?;
+        }
+        written.insert(name.to_string(), files.into());
+    }
+    Ok(written.into())
+}
+
 /// Samples a checkpoint, writes `samples-<which>.json` (and `metrics.json` for the final
 /// evaluation) atomically, and returns the evaluation as pretty JSON.
 pub(crate) fn sample_and_write(
@@ -765,20 +811,25 @@ pub(crate) fn sample_and_write(
     let mut evaluation = policy.evaluate(&samples, &solver)?;
     evaluation.sampling_seconds = Some(seconds);
     let text = serde_json::to_string_pretty(&evaluation)?;
-    // Training's own evaluation is `samples-<which>.json`; any other is named by everything
-    // that determines it, so it never replaces a different one.
-    let name = if final_evaluation {
-        format!("samples-{}.json", which.name())
+    let files = RunDir::new(run_dir);
+    let path = if final_evaluation {
+        files.samples(which.name())
     } else {
         let split = format!("{:?}", split.unwrap_or(s.split)).to_lowercase();
-        let (n, steps, seed) = (n.unwrap_or(s.count), steps.unwrap_or(s.steps), seed.unwrap_or(s.seed));
-        format!("samples-{}-step{}-{split}-n{n}-steps{steps}-seed{seed}.json", which.name(), policy.deployed.state.step)
+        let name = SampleName {
+            step: policy.deployed.state.step,
+            split: &split,
+            count: n.unwrap_or(s.count),
+            steps: steps.unwrap_or(s.steps),
+            seed: seed.unwrap_or(s.seed),
+        };
+        files.samples_of(which.name(), &name)
     };
-    write_atomic(&run_dir.join(&name), serde_json::to_string(&samples)?.as_bytes())?;
+    write_atomic(&path, serde_json::to_string(&samples)?.as_bytes())?;
     if final_evaluation {
-        write_atomic(&run_dir.join("metrics.json"), text.as_bytes())?;
+        write_atomic(&files.metrics(), text.as_bytes())?;
     } else {
-        say!("samples written to {}", run_dir.join(&name).display());
+        say!("samples written to {}", path.display());
     }
     Ok(text)
 }

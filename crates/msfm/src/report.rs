@@ -4,7 +4,8 @@ use std::path::Path;
 
 use anyhow::{Result, bail};
 use msfm_plot::{log_lines, log10_histogram, trajectories_2d};
-use msfm_train::{Experiment, ExperimentConfig, MetricsLog, MetricsRecord, PlanView, RecordSplit, Samples};
+use msfm_run::RunDir;
+use msfm_train::{Experiment, ExperimentConfig, MetricsLog, MetricsRecord, PlanView, RecordSplit, Samples, Which};
 
 /// Plans drawn in `plans.png`.
 const PLANS_SHOWN: usize = 48;
@@ -23,12 +24,12 @@ fn points(states: &[Vec<f64>]) -> Vec<(f64, f64)> {
 /// (2-D states) or `figures/plans.png` (decoded 2-D waypoints) or
 /// `figures/rotation_deviation.png` (SO(3) blocks).
 pub fn write(run: &Path, baseline: Option<&Path>) -> Result<()> {
-    let metrics_path = run.join("metrics.jsonl");
+    let metrics_path = RunDir::new(run).metrics_log();
     if !metrics_path.exists() {
         bail!("{}: cannot read (is this a run directory?)", metrics_path.display());
     }
     let records = MetricsLog::read(&metrics_path)?;
-    let figures = run.join("figures");
+    let figures = RunDir::new(run).figures();
     std::fs::create_dir_all(&figures).map_err(|e| anyhow::anyhow!("{}: cannot create: {e}", figures.display()))?;
     type Field = fn(&MetricsRecord) -> Option<f64>;
     let curves: [(RecordSplit, Field, &str); 7] = [
@@ -53,8 +54,8 @@ pub fn write(run: &Path, baseline: Option<&Path>) -> Result<()> {
     }
     log_lines(&figures.join("losses.png"), "Losses", "step", &series)?;
 
-    let samples = Samples::read(&run.join("samples-best.json"))?;
-    let config = ExperimentConfig::load_resolved(&run.join("config.toml"))?;
+    let samples = Samples::read(&RunDir::new(run).samples(Which::Best.name()))?;
+    let config = ExperimentConfig::load_resolved(&RunDir::new(run).config())?;
     let experiment = Experiment::build(&config, Some(run))?;
     match experiment.task.plan_view() {
         PlanView::Points => {

@@ -8,6 +8,7 @@ use anyhow::Result;
 use msfm_eval::pusht::read_episodes;
 use msfm_eval::{EpisodeRecord, mean_interval, wilson};
 use msfm_plot::{Bar, bars};
+use msfm_run::RunDir;
 use msfm_sim::{Frame, PushT, write_gif};
 use msfm_train::ExperimentConfig;
 
@@ -36,7 +37,7 @@ fn frames(episode: &EpisodeRecord, every: usize, size: usize) -> Vec<Frame> {
 /// Draws `eval_<protocol>_success.png`, `_reward.png`, `_episode.png` and one GIF per run for
 /// every protocol file the run has (with the baseline's, when it has the same file).
 pub fn write(run: &Path, baseline: Option<&Path>, figures: &Path) -> Result<()> {
-    let dir = run.join("eval");
+    let dir = RunDir::new(run).eval_dir();
     let Ok(entries) = std::fs::read_dir(&dir) else { return Ok(()) };
     let mut names: Vec<String> = entries
         .filter_map(|e| e.ok()?.file_name().into_string().ok())
@@ -45,12 +46,12 @@ pub fn write(run: &Path, baseline: Option<&Path>, figures: &Path) -> Result<()> 
     names.sort();
     for name in names {
         let mut runs: Vec<(String, PathBuf)> = Vec::new();
-        if let Some(b) = baseline.filter(|b| b.join("eval").join(format!("{name}.jsonl")).exists()) {
+        if let Some(b) = baseline.filter(|b| RunDir::new(b).eval_file(&format!("{name}.jsonl")).exists()) {
             runs.push((label(b)?, b.to_path_buf()));
         }
         runs.push((label(run)?, run.to_path_buf()));
         let episodes: Vec<Vec<EpisodeRecord>> =
-            runs.iter().map(|(_, r)| read_episodes(&r.join("eval").join(format!("{name}.jsonl")))).collect::<Result<_, _>>()?;
+            runs.iter().map(|(_, r)| read_episodes(&RunDir::new(r).eval_file(&format!("{name}.jsonl")))).collect::<Result<_, _>>()?;
         let (mut success, mut reward) = (Vec::new(), Vec::new());
         for ((method, _), rows) in runs.iter().zip(&episodes) {
             let n = rows.len();
@@ -111,6 +112,6 @@ pub fn write(run: &Path, baseline: Option<&Path>, figures: &Path) -> Result<()> 
 
 /// FM or MSFM, from the run's resolved config.
 fn label(run: &Path) -> Result<String> {
-    let config = ExperimentConfig::load_resolved(&run.join("config.toml"))?;
+    let config = ExperimentConfig::load_resolved(&RunDir::new(run).config())?;
     Ok(format!("{:?}", config.experiment.method).to_uppercase())
 }

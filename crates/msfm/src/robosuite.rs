@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
 use anyhow::{Context, Result, bail};
+use msfm_run::RunDir;
 use msfm_serve::{ServeOptions, Server};
 use msfm_train::Deployed;
 
@@ -101,10 +102,8 @@ pub fn evaluate(policy: Deployed, evaluation: &Evaluation, client: &Client) -> R
     if !status.success() {
         bail!("{}: the robosuite client failed ({status}) for {}", client.script.display(), evaluation.output.display());
     }
-    let file = evaluation
-        .output
-        .join("eval")
-        .join(format!("{}.json", result_name(evaluation.checkpoint, &evaluation.seeds, evaluation.max_steps)));
+    let file = RunDir::new(evaluation.output)
+        .eval_file(&format!("{}.json", result_name(evaluation.checkpoint, &evaluation.seeds, evaluation.max_steps)));
     if !file.is_file() {
         bail!("{}: the robosuite client exited without writing it", file.display());
     }

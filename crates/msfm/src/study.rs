@@ -14,6 +14,7 @@ use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 use msfm_eval::pusht::{EvalRequest, InitMapping, Protocol, SuccessTotals, evaluate, protocol_name};
 use msfm_eval::{mean_interval, wilson};
+use msfm_run::RunDir;
 use msfm_train::{
     DataSection, Deployed, ExperimentConfig, MANIFEST_FILE, Manifest, MetricsLog, STATE_FILE, Summary, TrainObserver, TrainerState, Which,
     existing_dir, export_bundle, memory, read_json, train, write_atomic,
@@ -211,7 +212,7 @@ pub fn run(request: &StudyRequest, device: &Device, observer: &mut dyn TrainObse
         .iter()
         .filter_map(|&(name, pointer)| {
             let values: Vec<f64> =
-                runs.iter().filter_map(|run| read_json::<Value>(&run.join("metrics.json")).ok()?.pointer(pointer)?.as_f64()).collect();
+                runs.iter().filter_map(|run| read_json::<Value>(&RunDir::new(run).metrics()).ok()?.pointer(pointer)?.as_f64()).collect();
             (values.len() == runs.len()).then(|| SampleFigure { figure: name, across: AcrossSeeds::of(values) })
         })
         .collect();
@@ -252,7 +253,8 @@ fn train_seed(
     max_memory: Option<u64>,
     observer: &mut dyn TrainObserver,
 ) -> Result<()> {
-    let saved = run_dir.join("config.toml");
+    let files = RunDir::new(run_dir);
+    let saved = files.config();
     if saved.exists() {
         let recorded = ExperimentConfig { data: config.data.with_recorded_root(), ..config.clone() };
         if ExperimentConfig::load_resolved(&saved)? != recorded {
@@ -263,15 +265,15 @@ fn train_seed(
             );
         }
     }
-    let finished_before = run_dir.join("metrics.json").exists();
+    let finished_before = files.metrics().exists();
     if !finished_before {
         memory::check(config, max_memory)?;
-        if let Some(first) = first_run
-            && !run_dir.join("atlas.bin").exists()
-            && first.join("atlas.bin").exists()
+        if let Some(first) = first_run.map(RunDir::new)
+            && !files.atlas_cache().exists()
+            && first.atlas_cache().exists()
         {
             std::fs::create_dir_all(run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
-            std::fs::copy(first.join("atlas.bin"), run_dir.join("atlas.bin"))
+            std::fs::copy(first.atlas_cache(), files.atlas_cache())
                 .with_context(|| format!("copying the atlas into {}", run_dir.display()))?;
         }
     }
@@ -387,7 +389,7 @@ fn evaluated(
     bundle: Option<&Path>,
     device: &Device,
 ) -> Result<(PathBuf, Outcome)> {
-    let config = ExperimentConfig::load_resolved(&run.join("config.toml"))?;
+    let config = ExperimentConfig::load_resolved(&RunDir::new(run).config())?;
     let file = evaluation_file(&config, output, which, spec)?;
     if !file.exists() {
         say!("{}: closed loop, {} checkpoint", output.display(), which.name());
@@ -441,7 +443,7 @@ fn evaluation_file(config: &ExperimentConfig, output: &Path, which: Which, spec:
             robosuite::result_name(which.name(), &spec.episodes, spec.max_steps.unwrap_or(robosuite::PROTOCOL_STEPS))
         }
     };
-    Ok(output.join("eval").join(format!("{name}.json")))
+    Ok(RunDir::new(output).eval_file(&format!("{name}.json")))
 }
 
 /// The curve's stages: every `every` updates, and the last step.
@@ -480,7 +482,7 @@ fn read_curve(run: &Path, seed: u64, every: usize, config: &ExperimentConfig, sp
             file: file.display().to_string(),
         });
     }
-    let selected_step = read_json::<Value>(&run.join("metrics.json")).ok().and_then(|m| m["checkpoint_step"].as_u64());
+    let selected_step = read_json::<Value>(&RunDir::new(run).metrics()).ok().and_then(|m| m["checkpoint_step"].as_u64());
     let score_manifest = existing_dir(run, Which::BestScore).join(MANIFEST_FILE);
     let score_selected_step = read_json::<Manifest>(&score_manifest).ok().map(|m| m.step as u64);
     Ok(Curve { seed, every, selected_step, score_selected_step, points })
@@ -578,7 +580,7 @@ pub fn curve_figure(dir: &Path, baseline: Option<&Path>) -> Result<PathBuf> {
             bail!("{}: this study has no curve (run it with --curve-every)", file.display());
         };
         // The run's validation records give the epoch a step completes.
-        let records = MetricsLog::read(&run.join("metrics.jsonl"))?;
+        let records = MetricsLog::read(&RunDir::new(run).metrics_log())?;
         let epochs: HashMap<u64, u64> = records.iter().filter_map(|r| Some((r.step as u64, r.epoch? as u64))).collect();
         series.push((report.method.to_uppercase(), curve, epochs));
     }
@@ -614,7 +616,7 @@ pub fn curve_figure(dir: &Path, baseline: Option<&Path>) -> Result<PathBuf> {
             curves: reward,
         },
     ];
-    let figures = dir.join("figures");
+    let figures = RunDir::new(dir).figures();
     std::fs::create_dir_all(&figures).with_context(|| format!("creating {}", figures.display()))?;
     let path = figures.join("curve.png");
     let x_label = if by_epoch { "training epoch (last checkpoint)" } else { "training update (last checkpoint)" };

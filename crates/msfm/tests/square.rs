@@ -180,6 +180,42 @@ fn inspect_reports_demos_horizons_sigma_and_the_observation_layout() {
     assert!(stderr(&out).contains("90_percent"), "{}", stderr(&out));
 }
 
+/// `inspect --rows` writes what training sees as NumPy arrays: the shapes of the splits, the
+/// mask's valid tokens as `inspect` counts them, and tokens laid out `[row, token, 13]` (every
+/// valid token's nine rotation entries form a rotation).
+#[test]
+fn inspect_writes_the_rows_training_sees_as_numpy_arrays() {
+    let dir = tempfile::tempdir().unwrap();
+    let rows = dir.path().join("rows");
+    let out = msfm(&["inspect", "--config", &config("msfm"), "--set", SIM_FIXTURE, "--rows", &rows.display().to_string()]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let summary: Value = serde_json::from_slice(&out.stdout).unwrap();
+    // The header's shape and the data after it.
+    let read = |name: &str| {
+        let bytes = std::fs::read(rows.join(name)).unwrap();
+        let length = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+        let header = String::from_utf8(bytes[10..10 + length].to_vec()).unwrap();
+        let shape = header.split("'shape': (").nth(1).unwrap().split(')').next().unwrap().to_string();
+        (shape, bytes[10 + length..].to_vec())
+    };
+    for split in ["train", "val"] {
+        let samples = summary["splits"][split]["samples"].as_u64().unwrap() as usize;
+        let (shape, targets) = read(&format!("{split}_targets.npy"));
+        assert_eq!((shape.as_str(), targets.len()), (format!("{samples}, 832").as_str(), samples * 832 * 4));
+        assert_eq!(read(&format!("{split}_conditions.npy")).0, format!("{samples}, 118"));
+        let (shape, mask) = read(&format!("{split}_mask.npy"));
+        assert_eq!(shape, format!("{samples}, 64"));
+        assert_eq!(mask.iter().filter(|&&m| m == 1).count() as u64, summary["splits"][split]["valid_tokens"].as_u64().unwrap());
+        let values: Vec<f64> = targets.chunks(4).map(|b| f32::from_le_bytes(b.try_into().unwrap()) as f64).collect();
+        for (token, _) in mask.iter().enumerate().filter(|(_, m)| **m == 1) {
+            let m = &values[token * 13 + 3..token * 13 + 12];
+            let det = m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6]) + m[2] * (m[3] * m[7] - m[4] * m[6]);
+            assert!((det - 1.0).abs() < 1e-5, "{split} token {token}: det {det}");
+        }
+    }
+    assert_eq!(summary["rows"]["train"]["train_targets.npy"], serde_json::json!([158, 832]));
+}
+
 /// The frames of the decoded goals are the controller's: a demonstration's absolute goals,
 /// reconstructed from its delta actions, replayed from its reset seed through the robosuite
 /// client's absolute OSC_POSE env, place the nut as the demonstration did.

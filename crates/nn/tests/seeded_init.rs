@@ -2,7 +2,7 @@
 //! between the two initialisations compared here.
 
 use burn::module::{Module, ModuleVisitor, Param};
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Tensor;
 use msfm_nn::{TemporalUnetConfig, init_seeded};
 
 struct Values(Vec<f32>);
@@ -23,8 +23,7 @@ fn values(net: &impl Module) -> Vec<f32> {
 #[test]
 fn the_same_seed_gives_identical_weights() {
     let config = TemporalUnetConfig::square();
-    #[allow(deprecated)]
-    let base = if std::env::var("MSFM_DEVICE").as_deref() == Ok("ndarray") { Device::ndarray() } else { Device::flex() };
+    let base = msfm_nn::cpu_device_from_env();
     for device in [base.clone(), base.autodiff()] {
         // Two initialisations before either is read: lazy parameters would draw both from one
         // continuing stream and differ.

@@ -23,15 +23,13 @@ use crate::error::{TrainError, pretty_json};
 use crate::experiment::{Flow, Prior, init_network};
 use crate::metrics::{read_json, write_atomic};
 use crate::network::VelocityNet;
-use crate::task::{ATLAS_CACHE, Deployment, ExperimentGeometry, Task};
-use crate::trainer::NORMALIZATION_FILE;
+use crate::task::{Deployment, ExperimentGeometry, Task};
+use msfm_run::{ATLAS_CACHE, CONFIG_FILE, NORMALIZATION_FILE};
 
 /// The bundle layout this msfm writes and reads.
 pub const BUNDLE_FORMAT: &str = "msfm-policy/1";
 /// The manifest's file name.
 pub const MANIFEST_FILE: &str = "manifest.json";
-/// The resolved config's file name.
-pub const CONFIG_FILE: &str = "config.toml";
 /// The trainer state's file name.
 pub const STATE_FILE: &str = "state.json";
 /// The file of the training data's digests (SHA-256 by path).

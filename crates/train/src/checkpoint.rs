@@ -10,6 +10,7 @@ use burn::module::Module;
 use burn::optim::ModuleOptimizer;
 use burn::store::ModuleRecord;
 use burn::tensor::Bytes;
+use msfm_run::RunDir;
 use serde::{Deserialize, Serialize};
 
 use crate::bundle::{BundleFiles, STATE_FILE};
@@ -83,12 +84,12 @@ pub struct WindowSums {
 /// Path of a run's checkpoint: `checkpoints/<best|last>`, a symbolic link to the version
 /// directory `checkpoints/<name>.<step>` that holds the files.
 pub fn checkpoint_dir(run_dir: &Path, which: Which) -> PathBuf {
-    run_dir.join("checkpoints").join(which.name())
+    RunDir::new(run_dir).checkpoints().join(which.name())
 }
 
 /// Where runs written before versioned checkpoints left one mid-swap.
 fn legacy_backup_dir(run_dir: &Path, which: Which) -> PathBuf {
-    run_dir.join("checkpoints").join(format!(".{}.old", which.name()))
+    RunDir::new(run_dir).checkpoints().join(format!(".{}.old", which.name()))
 }
 
 /// The version directory `which` points at now, resolved once: a reader that takes every file
@@ -123,7 +124,7 @@ pub(crate) fn save(
     bundle: &BundleFiles,
     epoch: Option<usize>,
 ) -> Result<(), TrainError> {
-    let root = run_dir.join("checkpoints");
+    let root = RunDir::new(run_dir).checkpoints();
     std::fs::create_dir_all(&root).map_err(|e| TrainError::io(&root, e))?;
     let tmp = root.join(format!(".{}.tmp", which.name()));
     remove_if_present(&tmp)?;
@@ -189,7 +190,7 @@ pub(crate) fn is_complete(run_dir: &Path, which: Which) -> bool {
 /// oldest first: anything a save finished, however damaged since. An interrupted first save
 /// leaves only its temporary directory, which is not one.
 pub(crate) fn versions(run_dir: &Path, which: Which) -> Vec<PathBuf> {
-    let root = run_dir.join("checkpoints");
+    let root = RunDir::new(run_dir).checkpoints();
     let prefix = format!("{}.", which.name());
     let mut found: Vec<PathBuf> = std::fs::read_dir(&root)
         .into_iter()

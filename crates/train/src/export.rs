@@ -12,12 +12,13 @@ use burn::store::{BurnToPyTorchAdapter, ModuleSnapshot, PyTorchToBurnAdapter, Sa
 use burn::tensor::Device;
 use serde::Serialize;
 
-use crate::bundle::{CONFIG_FILE, Manifest};
+use crate::bundle::Manifest;
 use crate::checkpoint::{self, Which};
 use crate::config::ExperimentConfig;
 use crate::error::TrainError;
 use crate::experiment::init_network;
 use crate::network::VelocityNet;
+use msfm_run::CONFIG_FILE;
 
 /// Burn field names where a PyTorch `Sequential` numbers its children (the activation between
 /// the two time-MLP layers takes index 1).

@@ -25,28 +25,17 @@ mod selection;
 pub mod task;
 mod trainer;
 
-pub use bundle::{
-    BUNDLE_FORMAT, CONFIG_FILE, DATA_FILE, Deployed, ExportedBundle, FileDigest, MANIFEST_FILE, Manifest, STATE_FILE, export_bundle,
-};
+pub use bundle::{BUNDLE_FORMAT, DATA_FILE, Deployed, ExportedBundle, FileDigest, MANIFEST_FILE, Manifest, STATE_FILE, export_bundle};
 pub use checkpoint::{TrainerState, Which, WindowSums, checkpoint_dir, existing_dir};
 pub use config::*;
 pub use error::TrainError;
 pub use experiment::{Experiment, Prior, init_network};
 pub use export::{Exported, export_run, load_safetensors, save_safetensors};
 pub use metrics::{LogDigest, MetricsLog, MetricsRecord, RecordSplit, nullable, read_json, read_jsonl, write_atomic};
+pub use msfm_run::{ATLAS_CACHE, CONFIG_FILE, NORMALIZATION_FILE, RunDir};
 pub use network::{PlanRows, Planner, RegressionInputs, VelocityNet, is_cpu};
 pub use optim::{clip_global_norm, learning_rate, update_ema};
 pub use policy::{Evaluation, Policy, Samples, Summary};
 pub use score::{ScoreSet, ScoreTerms, integrated_score, token_score};
-pub use task::{
-    ATLAS_CACHE, ActionFormat, Deployment, ExperimentGeometry, ObservationKey, PlanView, SplitRows, Task, TaskMetrics, TaskSection,
-};
-pub use trainer::{NORMALIZATION_FILE, Quiet, StepReport, TrainObserver, TrainOutcome, Trainer, selection_metric, train};
-
-/// The backend under test: `MSFM_DEVICE=ndarray` selects ndarray, anything else flex (CI runs
-/// the suite on both).
-#[cfg(test)]
-pub(crate) fn test_device() -> burn::tensor::Device {
-    #[allow(deprecated)]
-    if std::env::var("MSFM_DEVICE").as_deref() == Ok("ndarray") { burn::tensor::Device::ndarray() } else { burn::tensor::Device::flex() }
-}
+pub use task::{ActionFormat, Deployment, ExperimentGeometry, ObservationKey, PlanView, SplitRows, Task, TaskMetrics, TaskSection};
+pub use trainer::{Quiet, StepReport, TrainObserver, TrainOutcome, Trainer, selection_metric, train};

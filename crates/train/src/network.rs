@@ -372,7 +372,7 @@ mod tests {
 
     #[test]
     fn the_host_training_step_and_forward_pass_match_burns_and_ignore_the_thread_count() {
-        let device = crate::test_device().autodiff();
+        let device = msfm_nn::cpu_device_from_env().autodiff();
         let config = TemporalUnetConfig::square();
         let net = VelocityNet::Unet(init_seeded(&device, 6, |d| config.init(d)).unwrap());
         let (rows, n, c) = (ROWS_PER_TRAINING_CALL + 5, config.input_channels * config.horizon, config.cond_dim);
@@ -412,7 +412,7 @@ mod tests {
 
     #[test]
     fn a_split_batch_plans_what_the_whole_batch_does() {
-        let device = crate::test_device();
+        let device = msfm_nn::cpu_device_from_env();
         let config = TemporalUnetConfig::pusht();
         let net = VelocityNet::Unet(init_seeded(&device, 4, |d| config.init(d)).unwrap());
         let (rows, n, c) = (2 * ROWS_PER_CALL + 3, config.input_channels * config.horizon, config.cond_dim);

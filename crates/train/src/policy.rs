@@ -17,7 +17,7 @@ use crate::config::{Method, Split};
 use crate::error::TrainError;
 use crate::score::ScoreTerms;
 use crate::task::{ExperimentGeometry, Task};
-use crate::trainer::NORMALIZATION_FILE;
+use msfm_run::NORMALIZATION_FILE;
 
 /// Generated samples with what the figures need.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]

@@ -13,6 +13,7 @@ use msfm_flow::tensor::{matrix, projectors};
 use msfm_flow::{
     LossWeights, PathGeometry, PathSample, TrainingPath, flow_matching_loss, normal_residual, parallel_loss, rotation_parallel_loss,
 };
+use msfm_run::RunDir;
 use rand::seq::SliceRandom;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -29,9 +30,6 @@ use crate::optim::{clip_global_norm, learning_rate, update_ema};
 use crate::score::ScoreSet;
 use crate::selection::TrainingSearch;
 use crate::task::ExperimentGeometry;
-
-/// The normalisation fitted on the training split, saved in the run and in every checkpoint.
-pub const NORMALIZATION_FILE: &str = "normalization.json";
 
 /// The validation stream is seeded apart from training so the set never depends on the run.
 const VALIDATION_SEED_SALT: u64 = 0x7a11_da7e_5eed_0001;
@@ -443,15 +441,15 @@ impl Trainer {
             if !versions.is_empty() {
                 return Err(checkpoint::damaged(run_dir, Which::Last, &versions));
             }
-            let partial = run_dir.join("checkpoints");
+            let partial = RunDir::new(run_dir).checkpoints();
             if partial.exists() {
                 std::fs::remove_dir_all(&partial).map_err(|e| TrainError::io(&partial, e))?;
             }
         }
-        write_atomic(&run_dir.join("config.toml"), config.to_toml()?.as_bytes())?;
+        write_atomic(&RunDir::new(run_dir).config(), config.to_toml()?.as_bytes())?;
         let exp = Experiment::build(config, Some(run_dir))?;
         if let Some(normalization) = exp.task.normalization() {
-            let path = run_dir.join(NORMALIZATION_FILE);
+            let path = RunDir::new(run_dir).normalization();
             write_atomic(&path, pretty_json(&path, normalization)?.as_bytes())?;
         }
         let bundle = BundleFiles::of(config, exp.task.as_ref(), &exp.geometry, run_dir)?;
@@ -497,7 +495,7 @@ impl Trainer {
             })?;
             rng.set_word_pos(pos);
         }
-        let log = MetricsLog::open(&run_dir.join("metrics.jsonl"), resume.then_some((state.step, state.log.as_ref())))?;
+        let log = MetricsLog::open(&RunDir::new(run_dir).metrics_log(), resume.then_some((state.step, state.log.as_ref())))?;
 
         let mut val_rng = ChaCha8Rng::seed_from_u64(config.experiment.seed ^ VALIDATION_SEED_SALT);
         let selection = match (config.experiment.method, &exp.geometry) {
@@ -766,7 +764,7 @@ impl Trainer {
             "peak_resident_bytes": memory::resident().map(|r| r.peak),
             "resident_bytes_at_validation": resident_at_validation,
         });
-        write_atomic(&self.run_dir.join("timing.json"), timing.to_string().as_bytes())?;
+        write_atomic(&RunDir::new(&self.run_dir).timing(), timing.to_string().as_bytes())?;
         Ok(TrainOutcome {
             steps: self.state.step,
             best_step: self.state.best_step,
@@ -806,7 +804,7 @@ pub fn train(
 
 /// Locks `run_dir/.lock` for the caller's lifetime; a second writer is refused.
 fn lock_run(run_dir: &Path) -> Result<std::fs::File, TrainError> {
-    let path = run_dir.join(".lock");
+    let path = RunDir::new(run_dir).lock();
     let file = std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&path).map_err(|e| TrainError::io(&path, e))?;
     match file.try_lock() {
         Ok(()) => Ok(file),

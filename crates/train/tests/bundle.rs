@@ -6,15 +6,11 @@
 
 use std::path::{Path, PathBuf};
 
-use burn::tensor::Device;
 use msfm_train::{Deployed, ExperimentConfig, MANIFEST_FILE, Manifest, Policy, Quiet, Which, checkpoint_dir, export_bundle, train};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-#[allow(deprecated)]
-fn device() -> Device {
-    if std::env::var("MSFM_DEVICE").as_deref() == Ok("ndarray") { Device::ndarray() } else { Device::flex() }
-}
+use msfm_nn::cpu_device_from_env as device;
 
 fn config(name: &str, overrides: &[&str]) -> ExperimentConfig {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs").join(name);

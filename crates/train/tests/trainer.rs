@@ -3,7 +3,6 @@
 
 use std::path::{Path, PathBuf};
 
-use burn::tensor::Device;
 use msfm_train::{
     ATLAS_CACHE, ExperimentConfig, MANIFEST_FILE, Manifest, MetricsLog, Policy, Quiet, RecordSplit, STATE_FILE, Split, Trainer,
     TrainerState, Which, existing_dir, train,
@@ -11,10 +10,7 @@ use msfm_train::{
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-#[allow(deprecated)]
-fn device() -> Device {
-    if std::env::var("MSFM_DEVICE").as_deref() == Ok("ndarray") { Device::ndarray() } else { Device::flex() }
-}
+use msfm_nn::cpu_device_from_env as device;
 
 fn config() -> ExperimentConfig {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/ellipse_msfm.toml");

@@ -17,6 +17,7 @@ use std::sync::Arc;
 use msfm_data::{Normalization, TargetSet};
 use msfm_flow::LossWeights;
 use msfm_geometry::{AffineProxyAtlas, AtlasConfig, Geometry, ProxyGeometry, RankRule, RotationBlocks};
+use msfm_run::RunDir;
 use serde::Serialize;
 
 use crate::config::{DataSection, ExperimentConfig, GeometrySection, ProxySection, Split, invalid};
@@ -254,7 +255,7 @@ pub fn proxy_geometry(g: &ProxySection, targets: &TargetSet, cache_dir: Option<&
     };
     let atlas_config = AtlasConfig { neighbours: g.neighbours, rank, action_weight: g.action_weight };
     let fingerprint = AffineProxyAtlas::fingerprint(&targets.targets, targets.dim, &targets.conditions, &atlas_config);
-    let cache = cache_dir.map(|d| d.join(ATLAS_CACHE));
+    let cache = cache_dir.map(|d| RunDir::new(d).atlas_cache());
     let cached = match &cache {
         Some(path) => AffineProxyAtlas::load(path, fingerprint)?,
         None => None,
@@ -277,9 +278,6 @@ pub fn proxy_geometry(g: &ProxySection, targets: &TargetSet, cache_dir: Option<&
     };
     Ok((ExperimentGeometry::Proxies(ProxyGeometry { atlas: Arc::new(atlas), selector: g.selector }), seconds))
 }
-
-/// File name of the atlas cache in a run directory.
-pub const ATLAS_CACHE: &str = "atlas.bin";
 
 /// Mean squared error per value over pairs of equally long slices: plans (or their leading
 /// actions) against their demonstrations.
