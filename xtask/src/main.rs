@@ -95,7 +95,7 @@ fn experiment(name: &str) -> Result<(), String> {
 
 /// Crates that never meet a burn backend: the ndarray pass leaves them out, since running them
 /// again would repeat the flex pass exactly.
-const BACKEND_FREE: [&str; 6] = ["msfm-data", "msfm-eval", "msfm-geometry", "msfm-plot", "msfm-sim", "xtask"];
+const BACKEND_FREE: [&str; 7] = ["msfm-data", "msfm-eval", "msfm-geometry", "msfm-plot", "msfm-run", "msfm-sim", "xtask"];
 
 /// The test command: the serve and Square tests drive the Python clients, so their pinned venvs
 /// are made first (kept when up to date); then the workspace tests on each backend asked for
