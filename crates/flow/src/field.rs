@@ -11,8 +11,8 @@ use msfm_geometry::{Geometry, PlanGeometry};
 use serde::{Deserialize, Serialize};
 
 use crate::error::FlowError;
+use crate::schedule::TimeGrid;
 use crate::schedule::{ContractionSchedule, time_from_log};
-use crate::solver::TimeGrid;
 
 /// FM or MSFM (`experiment.method` in a config): which field is sampled, on which time grid.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

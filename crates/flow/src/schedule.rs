@@ -1,4 +1,5 @@
-//! The contraction schedule of Section 4.4 and the log-time change of variables (Appendix D).
+//! The contraction schedule of Section 4.4, the log-time change of variables (Appendix D) and
+//! the time variable a solver's uniform grid is laid in.
 
 use crate::error::FlowError;
 
@@ -57,6 +58,21 @@ pub fn log_time(t: f64) -> f64 {
 /// Flow time `t = 1 − e^{−τ}` from log time.
 pub fn time_from_log(tau: f64) -> f64 {
     -(-tau).exp_m1()
+}
+
+/// Which time variable the uniform grid is laid in.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum TimeGrid {
+    /// Uniform steps in `t` from 0 to `end`.
+    Flow {
+        /// Final flow time (1 for FM).
+        end: f64,
+    },
+    /// Uniform steps in `τ` from 0 to `−log δ`, i.e. `t` from 0 to `1 − δ`.
+    Log {
+        /// Terminal gap `δ`.
+        delta: f64,
+    },
 }
 
 #[cfg(test)]

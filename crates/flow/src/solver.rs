@@ -4,7 +4,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::FlowError;
 use crate::field::VelocityField;
-use crate::schedule::log_time;
+use crate::schedule::{TimeGrid, log_time};
 
 /// The one-step rule (`sample.method` in a config).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -27,21 +27,6 @@ impl StepRule {
             Self::Rk4 => 4,
         }
     }
-}
-
-/// Which time variable the uniform grid is laid in.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub enum TimeGrid {
-    /// Uniform steps in `t` from 0 to `end`.
-    Flow {
-        /// Final flow time (1 for FM).
-        end: f64,
-    },
-    /// Uniform steps in `τ` from 0 to `−log δ`, i.e. `t` from 0 to `1 − δ`.
-    Log {
-        /// Terminal gap `δ`.
-        delta: f64,
-    },
 }
 
 /// A fixed-step integrator.

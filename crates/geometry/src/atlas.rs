@@ -7,12 +7,11 @@
 
 use std::path::Path;
 
-use nalgebra::{DMatrix, SymmetricEigen};
+use nalgebra::DMatrix;
 use rayon::prelude::*;
 
 use crate::error::GeometryError;
-use crate::frames::{FixedConditions, Frames, Geometry, PlanGeometry};
-use crate::plan::JointPlan;
+use crate::pca::leading_directions;
 use crate::search::{Best, KeyDistance, KeyTree};
 
 /// How many tangent directions each proxy keeps.
@@ -530,7 +529,7 @@ impl AffineProxyAtlas {
     /// Appends `P_i` to `out`, formed from the basis when asked for: stored for every anchor,
     /// the projectors took 39 MB at Push-T scale, and gathering a training batch's 256 of
     /// them from it read 2 KB per row where the basis is 0.4 KB.
-    fn push_projector(&self, i: usize, out: &mut Vec<f64>) {
+    pub(crate) fn push_projector(&self, i: usize, out: &mut Vec<f64>) {
         let n = self.dim;
         let start = out.len();
         out.resize(start + n * n, 0.0);
@@ -564,18 +563,20 @@ impl AffineProxyAtlas {
         };
         (kept, directions[..kept * n].to_vec())
     }
-}
 
-/// The left singular vectors of `columns` (`n × m`), from the eigenvectors of `columns·columnsᵀ`:
-/// the squared singular values in decreasing order (negative rounding clamped to 0) and the
-/// directions in that order, `n` values each, concatenated.
-pub(crate) fn leading_directions(columns: &DMatrix<f64>) -> (Vec<f64>, Vec<f64>) {
-    let eigen = SymmetricEigen::new(columns * columns.transpose());
-    let mut order: Vec<usize> = (0..columns.nrows()).collect();
-    order.sort_by(|&a, &b| eigen.eigenvalues[b].total_cmp(&eigen.eigenvalues[a]));
-    let energies = order.iter().map(|&k| eigen.eigenvalues[k].max(0.0)).collect();
-    let directions = order.iter().flat_map(|&k| eigen.eigenvectors.column(k).iter().copied().collect::<Vec<_>>()).collect();
-    (energies, directions)
+    /// The field `v = c·P w − a·r` of `points` (rows of `n`, `w` alike) under the proxies
+    /// `indices`, without forming their projectors ([`Self::proxy_velocity`]).
+    pub(crate) fn velocity_at(&self, points: &[f64], indices: &[usize], w: &[f64], c: f64, a: f64) -> Result<Vec<f64>, GeometryError> {
+        let n = self.dim();
+        if w.len() != points.len() || points.len() != indices.len() * n {
+            return Err(GeometryError::Shape { what: "w", expected: indices.len() * n, got: w.len() });
+        }
+        let mut v = Vec::with_capacity(w.len());
+        for ((x, wr), &i) in points.chunks(n).zip(w.chunks(n)).zip(indices) {
+            self.proxy_velocity(i, x, wr, c, a, &mut v);
+        }
+        Ok(v)
+    }
 }
 
 fn joint_keys(actions: &[f64], dim: usize, conditions: &[f64], cond_dim: usize, weight: f64) -> Vec<f64> {
@@ -617,106 +618,11 @@ fn nearest_neighbours(index: &KeyIndex, anchors_as_keys: &[f64], k: usize) -> Ve
         .collect()
 }
 
-/// An atlas with the selector that picks the active proxy: the unknown-manifold geometry.
-#[derive(Clone, Debug)]
-pub struct ProxyGeometry {
-    /// The proxies.
-    pub atlas: std::sync::Arc<AffineProxyAtlas>,
-    /// How the active proxy is chosen.
-    pub selector: Selector,
-}
-
-impl ProxyGeometry {
-    /// The field `v = c·P w − a·r` of `points` (rows of `n`, `w` alike) under the proxies
-    /// `indices`, without forming their projectors ([`AffineProxyAtlas::proxy_velocity`]).
-    pub(crate) fn velocity_at(&self, points: &[f64], indices: &[usize], w: &[f64], c: f64, a: f64) -> Result<Vec<f64>, GeometryError> {
-        let n = self.atlas.dim();
-        if w.len() != points.len() || points.len() != indices.len() * n {
-            return Err(GeometryError::Shape { what: "w", expected: indices.len() * n, got: w.len() });
-        }
-        let mut v = Vec::with_capacity(w.len());
-        for ((x, wr), &i) in points.chunks(n).zip(w.chunks(n)).zip(indices) {
-            self.atlas.proxy_velocity(i, x, wr, c, a, &mut v);
-        }
-        Ok(v)
-    }
-
-    /// `Qu + αr` of each row of `points` under the proxies `indices` (rows of `u` alike, one
-    /// `α` per row), as `u − (P u − α r)`: [`AffineProxyAtlas::proxy_velocity`] with `w = u`,
-    /// `c = 1`, `a = α` taken from `u`, with no projector formed.
-    pub fn normal_mismatch_at(&self, points: &[f64], indices: &[usize], u: &[f64], alpha: &[f64]) -> Result<Vec<f64>, GeometryError> {
-        let n = self.atlas.dim();
-        if u.len() != points.len() || points.len() != indices.len() * n {
-            return Err(GeometryError::Shape { what: "u", expected: indices.len() * n, got: u.len() });
-        }
-        if alpha.len() != indices.len() {
-            return Err(GeometryError::Shape { what: "alpha", expected: indices.len(), got: alpha.len() });
-        }
-        let mut mismatch = Vec::with_capacity(u.len());
-        for (((x, ur), &i), &a) in points.chunks(n).zip(u.chunks(n)).zip(indices).zip(alpha) {
-            let start = mismatch.len();
-            self.atlas.proxy_velocity(i, x, ur, 1.0, a, &mut mismatch);
-            mismatch[start..].iter_mut().zip(ur).for_each(|(v, u)| *v = u - *v);
-        }
-        Ok(mismatch)
-    }
-
-    /// The tangent projectors `P_i` of `indices`, `indices.len() × n × n`.
-    pub fn projectors_at(&self, indices: &[usize]) -> Vec<f64> {
-        let mut projectors = Vec::with_capacity(indices.len() * self.atlas.dim().pow(2));
-        indices.iter().for_each(|&i| self.atlas.push_projector(i, &mut projectors));
-        projectors
-    }
-
-    /// The frames of `points` (rows of `n`) under the proxies `indices`, however they were
-    /// selected.
-    pub fn frames_at(&self, points: &[f64], indices: &[usize]) -> Frames {
-        let n = self.atlas.dim();
-        let mut frames = Frames::with_capacity(n, indices.len());
-        let mut projector = Vec::with_capacity(n * n);
-        for (row, &i) in points.chunks(n).zip(indices) {
-            projector.clear();
-            self.atlas.push_projector(i, &mut projector);
-            frames.push(&projector, &self.atlas.residual(i, row), i);
-        }
-        frames
-    }
-}
-
-impl Geometry for ProxyGeometry {
-    fn dim(&self) -> usize {
-        self.atlas.dim()
-    }
-
-    fn frames(&self, points: &[f64], conditions: Option<&[f64]>) -> Result<Frames, GeometryError> {
-        let indices = self.atlas.select(points, conditions, self.selector)?;
-        Ok(self.frames_at(points, &indices))
-    }
-
-    fn velocity(&self, points: &[f64], conditions: Option<&[f64]>, w: &[f64], c: f64, a: f64) -> Result<Vec<f64>, GeometryError> {
-        let indices = self.atlas.select(points, conditions, self.selector)?;
-        self.velocity_at(points, &indices, w, c, a)
-    }
-
-    fn normal_mismatch(&self, points: &[f64], conditions: Option<&[f64]>, u: &[f64], alpha: &[f64]) -> Result<Vec<f64>, GeometryError> {
-        let indices = self.atlas.select(points, conditions, self.selector)?;
-        self.normal_mismatch_at(points, &indices, u, alpha)
-    }
-
-    fn plan(&self, conditions: Option<Vec<f64>>) -> Result<Box<dyn PlanGeometry + '_>, GeometryError> {
-        if self.selector != Selector::Joint || self.atlas.cond_dim() == 0 {
-            return Ok(Box::new(FixedConditions { geometry: self, conditions }));
-        }
-        let Some(conditions) = conditions else {
-            return Err(GeometryError::Shape { what: "query conditions", expected: self.atlas.cond_dim(), got: 0 });
-        };
-        Ok(Box::new(JointPlan::new(self, &conditions)?))
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::frames::Geometry;
+    use crate::proxy::ProxyGeometry;
     use rand::{RngExt, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 

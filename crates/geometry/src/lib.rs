@@ -8,11 +8,14 @@ mod atlas;
 mod ellipse;
 mod error;
 mod frames;
+mod pca;
 mod plan;
+mod proxy;
 mod search;
 pub mod so3;
 
-pub use atlas::{AffineProxyAtlas, AtlasConfig, ProxyGeometry, RankRule, RankStatistics, Selector};
+pub use atlas::{AffineProxyAtlas, AtlasConfig, RankRule, RankStatistics, Selector};
 pub use ellipse::{ellipse_point, ellipse_residual};
 pub use error::GeometryError;
 pub use frames::{Frames, Geometry, PlanGeometry, RotationBlocks};
+pub use proxy::ProxyGeometry;

@@ -13,7 +13,7 @@ use std::sync::Mutex;
 
 use rayon::prelude::*;
 
-use crate::atlas::{ProxyGeometry, Selector, search_in_parallel};
+use crate::atlas::{AffineProxyAtlas, Selector, search_in_parallel};
 use crate::error::GeometryError;
 use crate::frames::PlanGeometry;
 use crate::search::squared_distance;
@@ -22,9 +22,9 @@ use crate::search::squared_distance;
 /// and sums.
 const CERTIFICATE_MARGIN: f64 = 1e-9;
 
-/// [`ProxyGeometry`] under the joint selector with each row's condition fixed for a plan.
+/// An atlas under the joint selector with each row's condition fixed for a plan.
 pub(crate) struct JointPlan<'a> {
-    geometry: &'a ProxyGeometry,
+    atlas: &'a AffineProxyAtlas,
     conditions: Vec<f64>,
     /// Each row's last search (`None` before the first).
     rows: Mutex<Vec<Option<Certificate>>>,
@@ -41,18 +41,18 @@ struct Certificate {
 
 impl<'a> JointPlan<'a> {
     /// `conditions` holds rows of the atlas's condition width.
-    pub(crate) fn new(geometry: &'a ProxyGeometry, conditions: &[f64]) -> Result<Self, GeometryError> {
-        let width = geometry.atlas.cond_dim();
+    pub(crate) fn new(atlas: &'a AffineProxyAtlas, conditions: &[f64]) -> Result<Self, GeometryError> {
+        let width = atlas.cond_dim();
         if width == 0 || !conditions.len().is_multiple_of(width) {
             return Err(GeometryError::Shape { what: "query conditions", expected: width, got: conditions.len() });
         }
         let rows = Mutex::new(vec![None; conditions.len() / width]);
-        Ok(Self { geometry, conditions: conditions.to_vec(), rows })
+        Ok(Self { atlas, conditions: conditions.to_vec(), rows })
     }
 
     /// The active proxy of each row of `points`.
     pub(crate) fn select(&self, points: &[f64]) -> Result<Vec<usize>, GeometryError> {
-        let atlas = &self.geometry.atlas;
+        let atlas = self.atlas;
         let (n, c) = (atlas.dim(), atlas.cond_dim());
         let mut rows = self.rows.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
         if points.len() != rows.len() * n {
@@ -89,15 +89,16 @@ impl<'a> JointPlan<'a> {
 impl PlanGeometry for JointPlan<'_> {
     fn velocity(&self, points: &[f64], w: &[f64], c: f64, a: f64) -> Result<Vec<f64>, GeometryError> {
         let active = self.select(points)?;
-        self.geometry.velocity_at(points, &active, w, c, a)
+        self.atlas.velocity_at(points, &active, w, c, a)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::atlas::{AffineProxyAtlas, AtlasConfig, RankRule};
+    use crate::atlas::{AtlasConfig, RankRule};
     use crate::frames::Geometry;
+    use crate::proxy::ProxyGeometry;
     use rand::{RngExt, SeedableRng};
     use rand_chacha::ChaCha8Rng;
     use std::sync::Arc;
@@ -134,7 +135,7 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(6);
         let rows = 7;
         let conditions: Vec<f64> = (0..rows * 2).map(|_| rng.random_range(-0.5..2.5)).collect();
-        let plan = JointPlan::new(&geometry, &conditions).unwrap();
+        let plan = JointPlan::new(&geometry.atlas, &conditions).unwrap();
         // States that start far from the data (the bound prunes nothing) and move onto anchors.
         let targets: Vec<f64> = (0..rows).flat_map(|_| atlas.anchor(rng.random_range(0..atlas.len())).to_vec()).collect();
         let mut x: Vec<f64> = (0..rows * 6).map(|_| rng.random_range(-20.0..20.0)).collect();
@@ -154,7 +155,7 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(10);
         let rows = 6;
         let conditions: Vec<f64> = (0..rows * 2).map(|_| f64::from(rng.random_range(0..3u8))).collect();
-        let plan = JointPlan::new(&geometry, &conditions).unwrap();
+        let plan = JointPlan::new(&geometry.atlas, &conditions).unwrap();
         let mut x: Vec<f64> = (0..rows).flat_map(|_| atlas.anchor(rng.random_range(0..atlas.len())).to_vec()).collect();
         let (mut certified, mut searched) = (0, 0);
         for _ in 0..60 {

@@ -20,7 +20,7 @@
 use nalgebra::DMatrix;
 use pulp::Simd;
 
-use crate::atlas::leading_directions;
+use crate::pca::leading_directions;
 
 /// Keys per leaf: a leaf's feature bounds are a few vector operations per feature, and a
 /// training set of 20,000 keys has a few hundred leaves in a few dozen groups.

@@ -17,7 +17,7 @@ use msfm_nn::HostUnet;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use crate::checkpoint::{TrainerState, Which, existing_dir};
+use crate::checkpoint::{STATE_FILE, TrainerState, Which, existing_dir};
 use crate::config::{ExperimentConfig, GeometrySection};
 use crate::error::{TrainError, pretty_json};
 use crate::experiment::{Flow, Prior, init_network};
@@ -30,8 +30,6 @@ use msfm_run::{ATLAS_CACHE, CONFIG_FILE, NORMALIZATION_FILE};
 pub const BUNDLE_FORMAT: &str = "msfm-policy/1";
 /// The manifest's file name.
 pub const MANIFEST_FILE: &str = "manifest.json";
-/// The trainer state's file name.
-pub const STATE_FILE: &str = "state.json";
 /// The file of the training data's digests (SHA-256 by path).
 pub const DATA_FILE: &str = "data.json";
 

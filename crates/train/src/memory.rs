@@ -11,6 +11,12 @@ use msfm_nn::MlpConfig;
 use crate::config::{DataSection, ExperimentConfig, GeometrySection, ModelSection, Selection, invalid};
 use crate::error::TrainError;
 
+/// Batches drawn together, one after another, when no idle core can draw the next batch beside
+/// an update: a batch's proxy search right after another batch's took 0.74 × the time of one
+/// right after an update (0.96 against 1.29 ms on Push-T, one thread), since the atlas it
+/// reads is still in cache. Eight batches of 256 Push-T rows hold about 5 MB.
+pub(crate) const DRAWN_AHEAD: usize = 8;
+
 /// Fixed costs: the binary, the loaded dataset, parameters and optimizer state.
 const BASELINE_BYTES: u64 = 512 << 20;
 
@@ -58,7 +64,7 @@ pub fn estimate(config: &ExperimentConfig) -> Result<Vec<MemoryNeed>, TrainError
         GeometrySection::AffineProxies(_) => dim * dim,
         GeometrySection::RotationBlocks(_) => dim,
     };
-    let ahead = crate::trainer::DRAWN_AHEAD as u64 * (2 * dim + cond + projection) * 8;
+    let ahead = DRAWN_AHEAD as u64 * (2 * dim + cond + projection) * 8;
     // RK4 keeps the state and four stages per plan (f64 host, f32 device), and one forward.
     let planned = 6 * dim * (8 + 4) + inference * 4;
     let t = &config.train;

@@ -23,11 +23,12 @@ use crate::checkpoint::{self, TrainerState, Which, WindowSums};
 use crate::config::{BatchOrder, ExperimentConfig, Method, Selection};
 use crate::error::{TrainError, pretty_json};
 use crate::experiment::Experiment;
-use crate::memory;
+use crate::memory::{self, DRAWN_AHEAD};
 use crate::metrics::{MetricsLog, MetricsRecord, RecordSplit, write_atomic};
 use crate::network::{RegressionInputs, VelocityNet};
 use crate::optim::{clip_global_norm, learning_rate, update_ema};
-use crate::score::ScoreSet;
+use crate::saving;
+use crate::scoring::ScoreSet;
 use crate::selection::TrainingSearch;
 use crate::task::ExperimentGeometry;
 
@@ -179,12 +180,6 @@ fn draw_batch(
     let active = active_proxies(exp, selection, &drawn)?;
     with_geometry(exp, drawn, active)
 }
-
-/// Batches drawn together, one after another, when no idle core can draw the next batch beside
-/// an update: a batch's proxy search right after another batch's took 0.74 × the time of one
-/// right after an update (0.96 against 1.29 ms on Push-T, one thread), since the atlas it
-/// reads is still in cache. Eight batches of 256 Push-T rows hold about 5 MB.
-pub(crate) const DRAWN_AHEAD: usize = 8;
 
 /// The batches of `steps`, drawn one after another from a copy of `rng`, each with the RNG as
 /// it is after it; the draws stop at the first that fails. Their proxy searches run back to
@@ -439,7 +434,7 @@ impl Trainer {
             // run with a saved version, however damaged, is never cleared to start again.
             let versions = checkpoint::versions(run_dir, Which::Last);
             if !versions.is_empty() {
-                return Err(checkpoint::damaged(run_dir, Which::Last, &versions));
+                return Err(saving::damaged(run_dir, Which::Last, &versions));
             }
             let partial = RunDir::new(run_dir).checkpoints();
             if partial.exists() {
@@ -706,13 +701,13 @@ impl Trainer {
         if state.best_metric.is_none_or(|best| value < best) {
             state.best_metric = Some(value);
             state.best_step = state.step;
-            checkpoint::save(&self.run_dir, Which::Best, &eval_net, None, None, state, &self.bundle, epoch)?;
+            saving::save(&self.run_dir, Which::Best, &eval_net, None, None, state, &self.bundle, epoch)?;
         }
         if let (true, Some(score)) = (train_cfg.track_score, score)
             && state.best_score.is_none_or(|(best, _)| score < best)
         {
             state.best_score = Some((score, state.step));
-            checkpoint::save(&self.run_dir, Which::BestScore, &eval_net, None, None, state, &self.bundle, epoch)?;
+            saving::save(&self.run_dir, Which::BestScore, &eval_net, None, None, state, &self.bundle, epoch)?;
         }
         if train_cfg.patience_steps > 0 && state.step - state.best_step >= train_cfg.patience_steps {
             state.stopped_early = true;
@@ -726,7 +721,7 @@ impl Trainer {
         self.state.log = Some(self.log.digest()?);
         let epoch = self.indices.epoch_of(self.state.step);
         let state = TrainerState { window: self.window.sums(self.state.step)?, ..self.state.clone() };
-        checkpoint::save(&self.run_dir, Which::Last, self.live(), self.ema.as_ref(), Some(&self.optim), &state, &self.bundle, epoch)?;
+        saving::save(&self.run_dir, Which::Last, self.live(), self.ema.as_ref(), Some(&self.optim), &state, &self.bundle, epoch)?;
         self.saved_at = self.state.step;
         Ok(())
     }

@@ -7,7 +7,7 @@ use msfm_geometry::ellipse_residual;
 use super::{ActionFormat, Deployment, ObservationKey, PlanView, SplitRows, Task, TaskMetrics, TaskSection};
 use crate::config::{ExperimentConfig, Split};
 use crate::error::TrainError;
-use crate::policy::Samples;
+use crate::samples::Samples;
 
 impl TaskSection for EllipseConfig {
     fn state_dim(&self) -> usize {

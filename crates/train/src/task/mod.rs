@@ -22,7 +22,7 @@ use serde::Serialize;
 
 use crate::config::{DataSection, ExperimentConfig, GeometrySection, ProxySection, Split, invalid};
 use crate::error::TrainError;
-use crate::policy::Samples;
+use crate::samples::Samples;
 use crate::score::ScoreTerms;
 
 /// A task's `[data]` keys: what the config needs to know before any data is read.

@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use super::{ActionFormat, Deployment, ObservationKey, PlanView, SplitRows, Task, TaskMetrics, TaskSection, mean_squared_error};
 use crate::config::{ExperimentConfig, Split, invalid, nonzero};
 use crate::error::TrainError;
-use crate::policy::Samples;
+use crate::samples::Samples;
 
 /// How the episodes of the replay are split.
 #[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]

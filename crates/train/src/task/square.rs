@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use super::{ActionFormat, Deployment, ExperimentGeometry, ObservationKey, PlanView, SplitRows, Task, TaskMetrics, TaskSection};
 use crate::config::{DataSection, ExperimentConfig, GeometrySection, SampleSection, Split, invalid, nonzero, positive};
 use crate::error::TrainError;
-use crate::policy::{Samples, Summary};
+use crate::samples::{Samples, Summary};
 use crate::score::{ScoreTerms, integrated_score};
 
 /// `[data] kind = "square"`.
