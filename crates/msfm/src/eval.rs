@@ -39,7 +39,7 @@ pub struct ProtocolArgs {
     #[arg(long)]
     pub disturb: bool,
     /// Step limit per episode (default: the protocol's 1,000).
-    #[arg(long, value_parser = crate::at_least_one)]
+    #[arg(long, value_parser = crate::cli::at_least_one)]
     pub max_steps: Option<usize>,
     /// The protocol file (default: `pusht/eval_protocol.json` under the run's data root).
     #[arg(long)]

@@ -3,19 +3,18 @@
 //! Every error ends the process with exit code 2 and one message naming the file, key or value
 //! at fault; nothing here panics on user input.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::ExitCode;
-use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
-use clap::{Parser, Subcommand, ValueEnum};
+use clap::{Parser, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use msfm_eval::pusht::EvalRequest;
-use msfm_run::{RunDir, SampleName};
+use msfm_run::RunDir;
 use msfm_train::{
-    DataSection, Experiment, ExperimentConfig, Policy, Split, TrainObserver, Which, existing_dir, export_bundle, export_run, memory,
-    read_json, train, write_atomic,
+    DataSection, Experiment, ExperimentConfig, SampleRequest, Split, TrainObserver, Which, existing_dir, export_bundle, export_run, memory,
+    read_json, sample_run, train,
 };
 
 /// `eprintln!` that never panics: a message stderr cannot take (closed, full) is dropped, and
@@ -30,6 +29,7 @@ macro_rules! say {
 mod bench;
 mod bench_methods;
 mod bench_unet;
+mod cli;
 mod eval;
 mod report;
 mod report_eval;
@@ -38,373 +38,7 @@ mod serve;
 mod sim;
 mod study;
 
-#[derive(Parser)]
-#[command(name = "msfm", version, about = "Manifold-stable flow matching: train, sample, report, bench")]
-struct Cli {
-    /// Worker threads of the CPU backends and the atlas search (default: every core rayon
-    /// sees). Two jobs side by side on a 2-core machine should take 1 each, so that their
-    /// workers do not compete for the same cores.
-    #[arg(long, global = true, env = "MSFM_THREADS", value_parser = thread_count)]
-    threads: Option<usize>,
-    #[command(subcommand)]
-    command: Command,
-}
-
-#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
-enum DeviceKind {
-    /// Burn's pure-Rust CPU backend (default).
-    Flex,
-    /// The deprecated ndarray CPU backend.
-    Ndarray,
-    /// NVIDIA GPU (build with `--features cuda`).
-    Cuda,
-    /// wgpu (build with `--features wgpu`).
-    Wgpu,
-}
-
-#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
-enum CheckpointKind {
-    /// Best by the run's selection metric (`train.select`).
-    Best,
-    /// The most recent.
-    Last,
-    /// Best by the integrated score, kept when `train.track_score = true`.
-    #[value(name = "best_score")]
-    BestScore,
-}
-
-/// Which simulator a study's runs are evaluated in.
-#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
-enum ClosedLoopArg {
-    /// Sampled-plan figures only.
-    None,
-    /// The native Push-T simulator (`msfm eval pusht`).
-    Pusht,
-    /// Square in robosuite 1.4.1: the policy served on a free loopback port, driven by
-    /// `clients/robosuite_square.py`.
-    Robosuite,
-}
-
-#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
-enum SplitArg {
-    Train,
-    Val,
-    Test,
-}
-
-impl From<SplitArg> for Split {
-    fn from(s: SplitArg) -> Self {
-        match s {
-            SplitArg::Train => Split::Train,
-            SplitArg::Val => Split::Val,
-            SplitArg::Test => Split::Test,
-        }
-    }
-}
-
-#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
-enum WeightFormat {
-    /// safetensors, one file for the model and one for the EMA.
-    Safetensors,
-    /// A self-contained policy directory (`msfm serve --bundle`, `Deployed::open`): config,
-    /// evaluation weights, normalisation, atlas, manifest.
-    Bundle,
-}
-
-#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
-enum BenchTarget {
-    /// Train and sample the ellipse config; the proxy atlas at Push-T scale.
-    Ellipse,
-    /// One training step and one action plan of the Push-T and Square U-Nets.
-    Unet,
-    /// Push-T simulator actions per second (open-loop replay of the demonstrations).
-    Sim,
-    /// `msfm serve` under concurrent loopback clients (`--run`, `--clients`, `--requests`).
-    Serve,
-    /// MSFM's cost over FM on `--config`: training updates under both methods, and plans of
-    /// one network (`--run`'s best, or the bench's own MSFM weights) with each method's field,
-    /// the methods alternating update by update and call by call (`--reps` rounds, `--steps`
-    /// updates and `--samples` plans a round).
-    Methods,
-}
-
-impl From<CheckpointKind> for Which {
-    fn from(kind: CheckpointKind) -> Self {
-        match kind {
-            CheckpointKind::Best => Which::Best,
-            CheckpointKind::Last => Which::Last,
-            CheckpointKind::BestScore => Which::BestScore,
-        }
-    }
-}
-
-#[derive(Subcommand)]
-enum Command {
-    /// Train a policy from a config (or resume a run) and evaluate the selected checkpoint.
-    Train {
-        /// The experiment config (TOML).
-        #[arg(long, required_unless_present = "resume", conflicts_with = "resume")]
-        config: Option<PathBuf>,
-        /// Override a config value: `--set train.steps=200` (repeatable).
-        #[arg(long = "set", value_name = "KEY=VALUE", conflicts_with = "resume")]
-        overrides: Vec<String>,
-        /// Continue the run in this directory from its last checkpoint.
-        #[arg(long, value_name = "RUN_DIR")]
-        resume: Option<PathBuf>,
-        /// Where outputs go (default `runs/<experiment.name>`).
-        #[arg(long, conflicts_with = "resume")]
-        run_dir: Option<PathBuf>,
-        /// Compute device (default: `$MSFM_DEVICE`, else flex).
-        #[arg(long, value_enum)]
-        device: Option<DeviceKind>,
-        /// Pause after this many updates, leaving a checkpoint to `--resume` from.
-        #[arg(long, value_parser = at_least_one)]
-        until_step: Option<usize>,
-        /// Refuse a config whose estimated peak memory exceeds this (e.g. `8G`; default: the
-        /// memory the system has available).
-        #[arg(long, value_parser = memory::parse_bytes)]
-        max_memory: Option<u64>,
-    },
-    /// Train one config over several seeds, evaluate every run (sampled plans, and closed loop
-    /// with `--closed-loop pusht`), and write a table of means with 95 % intervals across seeds
-    /// and the pooled Wilson interval; rerun the same command to resume a stopped study.
-    Study {
-        /// The experiment config (TOML).
-        #[arg(long)]
-        config: PathBuf,
-        /// Override a config value for every seed (repeatable).
-        #[arg(long = "set", value_name = "KEY=VALUE")]
-        overrides: Vec<String>,
-        /// Training seeds (`experiment.seed`): `a..b` (end excluded) or a comma list.
-        #[arg(long, default_value = "0..3")]
-        seeds: String,
-        /// Study directory, one run per seed in `seed<k>/` (default `runs/study-<experiment.name>`).
-        #[arg(long)]
-        dir: Option<PathBuf>,
-        /// Closed-loop evaluation of each run.
-        #[arg(long, value_enum, default_value = "none")]
-        closed_loop: ClosedLoopArg,
-        /// Checkpoints evaluated closed loop.
-        #[arg(long, value_enum, value_delimiter = ',', default_value = "best,last")]
-        checkpoints: Vec<CheckpointKind>,
-        /// Episodes, `a..b` (end excluded): Push-T protocol seeds (default 0..50) or robosuite
-        /// reset seeds (default 1000..1050, which no demonstration starts from).
-        #[arg(long)]
-        episodes: Option<String>,
-        /// The checkpoint's `clients/` folder, with the robosuite client and its venv.
-        #[arg(long, default_value = "clients")]
-        clients: PathBuf,
-        #[command(flatten)]
-        protocol: eval::ProtocolArgs,
-        /// Train the first seed in stages of this many updates, evaluating its last checkpoint
-        /// closed loop after each: success against training.
-        #[arg(long, value_parser = at_least_one)]
-        curve_every: Option<usize>,
-        /// Compute device (default: `$MSFM_DEVICE`, else flex).
-        #[arg(long, value_enum)]
-        device: Option<DeviceKind>,
-        /// Refuse a config whose estimated peak memory exceeds this (e.g. `8G`).
-        #[arg(long, value_parser = memory::parse_bytes)]
-        max_memory: Option<u64>,
-    },
-    /// Sample from a trained run and print its geometric metrics.
-    Sample {
-        /// The run directory.
-        #[arg(long)]
-        run: PathBuf,
-        /// Which checkpoint.
-        #[arg(long, value_enum, default_value = "best")]
-        checkpoint: CheckpointKind,
-        /// Number of samples (default: the config's `sample.count`).
-        #[arg(long, value_parser = at_least_one)]
-        n: Option<usize>,
-        /// Seed of the source draws (default: the config's `sample.seed`).
-        #[arg(long)]
-        seed: Option<u64>,
-        /// Compute device.
-        #[arg(long, value_enum)]
-        device: Option<DeviceKind>,
-        /// Conditioned data: plan for this split's horizons (default: the config's `sample.split`).
-        #[arg(long, value_enum)]
-        split: Option<SplitArg>,
-        /// Solver steps (default: the config's `sample.steps`).
-        #[arg(long, value_parser = solver_steps)]
-        steps: Option<usize>,
-        /// Refuse a sample count whose estimated memory exceeds this (e.g. `8G`; default: the
-        /// memory the system has available).
-        #[arg(long, value_parser = memory::parse_bytes)]
-        max_memory: Option<u64>,
-    },
-    /// Print what a config will train on, as JSON: splits, normalisation, atlas statistics.
-    Inspect {
-        /// The experiment config (TOML).
-        #[arg(long)]
-        config: PathBuf,
-        /// Override a config value (repeatable).
-        #[arg(long = "set", value_name = "KEY=VALUE")]
-        overrides: Vec<String>,
-        /// Square: print this demo's reconstructed absolute OSC_POSE commands instead (what
-        /// `clients/robosuite_square.py --replay` executes).
-        #[arg(long)]
-        demo: Option<String>,
-        /// Also write the rows training sees, normalised, as NumPy arrays in this directory:
-        /// `<split>_targets.npy` (`[rows, state_dim]`, f32), `<split>_conditions.npy` and, for
-        /// token sequences, `<split>_mask.npy` (`[rows, tokens]`, 1 where a token is valid).
-        #[arg(long, conflicts_with = "demo")]
-        rows: Option<PathBuf>,
-    },
-    /// Draw the run's figures as PNG: losses, trajectories or plans, terminal errors, and the
-    /// closed-loop results beside a baseline run.
-    Report {
-        /// The run directory.
-        #[arg(long, required_unless_present = "study", conflicts_with = "study")]
-        run: Option<PathBuf>,
-        /// A study directory instead (`msfm study --curve-every`): draws its closed-loop curve
-        /// against training into `<study>/figures/curve.png`.
-        #[arg(long)]
-        study: Option<PathBuf>,
-        /// Another run (or study, with `--study`) drawn beside this one (e.g. FM for MSFM).
-        #[arg(long)]
-        baseline: Option<PathBuf>,
-    },
-    /// Write a checkpoint's weights in a portable format (PyTorch names and layouts).
-    Export {
-        /// The run directory.
-        #[arg(long)]
-        run: PathBuf,
-        /// Which checkpoint.
-        #[arg(long, value_enum, default_value = "best")]
-        checkpoint: CheckpointKind,
-        /// Weight format.
-        #[arg(long, value_enum, default_value = "safetensors")]
-        format: WeightFormat,
-        /// Output directory (default `<run>/export/<checkpoint>`, or `<run>/export/<checkpoint>-bundle`).
-        #[arg(long)]
-        out: Option<PathBuf>,
-    },
-    /// Closed-loop evaluation in the native simulator.
-    Eval {
-        #[command(subcommand)]
-        command: EvalCommand,
-    },
-    /// Serve a policy over HTTP/JSON: `GET /health`, `GET /info`, `POST /act`.
-    Serve {
-        /// The run directory (its `--checkpoint` is served).
-        #[arg(long, required_unless_present = "bundle", conflicts_with = "bundle")]
-        run: Option<PathBuf>,
-        /// Which checkpoint of `--run`.
-        #[arg(long, value_enum, default_value = "best")]
-        checkpoint: CheckpointKind,
-        /// A bundle directory (`msfm export --format bundle`) instead of a run.
-        #[arg(long)]
-        bundle: Option<PathBuf>,
-        /// Where to listen; port 0 picks a free one (the address is printed). Loopback unless
-        /// told otherwise.
-        #[arg(long, default_value = "127.0.0.1:8000")]
-        addr: std::net::SocketAddr,
-        /// Require `Authorization: Bearer <token>` on `/act` (default: `$MSFM_TOKEN` if set).
-        #[arg(long)]
-        token: Option<String>,
-        /// The most observations per request, and plans per batch.
-        #[arg(long, value_parser = at_least_one, default_value_t = 256)]
-        max_batch: usize,
-        /// Compute device.
-        #[arg(long, value_enum)]
-        device: Option<DeviceKind>,
-    },
-    /// The Push-T simulator.
-    Sim {
-        #[command(subcommand)]
-        command: SimCommand,
-    },
-    /// Measure throughput: the ellipse experiment, the U-Net presets, the Push-T simulator,
-    /// serving, or MSFM against FM on a config.
-    Bench {
-        /// What to measure.
-        #[arg(value_enum, default_value = "ellipse")]
-        target: BenchTarget,
-        /// U-Net and sim: timed repetitions per figure (the median is reported); methods:
-        /// rounds per method.
-        #[arg(long, value_parser = at_least_one, default_value_t = 10)]
-        reps: usize,
-        /// U-Net and ellipse/config: measure only this backend (default: flex and ndarray,
-        /// with ratios); serve: the backend.
-        #[arg(long, value_enum)]
-        device: Option<DeviceKind>,
-        /// Training steps per measurement (methods: per round).
-        #[arg(long, value_parser = at_least_one, default_value_t = 200)]
-        steps: usize,
-        /// Samples per sampling measurement (methods: plans per round and batch size).
-        #[arg(long, value_parser = at_least_one, default_value_t = 700)]
-        samples: usize,
-        /// The config to measure.
-        #[arg(long, default_value = "configs/ellipse_msfm.toml")]
-        config: PathBuf,
-        /// Methods: overrides of the config, `key.path=value` (repeatable).
-        #[arg(long = "set")]
-        overrides: Vec<String>,
-        /// Serve: the run whose best checkpoint is served; methods: the run whose best
-        /// checkpoint plans.
-        #[arg(long)]
-        run: Option<PathBuf>,
-        /// Serve: concurrent clients.
-        #[arg(long, value_parser = at_least_one, default_value_t = 50)]
-        clients: usize,
-        /// Serve: requests in all.
-        #[arg(long, value_parser = at_least_one, default_value_t = 1000)]
-        requests: usize,
-        /// Serve: the `/act` body every request sends (default: a unit vector per observation
-        /// key; a real observation measures what a deployment sees).
-        #[arg(long)]
-        body: Option<PathBuf>,
-        /// Also write the report to this file, for a later `--baseline`.
-        #[arg(long)]
-        json: Option<PathBuf>,
-        /// An earlier `--json` report: adds the ratio now / before of every figure both share.
-        #[arg(long)]
-        baseline: Option<PathBuf>,
-    },
-}
-
-#[derive(Subcommand)]
-enum EvalCommand {
-    /// Receding-horizon Push-T episodes (plan 8 targets, execute the first, replan).
-    Pusht {
-        /// The run directory.
-        #[arg(long)]
-        run: PathBuf,
-        /// Which checkpoint.
-        #[arg(long, value_enum, default_value = "best")]
-        checkpoint: CheckpointKind,
-        /// Seeds of eval_protocol.json, `a..b` (end excluded).
-        #[arg(long, default_value = "0..50")]
-        seeds: String,
-        #[command(flatten)]
-        protocol: eval::ProtocolArgs,
-        /// Compute device.
-        #[arg(long, value_enum)]
-        device: Option<DeviceKind>,
-        /// Replace an earlier evaluation with the same parameters.
-        #[arg(long)]
-        force: bool,
-    },
-}
-
-#[derive(Subcommand)]
-enum SimCommand {
-    /// Replay the Push-T demonstrations open-loop and print the fidelity figures as JSON.
-    Replay {
-        /// Episodes, `a..b` (end excluded) or one number.
-        #[arg(long, default_value = "0..206")]
-        episodes: String,
-        /// Add one row per episode.
-        #[arg(long)]
-        verbose: bool,
-        /// The data root (default `../shared/data` when present, else `data/`).
-        #[arg(long)]
-        root: Option<PathBuf>,
-    },
-}
+use cli::{BenchTarget, Cli, ClosedLoopArg, Command, DeviceKind, EvalCommand, SimCommand, WeightFormat, parse_seeds};
 
 /// Keeps freed memory in the process rather than handing it back to the kernel at once.
 ///
@@ -447,53 +81,6 @@ pub(crate) fn emit(text: impl std::fmt::Display) -> Result<()> {
         Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Err(e.into()),
         other => other.context("writing to stdout"),
     }
-}
-
-/// A count flag: zero would do nothing (or divide by it), so it is refused at parse time.
-fn at_least_one(text: &str) -> Result<usize, String> {
-    match text.parse::<usize>() {
-        Ok(0) => Err("must be at least 1".into()),
-        Ok(n) => Ok(n),
-        Err(e) => Err(e.to_string()),
-    }
-}
-
-/// `--steps` of `msfm sample`: as `sample.steps`, from 1 to [`msfm_train::STEPS_LIMIT`].
-fn solver_steps(text: &str) -> Result<usize, String> {
-    let steps = at_least_one(text)?;
-    if steps > msfm_train::STEPS_LIMIT {
-        return Err(format!("must be at most {}", msfm_train::STEPS_LIMIT));
-    }
-    Ok(steps)
-}
-
-/// Threads per core beyond which more workers only contend (and a typo such as 100000 would
-/// spawn threads until the system stops it).
-const THREADS_PER_CORE: usize = 4;
-
-/// `--threads`: from 1 to [`THREADS_PER_CORE`] × the cores this process may use.
-fn thread_count(text: &str) -> Result<usize, String> {
-    let threads = at_least_one(text)?;
-    let cores = std::thread::available_parallelism().map_or(1, std::num::NonZero::get);
-    if threads > THREADS_PER_CORE * cores {
-        return Err(format!("{threads} threads on {cores} cores; at most {} ({THREADS_PER_CORE} per core)", THREADS_PER_CORE * cores));
-    }
-    Ok(threads)
-}
-
-/// `--seeds` of a study: `a..b` (end excluded) or a comma list, each seed once.
-fn parse_seeds(text: &str) -> Result<Vec<u64>> {
-    let seeds: Vec<u64> = if text.contains("..") {
-        sim::parse_range("--seeds", text, usize::MAX)?.map(|s| s as u64).collect()
-    } else {
-        text.split(',')
-            .map(|s| s.trim().parse::<u64>().with_context(|| format!("--seeds {text:?}: {s:?} is not a seed")))
-            .collect::<Result<_>>()?
-    };
-    if let Some(repeated) = seeds.iter().enumerate().find_map(|(i, s)| seeds[..i].contains(s).then_some(s)) {
-        bail!("--seeds {text:?}: seed {repeated} appears twice");
-    }
-    Ok(seeds)
 }
 
 /// The device for `kind`, falling back to `$MSFM_DEVICE` and then flex.
@@ -669,7 +256,7 @@ fn run(cli: Cli) -> Result<()> {
             let experiment = Experiment::build(&config, None)?;
             let mut summary = experiment.summary();
             if let Some(dir) = rows {
-                summary["rows"] = write_rows(&experiment, &dir)?;
+                summary["rows"] = experiment.write_rows(&dir)?;
             }
             let needs = memory::estimate(&config)?;
             summary["memory_estimate_bytes"] = needs.iter().map(|n| (n.key.to_string(), serde_json::json!(n.bytes))).collect();
@@ -739,55 +326,8 @@ fn run(cli: Cli) -> Result<()> {
     }
 }
 
-/// What `msfm sample` may override of the config's `[sample]`.
-#[derive(Default)]
-pub(crate) struct SampleRequest {
-    n: Option<usize>,
-    seed: Option<u64>,
-    split: Option<Split>,
-    steps: Option<usize>,
-    max_memory: Option<u64>,
-}
-
-/// Writes each split's normalised rows as `.npy` arrays into `dir` (`msfm inspect --rows`) and
-/// returns what it wrote, split by split: file name and shape.
-fn write_rows(experiment: &Experiment, dir: &Path) -> Result<serde_json::Value> {
-    fn save<T: msfm_data::npy::NpyElement>(
-        dir: &Path,
-        file: String,
-        shape: [usize; 2],
-        values: &[T],
-        files: &mut serde_json::Map<String, serde_json::Value>,
-    ) -> Result<()> {
-        msfm_data::npy::write_npy(&dir.join(&file), &shape, values)?;
-        files.insert(file, serde_json::json!(shape));
-        Ok(())
-    }
-    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
-    let mut written = serde_json::Map::new();
-    // The rows the flow trains and validates on; a test split where the data has one (Square
-    // has none and says so, which here only means there is nothing more to write).
-    let test = experiment.task.split(Split::Test).ok().flatten().map(|rows| &rows.normalized);
-    let splits = [("train", Some(experiment.task.training())), ("val", Some(experiment.task.validation())), ("test", test)];
-    for (name, set) in splits {
-        let Some(set) = set else { continue };
-        let mut files = serde_json::Map::new();
-        let f32s = |values: &[f64]| values.iter().map(|&v| v as f32).collect::<Vec<_>>();
-        save(dir, format!("{name}_targets.npy"), [set.len(), set.dim], &f32s(&set.targets), &mut files)?;
-        if set.cond_dim > 0 {
-            save(dir, format!("{name}_conditions.npy"), [set.len(), set.cond_dim], &f32s(&set.conditions), &mut files)?;
-        }
-        if !set.mask.is_empty() {
-            let mask: Vec<u8> = set.mask.iter().map(|&m| u8::from(m)).collect();
-            save(dir, format!("{name}_mask.npy"), [set.len(), mask.len() / set.len().max(1)], &mask, &mut files)?;
-        }
-        written.insert(name.to_string(), files.into());
-    }
-    Ok(written.into())
-}
-
-/// Samples a checkpoint, writes `samples-<which>.json` (and `metrics.json` for the final
-/// evaluation) atomically, and returns the evaluation as pretty JSON.
+/// Samples a checkpoint into its run ([`sample_run`]) and returns the evaluation as pretty
+/// JSON, saying where a later sample's plans went.
 pub(crate) fn sample_and_write(
     run_dir: &Path,
     which: Which,
@@ -795,41 +335,9 @@ pub(crate) fn sample_and_write(
     device: &Device,
     final_evaluation: bool,
 ) -> Result<String> {
-    let SampleRequest { n, seed, split, steps, max_memory } = request;
-    let policy = Policy::load(run_dir, which, device)?;
-    let s = policy.deployed.config.sample.clone();
-    let mut planned = policy.deployed.config.clone();
-    (planned.sample.count, planned.sample.steps) = (n.unwrap_or(s.count), steps.unwrap_or(s.steps));
-    memory::check_needs(
-        &memory::estimate(&planned)?.into_iter().filter(|need| need.key == "sample.count").collect::<Vec<_>>(),
-        max_memory,
-    )?;
-    let solver = policy.deployed.solver(steps.unwrap_or(s.steps), s.method, s.delta)?;
-    let start = Instant::now();
-    let samples = policy.sample(n.unwrap_or(s.count), seed.unwrap_or(s.seed), &solver, s.trajectories, split)?;
-    let seconds = start.elapsed().as_secs_f64();
-    let mut evaluation = policy.evaluate(&samples, &solver)?;
-    evaluation.sampling_seconds = Some(seconds);
-    let text = serde_json::to_string_pretty(&evaluation)?;
-    let files = RunDir::new(run_dir);
-    let path = if final_evaluation {
-        files.samples(which.name())
-    } else {
-        let split = format!("{:?}", split.unwrap_or(s.split)).to_lowercase();
-        let name = SampleName {
-            step: policy.deployed.state.step,
-            split: &split,
-            count: n.unwrap_or(s.count),
-            steps: steps.unwrap_or(s.steps),
-            seed: seed.unwrap_or(s.seed),
-        };
-        files.samples_of(which.name(), &name)
-    };
-    write_atomic(&path, serde_json::to_string(&samples)?.as_bytes())?;
-    if final_evaluation {
-        write_atomic(&files.metrics(), text.as_bytes())?;
-    } else {
-        say!("samples written to {}", path.display());
+    let sampled = sample_run(run_dir, which, &request, device, final_evaluation)?;
+    if !final_evaluation {
+        say!("samples written to {}", sampled.samples.display());
     }
-    Ok(text)
+    Ok(serde_json::to_string_pretty(&sampled.evaluation)?)
 }

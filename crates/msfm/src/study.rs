@@ -22,7 +22,7 @@ use msfm_train::{
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
-use crate::{SampleRequest, emit, robosuite};
+use crate::{emit, robosuite};
 
 /// The closed-loop part of a study.
 #[derive(Clone, Debug)]
@@ -289,7 +289,7 @@ fn train_seed(
     if !outcome.finished {
         bail!("{}: training stopped before its last step", run_dir.display());
     }
-    crate::sample_and_write(run_dir, Which::Best, SampleRequest::default(), device, true)?;
+    crate::sample_and_write(run_dir, Which::Best, msfm_train::SampleRequest::default(), device, true)?;
     Ok(())
 }
 

@@ -12,7 +12,7 @@ use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
-use crate::config::{ExperimentConfig, GeometrySection, ModelSection, PriorSection, invalid};
+use crate::config::{ExperimentConfig, GeometrySection, ModelSection, PriorSection, Split, invalid};
 use crate::error::TrainError;
 use crate::network::VelocityNet;
 use crate::task::{ExperimentGeometry, Task};
@@ -183,6 +183,44 @@ impl Experiment {
     /// [`init_network`]).
     pub fn init_network(&self, device: &Device, seed: u64) -> Result<VelocityNet, TrainError> {
         init_network(&self.config, device, seed)
+    }
+
+    /// Writes each split's normalised rows as `.npy` arrays into `dir` (`msfm inspect --rows`), so
+    /// another framework trains on exactly these rows, and returns what it wrote, split by split:
+    /// file name and shape.
+    pub fn write_rows(&self, dir: &Path) -> Result<serde_json::Value, TrainError> {
+        fn save<T: msfm_data::npy::NpyElement>(
+            dir: &Path,
+            file: String,
+            shape: [usize; 2],
+            values: &[T],
+            files: &mut serde_json::Map<String, serde_json::Value>,
+        ) -> Result<(), TrainError> {
+            msfm_data::npy::write_npy(&dir.join(&file), &shape, values)?;
+            files.insert(file, serde_json::json!(shape));
+            Ok(())
+        }
+        std::fs::create_dir_all(dir).map_err(|e| TrainError::io(dir, e))?;
+        let mut written = serde_json::Map::new();
+        // The rows the flow trains and validates on; a test split where the data has one (Square
+        // has none and says so, which here only means there is nothing more to write).
+        let test = self.task.split(Split::Test).ok().flatten().map(|rows| &rows.normalized);
+        let splits = [("train", Some(self.task.training())), ("val", Some(self.task.validation())), ("test", test)];
+        for (name, set) in splits {
+            let Some(set) = set else { continue };
+            let mut files = serde_json::Map::new();
+            let f32s = |values: &[f64]| values.iter().map(|&v| v as f32).collect::<Vec<_>>();
+            save(dir, format!("{name}_targets.npy"), [set.len(), set.dim], &f32s(&set.targets), &mut files)?;
+            if set.cond_dim > 0 {
+                save(dir, format!("{name}_conditions.npy"), [set.len(), set.cond_dim], &f32s(&set.conditions), &mut files)?;
+            }
+            if !set.mask.is_empty() {
+                let mask: Vec<u8> = set.mask.iter().map(|&m| u8::from(m)).collect();
+                save(dir, format!("{name}_mask.npy"), [set.len(), mask.len() / set.len().max(1)], &mask, &mut files)?;
+            }
+            written.insert(name.to_string(), files.into());
+        }
+        Ok(written.into())
     }
 }
 
