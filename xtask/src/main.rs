@@ -14,8 +14,13 @@ const MSFM: &str = "target/release/msfm";
 
 fn run(program: &str, args: &[&str]) -> Result<(), String> {
     eprintln!("+ {program} {}", args.join(" "));
-    let status = Command::new(program).args(args).status().map_err(|e| format!("{program}: {e}"))?;
-    if status.success() { Ok(()) } else { Err(format!("{program} {} failed with {status}", args.join(" "))) }
+    let status =
+        Command::new(program).args(args).status().map_err(|e| format!("{program}: {e}"))?;
+    if status.success() {
+        Ok(())
+    } else {
+        Err(format!("{program} {} failed with {status}", args.join(" ")))
+    }
 }
 
 /// Builds the whole workspace once (a build of `-p msfm` alone would unify Burn's features
@@ -53,7 +58,14 @@ fn experiment(name: &str) -> Result<(), String> {
         "pusht" => {
             train_both("pusht", "")?;
             for method in ["fm", "msfm"] {
-                msfm(&["eval", "pusht", "--run", &format!("runs/pusht_{method}"), "--disturb", "--force"])?;
+                msfm(&[
+                    "eval",
+                    "pusht",
+                    "--run",
+                    &format!("runs/pusht_{method}"),
+                    "--disturb",
+                    "--force",
+                ])?;
             }
             msfm(&["report", "--run", "runs/pusht_msfm", "--baseline", "runs/pusht_fm"])
         }
@@ -64,7 +76,10 @@ fn experiment(name: &str) -> Result<(), String> {
             run("bash", &["clients/setup.sh", "robosuite"])?;
             let root = std::env::var("MSFM_STUDIES").unwrap_or_else(|_| "runs".into());
             for method in ["msfm", "fm"] {
-                let (config, dir) = (format!("configs/square_{method}_scripted.toml"), format!("{root}/study-square_{method}_scripted"));
+                let (config, dir) = (
+                    format!("configs/square_{method}_scripted.toml"),
+                    format!("{root}/study-square_{method}_scripted"),
+                );
                 msfm(&[
                     "study",
                     "--config",
@@ -95,15 +110,22 @@ fn experiment(name: &str) -> Result<(), String> {
 
 /// Crates that never meet a burn backend: the ndarray pass leaves them out, since running them
 /// again would repeat the flex pass exactly.
-const BACKEND_FREE: [&str; 7] = ["msfm-data", "msfm-eval", "msfm-geometry", "msfm-plot", "msfm-run", "msfm-sim", "xtask"];
+const BACKEND_FREE: [&str; 7] =
+    ["msfm-data", "msfm-eval", "msfm-geometry", "msfm-plot", "msfm-run", "msfm-sim", "xtask"];
 
 /// The test command: the serve and Square tests drive the Python clients, so their pinned venvs
 /// are made first (kept when up to date); then the workspace tests on each backend asked for
 /// (`flex`, `ndarray`; both when none is named).
 fn test(backends: &[String]) -> Result<(), String> {
-    let backends: Vec<&str> = if backends.is_empty() { vec!["flex", "ndarray"] } else { backends.iter().map(String::as_str).collect() };
+    let backends: Vec<&str> = if backends.is_empty() {
+        vec!["flex", "ndarray"]
+    } else {
+        backends.iter().map(String::as_str).collect()
+    };
     if let Some(unknown) = backends.iter().find(|b| !matches!(**b, "flex" | "ndarray")) {
-        return Err(format!("unknown backend {unknown:?} for `cargo xtask test`; backends: flex, ndarray"));
+        return Err(format!(
+            "unknown backend {unknown:?} for `cargo xtask test`; backends: flex, ndarray"
+        ));
     }
     run("bash", &["clients/setup.sh"])?;
     for backend in backends {
@@ -112,9 +134,16 @@ fn test(backends: &[String]) -> Result<(), String> {
             args.extend(BACKEND_FREE.iter().flat_map(|name| ["--exclude", name]));
         }
         eprintln!("+ MSFM_DEVICE={backend}");
-        let status = Command::new("cargo").args(&args).env("MSFM_DEVICE", backend).status().map_err(|e| format!("cargo: {e}"))?;
+        let status = Command::new("cargo")
+            .args(&args)
+            .env("MSFM_DEVICE", backend)
+            .status()
+            .map_err(|e| format!("cargo: {e}"))?;
         if !status.success() {
-            return Err(format!("MSFM_DEVICE={backend} cargo {} failed with {status}", args.join(" ")));
+            return Err(format!(
+                "MSFM_DEVICE={backend} cargo {} failed with {status}",
+                args.join(" ")
+            ));
         }
     }
     Ok(())

@@ -20,7 +20,11 @@ pub struct EllipseConfig {
 impl Default for EllipseConfig {
     /// The paper's arc: 800 angles on `[−3π/4, π/2)`.
     fn default() -> Self {
-        Self { count: 800, phi_start: -0.75 * std::f64::consts::PI, phi_end: 0.5 * std::f64::consts::PI }
+        Self {
+            count: 800,
+            phi_start: -0.75 * std::f64::consts::PI,
+            phi_end: 0.5 * std::f64::consts::PI,
+        }
     }
 }
 
@@ -28,9 +32,16 @@ impl EllipseConfig {
     /// The points `(2 cos φ_k, sin φ_k)`, `φ_k = φ_start + k(φ_end − φ_start)/count`.
     pub fn generate(&self) -> Result<TargetSet, DataError> {
         if self.count < 2 {
-            return Err(DataError::Invalid { field: "data.count", value: self.count.to_string(), reason: "need at least 2 points" });
+            return Err(DataError::Invalid {
+                field: "data.count",
+                value: self.count.to_string(),
+                reason: "need at least 2 points",
+            });
         }
-        if self.phi_end <= self.phi_start || !self.phi_start.is_finite() || !self.phi_end.is_finite() {
+        if self.phi_end <= self.phi_start
+            || !self.phi_start.is_finite()
+            || !self.phi_end.is_finite()
+        {
             return Err(DataError::Invalid {
                 field: "data.phi_end",
                 value: self.phi_end.to_string(),

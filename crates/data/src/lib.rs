@@ -28,5 +28,9 @@ pub fn default_root() -> std::path::PathBuf {
     let checkout = std::fs::canonicalize(&built_in).ok().filter(|c| c.join("Cargo.toml").is_file());
     let base = checkout.unwrap_or_else(|| PathBuf::from("."));
     let shared = base.join("../shared/data");
-    if shared.is_dir() { std::fs::canonicalize(&shared).unwrap_or(shared) } else { base.join("data") }
+    if shared.is_dir() {
+        std::fs::canonicalize(&shared).unwrap_or(shared)
+    } else {
+        base.join("data")
+    }
 }

@@ -23,7 +23,12 @@ pub struct MinMax {
 
 impl MinMax {
     /// Fits `period` features on `rows` (flattened), leaving the `fixed` features as identity.
-    pub fn fit(rows: &[f64], period: usize, fixed: &[usize], what: &'static str) -> Result<Self, DataError> {
+    pub fn fit(
+        rows: &[f64],
+        period: usize,
+        fixed: &[usize],
+        what: &'static str,
+    ) -> Result<Self, DataError> {
         let mut low = vec![f64::INFINITY; period];
         let mut high = vec![f64::NEG_INFINITY; period];
         for (j, &v) in rows.iter().enumerate() {

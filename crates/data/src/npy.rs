@@ -42,8 +42,10 @@ pub fn npy_bytes<T: NpyElement>(shape: &[usize], values: &[T]) -> Result<Vec<u8>
         });
     }
     let dims: Vec<String> = shape.iter().map(usize::to_string).collect();
-    let shape_text = if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
-    let mut header = format!("{{'descr': '{}', 'fortran_order': False, 'shape': {shape_text}, }}", T::DESCR);
+    let shape_text =
+        if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
+    let mut header =
+        format!("{{'descr': '{}', 'fortran_order': False, 'shape': {shape_text}, }}", T::DESCR);
     // magic (6) + version (2) + header length (2) + header + newline, a multiple of 64.
     let unpadded = 10 + header.len() + 1;
     header.push_str(&" ".repeat(unpadded.next_multiple_of(64) - unpadded));
@@ -65,7 +67,11 @@ pub fn npy_bytes<T: NpyElement>(shape: &[usize], values: &[T]) -> Result<Vec<u8>
 
 /// Writes `values` as a `.npy` array of `shape` to `path`, through a temporary file renamed into
 /// place, so that a failed write leaves no partial array.
-pub fn write_npy<T: NpyElement>(path: &Path, shape: &[usize], values: &[T]) -> Result<(), DataError> {
+pub fn write_npy<T: NpyElement>(
+    path: &Path,
+    shape: &[usize],
+    values: &[T],
+) -> Result<(), DataError> {
     let bytes = npy_bytes(shape, values)?;
     let io = |e: std::io::Error| DataError::Io { path: path.to_path_buf(), message: e.to_string() };
     let mut tmp = path.as_os_str().to_owned();
@@ -88,7 +94,10 @@ mod tests {
         assert_eq!(&bytes[..8], b"\x93NUMPY\x01\x00");
         assert_eq!((10 + header_len) % 64, 0);
         let header = std::str::from_utf8(&bytes[10..10 + header_len]).unwrap();
-        assert_eq!(header.trim_end(), "{'descr': '<f4', 'fortran_order': False, 'shape': (2, 3), }");
+        assert_eq!(
+            header.trim_end(),
+            "{'descr': '<f4', 'fortran_order': False, 'shape': (2, 3), }"
+        );
         assert!(header.ends_with('\n'));
         let data = &bytes[10 + header_len..];
         assert_eq!(data.len(), 24);
@@ -96,7 +105,9 @@ mod tests {
         let vector = npy_bytes(&[4], &[1u8, 0, 1, 1]).unwrap();
         let header_len = u16::from_le_bytes([vector[8], vector[9]]) as usize;
         assert!(
-            std::str::from_utf8(&vector[10..10 + header_len]).unwrap().contains("'descr': '|u1', 'fortran_order': False, 'shape': (4,), }")
+            std::str::from_utf8(&vector[10..10 + header_len])
+                .unwrap()
+                .contains("'descr': '|u1', 'fortran_order': False, 'shape': (4,), }")
         );
         assert_eq!(&vector[10 + header_len..], &[1, 0, 1, 1]);
     }
@@ -105,7 +116,9 @@ mod tests {
     fn a_shape_that_does_not_hold_the_values_is_an_error_and_writes_nothing() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("x.npy");
-        assert!(write_npy(&path, &[2, 2], &[1.0f32; 3]).unwrap_err().to_string().contains("npy shape"));
+        assert!(
+            write_npy(&path, &[2, 2], &[1.0f32; 3]).unwrap_err().to_string().contains("npy shape")
+        );
         assert!(std::fs::read_dir(dir.path()).unwrap().next().is_none());
         write_npy(&path, &[3], &[1.0f32; 3]).unwrap();
         assert_eq!(std::fs::read(&path).unwrap().len(), 128 + 12);

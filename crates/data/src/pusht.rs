@@ -46,20 +46,36 @@ struct ArrayHeader {
     zarr_format: u32,
 }
 
-fn check_header(root: &Path, name: &str, dtype: &str, trailing: &[u64]) -> Result<Vec<u64>, DataError> {
+fn check_header(
+    root: &Path,
+    name: &str,
+    dtype: &str,
+    trailing: &[u64],
+) -> Result<Vec<u64>, DataError> {
     let path = root.join(name).join(".zarray");
-    let text = std::fs::read_to_string(&path).map_err(|e| format_error(&path, format!("array {name} is missing or unreadable: {e}")))?;
-    let header: ArrayHeader = serde_json::from_str(&text).map_err(|e| format_error(&path, format!("array {name}: bad metadata: {e}")))?;
+    let text = std::fs::read_to_string(&path)
+        .map_err(|e| format_error(&path, format!("array {name} is missing or unreadable: {e}")))?;
+    let header: ArrayHeader = serde_json::from_str(&text)
+        .map_err(|e| format_error(&path, format!("array {name}: bad metadata: {e}")))?;
     if header.zarr_format != 2 || header.order != "C" {
         return Err(format_error(&path, format!("array {name}: expected zarr v2 in C order")));
     }
     if header.dtype != dtype {
-        return Err(format_error(&path, format!("array {name}: dtype = {:?}, expected {dtype:?}", header.dtype)));
+        return Err(format_error(
+            &path,
+            format!("array {name}: dtype = {:?}, expected {dtype:?}", header.dtype),
+        ));
     }
     if header.shape.len() != 1 + trailing.len() || header.shape[1..] != *trailing {
-        let expected = std::iter::once("N".to_string()).chain(trailing.iter().map(u64::to_string)).collect::<Vec<_>>().join(", ");
+        let expected = std::iter::once("N".to_string())
+            .chain(trailing.iter().map(u64::to_string))
+            .collect::<Vec<_>>()
+            .join(", ");
         let expected = format!("[{expected}]");
-        return Err(format_error(&path, format!("array {name}: shape = {:?}, expected {expected}", header.shape)));
+        return Err(format_error(
+            &path,
+            format!("array {name}: shape = {:?}, expected {expected}", header.shape),
+        ));
     }
     Ok(header.shape)
 }
@@ -79,12 +95,16 @@ where
         indices[0] = chunk;
         let key = array.chunk_key(&indices);
         let chunk_path = root.join(key.as_str());
-        let stored: Option<Vec<T>> =
-            array.retrieve_chunk_if_exists(&indices).map_err(|e| format_error(&chunk_path, format!("array {name}, chunk {chunk}: {e}")))?;
-        let stored = stored.ok_or_else(|| format_error(&chunk_path, format!("array {name}, chunk {chunk} is missing")))?;
+        let stored: Option<Vec<T>> = array
+            .retrieve_chunk_if_exists(&indices)
+            .map_err(|e| format_error(&chunk_path, format!("array {name}, chunk {chunk}: {e}")))?;
+        let stored = stored.ok_or_else(|| {
+            format_error(&chunk_path, format!("array {name}, chunk {chunk} is missing"))
+        })?;
         // Edge chunks are stored whole; keep the rows inside the array.
-        let bounded =
-            array.chunk_subset_bounded(&indices).map_err(|e| format_error(&chunk_path, format!("array {name}, chunk {chunk}: {e}")))?;
+        let bounded = array
+            .chunk_subset_bounded(&indices)
+            .map_err(|e| format_error(&chunk_path, format!("array {name}, chunk {chunk}: {e}")))?;
         let kept = bounded.num_elements_usize();
         values.extend_from_slice(&stored[..kept]);
     }
@@ -107,10 +127,16 @@ impl PushtReplay {
         if state_shape[0] != action_shape[0] {
             return Err(format_error(
                 &path.join("data/action"),
-                format!("data/action has {} rows but data/state has {}", action_shape[0], state_shape[0]),
+                format!(
+                    "data/action has {} rows but data/state has {}",
+                    action_shape[0], state_shape[0]
+                ),
             ));
         }
-        let store = Arc::new(FilesystemStore::new(path).map_err(|e| DataError::Io { path: path.to_path_buf(), message: e.to_string() })?);
+        let store = Arc::new(
+            FilesystemStore::new(path)
+                .map_err(|e| DataError::Io { path: path.to_path_buf(), message: e.to_string() })?,
+        );
         let states: Vec<f32> = read_array(&store, path, "data/state")?;
         let actions: Vec<f32> = read_array(&store, path, "data/action")?;
         let ends: Vec<i64> = read_array(&store, path, "meta/episode_ends")?;
@@ -122,16 +148,24 @@ impl PushtReplay {
             if end <= previous || end as usize > steps {
                 return Err(format_error(
                     &ends_path,
-                    format!("episode_ends[{e}] = {end}: ends must increase strictly and stay within the {steps} steps"),
+                    format!(
+                        "episode_ends[{e}] = {end}: ends must increase strictly and stay within the {steps} steps"
+                    ),
                 ));
             }
             previous = end;
         }
         if previous as usize != steps {
-            return Err(format_error(&ends_path, format!("the last episode ends at {previous}, but there are {steps} steps")));
+            return Err(format_error(
+                &ends_path,
+                format!("the last episode ends at {previous}, but there are {steps} steps"),
+            ));
         }
         if let Some(i) = states.iter().chain(&actions).position(|v| !v.is_finite()) {
-            return Err(format_error(path, format!("non-finite value at flat index {i} of data/state or data/action")));
+            return Err(format_error(
+                path,
+                format!("non-finite value at flat index {i} of data/state or data/action"),
+            ));
         }
         Ok(Self { states, actions, episode_ends: ends.into_iter().map(|e| e as usize).collect() })
     }
@@ -140,7 +174,10 @@ impl PushtReplay {
     /// world pixels): the 9 block keypoints recorded with each state.
     pub fn read_keypoints(path: &Path) -> Result<Vec<f32>, DataError> {
         check_header(path, "data/keypoint", "<f4", &[9, 2])?;
-        let store = Arc::new(FilesystemStore::new(path).map_err(|e| DataError::Io { path: path.to_path_buf(), message: e.to_string() })?);
+        let store = Arc::new(
+            FilesystemStore::new(path)
+                .map_err(|e| DataError::Io { path: path.to_path_buf(), message: e.to_string() })?,
+        );
         read_array(&store, path, "data/keypoint")
     }
 
@@ -165,8 +202,13 @@ impl PushtReplay {
     /// episode, the condition of `state[t]` and the target `action[t..t + horizon]` (flattened
     /// step by step). Incomplete horizons at episode ends are dropped. Raw (unnormalised) values.
     pub fn horizons(&self, episodes: &[usize], horizon: usize) -> Horizons {
-        let mut set =
-            TargetSet { dim: horizon * ACTION_DIM, targets: Vec::new(), conditions: Vec::new(), cond_dim: COND_DIM, mask: Vec::new() };
+        let mut set = TargetSet {
+            dim: horizon * ACTION_DIM,
+            targets: Vec::new(),
+            conditions: Vec::new(),
+            cond_dim: COND_DIM,
+            mask: Vec::new(),
+        };
         let mut steps = Vec::new();
         let mut dropped = 0;
         for &e in episodes {
@@ -177,7 +219,11 @@ impl PushtReplay {
                     continue;
                 }
                 set.conditions.extend(self.condition(t));
-                set.targets.extend(self.actions[t * ACTION_DIM..(t + horizon) * ACTION_DIM].iter().map(|&v| f64::from(v)));
+                set.targets.extend(
+                    self.actions[t * ACTION_DIM..(t + horizon) * ACTION_DIM]
+                        .iter()
+                        .map(|&v| f64::from(v)),
+                );
                 steps.push(t);
             }
         }
@@ -211,8 +257,10 @@ impl EpisodeSplit {
     /// Reads `train`, `val` and `test` from a split file such as `split_episodes.json`, and
     /// checks they are disjoint indices below `episodes`.
     pub fn from_file(path: &Path, episodes: usize) -> Result<Self, DataError> {
-        let text = std::fs::read_to_string(path).map_err(|e| DataError::Io { path: path.to_path_buf(), message: e.to_string() })?;
-        let split: Self = serde_json::from_str(&text).map_err(|e| format_error(path, format!("not a split file: {e}")))?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| DataError::Io { path: path.to_path_buf(), message: e.to_string() })?;
+        let split: Self = serde_json::from_str(&text)
+            .map_err(|e| format_error(path, format!("not a split file: {e}")))?;
         split.check(episodes).map_err(|m| format_error(path, m))?;
         Ok(split)
     }
@@ -233,7 +281,11 @@ impl EpisodeSplit {
             v.sort_unstable();
             v
         };
-        Ok(Self { val: sorted(&order[..val]), test: sorted(&order[val..val + test]), train: sorted(&order[val + test..]) })
+        Ok(Self {
+            val: sorted(&order[..val]),
+            test: sorted(&order[val..val + test]),
+            train: sorted(&order[val + test..]),
+        })
     }
 
     fn check(&self, episodes: usize) -> Result<(), String> {
@@ -244,7 +296,9 @@ impl EpisodeSplit {
             }
             for &e in list {
                 if e >= episodes {
-                    return Err(format!("split {name} names episode {e}, but there are {episodes}"));
+                    return Err(format!(
+                        "split {name} names episode {e}, but there are {episodes}"
+                    ));
                 }
                 if std::mem::replace(&mut seen[e], true) {
                     return Err(format!("episode {e} appears twice ({name})"));

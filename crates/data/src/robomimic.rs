@@ -7,7 +7,9 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use hdf5_pure::{AttrValue, File};
-use msfm_geometry::so3::{self, Mat3, exp_skew, hat, projx, quaternion_xyzw_to_matrix, rotation_vector};
+use msfm_geometry::so3::{
+    self, Mat3, exp_skew, hat, projx, quaternion_xyzw_to_matrix, rotation_vector,
+};
 use nalgebra::Vector3;
 
 use crate::error::DataError;
@@ -103,11 +105,18 @@ pub fn absolute_goals(demo: &Demo) -> Vec<Goal> {
     let mut previous: Option<Mat3> = None;
     (0..demo.len())
         .map(|t| {
-            let a: Vec<f64> = demo.actions[ACTION_DIM * t..ACTION_DIM * (t + 1)].iter().map(|v| v.clamp(-1.0, 1.0)).collect();
+            let a: Vec<f64> = demo.actions[ACTION_DIM * t..ACTION_DIM * (t + 1)]
+                .iter()
+                .map(|v| v.clamp(-1.0, 1.0))
+                .collect();
             let (p_site, r_site) = demo.site_pose(t);
             let position = p_site + Vector3::new(a[0], a[1], a[2]) * POSITION_SCALE;
             let delta = Vector3::new(a[3], a[4], a[5]) * ROTATION_SCALE;
-            let rotation = if delta == Vector3::zeros() { previous.unwrap_or(r_site) } else { exp_skew(&hat(&delta)) * r_site };
+            let rotation = if delta == Vector3::zeros() {
+                previous.unwrap_or(r_site)
+            } else {
+                exp_skew(&hat(&delta)) * r_site
+            };
             previous = Some(rotation);
             Goal { position, rotation, gripper: a[6] }
         })
@@ -126,13 +135,22 @@ pub struct Anchor {
 /// The grip-site pose of an observation: `robot0_eef_pos` (3 values) and the hand quaternion
 /// `robot0_eef_quat` `(x, y, z, w)`, corrected by [`hand_to_site`].
 pub fn site_anchor(eef_pos: &[f64], eef_quat: [f64; 4]) -> Anchor {
-    Anchor { position: Vector3::from_column_slice(&eef_pos[..3]), rotation: quaternion_xyzw_to_matrix(&eef_quat) * hand_to_site() }
+    Anchor {
+        position: Vector3::from_column_slice(&eef_pos[..3]),
+        rotation: quaternion_xyzw_to_matrix(&eef_quat) * hand_to_site(),
+    }
 }
 
 /// Tokens of the `horizon` goals from anchor step `k`: `(R_aᵀ(p_h − p_a)/σ_p, vec(R_aᵀR_h), g_h)`
 /// for `h = k + j`, padded past the episode end by repeating the last goal. Returns the
 /// `horizon × 13` tokens and the mask (false for padding, which every loss excludes).
-pub fn tokens(goals: &[Goal], anchor: &Anchor, k: usize, horizon: usize, sigma_p: f64) -> (Vec<f64>, Vec<bool>) {
+pub fn tokens(
+    goals: &[Goal],
+    anchor: &Anchor,
+    k: usize,
+    horizon: usize,
+    sigma_p: f64,
+) -> (Vec<f64>, Vec<bool>) {
     let mut values = Vec::with_capacity(horizon * TOKEN_DIM);
     let mut mask = Vec::with_capacity(horizon);
     let last = goals.len() - 1;
@@ -160,7 +178,11 @@ pub fn decode_token(token: &[f64], anchor: &Anchor, sigma_p: f64) -> Result<Goal
         value: format!("{:?}", &token[3..12]),
         reason: "rotation block is not finite",
     })?;
-    Ok(Goal { position: anchor.position + anchor.rotation * u * sigma_p, rotation, gripper: token[12].clamp(-1.0, 1.0) })
+    Ok(Goal {
+        position: anchor.position + anchor.rotation * u * sigma_p,
+        rotation,
+        gripper: token[12].clamp(-1.0, 1.0),
+    })
 }
 
 /// A robomimic low-dim file in memory (Square PH is about 30,000 steps of 59 observations).
@@ -210,11 +232,12 @@ impl RobomimicFile {
         }
         let h5 = |e: hdf5_pure::Error| format_error(path, e.to_string());
         let file = File::open_streaming(path).map_err(h5)?;
-        let data = file.group("data").map_err(|e| format_error(path, format!("group data: {e}")))?;
+        let data =
+            file.group("data").map_err(|e| format_error(path, format!("group data: {e}")))?;
         let attrs = data.attrs().map_err(h5)?;
-        let total =
-            attrs.get("total").and_then(integer).ok_or_else(|| format_error(path, "data attribute total is missing or not an integer"))?
-                as usize;
+        let total = attrs.get("total").and_then(integer).ok_or_else(|| {
+            format_error(path, "data attribute total is missing or not an integer")
+        })? as usize;
         // h5py writes a `str` as variable-length UTF-8; accept ASCII and fixed-length too.
         let env_args = match attrs.get("env_args") {
             Some(
@@ -224,12 +247,22 @@ impl RobomimicFile {
                 | AttrValue::AsciiString(s)
                 | AttrValue::StringSized { value: s, .. }
                 | AttrValue::AsciiStringSized { value: s, .. },
-            ) => serde_json::from_str(s.trim_end_matches('\0'))
-                .map_err(|e| format_error(path, format!("data attribute env_args is not JSON: {e}")))?,
-            _ => return Err(format_error(path, "data attribute env_args is missing or not a string")),
+            ) => serde_json::from_str(s.trim_end_matches('\0')).map_err(|e| {
+                format_error(path, format!("data attribute env_args is not JSON: {e}"))
+            })?,
+            _ => {
+                return Err(format_error(
+                    path,
+                    "data attribute env_args is missing or not a string",
+                ));
+            }
         };
-        let mut names: Vec<(u64, String)> =
-            data.groups().map_err(h5)?.into_iter().filter_map(|name| demo_number(&name).map(|n| (n, name))).collect();
+        let mut names: Vec<(u64, String)> = data
+            .groups()
+            .map_err(h5)?
+            .into_iter()
+            .filter_map(|name| demo_number(&name).map(|n| (n, name)))
+            .collect();
         names.sort_unstable();
         if names.is_empty() {
             return Err(format_error(path, "no data/demo_<n> groups"));
@@ -241,7 +274,10 @@ impl RobomimicFile {
         }
         let steps: usize = demos.iter().map(Demo::len).sum();
         if steps != total {
-            return Err(format_error(path, format!("data attribute total = {total}, but the demos hold {steps} actions")));
+            return Err(format_error(
+                path,
+                format!("data attribute total = {total}, but the demos hold {steps} actions"),
+            ));
         }
         let mut masks = BTreeMap::new();
         if let Ok(group) = file.group("mask") {
@@ -253,8 +289,12 @@ impl RobomimicFile {
                     .into_iter()
                     .map(|s| s.trim_end_matches('\0').to_string())
                     .collect();
-                if let Some(unknown) = entries.iter().find(|e| !names.iter().any(|(_, n)| n == *e)) {
-                    return Err(format_error(path, format!("mask/{key} names {unknown}, which is not a demo")));
+                if let Some(unknown) = entries.iter().find(|e| !names.iter().any(|(_, n)| n == *e))
+                {
+                    return Err(format_error(
+                        path,
+                        format!("mask/{key} names {unknown}, which is not a demo"),
+                    ));
                 }
                 masks.insert(key, entries);
             }
@@ -262,34 +302,64 @@ impl RobomimicFile {
         Ok(Self { demos, total, env_args, masks, obs_dim, path: path.to_path_buf() })
     }
 
-    fn read_demo(path: &Path, data: &hdf5_pure::Group, name: &str, obs_keys: &[(String, usize)]) -> Result<Demo, DataError> {
-        let group = data.group(name).map_err(|e| format_error(path, format!("data/{name}: {e}")))?;
+    fn read_demo(
+        path: &Path,
+        data: &hdf5_pure::Group,
+        name: &str,
+        obs_keys: &[(String, usize)],
+    ) -> Result<Demo, DataError> {
+        let group =
+            data.group(name).map_err(|e| format_error(path, format!("data/{name}: {e}")))?;
         let read = |key: &str, width: usize, rows: Option<usize>| -> Result<Vec<f64>, DataError> {
             let at = format!("data/{name}/{key}");
-            let dataset = group.dataset(key).map_err(|_| format_error(path, format!("{at} is missing")))?;
+            let dataset =
+                group.dataset(key).map_err(|_| format_error(path, format!("{at} is missing")))?;
             let shape = dataset.shape().map_err(|e| format_error(path, format!("{at}: {e}")))?;
-            let shape_ok = shape.len() == 2 && shape[1] as usize == width && rows.is_none_or(|r| shape[0] as usize == r);
+            let shape_ok = shape.len() == 2
+                && shape[1] as usize == width
+                && rows.is_none_or(|r| shape[0] as usize == r);
             if !shape_ok {
                 let expected = rows.map_or(format!("[T, {width}]"), |r| format!("[{r}, {width}]"));
-                return Err(format_error(path, format!("{at}: shape {shape:?}, expected {expected}")));
+                return Err(format_error(
+                    path,
+                    format!("{at}: shape {shape:?}, expected {expected}"),
+                ));
             }
-            let values = dataset.read_f64().map_err(|e| format_error(path, format!("{at}: {e}")))?;
+            let values =
+                dataset.read_f64().map_err(|e| format_error(path, format!("{at}: {e}")))?;
             // A damaged file can declare one shape and store fewer values.
             if (shape[0] as usize).checked_mul(width) != Some(values.len()) {
-                return Err(format_error(path, format!("{at}: shape {shape:?} does not match the {} values the file holds", values.len())));
+                return Err(format_error(
+                    path,
+                    format!(
+                        "{at}: shape {shape:?} does not match the {} values the file holds",
+                        values.len()
+                    ),
+                ));
             }
             if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-                return Err(format_error(path, format!("{at}: non-finite value at row {}, column {}", i / width, i % width)));
+                return Err(format_error(
+                    path,
+                    format!("{at}: non-finite value at row {}, column {}", i / width, i % width),
+                ));
             }
             Ok(values)
         };
         let actions = read("actions", ACTION_DIM, None)?;
         let steps = actions.len() / ACTION_DIM;
-        let available = group.group("obs").and_then(|g| g.datasets()).map_err(|e| format_error(path, format!("data/{name}/obs: {e}")))?;
+        let available = group
+            .group("obs")
+            .and_then(|g| g.datasets())
+            .map_err(|e| format_error(path, format!("data/{name}/obs: {e}")))?;
         let mut columns = Vec::with_capacity(obs_keys.len());
         for (key, width) in obs_keys {
             if !available.contains(key) {
-                return Err(format_error(path, format!("data/{name}/obs/{key}: unknown observation key (the file has {available:?})")));
+                return Err(format_error(
+                    path,
+                    format!(
+                        "data/{name}/obs/{key}: unknown observation key (the file has {available:?})"
+                    ),
+                ));
             }
             columns.push(read(&format!("obs/{key}"), *width, Some(steps))?);
         }
@@ -309,7 +379,10 @@ impl RobomimicFile {
     pub fn masked(&self, mask: &str) -> Result<Vec<&Demo>, DataError> {
         let names = self.masks.get(mask).ok_or_else(|| {
             let present: Vec<&str> = self.masks.keys().map(String::as_str).collect();
-            format_error(&self.path, format!("mask/{mask}: no such filter key (the file has {})", present.join(", ")))
+            format_error(
+                &self.path,
+                format!("mask/{mask}: no such filter key (the file has {})", present.join(", ")),
+            )
         })?;
         Ok(self.demos.iter().filter(|d| names.contains(&d.name)).collect())
     }
@@ -349,7 +422,8 @@ pub fn sigma_p_rule(demos: &[&Demo], horizon: usize) -> f64 {
         for k in 0..demo.len() {
             let anchor = anchor_at(demo, k);
             for goal in &goals[k..(k + horizon).min(goals.len())] {
-                sum += (anchor.rotation.transpose() * (goal.position - anchor.position)).norm_squared();
+                sum += (anchor.rotation.transpose() * (goal.position - anchor.position))
+                    .norm_squared();
                 count += 3;
             }
         }
@@ -360,8 +434,13 @@ pub fn sigma_p_rule(demos: &[&Demo], horizon: usize) -> f64 {
 /// The token samples of `demos` with `horizon` tokens each and translation scale `sigma_p`.
 pub fn token_samples(demos: &[&Demo], horizon: usize, sigma_p: f64) -> TokenSamples {
     let obs_dim = demos.first().map_or(0, |d| d.observations.len() / d.len().max(1));
-    let mut set =
-        crate::TargetSet { dim: horizon * TOKEN_DIM, targets: Vec::new(), conditions: Vec::new(), cond_dim: 2 * obs_dim, mask: Vec::new() };
+    let mut set = crate::TargetSet {
+        dim: horizon * TOKEN_DIM,
+        targets: Vec::new(),
+        conditions: Vec::new(),
+        cond_dim: 2 * obs_dim,
+        mask: Vec::new(),
+    };
     let (mut anchors, mut origin) = (Vec::new(), Vec::new());
     for (d, demo) in demos.iter().enumerate() {
         let goals = absolute_goals(demo);
@@ -370,7 +449,9 @@ pub fn token_samples(demos: &[&Demo], horizon: usize, sigma_p: f64) -> TokenSamp
             let (values, valid) = tokens(&goals, &anchor, k, horizon, sigma_p);
             set.targets.extend(values);
             let previous = k.saturating_sub(1);
-            set.conditions.extend_from_slice(&demo.observations[previous * obs_dim..(previous + 1) * obs_dim]);
+            set.conditions.extend_from_slice(
+                &demo.observations[previous * obs_dim..(previous + 1) * obs_dim],
+            );
             set.conditions.extend_from_slice(&demo.observations[k * obs_dim..(k + 1) * obs_dim]);
             set.mask.extend(valid);
             anchors.push(anchor);

@@ -19,20 +19,32 @@ fn shared(relative: &str) -> PathBuf {
 fn survives(case: &str, named: &Path, open: impl FnOnce() -> Result<(), DataError>) -> bool {
     match catch_unwind(AssertUnwindSafe(open)) {
         Err(panic) => {
-            let message = panic.downcast_ref::<String>().cloned().or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()));
+            let message = panic
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()));
             panic!("{case}: the reader panicked: {message:?}");
         }
         Ok(Ok(())) => true,
         Ok(Err(e)) => {
             let text = e.to_string();
-            assert!(text.contains(&named.display().to_string()), "{case}: the error does not name {}: {text}", named.display());
+            assert!(
+                text.contains(&named.display().to_string()),
+                "{case}: the error does not name {}: {text}",
+                named.display()
+            );
             false
         }
     }
 }
 
 /// Flips `flips` bytes or truncates, `cases` times, each case a fresh copy of `original`.
-fn damaged_copies(original: &[u8], cases: usize, seed: u64, mut check: impl FnMut(String, Vec<u8>)) {
+fn damaged_copies(
+    original: &[u8],
+    cases: usize,
+    seed: u64,
+    mut check: impl FnMut(String, Vec<u8>),
+) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     for case in 0..cases {
         let mut bytes = original.to_vec();
@@ -63,7 +75,9 @@ fn damaged_hdf5_files_fail_with_the_file_named_and_never_panic() {
         let mut refused = 0;
         damaged_copies(&original, 250, 7, |what, bytes| {
             std::fs::write(&path, bytes).unwrap();
-            let loaded = survives(&format!("{name} {what}"), &path, || RobomimicFile::open(&path, &square_obs_keys()).map(|_| ()));
+            let loaded = survives(&format!("{name} {what}"), &path, || {
+                RobomimicFile::open(&path, &square_obs_keys()).map(|_| ())
+            });
             refused += usize::from(!loaded);
         });
         // Most damage lands in data the reader checks (every truncation does).
@@ -91,7 +105,13 @@ fn damaged_zarr_chunks_and_headers_fail_with_the_file_named_and_never_panic() {
         }
     }
     PushtReplay::open(&copy).expect("the undamaged copy loads");
-    let targets = ["data/state/.zarray", "data/state/0.0", "data/action/0.0", "meta/episode_ends/0", "meta/episode_ends/.zarray"];
+    let targets = [
+        "data/state/.zarray",
+        "data/state/0.0",
+        "data/action/0.0",
+        "meta/episode_ends/0",
+        "meta/episode_ends/.zarray",
+    ];
     for (k, target) in targets.iter().enumerate() {
         let path = copy.join(target);
         let original = std::fs::read(&path).unwrap();

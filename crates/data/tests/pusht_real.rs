@@ -17,9 +17,12 @@ fn the_split_gives_the_papers_horizon_counts() {
     assert_eq!(replay.states.len(), 25_650 * 5);
     assert_eq!(replay.states[..5], [222.0, 97.0, 222.99382, 381.59903, 3.0079994]);
     assert_eq!(replay.actions[..2], [233.0, 71.0]);
-    let split = EpisodeSplit::from_file(&root.join("pusht/split_episodes.json"), replay.episodes()).unwrap();
-    let counts: Vec<usize> =
-        [&split.train, &split.val, &split.test].iter().map(|episodes| replay.horizons(episodes, 8).set.len()).collect();
+    let split = EpisodeSplit::from_file(&root.join("pusht/split_episodes.json"), replay.episodes())
+        .unwrap();
+    let counts: Vec<usize> = [&split.train, &split.val, &split.test]
+        .iter()
+        .map(|episodes| replay.horizons(episodes, 8).set.len())
+        .collect();
     assert_eq!(counts, [19_232, 2_469, 2_507]);
     let all: Vec<usize> = (0..206).collect();
     let horizons = replay.horizons(&all, 8);
@@ -28,7 +31,10 @@ fn the_split_gives_the_papers_horizon_counts() {
     let i = 1000;
     let t = horizons.steps[i];
     assert_eq!(horizons.set.target(i).len(), 8 * ACTION_DIM);
-    assert_eq!(horizons.set.target(i)[..2], [f64::from(replay.actions[2 * t]), f64::from(replay.actions[2 * t + 1])]);
+    assert_eq!(
+        horizons.set.target(i)[..2],
+        [f64::from(replay.actions[2 * t]), f64::from(replay.actions[2 * t + 1])]
+    );
     assert_eq!(horizons.set.condition(i).len(), COND_DIM);
     assert_eq!(horizons.set.condition(i)[2], f64::from(replay.states[5 * t + 2]));
 }

@@ -2,7 +2,9 @@
 
 use std::path::{Path, PathBuf};
 
-use msfm_data::robomimic::{RobomimicFile, absolute_goals, anchor_at, decode_token, hand_to_site, square_obs_keys, tokens};
+use msfm_data::robomimic::{
+    RobomimicFile, absolute_goals, anchor_at, decode_token, hand_to_site, square_obs_keys, tokens,
+};
 use msfm_geometry::so3::{from_row_major, geodesic_angle, quaternion_xyzw_to_matrix, to_row_major};
 use serde_json::Value;
 
@@ -11,7 +13,10 @@ fn fixture(name: &str) -> PathBuf {
 }
 
 fn expected(name: &str) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(fixture(&format!("{name}.expected.json"))).unwrap()).unwrap()
+    serde_json::from_str(
+        &std::fs::read_to_string(fixture(&format!("{name}.expected.json"))).unwrap(),
+    )
+    .unwrap()
 }
 
 fn floats(v: &Value) -> Vec<f64> {
@@ -35,11 +40,16 @@ fn check(name: &str) -> (f64, f64) {
     let numbers: Vec<u64> = file.demos.iter().map(|d| d.name[5..].parse().unwrap()).collect();
     assert!(numbers.windows(2).all(|w| w[0] < w[1]), "{numbers:?}");
     for split in ["train", "valid"] {
-        let names: Vec<&str> = want["masks"][split].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+        let names: Vec<&str> =
+            want["masks"][split].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
         assert_eq!(file.masks[split], names);
         let horizons: usize = file.masked(split).unwrap().iter().map(|d| d.len()).sum();
         let key = if split == "train" { "train_horizons" } else { "valid_horizons" };
-        assert_eq!(horizons as u64, want[key].as_u64().unwrap(), "{split}: one horizon per timestep");
+        assert_eq!(
+            horizons as u64,
+            want[key].as_u64().unwrap(),
+            "{split}: one horizon per timestep"
+        );
     }
     let (mut position_error, mut angle_error) = (0.0f64, 0.0f64);
     for demo in &file.demos {
@@ -48,12 +58,15 @@ fn check(name: &str) -> (f64, f64) {
         assert_eq!(demo.observations[..59], floats(&w["obs59_t0_h5_order"])[..]);
         if !w["R_site_t0_rowmajor"].is_null() {
             let (_, r_site) = demo.site_pose(0);
-            assert!(geodesic_angle(&r_site, &from_row_major(&floats(&w["R_site_t0_rowmajor"]))) < 1e-6);
+            assert!(
+                geodesic_angle(&r_site, &from_row_major(&floats(&w["R_site_t0_rowmajor"]))) < 1e-6
+            );
         }
         let goals = absolute_goals(demo);
         for (t, goal) in goals.iter().enumerate() {
             let p = floats(&w["goal_pos"][t]);
-            position_error = position_error.max((0..3).map(|i| (goal.position[i] - p[i]).abs()).fold(0.0, f64::max));
+            position_error = position_error
+                .max((0..3).map(|i| (goal.position[i] - p[i]).abs()).fold(0.0, f64::max));
             let r = from_row_major(&floats(&w["goal_rot_rowmajor"][t]));
             angle_error = angle_error.max(geodesic_angle(&goal.rotation, &r));
             assert_eq!(goal.gripper, w["gripper"][t].as_f64().unwrap());
@@ -77,14 +90,17 @@ fn robosuite_fixture_goals_match() {
 
 #[test]
 fn tokens_pad_with_a_mask_and_decode_back_to_the_goals() {
-    let file = RobomimicFile::open(&fixture("square_ph_sim_fixture.hdf5"), &square_obs_keys()).unwrap();
+    let file =
+        RobomimicFile::open(&fixture("square_ph_sim_fixture.hdf5"), &square_obs_keys()).unwrap();
     let demo = &file.demos[0];
     let goals = absolute_goals(demo);
     let k = demo.len() - 10;
     let anchor = anchor_at(demo, k);
     // The anchor is the grip site: the hand quaternion corrected by C = Rz(−90°).
     let q: [f64; 4] = demo.eef_quat[4 * k..4 * k + 4].try_into().unwrap();
-    assert!(geodesic_angle(&anchor.rotation, &(quaternion_xyzw_to_matrix(&q) * hand_to_site())) < 1e-15);
+    assert!(
+        geodesic_angle(&anchor.rotation, &(quaternion_xyzw_to_matrix(&q) * hand_to_site())) < 1e-15
+    );
     let sigma_p = 0.106773;
     let (values, mask) = tokens(&goals, &anchor, k, 64, sigma_p);
     assert_eq!(values.len(), 64 * 13);
@@ -106,18 +122,23 @@ fn missing_and_unknown_keys_name_the_demo_and_key() {
     let mut keys = square_obs_keys();
     keys.push(("robot0_joint_acc".into(), 7));
     let err = RobomimicFile::open(&path, &keys).unwrap_err().to_string();
-    assert!(err.contains("data/demo_0/obs/robot0_joint_acc") && err.contains("unknown observation key"), "{err}");
+    assert!(
+        err.contains("data/demo_0/obs/robot0_joint_acc") && err.contains("unknown observation key"),
+        "{err}"
+    );
     let mut keys = square_obs_keys();
     keys[1].1 = 4;
     let err = RobomimicFile::open(&path, &keys).unwrap_err().to_string();
     assert!(err.contains("data/demo_0/obs/robot0_eef_pos") && err.contains("shape"), "{err}");
-    let err = RobomimicFile::open(Path::new("/nonexistent/square.hdf5"), &keys).unwrap_err().to_string();
+    let err =
+        RobomimicFile::open(Path::new("/nonexistent/square.hdf5"), &keys).unwrap_err().to_string();
     assert!(err.contains("/nonexistent/square.hdf5"), "{err}");
 }
 
 #[test]
 fn one_sample_per_timestep_with_stacked_conditions_and_a_training_sigma() {
-    let file = RobomimicFile::open(&fixture("square_ph_sim_fixture.hdf5"), &square_obs_keys()).unwrap();
+    let file =
+        RobomimicFile::open(&fixture("square_ph_sim_fixture.hdf5"), &square_obs_keys()).unwrap();
     let want = expected("square_ph_sim_fixture");
     let train = file.masked("train").unwrap();
     let sigma_p = msfm_data::robomimic::sigma_p_rule(&train, 64);
@@ -155,12 +176,20 @@ fn a_non_finite_observation_names_the_demo_key_and_position() {
     let values = file.dataset("data/demo_2/obs/robot0_joint_vel").unwrap().read_f64().unwrap();
     let needle: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
     let mut bytes = std::fs::read(&copy).unwrap();
-    let at: Vec<usize> = bytes.windows(needle.len()).enumerate().filter(|(_, w)| *w == needle).map(|(i, _)| i).collect();
+    let at: Vec<usize> = bytes
+        .windows(needle.len())
+        .enumerate()
+        .filter(|(_, w)| *w == needle)
+        .map(|(i, _)| i)
+        .collect();
     assert_eq!(at.len(), 1, "the dataset's bytes must be unique in the file");
     let element = at[0] + (3 * 7 + 4) * 8;
     bytes[element..element + 8].copy_from_slice(&f64::NAN.to_le_bytes());
     std::fs::write(&copy, bytes).unwrap();
     let err = RobomimicFile::open(&copy, &square_obs_keys()).unwrap_err().to_string();
-    assert!(err.contains("square.hdf5") && err.contains("data/demo_2/obs/robot0_joint_vel"), "{err}");
+    assert!(
+        err.contains("square.hdf5") && err.contains("data/demo_2/obs/robot0_joint_vel"),
+        "{err}"
+    );
     assert!(err.contains("non-finite value at row 3, column 4"), "{err}");
 }

@@ -67,7 +67,9 @@ impl NativePushT {
 }
 
 fn exactly<const N: usize>(what: &str, values: &[f64]) -> Result<[f64; N], EvalError> {
-    values.try_into().map_err(|_| EvalError::invalid(what, format!("{values:?}"), format!("Push-T needs {N} values")))
+    values.try_into().map_err(|_| {
+        EvalError::invalid(what, format!("{values:?}"), format!("Push-T needs {N} values"))
+    })
 }
 
 impl Environment for NativePushT {
@@ -91,7 +93,11 @@ impl Environment for NativePushT {
 
     fn step(&mut self, action: &[f64]) -> Result<Outcome, EvalError> {
         let out = self.env.step(exactly("action", action)?);
-        Ok(Outcome { reward: out.reward, coverage: out.coverage, terminated: out.coverage > SUCCESS_COVERAGE })
+        Ok(Outcome {
+            reward: out.reward,
+            coverage: out.coverage,
+            terminated: out.coverage > SUCCESS_COVERAGE,
+        })
     }
 
     fn success(&self, max_reward: f64) -> bool {
@@ -141,7 +147,9 @@ mod tests {
         let mut env = NativePushT::new(START);
         assert!(env.step(&[1.0, 2.0, 3.0]).unwrap_err().to_string().contains("action"));
         assert!(env.disturb(&[1.0]).unwrap_err().to_string().contains("disturbance"));
-        assert!(env.reset(Reset::State(&[1.0; 4])).unwrap_err().to_string().contains("initial state"));
+        assert!(
+            env.reset(Reset::State(&[1.0; 4])).unwrap_err().to_string().contains("initial state")
+        );
         assert!(env.reset(Reset::Seed(3)).unwrap_err().to_string().contains("explicit states"));
     }
 }

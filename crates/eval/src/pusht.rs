@@ -71,7 +71,8 @@ impl Protocol {
     /// Reads the protocol; errors name the file.
     pub fn read(path: &Path) -> Result<Self, EvalError> {
         let format = |message: String| EvalError::Format { path: path.to_path_buf(), message };
-        let protocol: Self = read_json(path).map_err(|e| format(format!("not an evaluation protocol: {e}")))?;
+        let protocol: Self =
+            read_json(path).map_err(|e| format(format!("not an evaluation protocol: {e}")))?;
         protocol.check().map_err(format)?;
         Ok(protocol)
     }
@@ -86,14 +87,23 @@ impl Protocol {
         let mut seen = std::collections::HashMap::new();
         for (i, entry) in self.seeds.iter().enumerate() {
             if let Some(first) = seen.insert(entry.seed, i) {
-                return Err(format!("seeds[{i}].seed = {} repeats seeds[{first}]: each seed is one episode", entry.seed));
+                return Err(format!(
+                    "seeds[{i}].seed = {} repeats seeds[{first}]: each seed is one episode",
+                    entry.seed
+                ));
             }
-            let values = [("init_legacy_randomstate", &entry.init_legacy_randomstate[..]), ("init_gym_pusht_0.1.8", &entry.init_gym[..])]
-                .into_iter()
-                .chain(entry.disturbances.iter().map(|d| ("disturbances.delta", &d.delta[..])));
+            let values = [
+                ("init_legacy_randomstate", &entry.init_legacy_randomstate[..]),
+                ("init_gym_pusht_0.1.8", &entry.init_gym[..]),
+            ]
+            .into_iter()
+            .chain(entry.disturbances.iter().map(|d| ("disturbances.delta", &d.delta[..])));
             for (field, values) in values {
-                if let Some(v) = values.iter().find(|v| v.is_nan() || v.abs() > PROTOCOL_POSE_LIMIT) {
-                    return Err(format!("seeds[{i}].{field} holds {v}: poses lie within ±{PROTOCOL_POSE_LIMIT} (px, rad)"));
+                if let Some(v) = values.iter().find(|v| v.is_nan() || v.abs() > PROTOCOL_POSE_LIMIT)
+                {
+                    return Err(format!(
+                        "seeds[{i}].{field} holds {v}: poses lie within ±{PROTOCOL_POSE_LIMIT} (px, rad)"
+                    ));
                 }
             }
         }
@@ -200,7 +210,12 @@ pub fn protocol_name(
     max_steps: usize,
     protocol: &Protocol,
 ) -> String {
-    let mut name = format!("pusht-{}-{}-{}", init.name(), if disturb { "disturbed" } else { "nominal" }, which.name());
+    let mut name = format!(
+        "pusht-{}-{}-{}",
+        init.name(),
+        if disturb { "disturbed" } else { "nominal" },
+        which.name()
+    );
     if *seeds != (0..protocol.seeds.len()) {
         name.push_str(&format!("-seeds{}-{}", seeds.start, seeds.end));
     }
@@ -231,7 +246,8 @@ pub fn evaluate(policy: &Deployed, request: &EvalRequest) -> Result<EvalTotals, 
             ),
         ));
     }
-    let protocol_path = request.protocol.clone().unwrap_or_else(|| Protocol::path(&config.data.data_root()));
+    let protocol_path =
+        request.protocol.clone().unwrap_or_else(|| Protocol::path(&config.data.data_root()));
     let protocol = Protocol::read(&protocol_path)?;
     if request.seeds.end > protocol.seeds.len() || request.seeds.is_empty() {
         return Err(EvalError::invalid(
@@ -241,14 +257,24 @@ pub fn evaluate(policy: &Deployed, request: &EvalRequest) -> Result<EvalTotals, 
         ));
     }
     let max_steps = request.max_steps.unwrap_or(protocol.max_steps);
-    let name = protocol_name(request.init, request.disturb, request.which, &request.seeds, max_steps, &protocol);
+    let name = protocol_name(
+        request.init,
+        request.disturb,
+        request.which,
+        &request.seeds,
+        max_steps,
+        &protocol,
+    );
     let dir = RunDir::new(&request.run).eval_dir();
     let totals_file = dir.join(format!("{name}.json"));
     if totals_file.exists() && !request.force {
         return Err(EvalError::invalid(
             "--force",
             "absent",
-            format!("{} holds an earlier evaluation with these parameters; pass --force to replace it", totals_file.display()),
+            format!(
+                "{} holds an earlier evaluation with these parameters; pass --force to replace it",
+                totals_file.display()
+            ),
         ));
     }
     let solver = policy.default_solver()?;
@@ -268,8 +294,12 @@ pub fn evaluate(policy: &Deployed, request: &EvalRequest) -> Result<EvalTotals, 
             },
         })
         .collect();
-    let environments: Vec<Box<dyn Environment>> =
-        specs.iter().map(|s| Box::new(NativePushT::new(std::array::from_fn(|k| s.init[k]))) as Box<dyn Environment>).collect();
+    let environments: Vec<Box<dyn Environment>> = specs
+        .iter()
+        .map(|s| {
+            Box::new(NativePushT::new(std::array::from_fn(|k| s.init[k]))) as Box<dyn Environment>
+        })
+        .collect();
     let done = rollout(policy, &solver, environments, &specs, max_steps)?;
 
     std::fs::create_dir_all(&dir).map_err(|e| EvalError::io(&dir, e))?;
@@ -285,8 +315,10 @@ pub fn evaluate(policy: &Deployed, request: &EvalRequest) -> Result<EvalTotals, 
     let successes = episodes.iter().filter(|e| e.success).count();
     let (low, high) = wilson(successes, n);
     let mean = |f: &dyn Fn(&EpisodeRecord) -> f64| episodes.iter().map(f).sum::<f64>() / n as f64;
-    let to_success: Vec<f64> = episodes.iter().filter_map(|e| e.steps_to_success.map(|s| s as f64)).collect();
-    let all_errors: Vec<f64> = episodes.iter().flat_map(|e| e.off_proxy_per_plan.iter().copied()).collect();
+    let to_success: Vec<f64> =
+        episodes.iter().filter_map(|e| e.steps_to_success.map(|s| s as f64)).collect();
+    let all_errors: Vec<f64> =
+        episodes.iter().flat_map(|e| e.off_proxy_per_plan.iter().copied()).collect();
     let totals = EvalTotals {
         run: request.run.display().to_string(),
         method: config.experiment.method,
@@ -295,13 +327,21 @@ pub fn evaluate(policy: &Deployed, request: &EvalRequest) -> Result<EvalTotals, 
         disturbed: request.disturb,
         episodes: n,
         max_steps,
-        success: SuccessTotals { count: successes, rate: successes as f64 / n as f64, wilson95: [low, high] },
+        success: SuccessTotals {
+            count: successes,
+            rate: successes as f64 / n as f64,
+            wilson95: [low, high],
+        },
         mean_max_reward: mean(&|e| e.max_reward),
         mean_final_coverage: mean(&|e| e.final_coverage),
         mean_max_coverage: mean(&|e| e.max_coverage),
         steps_to_success: Summary::of(&to_success),
         off_proxy_per_plan: Summary::of(&all_errors),
-        sampler: SamplerInfo { steps: solver.steps, method: format!("{:?}", solver.method), grid: format!("{:?}", solver.grid) },
+        sampler: SamplerInfo {
+            steps: solver.steps,
+            method: format!("{:?}", solver.method),
+            grid: format!("{:?}", solver.grid),
+        },
         plans: done.plans,
         seconds: done.seconds,
         planning_seconds: done.planning_seconds,
@@ -324,7 +364,11 @@ mod tests {
     fn read(seeds: Vec<serde_json::Value>, max_steps: usize) -> Result<Protocol, String> {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("eval_protocol.json");
-        std::fs::write(&path, serde_json::json!({"max_steps": max_steps, "seeds": seeds}).to_string()).unwrap();
+        std::fs::write(
+            &path,
+            serde_json::json!({"max_steps": max_steps, "seeds": seeds}).to_string(),
+        )
+        .unwrap();
         Protocol::read(&path).map_err(|e| {
             let message = e.to_string();
             assert!(message.contains("eval_protocol.json"), "{message}");
@@ -339,10 +383,17 @@ mod tests {
         let repeated = read(vec![entry(0, pose), entry(4, pose), entry(0, pose)], 300).unwrap_err();
         assert!(repeated.contains("seeds[2].seed = 0 repeats seeds[0]"), "{repeated}");
         let far = read(vec![entry(0, [1e30, 97.0, 223.0, 381.6, 3.0])], 300).unwrap_err();
-        assert!(far.contains("seeds[0].init_legacy_randomstate holds 1000000000000000000000000000000"), "{far}");
+        assert!(
+            far.contains("seeds[0].init_legacy_randomstate holds 1000000000000000000000000000000"),
+            "{far}"
+        );
         let mut moved = entry(1, pose);
         moved["disturbances"][0]["delta"][1] = serde_json::json!(-2e9);
-        assert!(read(vec![moved], 300).unwrap_err().contains("seeds[0].disturbances.delta holds -2000000000"));
+        assert!(
+            read(vec![moved], 300)
+                .unwrap_err()
+                .contains("seeds[0].disturbances.delta holds -2000000000")
+        );
         assert!(read(vec![entry(0, pose)], 0).unwrap_err().contains("max_steps = 0"));
     }
 
@@ -351,8 +402,10 @@ mod tests {
     #[test]
     fn mutated_protocols_never_panic_and_what_is_read_keeps_the_rules() {
         use rand::{RngExt, SeedableRng};
-        let real = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/pusht/eval_protocol.json");
-        let original: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(real).unwrap()).unwrap();
+        let real = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../../shared/data/pusht/eval_protocol.json");
+        let original: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(real).unwrap()).unwrap();
         let extremes = [
             serde_json::json!(1e30),
             serde_json::json!(-1e300),

@@ -36,7 +36,11 @@ fn reference_rows(path: &Path) -> Result<Vec<ReferenceRow>, EvalError> {
                 message: format!("line {}: column {} is not a number", i + 1, k + 1),
             })
         };
-        rows.push(ReferenceRow { episode: number(0)? as usize, max_reward: number(4)?, block_error: number(5)? });
+        rows.push(ReferenceRow {
+            episode: number(0)? as usize,
+            max_reward: number(4)?,
+            block_error: number(5)?,
+        });
     }
     Ok(rows)
 }
@@ -62,8 +66,11 @@ pub fn demonstrations(data: &PushtReplay, episodes: std::ops::Range<usize>) -> V
     episodes
         .map(|episode| {
             let steps = data.episode_range(episode);
-            let states: Vec<State> = steps.clone().map(|t| state(&data.states[5 * t..5 * t + 5])).collect();
-            let actions = steps.map(|t| [f64::from(data.actions[2 * t]), f64::from(data.actions[2 * t + 1])]).collect();
+            let states: Vec<State> =
+                steps.clone().map(|t| state(&data.states[5 * t..5 * t + 5])).collect();
+            let actions = steps
+                .map(|t| [f64::from(data.actions[2 * t]), f64::from(data.actions[2 * t + 1])])
+                .collect();
             Demonstration { episode, init: states[0], actions, recorded: states[1..].to_vec() }
         })
         .collect()
@@ -179,7 +186,11 @@ pub struct ReplayReport {
 }
 
 /// Replays `episodes` of the replay under `root` and compares them with the reference files.
-pub fn fidelity(root: &Path, episodes: std::ops::Range<usize>, verbose: bool) -> Result<ReplayReport, EvalError> {
+pub fn fidelity(
+    root: &Path,
+    episodes: std::ops::Range<usize>,
+    verbose: bool,
+) -> Result<ReplayReport, EvalError> {
     let data = PushtReplay::open(&msfm_data::pusht::replay_path(root))?;
     if episodes.is_empty() || episodes.end > data.episodes() {
         return Err(EvalError::invalid(
@@ -202,14 +213,20 @@ pub fn fidelity(root: &Path, episodes: std::ops::Range<usize>, verbose: bool) ->
     let faithful = replays.iter().filter(|(_, r)| r.max_block_error <= FAITHFUL_PX).count();
     let (mut agree, mut ours, mut theirs, mut disagreements) = (0, 0, 0, Vec::new());
     for (e, r) in &replays {
-        let reference =
-            lookup(*e).ok_or_else(|| EvalError::Format { path: reference_path.clone(), message: format!("no row for episode {e}") })?;
+        let reference = lookup(*e).ok_or_else(|| EvalError::Format {
+            path: reference_path.clone(),
+            message: format!("no row for episode {e}"),
+        })?;
         ours += usize::from(success(r.max_reward));
         theirs += usize::from(success(reference.max_reward));
         if success(r.max_reward) == success(reference.max_reward) {
             agree += 1;
         } else {
-            disagreements.push(Disagreement { episode: *e, max_reward: r.max_reward, reference_max_reward: reference.max_reward });
+            disagreements.push(Disagreement {
+                episode: *e,
+                max_reward: r.max_reward,
+                reference_max_reward: reference.max_reward,
+            });
         }
     }
     let mut errors: Vec<f64> = replays.iter().map(|(_, r)| r.max_block_error).collect();
@@ -217,8 +234,12 @@ pub fn fidelity(root: &Path, episodes: std::ops::Range<usize>, verbose: bool) ->
     let golden_path: PathBuf = root.join("pusht/golden/replay_ep0-9.jsonl");
     let golden = if golden_path.exists() {
         let trajectories = read_trajectories(&golden_path)?;
-        let forced: Vec<f64> = trajectories.iter().filter_map(teacher_forced_errors).flatten().collect();
-        let open: Vec<EpisodeReplay> = trajectories.iter().map(|t| replay(t.init_state, &t.actions, &t.states, &t.disturbances)).collect();
+        let forced: Vec<f64> =
+            trajectories.iter().filter_map(teacher_forced_errors).flatten().collect();
+        let open: Vec<EpisodeReplay> = trajectories
+            .iter()
+            .map(|t| replay(t.init_state, &t.actions, &t.states, &t.disturbances))
+            .collect();
         Some(GoldenTotals {
             file: golden_path.display().to_string(),
             episodes: trajectories.len(),
@@ -227,7 +248,10 @@ pub fn fidelity(root: &Path, episodes: std::ops::Range<usize>, verbose: bool) ->
                 mean: forced.iter().sum::<f64>() / forced.len().max(1) as f64,
                 max: forced.iter().copied().fold(0.0, f64::max),
             },
-            open_loop_block_error_px_max: open.iter().map(|r| r.max_block_error).fold(0.0, f64::max),
+            open_loop_block_error_px_max: open
+                .iter()
+                .map(|r| r.max_block_error)
+                .fold(0.0, f64::max),
         })
     } else {
         None
@@ -252,7 +276,13 @@ pub fn fidelity(root: &Path, episodes: std::ops::Range<usize>, verbose: bool) ->
             median_of_episode_max: errors[errors.len() / 2],
             max: errors[errors.len() - 1],
         },
-        success: SuccessAgreement { rule: "max reward ≥ 0.95", ours, reference: theirs, agreement: agree, disagreements },
+        success: SuccessAgreement {
+            rule: "max reward ≥ 0.95",
+            ours,
+            reference: theirs,
+            agreement: agree,
+            disagreements,
+        },
         seconds,
         actions_per_second: actions_run as f64 / seconds,
         golden,

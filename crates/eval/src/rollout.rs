@@ -108,7 +108,11 @@ pub fn rollout(
     max_steps: usize,
 ) -> Result<Rollout, EvalError> {
     if environments.len() != specs.len() {
-        return Err(EvalError::invalid("environments", environments.len(), format!("one per episode ({})", specs.len())));
+        return Err(EvalError::invalid(
+            "environments",
+            environments.len(),
+            format!("one per episode ({})", specs.len()),
+        ));
     }
     let mut episodes = Vec::with_capacity(specs.len());
     for (mut env, spec) in environments.into_iter().zip(specs) {
@@ -156,8 +160,9 @@ pub fn rollout(
         for ((&i, plan), error) in active.iter().zip(&decoded).zip(off_manifold) {
             let episode = &mut episodes[i];
             let width = episode.env.action_width();
-            let action =
-                plan.get(..width).ok_or_else(|| EvalError::invalid("plan", plan.len(), format!("an action has {width} values")))?;
+            let action = plan.get(..width).ok_or_else(|| {
+                EvalError::invalid("plan", plan.len(), format!("an action has {width} values"))
+            })?;
             let out = episode.env.step(action)?;
             let record = &mut episode.record;
             record.actions.push(action.to_vec());

@@ -25,7 +25,8 @@ pub fn wilson(k: usize, n: usize) -> (f64, f64) {
 pub fn mean_interval(values: &[f64]) -> (f64, (f64, f64)) {
     let n = values.len();
     let mean = values.iter().sum::<f64>() / n.max(1) as f64;
-    let sd = (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n.max(2) - 1) as f64).sqrt();
+    let sd =
+        (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n.max(2) - 1) as f64).sqrt();
     let half = if n < 2 { 0.0 } else { student_t_975(n - 1) * sd / (n as f64).sqrt() };
     (if n == 0 { f64::NAN } else { mean }, (mean - half, mean + half))
 }
@@ -34,15 +35,17 @@ pub fn mean_interval(values: &[f64]) -> (f64, (f64, f64)) {
 /// the Cornish–Fisher expansion about the normal quantile (within 1e-4 beyond 30).
 pub fn student_t_975(df: usize) -> f64 {
     const TABLE: [f64; 30] = [
-        12.706_205, 4.302_653, 3.182_446, 2.776_445, 2.570_582, 2.446_912, 2.364_624, 2.306_004, 2.262_157, 2.228_139, 2.200_985,
-        2.178_813, 2.160_369, 2.144_787, 2.131_450, 2.119_905, 2.109_816, 2.100_922, 2.093_024, 2.085_963, 2.079_614, 2.073_873, 2.068_658,
-        2.063_899, 2.059_539, 2.055_529, 2.051_831, 2.048_407, 2.045_230, 2.042_272,
+        12.706_205, 4.302_653, 3.182_446, 2.776_445, 2.570_582, 2.446_912, 2.364_624, 2.306_004,
+        2.262_157, 2.228_139, 2.200_985, 2.178_813, 2.160_369, 2.144_787, 2.131_450, 2.119_905,
+        2.109_816, 2.100_922, 2.093_024, 2.085_963, 2.079_614, 2.073_873, 2.068_658, 2.063_899,
+        2.059_539, 2.055_529, 2.051_831, 2.048_407, 2.045_230, 2.042_272,
     ];
     if (1..=30).contains(&df) {
         return TABLE[df - 1];
     }
     let (z, v) = (NORMAL_975, df as f64);
-    z + (z.powi(3) + z) / (4.0 * v) + (5.0 * z.powi(5) + 16.0 * z.powi(3) + 3.0 * z) / (96.0 * v * v)
+    z + (z.powi(3) + z) / (4.0 * v)
+        + (5.0 * z.powi(5) + 16.0 * z.powi(3) + 3.0 * z) / (96.0 * v * v)
 }
 
 #[cfg(test)]
@@ -71,7 +74,10 @@ mod tests {
     fn mean_interval_uses_the_sample_deviation() {
         let (mean, (low, high)) = mean_interval(&[1.0, 2.0, 3.0]);
         assert_eq!(mean, 2.0);
-        assert!((high - mean - 4.302_653 / 3f64.sqrt()).abs() < 1e-12 && (mean - low - (high - mean)).abs() < 1e-12);
+        assert!(
+            (high - mean - 4.302_653 / 3f64.sqrt()).abs() < 1e-12
+                && (mean - low - (high - mean)).abs() < 1e-12
+        );
         assert_eq!(mean_interval(&[0.4]), (0.4, (0.4, 0.4)));
         assert!(mean_interval(&[]).0.is_nan());
     }

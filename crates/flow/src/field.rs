@@ -43,7 +43,9 @@ impl Method {
         conditions: Option<Vec<f64>>,
     ) -> Result<Box<dyn VelocityField + 'g>, FlowError> {
         Ok(match self {
-            Self::Msfm => Box::new(ManifoldStableField::new(network, geometry, schedule, conditions)?),
+            Self::Msfm => {
+                Box::new(ManifoldStableField::new(network, geometry, schedule, conditions)?)
+            }
             Self::Fm => Box::new(FlowMatchingField::new(network)),
         })
     }

@@ -31,8 +31,12 @@ impl LossWeights {
     pub fn tokens(rows: usize, mask: &[bool], token_weights: &[f64]) -> Self {
         let valid = mask.iter().filter(|&&m| m).count();
         let n = mask.len() / rows.max(1) * token_weights.len();
-        let row_weight = if valid == 0 { 0.0 } else { n as f64 / (token_weights.len() * valid) as f64 };
-        let coordinates = mask.iter().flat_map(|&m| token_weights.iter().map(move |w| if m { *w } else { 0.0 })).collect();
+        let row_weight =
+            if valid == 0 { 0.0 } else { n as f64 / (token_weights.len() * valid) as f64 };
+        let coordinates = mask
+            .iter()
+            .flat_map(|&m| token_weights.iter().map(move |w| if m { *w } else { 0.0 }))
+            .collect();
         Self { rows: vec![row_weight; rows], coordinates: Some(coordinates) }
     }
 
@@ -60,7 +64,9 @@ impl LossWeights {
         let squares = match &self.coordinates {
             Some(c) => {
                 let permuted: Vec<f64> = match order {
-                    Some(order) => (0..rows).flat_map(|i| order.iter().map(move |&j| c[i * n + j])).collect(),
+                    Some(order) => {
+                        (0..rows).flat_map(|i| order.iter().map(move |&j| c[i * n + j])).collect()
+                    }
                     None => c.clone(),
                 };
                 squares * Tensor::<2>::from_data(TensorData::new(permuted, [rows, n]), &device)
@@ -78,7 +84,12 @@ impl LossWeights {
 /// # Shapes
 /// - `projectors`: `[rows, n, n]`; `w`, `u`: `[rows, n]`
 /// - output: `[1]`
-pub fn parallel_loss(projectors: Tensor<3>, w: Tensor<2>, u: Tensor<2>, weights: &LossWeights) -> Tensor<1> {
+pub fn parallel_loss(
+    projectors: Tensor<3>,
+    w: Tensor<2>,
+    u: Tensor<2>,
+    weights: &LossWeights,
+) -> Tensor<1> {
     weights.mean_square(apply_projector(projectors, w - u), None)
 }
 
@@ -90,7 +101,13 @@ pub fn parallel_loss(projectors: Tensor<3>, w: Tensor<2>, u: Tensor<2>, weights:
 /// - `rotations`: `[rows · blocks, 3, 3]`, `R` of every block in row order
 /// - `w`, `u`: `[rows, n]`
 /// - output: `[1]`
-pub fn rotation_parallel_loss(rotations: Tensor<3>, offsets: &[usize], w: Tensor<2>, u: Tensor<2>, weights: &LossWeights) -> Tensor<1> {
+pub fn rotation_parallel_loss(
+    rotations: Tensor<3>,
+    offsets: &[usize],
+    w: Tensor<2>,
+    u: Tensor<2>,
+    weights: &LossWeights,
+) -> Tensor<1> {
     let [rows, n] = w.dims();
     let device = w.device();
     let rotation_columns: Vec<usize> = offsets.iter().flat_map(|&o| o..o + 9).collect();
@@ -102,7 +119,8 @@ pub fn rotation_parallel_loss(rotations: Tensor<3>, offsets: &[usize], w: Tensor
         Tensor::<1, Int>::from_data(TensorData::new(values, [columns.len()]), &device)
     };
     let diff = w - u;
-    let blocks = diff.clone().select(1, index(&rotation_columns)).reshape([rows * offsets.len(), 3, 3]);
+    let blocks =
+        diff.clone().select(1, index(&rotation_columns)).reshape([rows * offsets.len(), 3, 3]);
     let turned = rotations.clone().matmul(blocks.clone().swap_dims(1, 2)).matmul(rotations);
     let tangent = (blocks - turned).mul_scalar(0.5).reshape([rows, offsets.len() * 9]);
     let projected = Tensor::cat(vec![diff.select(1, index(&free_columns)), tangent], 1);

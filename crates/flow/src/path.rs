@@ -138,7 +138,9 @@ impl TrainingPath {
                 })?;
                 affine_proxy_path(x0, x1, t, projectors, dim, schedule)
             }
-            Self::So3Tubular => so3_tubular_path(x0, x1, t, geometry.rotation_offsets, dim, schedule),
+            Self::So3Tubular => {
+                so3_tubular_path(x0, x1, t, geometry.rotation_offsets, dim, schedule)
+            }
         }
     }
 }
@@ -182,7 +184,14 @@ mod tests {
         assert!(linear_path(&[0.0; 4], &[0.0; 2], &[0.5, 0.5], 2).is_err());
         assert!(
             TrainingPath::AffineProxy
-                .sample(&[0.0; 2], &[0.0; 2], &[0.5], 2, &ContractionSchedule::new(0.0, 1.0).unwrap(), PathGeometry::default())
+                .sample(
+                    &[0.0; 2],
+                    &[0.0; 2],
+                    &[0.5],
+                    2,
+                    &ContractionSchedule::new(0.0, 1.0).unwrap(),
+                    PathGeometry::default()
+                )
                 .is_err()
         );
     }

@@ -36,7 +36,9 @@ impl ContractionSchedule {
 
     /// `q̇⊥(t) = −α(t) q⊥(t) = −e^{−α₀t}(α₀(1 − t) + β)(1 − t)^{β−1}`, bounded form near `t = 1`.
     pub fn dq_perp(&self, t: f64) -> f64 {
-        -(-self.alpha0 * t).exp() * (self.alpha0 * (1.0 - t) + self.beta) * (1.0 - t).powf(self.beta - 1.0)
+        -(-self.alpha0 * t).exp()
+            * (self.alpha0 * (1.0 - t) + self.beta)
+            * (1.0 - t).powf(self.beta - 1.0)
     }
 
     /// `α(t) q⊥(t)`, the normal target speed factor of the affine path, bounded near `t = 1`.
@@ -84,7 +86,8 @@ mod tests {
         let s = ContractionSchedule::new(0.7, 1.3).unwrap();
         for t in [0.0, 0.2, 0.5, 0.9, 0.999] {
             let h = 1e-6;
-            let fd = (s.q_perp(t + h) - s.q_perp(t - h.min(t.max(1e-12)))) / (h + h.min(t.max(1e-12)));
+            let fd =
+                (s.q_perp(t + h) - s.q_perp(t - h.min(t.max(1e-12)))) / (h + h.min(t.max(1e-12)));
             assert!((fd - s.dq_perp(t)).abs() < 1e-4 * (1.0 + s.dq_perp(t).abs()));
             assert!((s.dq_perp(t) + s.alpha(t) * s.q_perp(t)).abs() < 1e-9);
             let tau = log_time(t);

@@ -47,8 +47,12 @@ impl Solver {
             return Err(FlowError::Solver { name: "steps", value: 0.0 });
         }
         match grid {
-            TimeGrid::Flow { end } if !(end > 0.0 && end <= 1.0) => Err(FlowError::Solver { name: "end", value: end }),
-            TimeGrid::Log { delta } if !(delta > 0.0 && delta < 1.0) => Err(FlowError::Solver { name: "delta", value: delta }),
+            TimeGrid::Flow { end } if !(end > 0.0 && end <= 1.0) => {
+                Err(FlowError::Solver { name: "end", value: end })
+            }
+            TimeGrid::Log { delta } if !(delta > 0.0 && delta < 1.0) => {
+                Err(FlowError::Solver { name: "delta", value: delta })
+            }
             _ => Ok(Self { method, steps, grid }),
         }
     }
@@ -68,7 +72,9 @@ impl Solver {
         let f = |s: f64, x: &[f64]| {
             if log { field.log_time_velocity(s, x) } else { field.velocity(s, x) }
         };
-        let axpy = |x: &[f64], k: &[f64], a: f64| -> Vec<f64> { x.iter().zip(k).map(|(x, k)| x + a * k).collect() };
+        let axpy = |x: &[f64], k: &[f64], a: f64| -> Vec<f64> {
+            x.iter().zip(k).map(|(x, k)| x + a * k).collect()
+        };
         let h = end / self.steps as f64;
         let mut x = x0;
         observe(0, 0.0, &x);

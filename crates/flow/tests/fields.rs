@@ -4,7 +4,9 @@
 use burn::tensor::{Device, Tensor};
 use msfm_flow::tensor::{matrix, projectors, to_host};
 use msfm_flow::*;
-use msfm_geometry::{AffineProxyAtlas, AtlasConfig, Geometry, ProxyGeometry, RankRule, RotationBlocks, Selector};
+use msfm_geometry::{
+    AffineProxyAtlas, AtlasConfig, Geometry, ProxyGeometry, RankRule, RotationBlocks, Selector,
+};
 
 use msfm_nn::cpu_device_from_env as device;
 
@@ -33,7 +35,9 @@ fn solvers_converge_at_their_order() {
         let x = solver.integrate(&Decay, vec![1.0], |_, _, _| {}).unwrap()[0];
         (x - (-1.0f64).exp()).abs()
     };
-    for (method, order, steps) in [(StepRule::Euler, 1.0, 16), (StepRule::Midpoint, 2.0, 16), (StepRule::Rk4, 4.0, 16)] {
+    for (method, order, steps) in
+        [(StepRule::Euler, 1.0, 16), (StepRule::Midpoint, 2.0, 16), (StepRule::Rk4, 4.0, 16)]
+    {
         let ratio = error(method, steps) / error(method, 2 * steps);
         let observed = ratio.log2();
         assert!((observed - order).abs() < 0.35, "{method:?}: observed order {observed}");
@@ -53,7 +57,8 @@ fn loss_decomposition_holds_numerically() {
     let mut full = 0.0;
     for b in 0..rows {
         for i in 0..n {
-            let pw: f64 = (0..n).map(|j| frames.projectors[b * n * n + i * n + j] * w[b * n + j]).sum();
+            let pw: f64 =
+                (0..n).map(|j| frames.projectors[b * n * n + i * n + j] * w[b * n + j]).sum();
             let v = pw - alpha[b] * frames.residuals[b * n + i];
             full += (v - u[b * n + i]).powi(2);
         }
@@ -78,7 +83,8 @@ fn loss_decomposition_holds_numerically() {
     );
     let blockwise = to_host(blockwise).unwrap()[0];
     assert!((blockwise - parallel).abs() < 1e-5 * parallel, "{blockwise} vs {parallel}");
-    let normal = normal_residual(&geometry.normal_mismatch(&x, None, &u, &alpha).unwrap(), n, &weights);
+    let normal =
+        normal_residual(&geometry.normal_mismatch(&x, None, &u, &alpha).unwrap(), n, &weights);
     assert!((parallel + normal - full).abs() < 1e-4 * full, "{parallel} + {normal} vs {full}");
 }
 
@@ -101,7 +107,13 @@ fn ellipse_atlas(count: usize, rank: usize) -> AffineProxyAtlas {
             [2.0 * phi.cos(), phi.sin()]
         })
         .collect();
-    AffineProxyAtlas::build(pts, 2, None, &AtlasConfig { neighbours: 9, rank: RankRule::Fixed(rank), action_weight: 1.0 }).unwrap()
+    AffineProxyAtlas::build(
+        pts,
+        2,
+        None,
+        &AtlasConfig { neighbours: 9, rank: RankRule::Fixed(rank), action_weight: 1.0 },
+    )
+    .unwrap()
 }
 
 fn sample(field: &dyn VelocityField, x0: &[f64], steps: usize) -> Vec<Vec<f64>> {
@@ -122,10 +134,13 @@ fn fixed_proxy_residual_contracts_as_theorem_2() {
         &AtlasConfig { neighbours: 1, rank: RankRule::Fixed(1), action_weight: 1.0 },
     )
     .unwrap();
-    let geometry = ProxyGeometry { atlas: std::sync::Arc::new(fixed), selector: Selector::NearestAnchor };
+    let geometry =
+        ProxyGeometry { atlas: std::sync::Arc::new(fixed), selector: Selector::NearestAnchor };
     let schedule = ContractionSchedule::new(0.5, 1.0).unwrap();
     let x0 = values(32 * 2, 7).iter().map(|v| v * 3.0).collect::<Vec<_>>();
-    let field = ManifoldStableField::new(random_network(2, 11, 2.0, &device), &geometry, schedule, None).unwrap();
+    let field =
+        ManifoldStableField::new(random_network(2, 11, 2.0, &device), &geometry, schedule, None)
+            .unwrap();
     let delta = 1e-6;
     let states = sample(&field, &x0, 40);
     let residual = |x: &[f64]| geometry.frames(x, None).unwrap().residual_norms();
@@ -140,10 +155,15 @@ fn fixed_proxy_residual_contracts_as_theorem_2() {
 #[test]
 fn switching_proxies_still_converge_as_theorem_3() {
     let device = device();
-    let geometry = ProxyGeometry { atlas: std::sync::Arc::new(ellipse_atlas(80, 1)), selector: Selector::MinResidual };
+    let geometry = ProxyGeometry {
+        atlas: std::sync::Arc::new(ellipse_atlas(80, 1)),
+        selector: Selector::MinResidual,
+    };
     let schedule = ContractionSchedule::new(0.0, 1.0).unwrap();
     let x0 = values(64 * 2, 21).iter().map(|v| v * 2.5).collect::<Vec<_>>();
-    let field = ManifoldStableField::new(random_network(2, 5, 0.5, &device), &geometry, schedule, None).unwrap();
+    let field =
+        ManifoldStableField::new(random_network(2, 5, 0.5, &device), &geometry, schedule, None)
+            .unwrap();
     // The theorem is about the continuous flow: a fine grid keeps RK4's stages on one proxy
     // for most steps.
     let states = sample(&field, &x0, 2000);
@@ -178,7 +198,9 @@ fn rotation_blocks_converge_to_so3_as_theorem_1() {
             row[d] += 1.0;
         }
     }
-    let field = ManifoldStableField::new(random_network(n, 41, 2.0, &device), &geometry, schedule, None).unwrap();
+    let field =
+        ManifoldStableField::new(random_network(n, 41, 2.0, &device), &geometry, schedule, None)
+            .unwrap();
     let states = sample(&field, &x0, 200);
     let distance = |x: &[f64]| geometry.frames(x, None).unwrap().residual_norms();
     let (start, end) = (distance(&states[0]), distance(states.last().unwrap()));
@@ -192,11 +214,25 @@ fn rotation_blocks_converge_to_so3_as_theorem_1() {
 fn uploads_hold_the_values_burns_own_cast_gives() {
     // Ordinary values, ones that round to a tie, subnormals, overflow and NaN.
     let mut host = values(60, 7);
-    host.extend([0.1, 1.0 + f64::EPSILON, f64::from(f32::MAX) * 1.5, -1e300, 1e-40, -1e-46, f64::NAN, 0.0, -0.0, f64::INFINITY]);
+    host.extend([
+        0.1,
+        1.0 + f64::EPSILON,
+        f64::from(f32::MAX) * 1.5,
+        -1e300,
+        1e-40,
+        -1e-46,
+        f64::NAN,
+        0.0,
+        -0.0,
+        f64::INFINITY,
+    ]);
     host.extend(std::iter::repeat_n(0.3, 2));
-    let bits = |t: Tensor<2>| t.into_data().try_to_vec::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+    let bits = |t: Tensor<2>| {
+        t.into_data().try_to_vec::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+    };
     for device in [device(), device().autodiff()] {
-        let cast = Tensor::<2>::from_data(burn::tensor::TensorData::new(host.clone(), [8, 9]), &device);
+        let cast =
+            Tensor::<2>::from_data(burn::tensor::TensorData::new(host.clone(), [8, 9]), &device);
         assert_eq!(bits(matrix(&host, 8, 9, &device)), bits(cast.clone()));
         let cube = projectors(&host, 8, 3, &device).reshape([8, 9]);
         assert_eq!(bits(cube), bits(cast));

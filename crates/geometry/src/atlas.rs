@@ -139,12 +139,20 @@ impl AffineProxyAtlas {
         config: &AtlasConfig,
     ) -> Result<Self, GeometryError> {
         if dim == 0 || !anchors.len().is_multiple_of(dim) {
-            return Err(GeometryError::Shape { what: "anchors", expected: dim, got: anchors.len() });
+            return Err(GeometryError::Shape {
+                what: "anchors",
+                expected: dim,
+                got: anchors.len(),
+            });
         }
         let count = anchors.len() / dim;
         let (conditions, cond_dim) = conditions.unwrap_or((Vec::new(), 0));
         if conditions.len() != count * cond_dim {
-            return Err(GeometryError::Shape { what: "conditions", expected: count * cond_dim, got: conditions.len() });
+            return Err(GeometryError::Shape {
+                what: "conditions",
+                expected: count * cond_dim,
+                got: conditions.len(),
+            });
         }
         if config.neighbours == 0 || config.neighbours >= count {
             return Err(GeometryError::Neighbours { neighbours: config.neighbours, points: count });
@@ -178,8 +186,12 @@ impl AffineProxyAtlas {
         };
         atlas.build_trees();
         let joint = atlas.joint_keys();
-        let neighbours = nearest_neighbours(&KeyIndex::new(&joint, dim + cond_dim), &joint, config.neighbours);
-        let local: Vec<(usize, Vec<f64>)> = (0..count).into_par_iter().map(|i| atlas.local_basis(i, &neighbours[i], config.rank)).collect();
+        let neighbours =
+            nearest_neighbours(&KeyIndex::new(&joint, dim + cond_dim), &joint, config.neighbours);
+        let local: Vec<(usize, Vec<f64>)> = (0..count)
+            .into_par_iter()
+            .map(|i| atlas.local_basis(i, &neighbours[i], config.rank))
+            .collect();
         for (rank, basis) in local {
             atlas.ranks.push(rank);
             atlas.bases.extend(basis);
@@ -217,7 +229,13 @@ impl AffineProxyAtlas {
                 weight: self.action_weight,
             }
         } else {
-            KeyDistance { conditions: &[], cond_dim: 0, anchors: &self.anchors, dim: self.dim, weight: 1.0 }
+            KeyDistance {
+                conditions: &[],
+                cond_dim: 0,
+                anchors: &self.anchors,
+                dim: self.dim,
+                weight: 1.0,
+            }
         }
     }
 
@@ -233,23 +251,44 @@ impl AffineProxyAtlas {
 
     /// FNV-1a over the inputs of [`AffineProxyAtlas::build`]: a cache written for other data or
     /// another config has another fingerprint.
-    pub fn fingerprint(anchors: &[f64], dim: usize, conditions: &[f64], config: &AtlasConfig) -> u64 {
+    pub fn fingerprint(
+        anchors: &[f64],
+        dim: usize,
+        conditions: &[f64],
+        config: &AtlasConfig,
+    ) -> u64 {
         let (rank_kind, rank_value) = match config.rank {
             RankRule::Fixed(d) => (1u64, d as f64),
             RankRule::Energy(e) => (2u64, e),
         };
-        let header = [dim as u64, config.neighbours as u64, rank_kind, rank_value.to_bits(), config.action_weight.to_bits()];
+        let header = [
+            dim as u64,
+            config.neighbours as u64,
+            rank_kind,
+            rank_value.to_bits(),
+            config.action_weight.to_bits(),
+        ];
         let words = header.into_iter().chain(anchors.iter().chain(conditions).map(|v| v.to_bits()));
         words.fold(0xcbf2_9ce4_8422_2325u64, |hash, word| {
-            word.to_le_bytes().iter().fold(hash, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
+            word.to_le_bytes()
+                .iter()
+                .fold(hash, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
         })
     }
 
     /// The atlas (anchors, conditions, ranks, bases) as bytes, headed by `fingerprint`.
     pub fn to_bytes(&self, fingerprint: u64) -> Vec<u8> {
-        let mut bytes = Vec::with_capacity(8 * (8 + self.anchors.len() + self.conditions.len() + self.bases.len()));
+        let mut bytes = Vec::with_capacity(
+            8 * (8 + self.anchors.len() + self.conditions.len() + self.bases.len()),
+        );
         bytes.extend_from_slice(CACHE_MAGIC);
-        let header = [fingerprint, self.dim as u64, self.cond_dim as u64, self.action_weight.to_bits(), self.len() as u64];
+        let header = [
+            fingerprint,
+            self.dim as u64,
+            self.cond_dim as u64,
+            self.action_weight.to_bits(),
+            self.len() as u64,
+        ];
         for word in header.into_iter().chain(self.ranks.iter().map(|&r| r as u64)) {
             bytes.extend_from_slice(&word.to_le_bytes());
         }
@@ -261,7 +300,10 @@ impl AffineProxyAtlas {
 
     /// Writes the atlas to `path` through a temporary file.
     pub fn save(&self, path: &Path, fingerprint: u64) -> Result<(), GeometryError> {
-        let cache_error = |e: std::io::Error| GeometryError::Cache { path: path.to_path_buf(), message: e.to_string() };
+        let cache_error = |e: std::io::Error| GeometryError::Cache {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        };
         let tmp = path.with_extension("tmp");
         std::fs::write(&tmp, self.to_bytes(fingerprint)).map_err(cache_error)?;
         std::fs::rename(&tmp, path).map_err(cache_error)
@@ -278,22 +320,29 @@ impl AffineProxyAtlas {
     /// Parses [`AffineProxyAtlas::to_bytes`]; returns the atlas and the fingerprint it was written
     /// with. `path` names the source in errors.
     pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<(Self, u64), GeometryError> {
-        let corrupt = |what: &str| GeometryError::Cache { path: path.to_path_buf(), message: format!("corrupt: {what}") };
+        let corrupt = |what: &str| GeometryError::Cache {
+            path: path.to_path_buf(),
+            message: format!("corrupt: {what}"),
+        };
         let body = bytes.strip_prefix(CACHE_MAGIC.as_slice()).ok_or_else(|| corrupt("magic"))?;
         if body.len() % 8 != 0 {
             return Err(corrupt("length"));
         }
-        let mut words = body.chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")));
+        let mut words =
+            body.chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")));
         let mut next = || words.next().ok_or_else(|| corrupt("truncated"));
         let fingerprint = next()?;
         let (dim, cond_dim) = (next()? as usize, next()? as usize);
         let action_weight = f64::from_bits(next()?);
         let count = next()? as usize;
-        let ranks = (0..count).map(|_| next().map(|r| r as usize)).collect::<Result<Vec<_>, _>>()?;
+        let ranks =
+            (0..count).map(|_| next().map(|r| r as usize)).collect::<Result<Vec<_>, _>>()?;
         if ranks.iter().any(|&r| r > dim) {
             return Err(corrupt("rank above the dimension"));
         }
-        let mut floats = |len: usize| (0..len).map(|_| next().map(f64::from_bits)).collect::<Result<Vec<_>, _>>();
+        let mut floats = |len: usize| {
+            (0..len).map(|_| next().map(f64::from_bits)).collect::<Result<Vec<_>, _>>()
+        };
         let size = |a: usize, b: usize| a.checked_mul(b).ok_or_else(|| corrupt("sizes"));
         let anchors = floats(size(count, dim)?)?;
         let conditions = floats(size(count, cond_dim)?)?;
@@ -389,12 +438,26 @@ impl AffineProxyAtlas {
     /// `−a(x − x_i*) + T_iT_iᵀ(c w + a(x − x_i*))` through the `r_i` rows of the basis `T_i`:
     /// `r_i n` values read and `2 r_i n` multiply-adds per row, against the dense projector's `n²`
     /// (Push-T's proxies have rank 3.25 on average in `R^16`).
-    pub(crate) fn proxy_velocity(&self, i: usize, x: &[f64], w: &[f64], c: f64, a: f64, out: &mut Vec<f64>) {
+    pub(crate) fn proxy_velocity(
+        &self,
+        i: usize,
+        x: &[f64],
+        w: &[f64],
+        c: f64,
+        a: f64,
+        out: &mut Vec<f64>,
+    ) {
         let (start, anchor) = (out.len(), self.anchor(i));
         out.extend(x.iter().zip(anchor).map(|(v, p)| -a * (v - p)));
         let row = &mut out[start..];
         for direction in self.basis(i).chunks(self.dim) {
-            let coeff: f64 = direction.iter().zip(x).zip(anchor).zip(w).map(|(((t, v), p), w)| t * (c * w + a * (v - p))).sum();
+            let coeff: f64 = direction
+                .iter()
+                .zip(x)
+                .zip(anchor)
+                .zip(w)
+                .map(|(((t, v), p), w)| t * (c * w + a * (v - p)))
+                .sum();
             row.iter_mut().zip(direction).for_each(|(o, t)| *o += coeff * t);
         }
     }
@@ -403,9 +466,18 @@ impl AffineProxyAtlas {
     ///
     /// `points` holds `B` rows of `n`; `conditions` `B` rows of the condition width, required by
     /// [`Selector::Joint`] and ignored otherwise.
-    pub fn select(&self, points: &[f64], conditions: Option<&[f64]>, selector: Selector) -> Result<Vec<usize>, GeometryError> {
+    pub fn select(
+        &self,
+        points: &[f64],
+        conditions: Option<&[f64]>,
+        selector: Selector,
+    ) -> Result<Vec<usize>, GeometryError> {
         if !points.len().is_multiple_of(self.dim) {
-            return Err(GeometryError::Shape { what: "query points", expected: self.dim, got: points.len() });
+            return Err(GeometryError::Shape {
+                what: "query points",
+                expected: self.dim,
+                got: points.len(),
+            });
         }
         let batch = points.len() / self.dim;
         match selector {
@@ -429,11 +501,18 @@ impl AffineProxyAtlas {
 
     /// The nearest key of each row of `points` (and `conditions`, rows of the condition width
     /// or empty) under a distance selector. Shapes are the caller's to check.
-    fn nearest_keys(&self, selector: Selector, points: &[f64], conditions: &[f64]) -> Result<Vec<usize>, GeometryError> {
+    fn nearest_keys(
+        &self,
+        selector: Selector,
+        points: &[f64],
+        conditions: &[f64],
+    ) -> Result<Vec<usize>, GeometryError> {
         let distance = self.key_distance(selector);
         let tree = if distance.cond_dim > 0 { &self.joint_tree } else { &self.action_tree };
         let c = distance.cond_dim;
-        let nearest = |(b, x): (usize, &[f64])| tree.nearest(&conditions[b * c..(b + 1) * c], x, Best::NONE).key;
+        let nearest = |(b, x): (usize, &[f64])| {
+            tree.nearest(&conditions[b * c..(b + 1) * c], x, Best::NONE).key
+        };
         let keys: Vec<usize> = if search_in_parallel(points.len() / self.dim) {
             points.par_chunks(self.dim).enumerate().map(nearest).collect()
         } else {
@@ -449,7 +528,12 @@ impl AffineProxyAtlas {
     /// The joint selector's nearest key to `(condition, x)`, the search started from `start`,
     /// with a lower bound on every other key's distance ([`KeyTree::nearest_with_others`]);
     /// `usize::MAX` for a state no key compares with (a NaN coordinate).
-    pub(crate) fn joint_nearest_with_others(&self, condition: &[f64], x: &[f64], start: Option<usize>) -> (usize, f64) {
+    pub(crate) fn joint_nearest_with_others(
+        &self,
+        condition: &[f64],
+        x: &[f64],
+        start: Option<usize>,
+    ) -> (usize, f64) {
         let distance = self.key_distance(Selector::Joint);
         let mut best = Best::NONE;
         if let Some(key) = start {
@@ -474,7 +558,9 @@ impl AffineProxyAtlas {
     /// [`Selector::Joint`] `[c, √w·x]` per row.
     pub fn query_keys(&self, points: &[f64], conditions: &[f64], selector: Selector) -> Vec<f64> {
         match selector {
-            Selector::Joint => joint_keys(points, self.dim, conditions, self.cond_dim, self.action_weight),
+            Selector::Joint => {
+                joint_keys(points, self.dim, conditions, self.cond_dim, self.action_weight)
+            }
             Selector::NearestAnchor | Selector::MinResidual => points.to_vec(),
         }
     }
@@ -493,7 +579,8 @@ impl AffineProxyAtlas {
                 self.basis(i).chunks(n).map(move |t| t.iter().zip(a).map(|(x, y)| x * y).sum())
             })
             .collect();
-        let anchor_norms: Vec<f64> = (0..count).map(|i| self.anchor(i).iter().map(|v| v * v).sum()).collect();
+        let anchor_norms: Vec<f64> =
+            (0..count).map(|i| self.anchor(i).iter().map(|v| v * v).sum()).collect();
         points
             .par_chunks(CHUNK * n)
             .flat_map_iter(|block| {
@@ -545,7 +632,8 @@ impl AffineProxyAtlas {
     fn local_basis(&self, i: usize, neighbours: &[usize], rank: RankRule) -> (usize, Vec<f64>) {
         let n = self.dim;
         let anchor = self.anchor(i);
-        let diffs = DMatrix::from_fn(n, neighbours.len(), |r, c| self.anchor(neighbours[c])[r] - anchor[r]);
+        let diffs =
+            DMatrix::from_fn(n, neighbours.len(), |r, c| self.anchor(neighbours[c])[r] - anchor[r]);
         let (energies, directions) = leading_directions(&diffs);
         let kept = match rank {
             RankRule::Fixed(d) => d,
@@ -566,10 +654,21 @@ impl AffineProxyAtlas {
 
     /// The field `v = c·P w − a·r` of `points` (rows of `n`, `w` alike) under the proxies
     /// `indices`, without forming their projectors ([`Self::proxy_velocity`]).
-    pub(crate) fn velocity_at(&self, points: &[f64], indices: &[usize], w: &[f64], c: f64, a: f64) -> Result<Vec<f64>, GeometryError> {
+    pub(crate) fn velocity_at(
+        &self,
+        points: &[f64],
+        indices: &[usize],
+        w: &[f64],
+        c: f64,
+        a: f64,
+    ) -> Result<Vec<f64>, GeometryError> {
         let n = self.dim();
         if w.len() != points.len() || points.len() != indices.len() * n {
-            return Err(GeometryError::Shape { what: "w", expected: indices.len() * n, got: w.len() });
+            return Err(GeometryError::Shape {
+                what: "w",
+                expected: indices.len() * n,
+                got: w.len(),
+            });
         }
         let mut v = Vec::with_capacity(w.len());
         for ((x, wr), &i) in points.chunks(n).zip(w.chunks(n)).zip(indices) {
@@ -579,7 +678,13 @@ impl AffineProxyAtlas {
     }
 }
 
-fn joint_keys(actions: &[f64], dim: usize, conditions: &[f64], cond_dim: usize, weight: f64) -> Vec<f64> {
+fn joint_keys(
+    actions: &[f64],
+    dim: usize,
+    conditions: &[f64],
+    cond_dim: usize,
+    weight: f64,
+) -> Vec<f64> {
     let scale = weight.sqrt();
     actions
         .chunks(dim)
@@ -669,11 +774,16 @@ mod tests {
                 }
             }
             for e in [e1, e2] {
-                let pe: Vec<f64> = (0..n).map(|r| (0..n).map(|c| p[r * n + c] * e[c]).sum()).collect();
+                let pe: Vec<f64> =
+                    (0..n).map(|r| (0..n).map(|c| p[r * n + c] * e[c]).sum()).collect();
                 assert!(pe.iter().zip(&e).all(|(a, b)| (a - b).abs() < 1e-9));
             }
             // A point off the plane has residual equal to its normal offset.
-            let x: Vec<f64> = offset.iter().enumerate().map(|(k, o)| o + if k == 4 { 0.3 } else { 0.0 }).collect();
+            let x: Vec<f64> = offset
+                .iter()
+                .enumerate()
+                .map(|(k, o)| o + if k == 4 { 0.3 } else { 0.0 })
+                .collect();
             let r = atlas.residual(i, &x);
             assert!((r[4] - 0.3).abs() < 1e-9 && r[..4].iter().all(|v| v.abs() < 1e-9));
         }
@@ -689,9 +799,15 @@ mod tests {
                 [u, v, u * u - v, u * v, 0.3 * v * v + rng.random_range(-0.02..0.02)]
             })
             .collect();
-        let atlas = AffineProxyAtlas::build(points, 5, None, &config(RankRule::Energy(0.9))).unwrap();
-        assert!(atlas.rank_statistics().min < atlas.rank_statistics().max, "{:?}", atlas.rank_statistics());
-        let geometry = ProxyGeometry { atlas: std::sync::Arc::new(atlas), selector: Selector::NearestAnchor };
+        let atlas =
+            AffineProxyAtlas::build(points, 5, None, &config(RankRule::Energy(0.9))).unwrap();
+        assert!(
+            atlas.rank_statistics().min < atlas.rank_statistics().max,
+            "{:?}",
+            atlas.rank_statistics()
+        );
+        let geometry =
+            ProxyGeometry { atlas: std::sync::Arc::new(atlas), selector: Selector::NearestAnchor };
         let x: Vec<f64> = (0..40 * 5).map(|_| rng.random_range(-2.0..2.0)).collect();
         let w: Vec<f64> = (0..40 * 5).map(|_| rng.random_range(-3.0..3.0)).collect();
         let frames = geometry.frames(&x, None).unwrap();
@@ -703,10 +819,21 @@ mod tests {
             }
         };
         close(&frames.velocity(&w, 0.7, 2.5), &geometry.velocity(&x, None, &w, 0.7, 2.5).unwrap());
-        close(&frames.normal_mismatch(&w, &alpha), &geometry.normal_mismatch(&x, None, &w, &alpha).unwrap());
+        close(
+            &frames.normal_mismatch(&w, &alpha),
+            &geometry.normal_mismatch(&x, None, &w, &alpha).unwrap(),
+        );
         close(&frames.projectors, &geometry.projectors_at(&frames.proxies));
-        assert!(geometry.velocity(&x, None, &w[..195], 0.7, 2.5).unwrap_err().to_string().contains('w'));
-        assert!(geometry.normal_mismatch(&x, None, &w, &alpha[..39]).unwrap_err().to_string().contains("alpha"));
+        assert!(
+            geometry.velocity(&x, None, &w[..195], 0.7, 2.5).unwrap_err().to_string().contains('w')
+        );
+        assert!(
+            geometry
+                .normal_mismatch(&x, None, &w, &alpha[..39])
+                .unwrap_err()
+                .to_string()
+                .contains("alpha")
+        );
     }
 
     #[test]
@@ -721,12 +848,17 @@ mod tests {
         let norm2 = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>();
         let sub = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x - y).collect::<Vec<f64>>();
         let brute = |f: &dyn Fn(usize, usize) -> f64| -> Vec<usize> {
-            (0..600).map(|q| (0..300).min_by(|&a, &b| f(q, a).total_cmp(&f(q, b))).unwrap()).collect()
+            (0..600)
+                .map(|q| (0..300).min_by(|&a, &b| f(q, a).total_cmp(&f(q, b))).unwrap())
+                .collect()
         };
         let q = |b: usize| &queries[b * 5..b * 5 + 5];
         let c = |b: usize| &qc[b * 3..b * 3 + 3];
         let nearest = brute(&|b, i| norm2(&sub(q(b), atlas.anchor(i))));
-        let joint = brute(&|b, i| norm2(&sub(c(b), &conditions[i * 3..i * 3 + 3])) + 0.1 * norm2(&sub(q(b), atlas.anchor(i))));
+        let joint = brute(&|b, i| {
+            norm2(&sub(c(b), &conditions[i * 3..i * 3 + 3]))
+                + 0.1 * norm2(&sub(q(b), atlas.anchor(i)))
+        });
         let residual = brute(&|b, i| norm2(&atlas.residual(i, q(b))));
         assert_eq!(atlas.select(&queries, None, Selector::NearestAnchor).unwrap(), nearest);
         assert_eq!(atlas.select(&queries, Some(&qc), Selector::Joint).unwrap(), joint);
@@ -738,7 +870,9 @@ mod tests {
         let (points, _, _) = planar_points(120, 4);
         let conditions: Vec<f64> = points.chunks(5).map(|p| p[0] * 0.5).collect();
         let config = config(RankRule::Energy(0.9));
-        let atlas = AffineProxyAtlas::build(points.clone(), 5, Some((conditions.clone(), 1)), &config).unwrap();
+        let atlas =
+            AffineProxyAtlas::build(points.clone(), 5, Some((conditions.clone(), 1)), &config)
+                .unwrap();
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("atlas.bin");
         let print = AffineProxyAtlas::fingerprint(&points, 5, &conditions, &config);
@@ -754,7 +888,11 @@ mod tests {
             .chunks(width)
             .map(|q| {
                 let d = |k: &[f64]| k.iter().zip(q).map(|(a, b)| (a - b).powi(2)).sum::<f64>();
-                (0..keys.len() / width).min_by(|&a, &b| d(&keys[a * width..][..width]).total_cmp(&d(&keys[b * width..][..width]))).unwrap()
+                (0..keys.len() / width)
+                    .min_by(|&a, &b| {
+                        d(&keys[a * width..][..width]).total_cmp(&d(&keys[b * width..][..width]))
+                    })
+                    .unwrap()
             })
             .collect();
         assert_eq!(nearest, atlas.select(&query, Some(query_conditions), Selector::Joint).unwrap());
@@ -762,15 +900,27 @@ mod tests {
             loaded.select(&query, Some(query_conditions), Selector::Joint).unwrap(),
             atlas.select(&query, Some(query_conditions), Selector::Joint).unwrap()
         );
-        let other = AffineProxyAtlas::fingerprint(&points, 5, &conditions, &AtlasConfig { neighbours: 9, ..config });
+        let other = AffineProxyAtlas::fingerprint(
+            &points,
+            5,
+            &conditions,
+            &AtlasConfig { neighbours: 9, ..config },
+        );
         assert_ne!(other, print);
         assert!(AffineProxyAtlas::load(&path, other).unwrap().is_none());
         assert!(AffineProxyAtlas::load(&dir.path().join("absent.bin"), print).unwrap().is_none());
         let bytes = std::fs::read(&path).unwrap();
         std::fs::write(&path, &bytes[..bytes.len() - 12]).unwrap();
-        assert!(AffineProxyAtlas::load(&path, print).unwrap_err().to_string().contains("atlas.bin"));
+        assert!(
+            AffineProxyAtlas::load(&path, print).unwrap_err().to_string().contains("atlas.bin")
+        );
         let longer = [bytes.as_slice(), &[0; 8]].concat();
-        assert!(AffineProxyAtlas::from_bytes(&longer, &path).unwrap_err().to_string().contains("trailing"));
+        assert!(
+            AffineProxyAtlas::from_bytes(&longer, &path)
+                .unwrap_err()
+                .to_string()
+                .contains("trailing")
+        );
         assert_eq!(AffineProxyAtlas::from_bytes(&bytes, &path).unwrap().1, print);
     }
 

@@ -42,7 +42,10 @@ impl Frames {
 
     /// `‖r(x)‖` of each row: the distance to the manifold (or the active proxy).
     pub fn residual_norms(&self) -> Vec<f64> {
-        self.residuals.chunks(self.dim).map(|r| r.iter().map(|v| v * v).sum::<f64>().sqrt()).collect()
+        self.residuals
+            .chunks(self.dim)
+            .map(|r| r.iter().map(|v| v * v).sum::<f64>().sqrt())
+            .collect()
     }
 
     /// The MSFM field `v = c·P w − a·r` row by row (eqs. known_vector_field and
@@ -90,24 +93,44 @@ pub trait Geometry: Send + Sync {
 
     /// `v = c·P(x)w − a·r(x)` for each row (see [`Frames::velocity`]). Geometries whose
     /// projector has structure override this so that no dense `n × n` matrix is formed.
-    fn velocity(&self, points: &[f64], conditions: Option<&[f64]>, w: &[f64], c: f64, a: f64) -> Result<Vec<f64>, GeometryError> {
+    fn velocity(
+        &self,
+        points: &[f64],
+        conditions: Option<&[f64]>,
+        w: &[f64],
+        c: f64,
+        a: f64,
+    ) -> Result<Vec<f64>, GeometryError> {
         Ok(self.frames(points, conditions)?.velocity(w, c, a))
     }
 
     /// `‖r(x)‖` of each row.
-    fn distances(&self, points: &[f64], conditions: Option<&[f64]>) -> Result<Vec<f64>, GeometryError> {
+    fn distances(
+        &self,
+        points: &[f64],
+        conditions: Option<&[f64]>,
+    ) -> Result<Vec<f64>, GeometryError> {
         Ok(self.frames(points, conditions)?.residual_norms())
     }
 
     /// `Q(x)u + α r(x)` of each row (one `α` per row).
-    fn normal_mismatch(&self, points: &[f64], conditions: Option<&[f64]>, u: &[f64], alpha: &[f64]) -> Result<Vec<f64>, GeometryError> {
+    fn normal_mismatch(
+        &self,
+        points: &[f64],
+        conditions: Option<&[f64]>,
+        u: &[f64],
+        alpha: &[f64],
+    ) -> Result<Vec<f64>, GeometryError> {
         Ok(self.frames(points, conditions)?.normal_mismatch(u, alpha))
     }
 
     /// The geometry of one plan, whose rows keep their observed `conditions` through every
     /// field evaluation: a selector that uses them does the work that depends on the
     /// conditions alone here, once, instead of at each evaluation.
-    fn plan(&self, conditions: Option<Vec<f64>>) -> Result<Box<dyn PlanGeometry + '_>, GeometryError> {
+    fn plan(
+        &self,
+        conditions: Option<Vec<f64>>,
+    ) -> Result<Box<dyn PlanGeometry + '_>, GeometryError> {
         Ok(Box::new(FixedConditions { geometry: self, conditions }))
     }
 }
@@ -115,7 +138,13 @@ pub trait Geometry: Send + Sync {
 /// A geometry with each row's condition fixed (see [`Geometry::plan`]).
 pub trait PlanGeometry: Send + Sync {
     /// `v = c·P(x)w − a·r(x)` for each row, as [`Geometry::velocity`].
-    fn velocity(&self, points: &[f64], w: &[f64], c: f64, a: f64) -> Result<Vec<f64>, GeometryError>;
+    fn velocity(
+        &self,
+        points: &[f64],
+        w: &[f64],
+        c: f64,
+        a: f64,
+    ) -> Result<Vec<f64>, GeometryError>;
 }
 
 /// A plan of a geometry with nothing to precompute: every evaluation is a stateless one.
@@ -125,7 +154,13 @@ pub(crate) struct FixedConditions<'a, G: ?Sized> {
 }
 
 impl<G: Geometry + ?Sized> PlanGeometry for FixedConditions<'_, G> {
-    fn velocity(&self, points: &[f64], w: &[f64], c: f64, a: f64) -> Result<Vec<f64>, GeometryError> {
+    fn velocity(
+        &self,
+        points: &[f64],
+        w: &[f64],
+        c: f64,
+        a: f64,
+    ) -> Result<Vec<f64>, GeometryError> {
         self.geometry.velocity(points, self.conditions.as_deref(), w, c, a)
     }
 }
@@ -170,7 +205,11 @@ impl RotationBlocks {
     }
 
     /// Calls `each(row, offset, M, R = Π(M))` for every block of every row.
-    fn for_blocks(&self, points: &[f64], mut each: impl FnMut(usize, usize, &Mat3, &Mat3)) -> Result<(), GeometryError> {
+    fn for_blocks(
+        &self,
+        points: &[f64],
+        mut each: impl FnMut(usize, usize, &Mat3, &Mat3),
+    ) -> Result<(), GeometryError> {
         let rows = self.check("points", points)?;
         for row in 0..rows {
             for &offset in &self.offsets {
@@ -193,13 +232,23 @@ impl RotationBlocks {
     /// `Q_R U + α(M − R)` per block given the nearest rotations `R` of every block (as
     /// [`RotationBlocks::rotations`] returns them), so a caller that needs both pays for one SVD
     /// per block; zero on the unconstrained coordinates.
-    pub fn normal_mismatch_at(&self, points: &[f64], rotations: &[f64], u: &[f64], alpha: &[f64]) -> Result<Vec<f64>, GeometryError> {
+    pub fn normal_mismatch_at(
+        &self,
+        points: &[f64],
+        rotations: &[f64],
+        u: &[f64],
+        alpha: &[f64],
+    ) -> Result<Vec<f64>, GeometryError> {
         let rows = self.check("points", points)?;
         if u.len() != points.len() {
             return Err(GeometryError::Shape { what: "u", expected: points.len(), got: u.len() });
         }
         if rotations.len() != rows * self.offsets.len() * 9 || alpha.len() != rows {
-            return Err(GeometryError::Shape { what: "rotations", expected: rows * self.offsets.len() * 9, got: rotations.len() });
+            return Err(GeometryError::Shape {
+                what: "rotations",
+                expected: rows * self.offsets.len() * 9,
+                got: rotations.len(),
+            });
         }
         let mut out = vec![0.0; u.len()];
         let mut blocks = rotations.chunks(9);
@@ -208,7 +257,8 @@ impl RotationBlocks {
                 let at = row * self.dim + offset;
                 let r = so3::from_row_major(blocks.next().expect("checked length"));
                 let m = so3::from_row_major(&points[at..at + 9]);
-                let mismatch = so3::normal_projection(&r, &so3::from_row_major(&u[at..at + 9])) + (m - r) * a;
+                let mismatch =
+                    so3::normal_projection(&r, &so3::from_row_major(&u[at..at + 9])) + (m - r) * a;
                 out[at..at + 9].copy_from_slice(&so3::to_row_major(&mismatch));
             }
         }
@@ -264,7 +314,14 @@ impl Geometry for RotationBlocks {
 
     /// Per block `c·P_R(W) − a(M − R)` with `R = Π(M)` (eq. known_vector_field); `c·w`
     /// elsewhere.
-    fn velocity(&self, points: &[f64], _conditions: Option<&[f64]>, w: &[f64], c: f64, a: f64) -> Result<Vec<f64>, GeometryError> {
+    fn velocity(
+        &self,
+        points: &[f64],
+        _conditions: Option<&[f64]>,
+        w: &[f64],
+        c: f64,
+        a: f64,
+    ) -> Result<Vec<f64>, GeometryError> {
         if w.len() != points.len() {
             return Err(GeometryError::Shape { what: "w", expected: points.len(), got: w.len() });
         }
@@ -277,14 +334,24 @@ impl Geometry for RotationBlocks {
         Ok(v)
     }
 
-    fn distances(&self, points: &[f64], _conditions: Option<&[f64]>) -> Result<Vec<f64>, GeometryError> {
+    fn distances(
+        &self,
+        points: &[f64],
+        _conditions: Option<&[f64]>,
+    ) -> Result<Vec<f64>, GeometryError> {
         let mut squares = vec![0.0; self.check("points", points)?];
         self.for_blocks(points, |row, _, m, r| squares[row] += (m - r).norm_squared())?;
         Ok(squares.into_iter().map(f64::sqrt).collect())
     }
 
     /// Per block `Q_R U + α(M − R)`; zero on the unconstrained coordinates.
-    fn normal_mismatch(&self, points: &[f64], _conditions: Option<&[f64]>, u: &[f64], alpha: &[f64]) -> Result<Vec<f64>, GeometryError> {
+    fn normal_mismatch(
+        &self,
+        points: &[f64],
+        _conditions: Option<&[f64]>,
+        u: &[f64],
+        alpha: &[f64],
+    ) -> Result<Vec<f64>, GeometryError> {
         self.normal_mismatch_at(points, &self.rotations(points)?, u, alpha)
     }
 }
@@ -296,7 +363,11 @@ mod tests {
     #[test]
     fn rotation_block_frames_satisfy_projector_identities() {
         let geometry = RotationBlocks::new(13, vec![3]).unwrap();
-        let row: Vec<f64> = (0..13).map(|i| ((i * 7 % 5) as f64 - 2.0) * 0.4 + if [3, 7, 11].contains(&i) { 1.0 } else { 0.0 }).collect();
+        let row: Vec<f64> = (0..13)
+            .map(|i| {
+                ((i * 7 % 5) as f64 - 2.0) * 0.4 + if [3, 7, 11].contains(&i) { 1.0 } else { 0.0 }
+            })
+            .collect();
         let frames = geometry.frames(&row, None).unwrap();
         let n = 13;
         let p = &frames.projectors;
@@ -318,7 +389,9 @@ mod tests {
     fn structured_rotation_maths_equals_the_dense_frames() {
         let geometry = RotationBlocks::tokens(3, 13, 3).unwrap();
         let n = 39;
-        let values = |seed: usize| -> Vec<f64> { (0..2 * n).map(|i| (((i + seed) * 37 % 23) as f64 - 11.0) / 9.0).collect() };
+        let values = |seed: usize| -> Vec<f64> {
+            (0..2 * n).map(|i| (((i + seed) * 37 % 23) as f64 - 11.0) / 9.0).collect()
+        };
         let mut points = values(1);
         for row in points.chunks_mut(n) {
             for &offset in geometry.offsets() {
@@ -330,9 +403,15 @@ mod tests {
         let (w, alpha) = (values(5), [0.7, 3.0]);
         let frames = geometry.frames(&points, None).unwrap();
         let close = |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-12);
-        assert!(close(&geometry.velocity(&points, None, &w, 0.3, 2.0).unwrap(), &frames.velocity(&w, 0.3, 2.0)));
+        assert!(close(
+            &geometry.velocity(&points, None, &w, 0.3, 2.0).unwrap(),
+            &frames.velocity(&w, 0.3, 2.0)
+        ));
         assert!(close(&geometry.distances(&points, None).unwrap(), &frames.residual_norms()));
-        assert!(close(&geometry.normal_mismatch(&points, None, &w, &alpha).unwrap(), &frames.normal_mismatch(&w, &alpha)));
+        assert!(close(
+            &geometry.normal_mismatch(&points, None, &w, &alpha).unwrap(),
+            &frames.normal_mismatch(&w, &alpha)
+        ));
         let deviations = geometry.block_deviations(&points).unwrap();
         assert_eq!(deviations.len(), 6);
         let row0: f64 = deviations[..3].iter().map(|d| d * d).sum::<f64>().sqrt();

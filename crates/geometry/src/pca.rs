@@ -11,6 +11,9 @@ pub(crate) fn leading_directions(columns: &DMatrix<f64>) -> (Vec<f64>, Vec<f64>)
     let mut order: Vec<usize> = (0..columns.nrows()).collect();
     order.sort_by(|&a, &b| eigen.eigenvalues[b].total_cmp(&eigen.eigenvalues[a]));
     let energies = order.iter().map(|&k| eigen.eigenvalues[k].max(0.0)).collect();
-    let directions = order.iter().flat_map(|&k| eigen.eigenvectors.column(k).iter().copied().collect::<Vec<_>>()).collect();
+    let directions = order
+        .iter()
+        .flat_map(|&k| eigen.eigenvectors.column(k).iter().copied().collect::<Vec<_>>())
+        .collect();
     (energies, directions)
 }

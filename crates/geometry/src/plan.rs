@@ -41,10 +41,17 @@ struct Certificate {
 
 impl<'a> JointPlan<'a> {
     /// `conditions` holds rows of the atlas's condition width.
-    pub(crate) fn new(atlas: &'a AffineProxyAtlas, conditions: &[f64]) -> Result<Self, GeometryError> {
+    pub(crate) fn new(
+        atlas: &'a AffineProxyAtlas,
+        conditions: &[f64],
+    ) -> Result<Self, GeometryError> {
         let width = atlas.cond_dim();
         if width == 0 || !conditions.len().is_multiple_of(width) {
-            return Err(GeometryError::Shape { what: "query conditions", expected: width, got: conditions.len() });
+            return Err(GeometryError::Shape {
+                what: "query conditions",
+                expected: width,
+                got: conditions.len(),
+            });
         }
         let rows = Mutex::new(vec![None; conditions.len() / width]);
         Ok(Self { atlas, conditions: conditions.to_vec(), rows })
@@ -56,7 +63,11 @@ impl<'a> JointPlan<'a> {
         let (n, c) = (atlas.dim(), atlas.cond_dim());
         let mut rows = self.rows.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
         if points.len() != rows.len() * n {
-            return Err(GeometryError::Shape { what: "query points", expected: rows.len() * n, got: points.len() });
+            return Err(GeometryError::Shape {
+                what: "query points",
+                expected: rows.len() * n,
+                got: points.len(),
+            });
         }
         let distance = atlas.key_distance(Selector::Joint);
         let scale = distance.weight.sqrt();
@@ -65,11 +76,14 @@ impl<'a> JointPlan<'a> {
             if let Some(last) = row.as_ref() {
                 let moved = scale * squared_distance(x, &last.x).sqrt();
                 let own = distance.of_key(last.key, condition, x).sqrt();
-                if own * (1.0 + CERTIFICATE_MARGIN) < (last.radius - moved) * (1.0 - CERTIFICATE_MARGIN) {
+                if own * (1.0 + CERTIFICATE_MARGIN)
+                    < (last.radius - moved) * (1.0 - CERTIFICATE_MARGIN)
+                {
                     return last.key;
                 }
             }
-            let (key, others) = atlas.joint_nearest_with_others(condition, x, row.as_ref().map(|last| last.key));
+            let (key, others) =
+                atlas.joint_nearest_with_others(condition, x, row.as_ref().map(|last| last.key));
             *row = Some(Certificate { key, x: x.to_vec(), radius: others.max(0.0).sqrt() });
             key
         };
@@ -87,7 +101,13 @@ impl<'a> JointPlan<'a> {
 }
 
 impl PlanGeometry for JointPlan<'_> {
-    fn velocity(&self, points: &[f64], w: &[f64], c: f64, a: f64) -> Result<Vec<f64>, GeometryError> {
+    fn velocity(
+        &self,
+        points: &[f64],
+        w: &[f64],
+        c: f64,
+        a: f64,
+    ) -> Result<Vec<f64>, GeometryError> {
         let active = self.select(points)?;
         self.atlas.velocity_at(points, &active, w, c, a)
     }
@@ -107,7 +127,8 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let anchors: Vec<f64> = (0..count * 6).map(|_| rng.random_range(-1.0..1.0)).collect();
         // Few distinct conditions, so that many keys tie in the condition term.
-        let conditions: Vec<f64> = (0..count * 2).map(|_| f64::from(rng.random_range(0..3u8))).collect();
+        let conditions: Vec<f64> =
+            (0..count * 2).map(|_| f64::from(rng.random_range(0..3u8))).collect();
         let config = AtlasConfig { neighbours: 8, rank: RankRule::Fixed(2), action_weight };
         let atlas = AffineProxyAtlas::build(anchors, 6, Some((conditions, 2)), &config).unwrap();
         ProxyGeometry { atlas: Arc::new(atlas), selector: Selector::Joint }
@@ -123,7 +144,11 @@ mod tests {
     fn pruned_selection_is_the_brute_force_argmin_along_a_plan() {
         // On one thread the rows are searched in turn, on more in parallel.
         for threads in [1, 2] {
-            rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap().install(assert_pruned_selection_is_brute_force);
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(assert_pruned_selection_is_brute_force);
         }
     }
 
@@ -137,10 +162,16 @@ mod tests {
         let conditions: Vec<f64> = (0..rows * 2).map(|_| rng.random_range(-0.5..2.5)).collect();
         let plan = JointPlan::new(&geometry.atlas, &conditions).unwrap();
         // States that start far from the data (the bound prunes nothing) and move onto anchors.
-        let targets: Vec<f64> = (0..rows).flat_map(|_| atlas.anchor(rng.random_range(0..atlas.len())).to_vec()).collect();
+        let targets: Vec<f64> = (0..rows)
+            .flat_map(|_| atlas.anchor(rng.random_range(0..atlas.len())).to_vec())
+            .collect();
         let mut x: Vec<f64> = (0..rows * 6).map(|_| rng.random_range(-20.0..20.0)).collect();
         for _ in 0..16 {
-            let expected: Vec<usize> = x.chunks(6).zip(conditions.chunks(2)).map(|(p, c)| brute_force(atlas, p, c)).collect();
+            let expected: Vec<usize> = x
+                .chunks(6)
+                .zip(conditions.chunks(2))
+                .map(|(p, c)| brute_force(atlas, p, c))
+                .collect();
             assert_eq!(plan.select(&x).unwrap(), expected);
             for (xi, ti) in x.iter_mut().zip(&targets) {
                 *xi += 0.4 * (ti - *xi);
@@ -154,12 +185,19 @@ mod tests {
         let atlas = &geometry.atlas;
         let mut rng = ChaCha8Rng::seed_from_u64(10);
         let rows = 6;
-        let conditions: Vec<f64> = (0..rows * 2).map(|_| f64::from(rng.random_range(0..3u8))).collect();
+        let conditions: Vec<f64> =
+            (0..rows * 2).map(|_| f64::from(rng.random_range(0..3u8))).collect();
         let plan = JointPlan::new(&geometry.atlas, &conditions).unwrap();
-        let mut x: Vec<f64> = (0..rows).flat_map(|_| atlas.anchor(rng.random_range(0..atlas.len())).to_vec()).collect();
+        let mut x: Vec<f64> = (0..rows)
+            .flat_map(|_| atlas.anchor(rng.random_range(0..atlas.len())).to_vec())
+            .collect();
         let (mut certified, mut searched) = (0, 0);
         for _ in 0..60 {
-            let expected: Vec<usize> = x.chunks(6).zip(conditions.chunks(2)).map(|(p, c)| brute_force(atlas, p, c)).collect();
+            let expected: Vec<usize> = x
+                .chunks(6)
+                .zip(conditions.chunks(2))
+                .map(|(p, c)| brute_force(atlas, p, c))
+                .collect();
             assert_eq!(plan.select(&x).unwrap(), expected);
             // A row searched at this state keeps it; a certified one keeps the earlier state.
             for (row, p) in plan.rows.lock().unwrap().iter().zip(x.chunks(6)) {
@@ -178,10 +216,16 @@ mod tests {
         let x: Vec<f64> = (0..5 * 6).map(|_| rng.random_range(-1.0..1.0)).collect();
         let w: Vec<f64> = (0..5 * 6).map(|_| rng.random_range(-1.0..1.0)).collect();
         let plan = geometry.plan(Some(conditions.clone())).unwrap();
-        assert_eq!(plan.velocity(&x, &w, 0.5, 2.0).unwrap(), geometry.velocity(&x, Some(&conditions), &w, 0.5, 2.0).unwrap());
+        assert_eq!(
+            plan.velocity(&x, &w, 0.5, 2.0).unwrap(),
+            geometry.velocity(&x, Some(&conditions), &w, 0.5, 2.0).unwrap()
+        );
         assert!(plan.velocity(&x[..12], &w[..12], 0.5, 2.0).is_err());
-        let diverged: Vec<f64> = x.iter().enumerate().map(|(k, v)| if k == 7 { f64::NAN } else { *v }).collect();
-        assert!(plan.velocity(&diverged, &w, 0.5, 2.0).unwrap_err().to_string().contains("plan states"));
+        let diverged: Vec<f64> =
+            x.iter().enumerate().map(|(k, v)| if k == 7 { f64::NAN } else { *v }).collect();
+        assert!(
+            plan.velocity(&diverged, &w, 0.5, 2.0).unwrap_err().to_string().contains("plan states")
+        );
         assert!(geometry.plan(Some(conditions[..3].to_vec())).is_err());
         assert!(geometry.plan(None).is_err());
     }

@@ -20,13 +20,27 @@ impl ProxyGeometry {
     /// `Qu + αr` of each row of `points` under the proxies `indices` (rows of `u` alike, one
     /// `α` per row), as `u − (P u − α r)`: [`AffineProxyAtlas::proxy_velocity`] with `w = u`,
     /// `c = 1`, `a = α` taken from `u`, with no projector formed.
-    pub fn normal_mismatch_at(&self, points: &[f64], indices: &[usize], u: &[f64], alpha: &[f64]) -> Result<Vec<f64>, GeometryError> {
+    pub fn normal_mismatch_at(
+        &self,
+        points: &[f64],
+        indices: &[usize],
+        u: &[f64],
+        alpha: &[f64],
+    ) -> Result<Vec<f64>, GeometryError> {
         let n = self.atlas.dim();
         if u.len() != points.len() || points.len() != indices.len() * n {
-            return Err(GeometryError::Shape { what: "u", expected: indices.len() * n, got: u.len() });
+            return Err(GeometryError::Shape {
+                what: "u",
+                expected: indices.len() * n,
+                got: u.len(),
+            });
         }
         if alpha.len() != indices.len() {
-            return Err(GeometryError::Shape { what: "alpha", expected: indices.len(), got: alpha.len() });
+            return Err(GeometryError::Shape {
+                what: "alpha",
+                expected: indices.len(),
+                got: alpha.len(),
+            });
         }
         let mut mismatch = Vec::with_capacity(u.len());
         for (((x, ur), &i), &a) in points.chunks(n).zip(u.chunks(n)).zip(indices).zip(alpha) {
@@ -69,22 +83,42 @@ impl Geometry for ProxyGeometry {
         Ok(self.frames_at(points, &indices))
     }
 
-    fn velocity(&self, points: &[f64], conditions: Option<&[f64]>, w: &[f64], c: f64, a: f64) -> Result<Vec<f64>, GeometryError> {
+    fn velocity(
+        &self,
+        points: &[f64],
+        conditions: Option<&[f64]>,
+        w: &[f64],
+        c: f64,
+        a: f64,
+    ) -> Result<Vec<f64>, GeometryError> {
         let indices = self.atlas.select(points, conditions, self.selector)?;
         self.atlas.velocity_at(points, &indices, w, c, a)
     }
 
-    fn normal_mismatch(&self, points: &[f64], conditions: Option<&[f64]>, u: &[f64], alpha: &[f64]) -> Result<Vec<f64>, GeometryError> {
+    fn normal_mismatch(
+        &self,
+        points: &[f64],
+        conditions: Option<&[f64]>,
+        u: &[f64],
+        alpha: &[f64],
+    ) -> Result<Vec<f64>, GeometryError> {
         let indices = self.atlas.select(points, conditions, self.selector)?;
         self.normal_mismatch_at(points, &indices, u, alpha)
     }
 
-    fn plan(&self, conditions: Option<Vec<f64>>) -> Result<Box<dyn PlanGeometry + '_>, GeometryError> {
+    fn plan(
+        &self,
+        conditions: Option<Vec<f64>>,
+    ) -> Result<Box<dyn PlanGeometry + '_>, GeometryError> {
         if self.selector != Selector::Joint || self.atlas.cond_dim() == 0 {
             return Ok(Box::new(FixedConditions { geometry: self, conditions }));
         }
         let Some(conditions) = conditions else {
-            return Err(GeometryError::Shape { what: "query conditions", expected: self.atlas.cond_dim(), got: 0 });
+            return Err(GeometryError::Shape {
+                what: "query conditions",
+                expected: self.atlas.cond_dim(),
+                got: 0,
+            });
         };
         Ok(Box::new(JointPlan::new(&self.atlas, &conditions)?))
     }

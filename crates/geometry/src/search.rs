@@ -81,7 +81,13 @@ impl KeySketch {
         }
         let width = c + n;
         let mut mean = vec![0.0; width];
-        let key = |i: usize, d: usize| if d < c { distance.conditions[i * c + d] } else { scale * distance.anchors[i * n + d - c] };
+        let key = |i: usize, d: usize| {
+            if d < c {
+                distance.conditions[i * c + d]
+            } else {
+                scale * distance.anchors[i * n + d - c]
+            }
+        };
         for i in 0..count {
             mean.iter_mut().enumerate().for_each(|(d, m)| *m += key(i, d) / count as f64);
         }
@@ -103,7 +109,14 @@ impl KeySketch {
     #[inline(always)]
     fn project(&self, condition: &[f64], x: &[f64], rest: &mut Vec<f64>, out: &mut Vec<f64>) {
         rest.clear();
-        rest.extend(condition.iter().copied().chain(x.iter().map(|v| self.scale * v)).zip(&self.mean).map(|(v, m)| v - m));
+        rest.extend(
+            condition
+                .iter()
+                .copied()
+                .chain(x.iter().map(|v| self.scale * v))
+                .zip(&self.mean)
+                .map(|(v, m)| v - m),
+        );
         out.clear();
         for u in self.directions.chunks(self.mean.len()) {
             let p = dot(u, rest);
@@ -137,13 +150,25 @@ impl KeyDistance<'_> {
     /// expression, so all agree to the bit.
     pub(crate) fn of_key(&self, i: usize, condition: &[f64], x: &[f64]) -> f64 {
         let (c, n) = (self.cond_dim, self.dim);
-        joint_distance(condition, &self.conditions[i * c..(i + 1) * c], x, &self.anchors[i * n..(i + 1) * n], self.weight)
+        joint_distance(
+            condition,
+            &self.conditions[i * c..(i + 1) * c],
+            x,
+            &self.anchors[i * n..(i + 1) * n],
+            self.weight,
+        )
     }
 }
 
 /// `‖c − c_i‖² + w‖x − x_i*‖²`.
 #[inline(always)]
-fn joint_distance(condition: &[f64], key_condition: &[f64], x: &[f64], anchor: &[f64], weight: f64) -> f64 {
+fn joint_distance(
+    condition: &[f64],
+    key_condition: &[f64],
+    x: &[f64],
+    anchor: &[f64],
+    weight: f64,
+) -> f64 {
     squared_distance(condition, key_condition) + weight * squared_distance(x, anchor)
 }
 
@@ -188,7 +213,12 @@ impl KeyTree {
         let mut features = Vec::with_capacity(count * width);
         let (mut rest, mut key_features) = (Vec::new(), Vec::new());
         for i in 0..count {
-            sketch.project(&distance.conditions[i * c..(i + 1) * c], &distance.anchors[i * n..(i + 1) * n], &mut rest, &mut key_features);
+            sketch.project(
+                &distance.conditions[i * c..(i + 1) * c],
+                &distance.anchors[i * n..(i + 1) * n],
+                &mut rest,
+                &mut key_features,
+            );
             features.extend_from_slice(&key_features);
         }
         let mut order: Vec<u32> = (0..count as u32).collect();
@@ -227,17 +257,35 @@ impl KeyTree {
     /// from `best`: a scan's argmin, lowest index on ties. `Best::NONE` comes back only
     /// for a query no key compares with (a NaN coordinate).
     pub(crate) fn nearest(&self, condition: &[f64], x: &[f64], best: Best) -> Best {
-        pulp::Arch::new().dispatch(Nearest::<false> { tree: self, condition, x, best, others: &mut { Others::NONE } })
+        pulp::Arch::new().dispatch(Nearest::<false> {
+            tree: self,
+            condition,
+            x,
+            best,
+            others: &mut { Others::NONE },
+        })
     }
 
     /// [`KeyTree::nearest`], and a lower bound on the distance `D` of every other key: the
     /// least of the distances measured and lost and of the bounds of the keys and leaves not
     /// measured, taken below their f32 margin (a plan's certificate, see `plan.rs`).
-    pub(crate) fn nearest_with_others(&self, condition: &[f64], x: &[f64], best: Best) -> (Best, f64) {
+    pub(crate) fn nearest_with_others(
+        &self,
+        condition: &[f64],
+        x: &[f64],
+        best: Best,
+    ) -> (Best, f64) {
         let mut others = Others::NONE;
-        let best = pulp::Arch::new().dispatch(Nearest::<true> { tree: self, condition, x, best, others: &mut others });
+        let best = pulp::Arch::new().dispatch(Nearest::<true> {
+            tree: self,
+            condition,
+            x,
+            best,
+            others: &mut others,
+        });
         // Every key's f32 bound is at most `D + BOUND_MARGIN (1 + D) + F32_SLACK (scale + D)`.
-        let below = (f64::from(others.bound) - BOUND_MARGIN - F32_SLACK * others.scale) / (1.0 + BOUND_MARGIN + F32_SLACK);
+        let below = (f64::from(others.bound) - BOUND_MARGIN - F32_SLACK * others.scale)
+            / (1.0 + BOUND_MARGIN + F32_SLACK);
         (best, others.measured.min(below * (1.0 - BOUND_MARGIN)))
     }
 
@@ -245,7 +293,14 @@ impl KeyTree {
     /// With `TRACK`, `others` learns what [`KeyTree::nearest_with_others`] reports; without, the
     /// bookkeeping compiles away.
     #[inline(always)]
-    fn search<S: Simd, const TRACK: bool>(&self, simd: S, condition: &[f64], x: &[f64], best: Best, others: &mut Others) -> Best {
+    fn search<S: Simd, const TRACK: bool>(
+        &self,
+        simd: S,
+        condition: &[f64],
+        x: &[f64],
+        best: Best,
+        others: &mut Others,
+    ) -> Best {
         if self.leaves == 0 {
             return best;
         }
@@ -269,7 +324,8 @@ impl KeyTree {
         mut best: Best,
         others: &mut Others,
     ) -> Best {
-        let Scratch { rest, features, query, group_bounds, pending, leaf_bounds, bounded } = scratch;
+        let Scratch { rest, features, query, group_bounds, pending, leaf_bounds, bounded } =
+            scratch;
         self.sketch.project(condition, x, rest, features);
         let scale = 1.0 + features.iter().map(|v| v * v).sum::<f64>();
         if !features.iter().all(|v| v.abs() <= F32_QUERY_LIMIT) {
@@ -310,12 +366,23 @@ impl KeyTree {
                 }
                 self.bound_group(simd, query, g, bounded, leaf_bounds);
                 pending[g] = f32::INFINITY;
-                let j = least_position(simd, &leaf_bounds[g * GROUP_LEAVES..(g + 1) * GROUP_LEAVES]);
+                let j =
+                    least_position(simd, &leaf_bounds[g * GROUP_LEAVES..(g + 1) * GROUP_LEAVES]);
                 if leaf_bounds[g * GROUP_LEAVES + j] < least {
                     (own, least) = (g * GROUP_LEAVES + j, leaf_bounds[g * GROUP_LEAVES + j]);
                 }
             }
-            self.scan_leaf::<S, TRACK>(simd, own, query, scale, best.threshold_f32(scale), condition, x, &mut best, others);
+            self.scan_leaf::<S, TRACK>(
+                simd,
+                own,
+                query,
+                scale,
+                best.threshold_f32(scale),
+                condition,
+                x,
+                &mut best,
+                others,
+            );
             // Its keys spoke for themselves.
             leaf_bounds[own] = f32::INFINITY;
         }
@@ -339,7 +406,17 @@ impl KeyTree {
                     let j = open_leaves.trailing_zeros() as usize;
                     open_leaves &= open_leaves - 1;
                     if leaves[j] <= threshold {
-                        self.scan_leaf::<S, TRACK>(simd, g * GROUP_LEAVES + j, query, scale, threshold, condition, x, &mut best, others);
+                        self.scan_leaf::<S, TRACK>(
+                            simd,
+                            g * GROUP_LEAVES + j,
+                            query,
+                            scale,
+                            threshold,
+                            condition,
+                            x,
+                            &mut best,
+                            others,
+                        );
                         threshold = best.threshold_f32(scale);
                         leaves[j] = f32::INFINITY;
                     }
@@ -357,8 +434,9 @@ impl KeyTree {
             for (g, &bound) in group_bounds.iter().enumerate() {
                 if bound < others.bound {
                     self.bound_group(simd, query, g, bounded, leaf_bounds);
-                    others.bound =
-                        leaf_bounds[g * GROUP_LEAVES..(g + 1) * GROUP_LEAVES].iter().fold(others.bound, |least, &b| least.min(b));
+                    others.bound = leaf_bounds[g * GROUP_LEAVES..(g + 1) * GROUP_LEAVES]
+                        .iter()
+                        .fold(others.bound, |least, &b| least.min(b));
                 }
             }
         }
@@ -369,9 +447,21 @@ impl KeyTree {
     /// says they are there already (a method, not a closure, so that it compiles with the
     /// search's vector extension).
     #[inline(always)]
-    fn bound_group<S: Simd>(&self, simd: S, query: &[f32], g: usize, bounded: &mut [bool], leaf_bounds: &mut [f32]) {
+    fn bound_group<S: Simd>(
+        &self,
+        simd: S,
+        query: &[f32],
+        g: usize,
+        bounded: &mut [bool],
+        leaf_bounds: &mut [f32],
+    ) {
         if !std::mem::replace(&mut bounded[g], true) {
-            self.leaf_boxes.bounds(simd, query, g, &mut leaf_bounds.as_chunks_mut::<GROUP_LEAVES>().0[g]);
+            self.leaf_boxes.bounds(
+                simd,
+                query,
+                g,
+                &mut leaf_bounds.as_chunks_mut::<GROUP_LEAVES>().0[g],
+            );
         }
     }
 
@@ -393,7 +483,8 @@ impl KeyTree {
         others: &mut Others,
     ) {
         let (mut bounds, mut odd_rows) = ([0.0f32; LEAF_KEYS], [0.0f32; LEAF_KEYS]);
-        let block = &self.features[leaf * self.width * LEAF_KEYS..(leaf + 1) * self.width * LEAF_KEYS];
+        let block =
+            &self.features[leaf * self.width * LEAF_KEYS..(leaf + 1) * self.width * LEAF_KEYS];
         let (sums, _) = S::as_mut_simd_f32s(&mut bounds);
         let (odd_sums, _) = S::as_mut_simd_f32s(&mut odd_rows);
         // Every row at once: stopping after the leading rows (the directions of most variance)
@@ -432,7 +523,14 @@ impl KeyTree {
 
     /// Offers the key of `slot` (none for padding), its distance measured in f64.
     #[inline(always)]
-    fn measure<const TRACK: bool>(&self, slot: usize, condition: &[f64], x: &[f64], best: &mut Best, others: &mut Others) {
+    fn measure<const TRACK: bool>(
+        &self,
+        slot: usize,
+        condition: &[f64],
+        x: &[f64],
+        best: &mut Best,
+        others: &mut Others,
+    ) {
         let key = self.keys[slot] as usize;
         // A start key met again in its leaf is the best already (at the same distance), not
         // another key.
@@ -444,7 +542,8 @@ impl KeyTree {
         let (before, distance) = (*best, joint_distance(condition, c, x, a, self.weight));
         best.offer(distance, key);
         if TRACK {
-            others.measured = others.measured.min(if best.key == key { before.distance } else { distance });
+            others.measured =
+                others.measured.min(if best.key == key { before.distance } else { distance });
         }
     }
 }
@@ -506,11 +605,16 @@ impl Boxes {
         let mut sums = [0.0f32; BOX_LANES];
         let (vectors, _) = S::as_mut_simd_f32s(&mut sums);
         let size = 2 * BOX_LANES * self.width;
-        for (sides, &q) in self.values[block * size..(block + 1) * size].chunks_exact(2 * BOX_LANES).zip(query) {
+        for (sides, &q) in
+            self.values[block * size..(block + 1) * size].chunks_exact(2 * BOX_LANES).zip(query)
+        {
             let (lows, highs) = sides.split_at(BOX_LANES);
             let q = simd.splat_f32s(q);
-            for ((sum, &low), &high) in vectors.iter_mut().zip(S::as_simd_f32s(lows).0).zip(S::as_simd_f32s(highs).0) {
-                let gap = simd.max_f32s(simd.max_f32s(simd.sub_f32s(low, q), simd.sub_f32s(q, high)), zero);
+            for ((sum, &low), &high) in
+                vectors.iter_mut().zip(S::as_simd_f32s(lows).0).zip(S::as_simd_f32s(highs).0)
+            {
+                let gap = simd
+                    .max_f32s(simd.max_f32s(simd.sub_f32s(low, q), simd.sub_f32s(q, high)), zero);
                 *sum = simd.mul_add_f32s(gap, gap, *sum);
             }
         }
@@ -523,7 +627,13 @@ impl Boxes {
 /// `odd` (left zero), so that a step's loop overhead is shared and two chains of
 /// multiply-adds run side by side.
 #[inline(always)]
-fn add_squared_gaps<S: Simd>(simd: S, sums: &mut [S::f32s], odd: &mut [S::f32s], rows: &[f32], query: &[f32]) {
+fn add_squared_gaps<S: Simd>(
+    simd: S,
+    sums: &mut [S::f32s],
+    odd: &mut [S::f32s],
+    rows: &[f32],
+    query: &[f32],
+) {
     debug_assert_eq!(rows.len(), query.len() * LEAF_KEYS);
     #[inline(always)]
     fn add_row<S: Simd>(simd: S, sums: &mut [S::f32s], values: &[f32], q: f32) {
@@ -551,7 +661,10 @@ fn add_squared_gaps<S: Simd>(simd: S, sums: &mut [S::f32s], odd: &mut [S::f32s],
 }
 
 /// Powers of two, one per vector lane.
-const LANE_BITS: [f32; 16] = [1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0, 1024.0, 2048.0, 4096.0, 8192.0, 16384.0, 32768.0];
+const LANE_BITS: [f32; 16] = [
+    1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0, 1024.0, 2048.0, 4096.0, 8192.0,
+    16384.0, 32768.0,
+];
 const _: () = assert!(BOX_LANES <= LANE_BITS.len(), "a lane's bit is a power of two below 2^16");
 
 /// Bit `k` set where lane `k` of `mask` is set. AVX-512 masks are such bits already, AVX2's
@@ -586,10 +699,9 @@ fn at_most<S: Simd>(simd: S, values: &[f32], threshold: f32) -> u64 {
     let (vectors, tail) = S::as_simd_f32s(values);
     debug_assert!(tail.is_empty() && values.len() <= 64);
     let threshold = simd.splat_f32s(threshold);
-    vectors
-        .iter()
-        .enumerate()
-        .fold(0u64, |mask, (v, &value)| mask | (mask_bits(simd, simd.less_than_or_equal_f32s(value, threshold)) << (v * lanes)))
+    vectors.iter().enumerate().fold(0u64, |mask, (v, &value)| {
+        mask | (mask_bits(simd, simd.less_than_or_equal_f32s(value, threshold)) << (v * lanes))
+    })
 }
 
 /// The position of the first least value of `values` (0 when every value is NaN): the
@@ -598,7 +710,8 @@ fn at_most<S: Simd>(simd: S, values: &[f32], threshold: f32) -> u64 {
 fn least_position<S: Simd>(simd: S, values: &[f32]) -> usize {
     let lanes = size_of::<S::f32s>() / size_of::<f32>();
     let (head, tail) = S::as_simd_f32s(values);
-    let least_lanes = head.iter().fold(simd.splat_f32s(f32::INFINITY), |least, &v| simd.min_f32s(least, v));
+    let least_lanes =
+        head.iter().fold(simd.splat_f32s(f32::INFINITY), |least, &v| simd.min_f32s(least, v));
     let least = tail.iter().fold(simd.reduce_min_f32s(least_lanes), |least, &v| least.min(v));
     let wanted = simd.splat_f32s(least);
     for (v, &value) in head.iter().enumerate() {
@@ -667,7 +780,9 @@ fn split(keys: &mut [u32], features: &[f64], width: usize) {
     };
     let widest = (0..width).max_by(|&a, &b| variance(a).total_cmp(&variance(b))).unwrap_or(0);
     let middle = keys.len().div_ceil(LEAF_KEYS).div_ceil(2) * LEAF_KEYS;
-    keys.select_nth_unstable_by(middle, |&a, &b| feature(a, widest).total_cmp(&feature(b, widest)).then(a.cmp(&b)));
+    keys.select_nth_unstable_by(middle, |&a, &b| {
+        feature(a, widest).total_cmp(&feature(b, widest)).then(a.cmp(&b))
+    });
     let (left, right) = keys.split_at_mut(middle);
     split(left, features, width);
     split(right, features, width);
@@ -694,7 +809,9 @@ impl Best {
     /// key able to beat (or tie) the best; the margins keep every key that rounding could
     /// misjudge, and the threshold rounds up.
     fn threshold_f32(&self, scale: f64) -> f32 {
-        let threshold = self.distance + BOUND_MARGIN * (1.0 + self.distance) + F32_SLACK * (scale + self.distance);
+        let threshold = self.distance
+            + BOUND_MARGIN * (1.0 + self.distance)
+            + F32_SLACK * (scale + self.distance);
         (threshold as f32).next_up()
     }
 }
@@ -742,10 +859,16 @@ mod tests {
         let anchors = (0..count)
             .flat_map(|_| {
                 let z: [f64; 3] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
-                (0..dim).map(|k| (0..3).map(|j| z[j] * basis[j * dim + k]).sum::<f64>() + rng.random_range(-0.05..0.05)).collect::<Vec<_>>()
+                (0..dim)
+                    .map(|k| {
+                        (0..3).map(|j| z[j] * basis[j * dim + k]).sum::<f64>()
+                            + rng.random_range(-0.05..0.05)
+                    })
+                    .collect::<Vec<_>>()
             })
             .collect();
-        let conditions = (0..count * cond_dim).map(|_| f64::from(rng.random_range(0..4u8)) * 0.5).collect();
+        let conditions =
+            (0..count * cond_dim).map(|_| f64::from(rng.random_range(0..4u8)) * 0.5).collect();
         (anchors, conditions)
     }
 
@@ -759,17 +882,28 @@ mod tests {
         let (dim, cond_dim) = (9, 3);
         let (anchors, conditions) = keys(2000, dim, cond_dim, 1);
         let mut rng = ChaCha8Rng::seed_from_u64(2);
-        for (cond_dim, conditions, weight) in [(cond_dim, conditions.as_slice(), 0.1), (cond_dim, &conditions, 10.0), (0, &[][..], 1.0)] {
+        for (cond_dim, conditions, weight) in [
+            (cond_dim, conditions.as_slice(), 0.1),
+            (cond_dim, &conditions, 10.0),
+            (0, &[][..], 1.0),
+        ] {
             let distance = KeyDistance { conditions, cond_dim, anchors: &anchors, dim, weight };
             let tree = KeyTree::new(distance);
             for scale in [0.0, 0.01, 0.3, 3.0, 30.0] {
                 for _ in 0..40 {
                     // Around an anchor, moved by `scale` in every direction.
                     let i = rng.random_range(0..distance.len());
-                    let x: Vec<f64> = anchors[i * dim..(i + 1) * dim].iter().map(|v| v + scale * rng.random_range(-1.0..1.0)).collect();
+                    let x: Vec<f64> = anchors[i * dim..(i + 1) * dim]
+                        .iter()
+                        .map(|v| v + scale * rng.random_range(-1.0..1.0))
+                        .collect();
                     let c: Vec<f64> = (0..cond_dim).map(|_| rng.random_range(-0.2..1.7)).collect();
                     let found = tree.nearest(&c, &x, Best::NONE);
-                    assert_eq!(found.key, brute_force(&distance, &c, &x), "scale {scale}, weight {weight}");
+                    assert_eq!(
+                        found.key,
+                        brute_force(&distance, &c, &x),
+                        "scale {scale}, weight {weight}"
+                    );
                     assert_eq!(found.distance, distance.of_key(found.key, &c, &x));
                 }
             }
@@ -780,19 +914,25 @@ mod tests {
     fn the_bound_on_the_other_keys_is_below_the_second_distance() {
         let (dim, cond_dim) = (9, 3);
         let (anchors, conditions) = keys(2000, dim, cond_dim, 21);
-        let distance = KeyDistance { conditions: &conditions, cond_dim, anchors: &anchors, dim, weight: 0.2 };
+        let distance =
+            KeyDistance { conditions: &conditions, cond_dim, anchors: &anchors, dim, weight: 0.2 };
         let tree = KeyTree::new(distance);
         let mut rng = ChaCha8Rng::seed_from_u64(22);
         let mut tight = 0;
         for scale in [0.0, 0.01, 0.3, 3.0] {
             for _ in 0..40 {
                 let i = rng.random_range(0..distance.len());
-                let x: Vec<f64> = anchors[i * dim..(i + 1) * dim].iter().map(|v| v + scale * rng.random_range(-1.0..1.0)).collect();
+                let x: Vec<f64> = anchors[i * dim..(i + 1) * dim]
+                    .iter()
+                    .map(|v| v + scale * rng.random_range(-1.0..1.0))
+                    .collect();
                 let c: Vec<f64> = conditions[i * cond_dim..(i + 1) * cond_dim].to_vec();
                 let (best, others) = tree.nearest_with_others(&c, &x, Best::NONE);
                 assert_eq!(best.key, brute_force(&distance, &c, &x));
-                let second =
-                    (0..distance.len()).filter(|&k| k != best.key).map(|k| distance.of_key(k, &c, &x)).fold(f64::INFINITY, f64::min);
+                let second = (0..distance.len())
+                    .filter(|&k| k != best.key)
+                    .map(|k| distance.of_key(k, &c, &x))
+                    .fold(f64::INFINITY, f64::min);
                 assert!(others <= second, "{others} above the second distance {second}");
                 tight += usize::from(others > 0.5 * second);
             }
@@ -803,8 +943,18 @@ mod tests {
         copy.copy_within(5 * dim..6 * dim, 7 * dim);
         let mut tied = conditions.clone();
         tied.copy_within(5 * cond_dim..6 * cond_dim, 7 * cond_dim);
-        let tree = KeyTree::new(KeyDistance { conditions: &tied, cond_dim, anchors: &copy, dim, weight: 0.2 });
-        let (best, others) = tree.nearest_with_others(&tied[5 * cond_dim..6 * cond_dim], &copy[5 * dim..6 * dim], Best::NONE);
+        let tree = KeyTree::new(KeyDistance {
+            conditions: &tied,
+            cond_dim,
+            anchors: &copy,
+            dim,
+            weight: 0.2,
+        });
+        let (best, others) = tree.nearest_with_others(
+            &tied[5 * cond_dim..6 * cond_dim],
+            &copy[5 * dim..6 * dim],
+            Best::NONE,
+        );
         assert_eq!((best.key, best.distance), (5, 0.0));
         assert!(others <= 0.0, "{others}");
     }
@@ -821,7 +971,13 @@ mod tests {
             anchors[i * dim..(i + 1) * dim].copy_from_slice(&copy);
             conditions[i * 2..i * 2 + 2].copy_from_slice(&c);
         }
-        let distance = KeyDistance { conditions: &conditions, cond_dim: 2, anchors: &anchors, dim, weight: 0.5 };
+        let distance = KeyDistance {
+            conditions: &conditions,
+            cond_dim: 2,
+            anchors: &anchors,
+            dim,
+            weight: 0.5,
+        };
         let tree = KeyTree::new(distance);
         assert_eq!(tree.nearest(&c, &copy, Best::NONE).key, 17);
         // Started from a tied key of higher index, or from a far one, the answer is the same.
@@ -838,9 +994,20 @@ mod tests {
     fn every_finite_query_finds_a_key_however_large_tiny_or_subnormal() {
         let (dim, cond_dim) = (5, 2);
         let (anchors, conditions) = keys(700, dim, cond_dim, 51);
-        let distance = KeyDistance { conditions: &conditions, cond_dim, anchors: &anchors, dim, weight: 0.1 };
+        let distance =
+            KeyDistance { conditions: &conditions, cond_dim, anchors: &anchors, dim, weight: 0.1 };
         let tree = KeyTree::new(distance);
-        let extremes = [1e25, -1e32, 1e200, f64::MAX, -f64::MAX, 1e-300, f64::MIN_POSITIVE / 4.0, -5e-324, 0.0];
+        let extremes = [
+            1e25,
+            -1e32,
+            1e200,
+            f64::MAX,
+            -f64::MAX,
+            1e-300,
+            f64::MIN_POSITIVE / 4.0,
+            -5e-324,
+            0.0,
+        ];
         for (k, &v) in extremes.iter().enumerate() {
             for coordinate in 0..dim + cond_dim {
                 let mut query: Vec<f64> = anchors[(3 * k) * dim..(3 * k + 1) * dim].to_vec();
@@ -851,10 +1018,17 @@ mod tests {
                     c[coordinate - dim] = v
                 }
                 let want = brute_force(&distance, &c, &query);
-                for (found, _) in [(tree.nearest(&c, &query, Best::NONE), 0.0), tree.nearest_with_others(&c, &query, Best::NONE)] {
+                for (found, _) in [
+                    (tree.nearest(&c, &query, Best::NONE), 0.0),
+                    tree.nearest_with_others(&c, &query, Best::NONE),
+                ] {
                     assert!(found.key < distance.len(), "{v:e} in coordinate {coordinate}: no key");
                     let (got, wanted) = (found.distance, distance.of_key(want, &c, &query));
-                    assert_eq!(got, distance.of_key(found.key, &c, &query), "{v:e} in coordinate {coordinate}");
+                    assert_eq!(
+                        got,
+                        distance.of_key(found.key, &c, &query),
+                        "{v:e} in coordinate {coordinate}"
+                    );
                     // Where the distances overflow every key ties at infinity; otherwise the argmin.
                     if wanted.is_finite() {
                         assert_eq!(found.key, want, "{v:e} in coordinate {coordinate}");
@@ -872,18 +1046,25 @@ mod tests {
         let (dim, cond_dim) = (3, 1);
         let count = 64 * GROUP_LEAVES * LEAF_KEYS + 1;
         let (anchors, conditions) = keys(count, dim, cond_dim, 31);
-        let distance = KeyDistance { conditions: &conditions, cond_dim, anchors: &anchors, dim, weight: 0.5 };
+        let distance =
+            KeyDistance { conditions: &conditions, cond_dim, anchors: &anchors, dim, weight: 0.5 };
         let tree = KeyTree::new(distance);
         assert_eq!(tree.leaves.div_ceil(GROUP_LEAVES), 65);
         let mut rng = ChaCha8Rng::seed_from_u64(32);
         for scale in [0.0, 0.05, 5.0] {
             for _ in 0..12 {
                 let i = rng.random_range(0..count);
-                let x: Vec<f64> = anchors[i * dim..(i + 1) * dim].iter().map(|v| v + scale * rng.random_range(-1.0..1.0)).collect();
+                let x: Vec<f64> = anchors[i * dim..(i + 1) * dim]
+                    .iter()
+                    .map(|v| v + scale * rng.random_range(-1.0..1.0))
+                    .collect();
                 let c = [rng.random_range(-0.2..1.7)];
                 assert_eq!(tree.nearest(&c, &x, Best::NONE).key, brute_force(&distance, &c, &x));
                 let (best, others) = tree.nearest_with_others(&c, &x, Best::NONE);
-                let second = (0..count).filter(|&k| k != best.key).map(|k| distance.of_key(k, &c, &x)).fold(f64::INFINITY, f64::min);
+                let second = (0..count)
+                    .filter(|&k| k != best.key)
+                    .map(|k| distance.of_key(k, &c, &x))
+                    .fold(f64::INFINITY, f64::min);
                 assert!(others <= second, "{others} above the second distance {second}");
             }
         }
@@ -894,12 +1075,19 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(41);
         for _ in 0..50 {
             // Ties, infinities and values at the threshold.
-            let values: Vec<f32> =
-                (0..64).map(|_| [0.5, 1.0, 2.0, f32::INFINITY, rng.random_range(0.0..3.0)][rng.random_range(0..5)]).collect();
+            let values: Vec<f32> = (0..64)
+                .map(|_| {
+                    [0.5, 1.0, 2.0, f32::INFINITY, rng.random_range(0.0..3.0)]
+                        [rng.random_range(0..5)]
+                })
+                .collect();
             let threshold = [1.0, 0.25, 2.5][rng.random_range(0..3)];
             for len in [16, 32, 64] {
                 let values = &values[..len];
-                let mask = values.iter().enumerate().fold(0u64, |m, (k, &v)| m | (u64::from(v <= threshold) << k));
+                let mask = values
+                    .iter()
+                    .enumerate()
+                    .fold(0u64, |m, (k, &v)| m | (u64::from(v <= threshold) << k));
                 let least = values.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1)).unwrap().0;
                 struct Check<'a>(&'a [f32], f32);
                 impl pulp::WithSimd for Check<'_> {
@@ -909,15 +1097,30 @@ mod tests {
                     }
                 }
                 assert_eq!(pulp::Arch::new().dispatch(Check(values, threshold)), (mask, least));
-                assert_eq!(pulp::WithSimd::with_simd(Check(values, threshold), pulp::Scalar), (mask, least));
+                assert_eq!(
+                    pulp::WithSimd::with_simd(Check(values, threshold), pulp::Scalar),
+                    (mask, least)
+                );
                 // AVX2 and AVX-512 read their masks in different ways: each where the CPU has it.
                 #[cfg(target_arch = "x86_64")]
                 {
                     if let Some(v3) = pulp::x86::V3::try_new() {
-                        assert_eq!(v3.vectorize(|| pulp::WithSimd::with_simd(Check(values, threshold), v3)), (mask, least));
+                        assert_eq!(
+                            v3.vectorize(|| pulp::WithSimd::with_simd(
+                                Check(values, threshold),
+                                v3
+                            )),
+                            (mask, least)
+                        );
                     }
                     if let Some(v4) = pulp::x86::V4::try_new() {
-                        assert_eq!(v4.vectorize(|| pulp::WithSimd::with_simd(Check(values, threshold), v4)), (mask, least));
+                        assert_eq!(
+                            v4.vectorize(|| pulp::WithSimd::with_simd(
+                                Check(values, threshold),
+                                v4
+                            )),
+                            (mask, least)
+                        );
                     }
                 }
             }
@@ -929,7 +1132,8 @@ mod tests {
     fn the_features_bound_every_distance_from_below_and_are_tight_far_away() {
         let (dim, cond_dim) = (9, 2);
         let (anchors, conditions) = keys(400, dim, cond_dim, 11);
-        let distance = KeyDistance { conditions: &conditions, cond_dim, anchors: &anchors, dim, weight: 0.3 };
+        let distance =
+            KeyDistance { conditions: &conditions, cond_dim, anchors: &anchors, dim, weight: 0.3 };
         let tree = KeyTree::new(distance);
         let mut rng = ChaCha8Rng::seed_from_u64(12);
         for scale in [0.5, 10.0] {
@@ -943,7 +1147,10 @@ mod tests {
                 let exact = distance.of_key(key as usize, &c, &x);
                 assert!(bound <= exact * (1.0 + 1e-6) + 1e-6, "{bound} > {exact}");
                 if scale > 1.0 {
-                    assert!(bound >= 0.9 * exact, "far away the bound is nearly the distance: {bound} against {exact}");
+                    assert!(
+                        bound >= 0.9 * exact,
+                        "far away the bound is nearly the distance: {bound} against {exact}"
+                    );
                 }
             }
         }

@@ -141,16 +141,36 @@ pub fn rotation_vector(r: &Mat3) -> Vector3<f64> {
     // (w, x, y, z) from the largest of 1 + tr, 1 + 2R_ii − tr.
     let (w, x, y, z) = if trace >= diagonal.iter().copied().fold(f64::NEG_INFINITY, f64::max) {
         let s = (1.0 + trace).sqrt() * 2.0;
-        (0.25 * s, (r[(2, 1)] - r[(1, 2)]) / s, (r[(0, 2)] - r[(2, 0)]) / s, (r[(1, 0)] - r[(0, 1)]) / s)
+        (
+            0.25 * s,
+            (r[(2, 1)] - r[(1, 2)]) / s,
+            (r[(0, 2)] - r[(2, 0)]) / s,
+            (r[(1, 0)] - r[(0, 1)]) / s,
+        )
     } else if diagonal[0] >= diagonal[1] && diagonal[0] >= diagonal[2] {
         let s = (1.0 + 2.0 * diagonal[0] - trace).sqrt() * 2.0;
-        ((r[(2, 1)] - r[(1, 2)]) / s, 0.25 * s, (r[(0, 1)] + r[(1, 0)]) / s, (r[(0, 2)] + r[(2, 0)]) / s)
+        (
+            (r[(2, 1)] - r[(1, 2)]) / s,
+            0.25 * s,
+            (r[(0, 1)] + r[(1, 0)]) / s,
+            (r[(0, 2)] + r[(2, 0)]) / s,
+        )
     } else if diagonal[1] >= diagonal[2] {
         let s = (1.0 + 2.0 * diagonal[1] - trace).sqrt() * 2.0;
-        ((r[(0, 2)] - r[(2, 0)]) / s, (r[(0, 1)] + r[(1, 0)]) / s, 0.25 * s, (r[(1, 2)] + r[(2, 1)]) / s)
+        (
+            (r[(0, 2)] - r[(2, 0)]) / s,
+            (r[(0, 1)] + r[(1, 0)]) / s,
+            0.25 * s,
+            (r[(1, 2)] + r[(2, 1)]) / s,
+        )
     } else {
         let s = (1.0 + 2.0 * diagonal[2] - trace).sqrt() * 2.0;
-        ((r[(1, 0)] - r[(0, 1)]) / s, (r[(0, 2)] + r[(2, 0)]) / s, (r[(1, 2)] + r[(2, 1)]) / s, 0.25 * s)
+        (
+            (r[(1, 0)] - r[(0, 1)]) / s,
+            (r[(0, 2)] + r[(2, 0)]) / s,
+            (r[(1, 2)] + r[(2, 1)]) / s,
+            0.25 * s,
+        )
     };
     // q and −q are the same rotation; w ≥ 0 gives the angle in [0, π].
     let sign = if w < 0.0 { -1.0 } else { 1.0 };
@@ -225,7 +245,9 @@ impl So3TubularPath {
         let half = exp_skew(&(self.omega * (0.5 * t)));
         let core = half * self.s0 * half;
         let x_t = base + self.r0 * core * q_perp;
-        let u_t = base * self.omega + self.r0 * core * dq_perp + self.r0 * (self.omega * core + core * self.omega) * (0.5 * q_perp);
+        let u_t = base * self.omega
+            + self.r0 * core * dq_perp
+            + self.r0 * (self.omega * core + core * self.omega) * (0.5 * q_perp);
         (x_t, u_t)
     }
 }
@@ -260,7 +282,8 @@ mod tests {
     }
 
     fn is_rotation(r: &Mat3) -> bool {
-        (r.transpose() * r - Mat3::identity()).norm() < 1e-10 && (r.determinant() - 1.0).abs() < 1e-10
+        (r.transpose() * r - Mat3::identity()).norm() < 1e-10
+            && (r.determinant() - 1.0).abs() < 1e-10
     }
 
     #[test]
@@ -293,7 +316,10 @@ mod tests {
 
     #[test]
     fn rotation_vectors_near_pi_and_quaternions_round_trip() {
-        for (axis, angle) in [(Vector3::new(1.0, 1.0, 0.0).normalize(), 3.09), (Vector3::z(), std::f64::consts::PI - 1e-9)] {
+        for (axis, angle) in [
+            (Vector3::new(1.0, 1.0, 0.0).normalize(), 3.09),
+            (Vector3::z(), std::f64::consts::PI - 1e-9),
+        ] {
             let r = exp_skew(&hat(&(axis * angle)));
             let back = exp_skew(&hat(&rotation_vector(&r)));
             assert!((back - r).norm() < 1e-12, "{back} vs {r}");

@@ -26,7 +26,8 @@ fn measure(config: &ExperimentConfig, device: &Device, name: &str) -> Result<Fig
     train(config, &dir, device, false, None, &mut Quiet)?;
     // The trainer's own clock covers the update loop only, not data loading or the atlas build.
     let timing: serde_json::Value = read_json(&RunDir::new(&dir).timing())?;
-    let steps_per_second = timing["steps_per_second"].as_f64().context("timing.json: steps_per_second")?;
+    let steps_per_second =
+        timing["steps_per_second"].as_f64().context("timing.json: steps_per_second")?;
     let policy = Policy::load(&dir, Which::Best, device)?;
     let s = &config.sample;
     let solver = policy.deployed.solver(s.steps, s.method, s.delta)?;
@@ -35,7 +36,11 @@ fn measure(config: &ExperimentConfig, device: &Device, name: &str) -> Result<Fig
     let sample_seconds = start.elapsed().as_secs_f64();
     let evaluations = solver.steps * solver.method.evaluations();
     std::fs::remove_dir_all(&dir).with_context(|| format!("{}: cannot remove", dir.display()))?;
-    Ok(Figures { steps_per_second, samples_per_second: s.count as f64 / sample_seconds, evaluations })
+    Ok(Figures {
+        steps_per_second,
+        samples_per_second: s.count as f64 / sample_seconds,
+        evaluations,
+    })
 }
 
 fn figures_json(f: &Figures) -> serde_json::Value {
@@ -44,10 +49,19 @@ fn figures_json(f: &Figures) -> serde_json::Value {
 
 /// Trains and samples the config on `only` (a named device) or on flex and ndarray; the atlas
 /// at Push-T scale after it. Returns the report.
-pub fn run(config_path: &Path, steps: usize, samples: usize, only: Option<(String, Device)>) -> Result<serde_json::Value> {
+pub fn run(
+    config_path: &Path,
+    steps: usize,
+    samples: usize,
+    only: Option<(String, Device)>,
+) -> Result<serde_json::Value> {
     let config = ExperimentConfig::load(
         config_path,
-        &[format!("train.steps={steps}"), format!("train.val_every={steps}"), format!("sample.count={samples}")],
+        &[
+            format!("train.steps={steps}"),
+            format!("train.val_every={steps}"),
+            format!("sample.count={samples}"),
+        ],
     )?;
     let mut report = serde_json::json!({
         "config": config_path.display().to_string(),
@@ -81,21 +95,32 @@ pub fn run(config_path: &Path, steps: usize, samples: usize, only: Option<(Strin
 
 /// Prints `report` and writes it to `json` (atomically); with a `baseline` report (an earlier
 /// `--json` file), first adds the ratio now / before of every figure the two share.
-pub fn publish(mut report: serde_json::Value, json: Option<&Path>, baseline: Option<(&Path, &serde_json::Value)>) -> Result<()> {
+pub fn publish(
+    mut report: serde_json::Value,
+    json: Option<&Path>,
+    baseline: Option<(&Path, &serde_json::Value)>,
+) -> Result<()> {
     if let Some((path, before)) = baseline {
         let mut ratios = serde_json::Map::new();
         shared_ratios(before, &report, String::new(), &mut ratios);
-        report["against_baseline"] = serde_json::json!({"file": path.display().to_string(), "now_over_before": ratios});
+        report["against_baseline"] =
+            serde_json::json!({"file": path.display().to_string(), "now_over_before": ratios});
     }
     let text = serde_json::to_string_pretty(&report)?;
     if let Some(path) = json {
-        write_atomic(path, format!("{text}\n").as_bytes()).with_context(|| format!("--json {}", path.display()))?;
+        write_atomic(path, format!("{text}\n").as_bytes())
+            .with_context(|| format!("--json {}", path.display()))?;
     }
     emit(text)
 }
 
 /// `now / before` for every number at the same path (`a.b.c`) in both reports.
-fn shared_ratios(before: &serde_json::Value, now: &serde_json::Value, path: String, out: &mut serde_json::Map<String, serde_json::Value>) {
+fn shared_ratios(
+    before: &serde_json::Value,
+    now: &serde_json::Value,
+    path: String,
+    out: &mut serde_json::Map<String, serde_json::Value>,
+) {
     use serde_json::Value;
     match (before, now) {
         (Value::Object(b), Value::Object(n)) => {
@@ -124,21 +149,34 @@ fn atlas_benchmark() -> Result<serde_json::Value> {
     let (count, dim, cond_dim) = (20_000, 16, 6);
     let latent = |i: usize| -> [f64; 3] {
         let f = i as f64;
-        [(f * 0.618_034).fract() * 2.0 - 1.0, (f * 0.414_214).fract() * 2.0 - 1.0, (f * 0.732_051).fract() * 2.0 - 1.0]
+        [
+            (f * 0.618_034).fract() * 2.0 - 1.0,
+            (f * 0.414_214).fract() * 2.0 - 1.0,
+            (f * 0.732_051).fract() * 2.0 - 1.0,
+        ]
     };
-    let action = |z: [f64; 3], k: usize| (z[0] * (k as f64 * 0.3 + 1.0)).sin() + z[1] * (k as f64 * 0.2).cos() + 0.3 * z[2] * z[0];
-    let anchors: Vec<f64> = (0..count).flat_map(|i| (0..dim).map(move |k| action(latent(i), k))).collect();
-    let conditions: Vec<f64> = (0..count).flat_map(|i| (0..cond_dim).map(move |k| action(latent(i), k + 40))).collect();
+    let action = |z: [f64; 3], k: usize| {
+        (z[0] * (k as f64 * 0.3 + 1.0)).sin() + z[1] * (k as f64 * 0.2).cos() + 0.3 * z[2] * z[0]
+    };
+    let anchors: Vec<f64> =
+        (0..count).flat_map(|i| (0..dim).map(move |k| action(latent(i), k))).collect();
+    let conditions: Vec<f64> =
+        (0..count).flat_map(|i| (0..cond_dim).map(move |k| action(latent(i), k + 40))).collect();
     let config = AtlasConfig { neighbours: 64, rank: RankRule::Energy(0.95), action_weight: 0.1 };
     let start = Instant::now();
     let atlas = AffineProxyAtlas::build(anchors, dim, Some((conditions, cond_dim)), &config)?;
     let build_seconds = start.elapsed().as_secs_f64();
-    let queries: Vec<f64> = (0..256).flat_map(|i| (0..dim).map(move |k| action(latent(i * 7 + 3), k) + 0.01)).collect();
-    let query_conditions: Vec<f64> = (0..256).flat_map(|i| (0..cond_dim).map(move |k| action(latent(i * 7 + 3), k + 40))).collect();
+    let queries: Vec<f64> =
+        (0..256).flat_map(|i| (0..dim).map(move |k| action(latent(i * 7 + 3), k) + 0.01)).collect();
+    let query_conditions: Vec<f64> = (0..256)
+        .flat_map(|i| (0..cond_dim).map(move |k| action(latent(i * 7 + 3), k + 40)))
+        .collect();
     let mut timings = serde_json::Map::new();
-    for (name, selector) in
-        [("joint", Selector::Joint), ("nearest_anchor", Selector::NearestAnchor), ("min_residual", Selector::MinResidual)]
-    {
+    for (name, selector) in [
+        ("joint", Selector::Joint),
+        ("nearest_anchor", Selector::NearestAnchor),
+        ("min_residual", Selector::MinResidual),
+    ] {
         let start = Instant::now();
         atlas.select(&queries, Some(&query_conditions), selector)?;
         timings.insert(name.into(), (start.elapsed().as_secs_f64() * 1e3).into());
@@ -158,7 +196,11 @@ fn atlas_benchmark() -> Result<serde_json::Value> {
 /// no state (every call a fresh search) and within a plan ([`Geometry::plan`]: each row's
 /// search starts from its previous argmin), at states on the data and at Gaussian noise
 /// (`t = 0`).
-fn joint_velocity_in_a_plan(atlas: AffineProxyAtlas, near: &[f64], conditions: &[f64]) -> Result<serde_json::Value> {
+fn joint_velocity_in_a_plan(
+    atlas: AffineProxyAtlas,
+    near: &[f64],
+    conditions: &[f64],
+) -> Result<serde_json::Value> {
     let geometry = ProxyGeometry { atlas: std::sync::Arc::new(atlas), selector: Selector::Joint };
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let noise: Vec<f64> = (0..near.len()).map(|_| StandardNormal.sample(&mut rng)).collect();

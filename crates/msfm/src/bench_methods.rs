@@ -9,7 +9,9 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use burn::tensor::Device;
-use msfm_train::{ATLAS_CACHE, ExperimentConfig, Manifest, Method, Policy, Summary, Trainer, Which, existing_dir};
+use msfm_train::{
+    ATLAS_CACHE, ExperimentConfig, Manifest, Method, Policy, Summary, Trainer, Which, existing_dir,
+};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -31,12 +33,20 @@ impl Rounds {
     /// one planning call) for each method. The methods alternate unit by unit, the first of
     /// each pair alternating too, so a drift of the machine's speed on any time scale longer
     /// than a unit falls on both alike.
-    fn interleaved(rounds: usize, units: usize, mut work: impl FnMut(Method, usize) -> Result<()>) -> Result<Self> {
+    fn interleaved(
+        rounds: usize,
+        units: usize,
+        mut work: impl FnMut(Method, usize) -> Result<()>,
+    ) -> Result<Self> {
         let mut times = Self::default();
         for round in 0..rounds {
             let (mut fm, mut msfm) = (0.0, 0.0);
             for unit in 0..units {
-                let order = if (round + unit) % 2 == 0 { [Method::Fm, Method::Msfm] } else { [Method::Msfm, Method::Fm] };
+                let order = if (round + unit) % 2 == 0 {
+                    [Method::Fm, Method::Msfm]
+                } else {
+                    [Method::Msfm, Method::Fm]
+                };
                 for method in order {
                     let start = Instant::now();
                     work(method, unit)?;
@@ -56,7 +66,8 @@ impl Rounds {
     /// Milliseconds per `per` (update or plan) of each round, their medians, and MSFM ÷ FM:
     /// the median of the rounds' ratios.
     fn report(&self, per: usize) -> serde_json::Value {
-        let per_unit = |seconds: &[f64]| seconds.iter().map(|s| s * 1e3 / per as f64).collect::<Vec<_>>();
+        let per_unit =
+            |seconds: &[f64]| seconds.iter().map(|s| s * 1e3 / per as f64).collect::<Vec<_>>();
         let ratios: Vec<f64> = self.msfm.iter().zip(&self.fm).map(|(m, f)| m / f).collect();
         let (fm, msfm) = (per_unit(&self.fm), per_unit(&self.msfm));
         serde_json::json!({
@@ -83,7 +94,12 @@ fn method_name(method: Method) -> &'static str {
 /// The config under `method`, for `steps` updates with one validation, at the end, and no
 /// score: the timed updates are updates only. The learning-rate warmup is dropped (its length
 /// may exceed the bench's updates, and the rate does not change what an update costs).
-fn twin(config_path: &Path, overrides: &[String], method: Method, steps: usize) -> Result<ExperimentConfig> {
+fn twin(
+    config_path: &Path,
+    overrides: &[String],
+    method: Method,
+    steps: usize,
+) -> Result<ExperimentConfig> {
     let name = method_name(method);
     let mut all = overrides.to_vec();
     all.extend([
@@ -95,7 +111,8 @@ fn twin(config_path: &Path, overrides: &[String], method: Method, steps: usize) 
         "train.track_score=false".into(),
         "train.select=velocity".into(),
     ]);
-    ExperimentConfig::load(config_path, &all).with_context(|| format!("{}, as its {name} twin", config_path.display()))
+    ExperimentConfig::load(config_path, &all)
+        .with_context(|| format!("{}, as its {name} twin", config_path.display()))
 }
 
 /// Measures `config_path` (with `overrides`) under both methods on `device`: `rounds` rounds of
@@ -124,14 +141,16 @@ pub fn run(
         if atlas.exists() {
             for method in to {
                 std::fs::create_dir_all(dir(*method))?;
-                std::fs::copy(&atlas, dir(*method).join(ATLAS_CACHE)).with_context(|| format!("{}: cannot copy", atlas.display()))?;
+                std::fs::copy(&atlas, dir(*method).join(ATLAS_CACHE))
+                    .with_context(|| format!("{}: cannot copy", atlas.display()))?;
             }
         }
         Ok(())
     };
     if let Some(run) = run {
         // Checked before the training rounds, so a wrong path fails at once.
-        Manifest::verify(&existing_dir(run, Which::Best)).with_context(|| format!("--run {}", run.display()))?;
+        Manifest::verify(&existing_dir(run, Which::Best))
+            .with_context(|| format!("--run {}", run.display()))?;
         share_atlas(run, &[Method::Msfm])?;
     }
     let mut msfm = Trainer::start(&msfm_config, &dir(Method::Msfm), device)?;
@@ -171,7 +190,12 @@ pub fn run(
 /// Plans from `run_dir`'s best checkpoint with its own network under both methods' fields and
 /// solvers (FM integrates `w_θ` in `t`, MSFM `P w − α r` in log time; the network's work is
 /// the same), each plan followed by its off-manifold error as in the closed loop.
-fn plan_rounds(run_dir: &Path, rounds: usize, plans: usize, device: &Device) -> Result<serde_json::Value> {
+fn plan_rounds(
+    run_dir: &Path,
+    rounds: usize,
+    plans: usize,
+    device: &Device,
+) -> Result<serde_json::Value> {
     let load = |method: Method| -> Result<Policy> {
         let mut policy = Policy::load(run_dir, Which::Best, device)?;
         policy.deployed.config.experiment.method = method;
@@ -188,7 +212,8 @@ fn plan_rounds(run_dir: &Path, rounds: usize, plans: usize, device: &Device) -> 
         }
         None => (plans, None, 0),
     };
-    let x0 = deployed.prior.sample(&mut ChaCha8Rng::seed_from_u64(deployed.config.sample.seed), plans);
+    let x0 =
+        deployed.prior.sample(&mut ChaCha8Rng::seed_from_u64(deployed.config.sample.seed), plans);
     let solvers = [fm.deployed.default_solver()?, msfm.deployed.default_solver()?];
     let mut report = serde_json::json!({
         "checkpoint": run_dir.display().to_string(),
@@ -205,8 +230,10 @@ fn plan_rounds(run_dir: &Path, rounds: usize, plans: usize, device: &Device) -> 
             };
             let rows = batch.min(plans - call * batch);
             let sources = x0[call * batch * n..(call * batch + rows) * n].to_vec();
-            let condition = conditions.map(|c| c[call * batch * width..(call * batch + rows) * width].to_vec());
-            let end = policy.deployed.integrate(sources, condition.clone(), solver, |_, _, _| {})?;
+            let condition =
+                conditions.map(|c| c[call * batch * width..(call * batch + rows) * width].to_vec());
+            let end =
+                policy.deployed.integrate(sources, condition.clone(), solver, |_, _, _| {})?;
             policy.deployed.geometry.as_dyn().distances(&end, condition.as_deref())?;
             Ok(())
         })?;
@@ -234,8 +261,20 @@ mod tests {
         })
         .unwrap();
         use Method::{Fm, Msfm};
-        let expected =
-            [(Fm, 0), (Msfm, 0), (Msfm, 1), (Fm, 1), (Fm, 2), (Msfm, 2), (Msfm, 0), (Fm, 0), (Fm, 1), (Msfm, 1), (Msfm, 2), (Fm, 2)];
+        let expected = [
+            (Fm, 0),
+            (Msfm, 0),
+            (Msfm, 1),
+            (Fm, 1),
+            (Fm, 2),
+            (Msfm, 2),
+            (Msfm, 0),
+            (Fm, 0),
+            (Fm, 1),
+            (Msfm, 1),
+            (Msfm, 2),
+            (Fm, 2),
+        ];
         assert_eq!(order, expected);
         assert_eq!((rounds.fm.len(), rounds.msfm.len()), (2, 2));
     }

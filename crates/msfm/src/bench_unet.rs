@@ -86,13 +86,17 @@ fn measure(config: &TemporalUnetConfig, device: &Device, reps: usize) -> Result<
         let inputs = RegressionInputs { xt: &xt, t: &t, conditions: &conditions };
         let loss = |w: Tensor<2>| (w - tensor(u, [TRAIN_BATCH, n], &ad)).powi_scalar(2).mean();
         let net = model.take().expect("the weights are back after every step");
-        let (_, grads) =
-            if through_burn { net.burn_loss_and_gradients(&inputs, &ad, loss) } else { net.loss_and_gradients(&inputs, &ad, loss)? };
+        let (_, grads) = if through_burn {
+            net.burn_loss_and_gradients(&inputs, &ad, loss)
+        } else {
+            net.loss_and_gradients(&inputs, &ad, loss)?
+        };
         model = Some(optim.step(1e-4, net, grads));
         Ok(())
     };
     let train_step_ms = time_ms(reps, || step(false))?;
-    let burn_train_step_ms = on_cpu.then(|| time_ms(reps, || step(true)).map(|t| t.median)).transpose()?;
+    let burn_train_step_ms =
+        on_cpu.then(|| time_ms(reps, || step(true)).map(|t| t.median)).transpose()?;
     let peak_resident_bytes = msfm_train::memory::resident().map(|r| r.peak);
     let model = model.expect("the weights are back after every step");
 
@@ -107,8 +111,18 @@ fn measure(config: &TemporalUnetConfig, device: &Device, reps: usize) -> Result<
         let x0: Vec<f64> = gaussian(&mut rng, batch * n).into_iter().map(f64::from).collect();
         // With the host copy the host pass, without it Burn's.
         let plan = |host| {
-            let planner = net.planner(n, Some(tensor(cond_values.clone(), [batch, config.cond_dim], device)), device, host)?;
-            planner.integrate(&solver, x0.clone(), |rows, _| Ok(Box::new(FlowMatchingField::new(rows))), |_, _, _| {})?;
+            let planner = net.planner(
+                n,
+                Some(tensor(cond_values.clone(), [batch, config.cond_dim], device)),
+                device,
+                host,
+            )?;
+            planner.integrate(
+                &solver,
+                x0.clone(),
+                |rows, _| Ok(Box::new(FlowMatchingField::new(rows))),
+                |_, _, _| {},
+            )?;
             Ok(())
         };
         plan_ms.push(time_ms(reps, || plan(host.as_ref()))?);
@@ -153,7 +167,8 @@ fn figures_json(config: &TemporalUnetConfig, f: &Figures) -> serde_json::Value {
     }
     if let Some(burn) = &f.burn_plan_ms {
         figures["burn_plan_ms"] = per_batch(burn.iter().copied());
-        figures["plan_over_burn_plan_time"] = per_batch(f.plan_ms.iter().zip(burn).map(|(ours, burn)| ours.median / burn));
+        figures["plan_over_burn_plan_time"] =
+            per_batch(f.plan_ms.iter().zip(burn).map(|(ours, burn)| ours.median / burn));
     }
     figures
 }
@@ -161,7 +176,9 @@ fn figures_json(config: &TemporalUnetConfig, f: &Figures) -> serde_json::Value {
 /// Runs the benchmark on `only` (a named device) or on flex and ndarray; returns the report.
 pub fn run(reps: usize, only: Option<(String, Device)>) -> Result<serde_json::Value> {
     let mut presets = serde_json::Map::new();
-    for (name, config) in [("pusht", TemporalUnetConfig::pusht()), ("square", TemporalUnetConfig::square())] {
+    for (name, config) in
+        [("pusht", TemporalUnetConfig::pusht()), ("square", TemporalUnetConfig::square())]
+    {
         let counts = config.init(&Device::flex())?.parameter_counts();
         let mut entry = serde_json::json!({
             "parameters": counts.unet,
@@ -170,17 +187,19 @@ pub fn run(reps: usize, only: Option<(String, Device)>) -> Result<serde_json::Va
         });
         match &only {
             Some((device_name, device)) => {
-                entry[device_name.as_str()] = figures_json(&config, &measure(&config, device, reps)?);
+                entry[device_name.as_str()] =
+                    figures_json(&config, &measure(&config, device, reps)?);
             }
             None => {
                 let flex = measure(&config, &Device::flex(), reps)?;
                 #[allow(deprecated)]
                 let ndarray = measure(&config, &Device::ndarray(), reps)?;
-                let plan_ratios = per_batch(flex.plan_ms.iter().zip(&ndarray.plan_ms).map(|(f, nd)| nd.median / f.median));
+                let plan_ratios = per_batch(
+                    flex.plan_ms.iter().zip(&ndarray.plan_ms).map(|(f, nd)| nd.median / f.median),
+                );
                 entry["flex"] = figures_json(&config, &flex);
                 entry["ndarray"] = figures_json(&config, &ndarray);
-                entry["ndarray_over_flex_time"] =
-                    serde_json::json!({"train_step": ndarray.train_step_ms.median / flex.train_step_ms.median, "plan": plan_ratios});
+                entry["ndarray_over_flex_time"] = serde_json::json!({"train_step": ndarray.train_step_ms.median / flex.train_step_ms.median, "plan": plan_ratios});
             }
         }
         presets.insert(name.into(), entry);

@@ -10,7 +10,11 @@ use msfm_train::{Split, Which, memory};
 use crate::{eval, sim};
 
 #[derive(Parser)]
-#[command(name = "msfm", version, about = "Manifold-stable flow matching: train, sample, report, bench")]
+#[command(
+    name = "msfm",
+    version,
+    about = "Manifold-stable flow matching: train, sample, report, bench"
+)]
 pub(crate) struct Cli {
     /// Worker threads of the CPU backends and the atlas search (default: every core rayon
     /// sees). Two jobs side by side on a 2-core machine should take 1 each, so that their
@@ -404,7 +408,10 @@ pub(crate) fn thread_count(text: &str) -> Result<usize, String> {
     let threads = at_least_one(text)?;
     let cores = std::thread::available_parallelism().map_or(1, std::num::NonZero::get);
     if threads > THREADS_PER_CORE * cores {
-        return Err(format!("{threads} threads on {cores} cores; at most {} ({THREADS_PER_CORE} per core)", THREADS_PER_CORE * cores));
+        return Err(format!(
+            "{threads} threads on {cores} cores; at most {} ({THREADS_PER_CORE} per core)",
+            THREADS_PER_CORE * cores
+        ));
     }
     Ok(threads)
 }
@@ -415,10 +422,16 @@ pub(crate) fn parse_seeds(text: &str) -> Result<Vec<u64>> {
         sim::parse_range("--seeds", text, usize::MAX)?.map(|s| s as u64).collect()
     } else {
         text.split(',')
-            .map(|s| s.trim().parse::<u64>().with_context(|| format!("--seeds {text:?}: {s:?} is not a seed")))
+            .map(|s| {
+                s.trim()
+                    .parse::<u64>()
+                    .with_context(|| format!("--seeds {text:?}: {s:?} is not a seed"))
+            })
             .collect::<Result<_>>()?
     };
-    if let Some(repeated) = seeds.iter().enumerate().find_map(|(i, s)| seeds[..i].contains(s).then_some(s)) {
+    if let Some(repeated) =
+        seeds.iter().enumerate().find_map(|(i, s)| seeds[..i].contains(s).then_some(s))
+    {
         bail!("--seeds {text:?}: seed {repeated} appears twice");
     }
     Ok(seeds)

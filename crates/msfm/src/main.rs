@@ -13,8 +13,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 use msfm_eval::pusht::EvalRequest;
 use msfm_run::RunDir;
 use msfm_train::{
-    DataSection, Experiment, ExperimentConfig, SampleRequest, Split, TrainObserver, Which, existing_dir, export_bundle, export_run, memory,
-    read_json, sample_run, train,
+    DataSection, Experiment, ExperimentConfig, SampleRequest, Split, TrainObserver, Which,
+    existing_dir, export_bundle, export_run, memory, read_json, sample_run, train,
 };
 
 /// `eprintln!` that never panics: a message stderr cannot take (closed, full) is dropped, and
@@ -38,7 +38,10 @@ mod serve;
 mod sim;
 mod study;
 
-use cli::{BenchTarget, Cli, ClosedLoopArg, Command, DeviceKind, EvalCommand, SimCommand, WeightFormat, parse_seeds};
+use cli::{
+    BenchTarget, Cli, ClosedLoopArg, Command, DeviceKind, EvalCommand, SimCommand, WeightFormat,
+    parse_seeds,
+};
 
 /// Keeps freed memory in the process rather than handing it back to the kernel at once.
 ///
@@ -63,7 +66,12 @@ fn main() -> ExitCode {
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         // The reader of stdout has gone (`msfm inspect … | head`): it has what it wanted.
-        Err(e) if e.downcast_ref::<std::io::Error>().is_some_and(|e| e.kind() == std::io::ErrorKind::BrokenPipe) => ExitCode::SUCCESS,
+        Err(e)
+            if e.downcast_ref::<std::io::Error>()
+                .is_some_and(|e| e.kind() == std::io::ErrorKind::BrokenPipe) =>
+        {
+            ExitCode::SUCCESS
+        }
         Err(e) => {
             say!("error: {e:#}");
             ExitCode::from(2)
@@ -88,9 +96,9 @@ pub(crate) fn device(kind: Option<DeviceKind>) -> Result<Device> {
     let kind = match kind {
         Some(k) => k,
         None => match std::env::var("MSFM_DEVICE") {
-            Ok(v) => {
-                DeviceKind::from_str(&v, true).map_err(|_| anyhow::anyhow!("MSFM_DEVICE = {v:?}: expected flex, ndarray, cuda or wgpu"))?
-            }
+            Ok(v) => DeviceKind::from_str(&v, true).map_err(|_| {
+                anyhow::anyhow!("MSFM_DEVICE = {v:?}: expected flex, ndarray, cuda or wgpu")
+            })?,
             Err(_) => DeviceKind::Flex,
         },
     };
@@ -122,8 +130,9 @@ impl TrainObserver for Bar {
 
 fn progress_bar() -> Bar {
     let bar = ProgressBar::new(0);
-    let style = ProgressStyle::with_template("{bar:30} {pos}/{len} steps  {msg}  [{elapsed} < {eta}]")
-        .unwrap_or_else(|_| ProgressStyle::default_bar());
+    let style =
+        ProgressStyle::with_template("{bar:30} {pos}/{len} steps  {msg}  [{elapsed} < {eta}]")
+            .unwrap_or_else(|_| ProgressStyle::default_bar());
     bar.set_style(style);
     Bar(bar)
 }
@@ -131,23 +140,38 @@ fn progress_bar() -> Bar {
 fn run(cli: Cli) -> Result<()> {
     if let Some(threads) = cli.threads {
         // Before any kernel runs, so the global pool is this one and not rayon's default.
-        rayon::ThreadPoolBuilder::new().num_threads(threads).build_global().with_context(|| format!("--threads {threads}"))?;
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build_global()
+            .with_context(|| format!("--threads {threads}"))?;
     }
     match cli.command {
-        Command::Train { config, overrides, resume, run_dir, device: kind, until_step, max_memory } => {
+        Command::Train {
+            config,
+            overrides,
+            resume,
+            run_dir,
+            device: kind,
+            until_step,
+            max_memory,
+        } => {
             let device = device(kind)?;
             let (config, run_dir, resuming) = match resume {
                 Some(dir) => {
                     let path = RunDir::new(&dir).config();
                     if !path.exists() {
-                        bail!("--resume {}: no config.toml there, so it is not a run directory", dir.display());
+                        bail!(
+                            "--resume {}: no config.toml there, so it is not a run directory",
+                            dir.display()
+                        );
                     }
                     (ExperimentConfig::load_resolved(&path)?, dir, true)
                 }
                 None => {
                     let path = config.context("--config is required")?;
                     let config = ExperimentConfig::load(&path, &overrides)?;
-                    let dir = run_dir.unwrap_or_else(|| Path::new("runs").join(&config.experiment.name));
+                    let dir =
+                        run_dir.unwrap_or_else(|| Path::new("runs").join(&config.experiment.name));
                     (config, dir, false)
                 }
             };
@@ -167,7 +191,8 @@ fn run(cli: Cli) -> Result<()> {
                 say!("paused; continue with: msfm train --resume {}", run_dir.display());
                 return Ok(());
             }
-            let evaluation = sample_and_write(&run_dir, Which::Best, SampleRequest::default(), &device, true)?;
+            let evaluation =
+                sample_and_write(&run_dir, Which::Best, SampleRequest::default(), &device, true)?;
             emit(&evaluation)?;
             Ok(())
         }
@@ -196,11 +221,17 @@ fn run(cli: Cli) -> Result<()> {
                     checkpoints,
                     episodes: episodes(0..50)?,
                     max_steps: p.max_steps,
-                    simulator: study::Simulator::Pusht { init: p.init.into(), disturb: p.disturb, protocol: p.protocol },
+                    simulator: study::Simulator::Pusht {
+                        init: p.init.into(),
+                        disturb: p.disturb,
+                        protocol: p.protocol,
+                    },
                 }),
                 ClosedLoopArg::Robosuite => {
                     if p.disturb || p.protocol.is_some() || p.init != eval::InitArg::Legacy {
-                        bail!("--disturb, --protocol and --init are Push-T protocol flags; --closed-loop robosuite takes none of them");
+                        bail!(
+                            "--disturb, --protocol and --init are Push-T protocol flags; --closed-loop robosuite takes none of them"
+                        );
                     }
                     Some(study::ClosedLoop {
                         checkpoints,
@@ -210,7 +241,15 @@ fn run(cli: Cli) -> Result<()> {
                     })
                 }
             };
-            let request = study::StudyRequest { config, overrides, seeds: parse_seeds(&seeds)?, dir, closed_loop, curve_every, max_memory };
+            let request = study::StudyRequest {
+                config,
+                overrides,
+                seeds: parse_seeds(&seeds)?,
+                dir,
+                closed_loop,
+                curve_every,
+                max_memory,
+            };
             let mut bar = progress_bar();
             let done = study::run(&request, &device(kind)?, &mut bar);
             bar.0.finish_and_clear();
@@ -218,13 +257,18 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Sample { run, checkpoint, n, seed, device: kind, split, steps, max_memory } => {
             let which = Which::from(checkpoint);
-            let request = SampleRequest { n, seed, split: split.map(Split::from), steps, max_memory };
+            let request =
+                SampleRequest { n, seed, split: split.map(Split::from), steps, max_memory };
             let evaluation = sample_and_write(&run, which, request, &device(kind)?, false)?;
             emit(&evaluation)?;
             Ok(())
         }
-        Command::Sim { command: SimCommand::Replay { episodes, verbose, root } } => sim::run(root, &episodes, verbose),
-        Command::Eval { command: EvalCommand::Pusht { run, checkpoint, seeds, protocol: p, device: kind, force } } => {
+        Command::Sim { command: SimCommand::Replay { episodes, verbose, root } } => {
+            sim::run(root, &episodes, verbose)
+        }
+        Command::Eval {
+            command: EvalCommand::Pusht { run, checkpoint, seeds, protocol: p, device: kind, force },
+        } => {
             let seeds = sim::parse_range("--seeds", &seeds, usize::MAX)?;
             let request = EvalRequest {
                 run,
@@ -259,16 +303,21 @@ fn run(cli: Cli) -> Result<()> {
                 summary["rows"] = experiment.write_rows(&dir)?;
             }
             let needs = memory::estimate(&config)?;
-            summary["memory_estimate_bytes"] = needs.iter().map(|n| (n.key.to_string(), serde_json::json!(n.bytes))).collect();
+            summary["memory_estimate_bytes"] =
+                needs.iter().map(|n| (n.key.to_string(), serde_json::json!(n.bytes))).collect();
             emit(serde_json::to_string_pretty(&summary)?)?;
             Ok(())
         }
-        Command::Report { run: Some(run), baseline, .. } => report::write(&run, baseline.as_deref()),
+        Command::Report { run: Some(run), baseline, .. } => {
+            report::write(&run, baseline.as_deref())
+        }
         Command::Report { study: Some(dir), baseline, .. } => {
             let figure = study::curve_figure(&dir, baseline.as_deref())?;
             emit(serde_json::json!({ "figure": figure.display().to_string() }).to_string())
         }
-        Command::Report { run: None, study: None, .. } => unreachable!("clap requires --run or --study"),
+        Command::Report { run: None, study: None, .. } => {
+            unreachable!("clap requires --run or --study")
+        }
         Command::Export { run, checkpoint, format, out } => {
             let which = Which::from(checkpoint);
             let exported = match format {
@@ -277,31 +326,72 @@ fn run(cli: Cli) -> Result<()> {
                     serde_json::to_value(export_run(&run, which, &out, &device(None)?)?)?
                 }
                 WeightFormat::Bundle => {
-                    let out = out.unwrap_or_else(|| run.join("export").join(format!("{}-bundle", which.name())));
+                    let out = out.unwrap_or_else(|| {
+                        run.join("export").join(format!("{}-bundle", which.name()))
+                    });
                     serde_json::to_value(export_bundle(&existing_dir(&run, which), &out)?)?
                 }
             };
             emit(serde_json::to_string_pretty(&exported)?)?;
             Ok(())
         }
-        Command::Bench { target, reps, device: kind, steps, samples, config, overrides, run, clients, requests, body, json, baseline } => {
+        Command::Bench {
+            target,
+            reps,
+            device: kind,
+            steps,
+            samples,
+            config,
+            overrides,
+            run,
+            clients,
+            requests,
+            body,
+            json,
+            baseline,
+        } => {
             // Read before measuring, so a bad file fails in a second rather than after the run.
             let baseline = baseline
-                .map(|path| read_json::<serde_json::Value>(&path).map(|before| (path, before)).with_context(|| "--baseline".to_string()))
+                .map(|path| {
+                    read_json::<serde_json::Value>(&path)
+                        .map(|before| (path, before))
+                        .with_context(|| "--baseline".to_string())
+                })
                 .transpose()?;
-            let only = || kind.map(|k| device(Some(k)).map(|d| (format!("{k:?}").to_lowercase(), d))).transpose();
+            let only = || {
+                kind.map(|k| device(Some(k)).map(|d| (format!("{k:?}").to_lowercase(), d)))
+                    .transpose()
+            };
             let report = match target {
                 BenchTarget::Ellipse => bench::run(&config, steps, samples, only()?)?,
                 BenchTarget::Unet => bench_unet::run(reps, only()?)?,
                 BenchTarget::Sim => sim::bench(reps)?,
                 BenchTarget::Serve => {
                     let run = run.context("bench serve needs --run <RUN_DIR>")?;
-                    serve::bench(&existing_dir(&run, Which::Best), clients, requests, body.as_deref(), &device(kind)?)?
+                    serve::bench(
+                        &existing_dir(&run, Which::Best),
+                        clients,
+                        requests,
+                        body.as_deref(),
+                        &device(kind)?,
+                    )?
                 }
-                BenchTarget::Methods => bench_methods::run(&config, &overrides, run.as_deref(), reps, steps, samples, &device(kind)?)?,
+                BenchTarget::Methods => bench_methods::run(
+                    &config,
+                    &overrides,
+                    run.as_deref(),
+                    reps,
+                    steps,
+                    samples,
+                    &device(kind)?,
+                )?,
             };
             let failed = report["failed_requests"].as_u64().unwrap_or(0);
-            bench::publish(report, json.as_deref(), baseline.as_ref().map(|(p, v)| (p.as_path(), v)))?;
+            bench::publish(
+                report,
+                json.as_deref(),
+                baseline.as_ref().map(|(p, v)| (p.as_path(), v)),
+            )?;
             if failed > 0 {
                 bail!("{failed} requests failed");
             }
@@ -318,7 +408,9 @@ fn run(cli: Cli) -> Result<()> {
                 None => (std::env::var("MSFM_TOKEN").ok(), "MSFM_TOKEN is set but empty"),
             };
             if token.as_deref() == Some("") {
-                bail!("{given}: an empty token would turn authentication off; leave it out to serve without one");
+                bail!(
+                    "{given}: an empty token would turn authentication off; leave it out to serve without one"
+                );
             }
             let options = msfm_serve::ServeOptions { addr, token, max_batch, ..Default::default() };
             serve::run(&dir, &options, &device(kind)?)

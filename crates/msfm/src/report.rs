@@ -5,7 +5,9 @@ use std::path::Path;
 use anyhow::{Result, bail};
 use msfm_plot::{log_lines, log10_histogram, trajectories_2d};
 use msfm_run::RunDir;
-use msfm_train::{Experiment, ExperimentConfig, MetricsLog, MetricsRecord, PlanView, RecordSplit, Samples, Which};
+use msfm_train::{
+    Experiment, ExperimentConfig, MetricsLog, MetricsRecord, PlanView, RecordSplit, Samples, Which,
+};
 
 /// Plans drawn in `plans.png`.
 const PLANS_SHOWN: usize = 48;
@@ -30,7 +32,8 @@ pub fn write(run: &Path, baseline: Option<&Path>) -> Result<()> {
     }
     let records = MetricsLog::read(&metrics_path)?;
     let figures = RunDir::new(run).figures();
-    std::fs::create_dir_all(&figures).map_err(|e| anyhow::anyhow!("{}: cannot create: {e}", figures.display()))?;
+    std::fs::create_dir_all(&figures)
+        .map_err(|e| anyhow::anyhow!("{}: cannot create: {e}", figures.display()))?;
     type Field = fn(&MetricsRecord) -> Option<f64>;
     let curves: [(RecordSplit, Field, &str); 7] = [
         (RecordSplit::Train, |r| r.parallel, "train parallel ‖P(w−u)‖²"),
@@ -43,8 +46,11 @@ pub fn write(run: &Path, baseline: Option<&Path>) -> Result<()> {
     ];
     let mut series = Vec::new();
     for (split, field, label) in curves {
-        let points: Vec<(f64, f64)> =
-            records.iter().filter(|r| r.split == split).filter_map(|r| Some((r.step as f64, field(r)?))).collect();
+        let points: Vec<(f64, f64)> = records
+            .iter()
+            .filter(|r| r.split == split)
+            .filter_map(|r| Some((r.step as f64, field(r)?)))
+            .collect();
         if !points.is_empty() {
             series.push((label.to_string(), points));
         }
@@ -60,10 +66,18 @@ pub fn write(run: &Path, baseline: Option<&Path>) -> Result<()> {
     match experiment.task.plan_view() {
         PlanView::Points => {
             let training = experiment.training();
-            let data: Vec<(f64, f64)> = (0..training.len()).flat_map(|i| pairs(&training.target(i)[..2])).collect();
-            let trajectories: Vec<Vec<(f64, f64)>> = samples.trajectories.iter().map(|t| points(t)).collect();
+            let data: Vec<(f64, f64)> =
+                (0..training.len()).flat_map(|i| pairs(&training.target(i)[..2])).collect();
+            let trajectories: Vec<Vec<(f64, f64)>> =
+                samples.trajectories.iter().map(|t| points(t)).collect();
             let title = format!("{} sampling trajectories", config.experiment.name);
-            trajectories_2d(&figures.join("trajectories.png"), &title, &data, &trajectories, &points(&samples.points))?;
+            trajectories_2d(
+                &figures.join("trajectories.png"),
+                &title,
+                &data,
+                &trajectories,
+                &points(&samples.points),
+            )?;
         }
         PlanView::Waypoints => {
             // Plans are horizons of 2-D pusher targets: draw each as a path, over the
@@ -71,18 +85,35 @@ pub fn write(run: &Path, baseline: Option<&Path>) -> Result<()> {
             let split = samples.split.unwrap_or(config.sample.split);
             if let Some(rows) = experiment.task.split(split)? {
                 let shown = samples.decoded.len().min(PLANS_SHOWN).min(rows.raw.len());
-                let demonstrated: Vec<(f64, f64)> = (0..shown).flat_map(|i| pairs(rows.raw.target(i))).collect();
-                let paths: Vec<Vec<(f64, f64)>> = samples.decoded[..shown].iter().map(|p| pairs(p)).collect();
-                let title = format!("{}: {shown} decoded plans (lines) and their demonstrations (dots), px", config.experiment.name);
+                let demonstrated: Vec<(f64, f64)> =
+                    (0..shown).flat_map(|i| pairs(rows.raw.target(i))).collect();
+                let paths: Vec<Vec<(f64, f64)>> =
+                    samples.decoded[..shown].iter().map(|p| pairs(p)).collect();
+                let title = format!(
+                    "{}: {shown} decoded plans (lines) and their demonstrations (dots), px",
+                    config.experiment.name
+                );
                 trajectories_2d(&figures.join("plans.png"), &title, &demonstrated, &paths, &[])?;
             }
         }
         PlanView::Commands => {}
     }
-    log10_histogram(&figures.join("terminal_errors.png"), "Terminal off-proxy error", "log10 error", &samples.off_proxy, 30)?;
+    log10_histogram(
+        &figures.join("terminal_errors.png"),
+        "Terminal off-proxy error",
+        "log10 error",
+        &samples.off_proxy,
+        30,
+    )?;
     if !samples.rotation_deviation.is_empty() {
         let title = "Pre-projection rotation deviation ‖M − Π(M)‖_F, every token of every plan";
-        log10_histogram(&figures.join("rotation_deviation.png"), title, "log10 deviation", &samples.rotation_deviation, 30)?;
+        log10_histogram(
+            &figures.join("rotation_deviation.png"),
+            title,
+            "log10 deviation",
+            &samples.rotation_deviation,
+            30,
+        )?;
     }
     crate::report_eval::write(run, baseline, &figures)?;
     say!("figures written to {}", figures.display());

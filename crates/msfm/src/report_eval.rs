@@ -46,22 +46,41 @@ pub fn write(run: &Path, baseline: Option<&Path>, figures: &Path) -> Result<()> 
     names.sort();
     for name in names {
         let mut runs: Vec<(String, PathBuf)> = Vec::new();
-        if let Some(b) = baseline.filter(|b| RunDir::new(b).eval_file(&format!("{name}.jsonl")).exists()) {
+        if let Some(b) =
+            baseline.filter(|b| RunDir::new(b).eval_file(&format!("{name}.jsonl")).exists())
+        {
             runs.push((label(b)?, b.to_path_buf()));
         }
         runs.push((label(run)?, run.to_path_buf()));
-        let episodes: Vec<Vec<EpisodeRecord>> =
-            runs.iter().map(|(_, r)| read_episodes(&RunDir::new(r).eval_file(&format!("{name}.jsonl")))).collect::<Result<_, _>>()?;
+        let episodes: Vec<Vec<EpisodeRecord>> = runs
+            .iter()
+            .map(|(_, r)| read_episodes(&RunDir::new(r).eval_file(&format!("{name}.jsonl"))))
+            .collect::<Result<_, _>>()?;
         let (mut success, mut reward) = (Vec::new(), Vec::new());
         for ((method, _), rows) in runs.iter().zip(&episodes) {
             let n = rows.len();
             let k = rows.iter().filter(|r| r.success).count();
-            success.push(Bar { label: format!("{method} ({k}/{n})"), value: k as f64 / n.max(1) as f64, interval: Some(wilson(k, n)) });
+            success.push(Bar {
+                label: format!("{method} ({k}/{n})"),
+                value: k as f64 / n.max(1) as f64,
+                interval: Some(wilson(k, n)),
+            });
             let values: Vec<f64> = rows.iter().map(|r| r.max_reward).collect();
-            let (mean, (low, high)) = if values.is_empty() { (0.0, (0.0, 0.0)) } else { mean_interval(&values) };
-            reward.push(Bar { label: format!("{method} ({mean:.3})"), value: mean, interval: Some((low, high.min(1.0))) });
+            let (mean, (low, high)) =
+                if values.is_empty() { (0.0, (0.0, 0.0)) } else { mean_interval(&values) };
+            reward.push(Bar {
+                label: format!("{method} ({mean:.3})"),
+                value: mean,
+                interval: Some((low, high.min(1.0))),
+            });
         }
-        bars(&figures.join(format!("eval_{name}_success.png")), &format!("{name}: success (Wilson 95 %)"), "success rate", 1.0, &success)?;
+        bars(
+            &figures.join(format!("eval_{name}_success.png")),
+            &format!("{name}: success (Wilson 95 %)"),
+            "success rate",
+            1.0,
+            &success,
+        )?;
         bars(
             &figures.join(format!("eval_{name}_reward.png")),
             &format!("{name}: mean max reward (95 %)"),
@@ -74,13 +93,22 @@ pub fn write(run: &Path, baseline: Option<&Path>, figures: &Path) -> Result<()> 
             continue;
         }
         let pick = if episodes.len() == 2 {
-            episodes[1].iter().zip(&episodes[0]).position(|(a, b)| a.success && !b.success).unwrap_or(0)
+            episodes[1]
+                .iter()
+                .zip(&episodes[0])
+                .position(|(a, b)| a.success && !b.success)
+                .unwrap_or(0)
         } else {
             0
         };
-        let strips: Vec<Vec<Frame>> = episodes.iter().map(|rows| rows.get(pick).map_or_else(Vec::new, |e| frames(e, 1, 128))).collect();
+        let strips: Vec<Vec<Frame>> = episodes
+            .iter()
+            .map(|rows| rows.get(pick).map_or_else(Vec::new, |e| frames(e, 1, 128)))
+            .collect();
         if strips.iter().any(Vec::is_empty) {
-            say!("{name}: the episode files hold no Push-T states to re-simulate; no episode frames");
+            say!(
+                "{name}: the episode files hold no Push-T states to re-simulate; no episode frames"
+            );
             continue;
         }
         let longest = strips.iter().map(Vec::len).max().unwrap_or(1);
@@ -93,7 +121,8 @@ pub fn write(run: &Path, baseline: Option<&Path>, figures: &Path) -> Result<()> 
             }
         }
         if !grid.is_empty() {
-            Frame::tile(&grid, shown).write_png(&figures.join(format!("eval_{name}_episode.png")))?;
+            Frame::tile(&grid, shown)
+                .write_png(&figures.join(format!("eval_{name}_episode.png")))?;
         }
         for ((method, _), strip) in runs.iter().zip(&strips) {
             let every: Vec<Frame> = strip.iter().step_by(2).cloned().collect();

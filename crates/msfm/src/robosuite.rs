@@ -27,10 +27,18 @@ impl Client {
     /// The client in `clients/` (the checkout's `clients` folder), run by
     /// `$MSFM_CLIENT_VENVS/robosuite/bin/python`, default `<clients>/.venv/robosuite`.
     pub fn find(clients: &Path) -> Result<Self> {
-        let venvs = std::env::var_os("MSFM_CLIENT_VENVS").map(PathBuf::from).unwrap_or_else(|| clients.join(".venv"));
-        let client = Self { python: venvs.join("robosuite/bin/python"), script: clients.join("robosuite_square.py") };
+        let venvs = std::env::var_os("MSFM_CLIENT_VENVS")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| clients.join(".venv"));
+        let client = Self {
+            python: venvs.join("robosuite/bin/python"),
+            script: clients.join("robosuite_square.py"),
+        };
         if !client.script.is_file() {
-            bail!("--clients {}: no robosuite_square.py there (give the checkout's clients/ folder)", clients.display());
+            bail!(
+                "--clients {}: no robosuite_square.py there (give the checkout's clients/ folder)",
+                clients.display()
+            );
         }
         if !client.python.is_file() {
             bail!(
@@ -97,13 +105,23 @@ pub fn evaluate(policy: Deployed, evaluation: &Evaluation, client: &Client) -> R
         let status = tokio::task::spawn_blocking(move || command.status()).await;
         let _ = stop.send(());
         serving.await.context("the server task")??;
-        anyhow::Ok(status.context("the client task")?.with_context(|| format!("starting {}", client.python.display()))?)
+        anyhow::Ok(
+            status
+                .context("the client task")?
+                .with_context(|| format!("starting {}", client.python.display()))?,
+        )
     })?;
     if !status.success() {
-        bail!("{}: the robosuite client failed ({status}) for {}", client.script.display(), evaluation.output.display());
+        bail!(
+            "{}: the robosuite client failed ({status}) for {}",
+            client.script.display(),
+            evaluation.output.display()
+        );
     }
-    let file = RunDir::new(evaluation.output)
-        .eval_file(&format!("{}.json", result_name(evaluation.checkpoint, &evaluation.seeds, evaluation.max_steps)));
+    let file = RunDir::new(evaluation.output).eval_file(&format!(
+        "{}.json",
+        result_name(evaluation.checkpoint, &evaluation.seeds, evaluation.max_steps)
+    ));
     if !file.is_file() {
         bail!("{}: the robosuite client exited without writing it", file.display());
     }
@@ -117,7 +135,13 @@ mod tests {
     #[test]
     fn names_follow_the_clients_rule() {
         assert_eq!(result_name("best", &PROTOCOL_SEEDS, PROTOCOL_STEPS), "robosuite-square-best");
-        assert_eq!(result_name("last", &(1000..1010), PROTOCOL_STEPS), "robosuite-square-last-seeds1000-1010");
-        assert_eq!(result_name("best_score", &PROTOCOL_SEEDS, 8), "robosuite-square-best_score-steps8");
+        assert_eq!(
+            result_name("last", &(1000..1010), PROTOCOL_STEPS),
+            "robosuite-square-last-seeds1000-1010"
+        );
+        assert_eq!(
+            result_name("best_score", &PROTOCOL_SEEDS, 8),
+            "robosuite-square-best_score-steps8"
+        );
     }
 }

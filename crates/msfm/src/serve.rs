@@ -32,7 +32,13 @@ pub fn run(dir: &Path, options: &ServeOptions, device: &Device) -> Result<()> {
 /// Serves the bundle in `dir` on a free loopback port and loads it with `body` (or a probe):
 /// one client alone (the baseline), then `clients` concurrent ones, `requests` each run; prints
 /// JSON.
-pub fn bench(dir: &Path, clients: usize, requests: usize, body: Option<&Path>, device: &Device) -> Result<serde_json::Value> {
+pub fn bench(
+    dir: &Path,
+    clients: usize,
+    requests: usize,
+    body: Option<&Path>,
+    device: &Device,
+) -> Result<serde_json::Value> {
     if clients == 0 || requests == 0 {
         bail!("--clients and --requests must be at least 1");
     }

@@ -15,12 +15,18 @@ use serde_json::json;
 pub fn parse_range(flag: &str, text: &str, limit: usize) -> Result<std::ops::Range<usize>> {
     let range = match text.split_once("..") {
         Some((a, b)) => {
-            let parse =
-                |s: &str, what: &str| s.trim().parse::<usize>().with_context(|| format!("{flag} {text:?}: {what} {s:?} is not a number"));
+            let parse = |s: &str, what: &str| {
+                s.trim()
+                    .parse::<usize>()
+                    .with_context(|| format!("{flag} {text:?}: {what} {s:?} is not a number"))
+            };
             parse(a, "start")?..parse(b, "end")?
         }
         None => {
-            let e: usize = text.trim().parse().with_context(|| format!("{flag} {text:?}: expected a..b or a number"))?;
+            let e: usize = text
+                .trim()
+                .parse()
+                .with_context(|| format!("{flag} {text:?}: expected a..b or a number"))?;
             e..e + 1
         }
     };

@@ -12,12 +12,15 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
-use msfm_eval::pusht::{EvalRequest, InitMapping, Protocol, SuccessTotals, evaluate, protocol_name};
+use msfm_eval::pusht::{
+    EvalRequest, InitMapping, Protocol, SuccessTotals, evaluate, protocol_name,
+};
 use msfm_eval::{mean_interval, wilson};
 use msfm_run::RunDir;
 use msfm_train::{
-    DataSection, Deployed, ExperimentConfig, MANIFEST_FILE, Manifest, MetricsLog, STATE_FILE, Summary, TrainObserver, TrainerState, Which,
-    existing_dir, export_bundle, memory, read_json, train, write_atomic,
+    DataSection, Deployed, ExperimentConfig, MANIFEST_FILE, Manifest, MetricsLog, STATE_FILE,
+    Summary, TrainObserver, TrainerState, Which, existing_dir, export_bundle, memory, read_json,
+    train, write_atomic,
 };
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -176,27 +179,41 @@ struct CurvePoint {
 
 /// Trains and evaluates every seed (resuming whatever is there), then writes `study.json` and
 /// `study.md` in the study directory and prints the JSON.
-pub fn run(request: &StudyRequest, device: &Device, observer: &mut dyn TrainObserver) -> Result<()> {
+pub fn run(
+    request: &StudyRequest,
+    device: &Device,
+    observer: &mut dyn TrainObserver,
+) -> Result<()> {
     if request.seeds.is_empty() {
         bail!("--seeds: a study needs at least one seed");
     }
     let base = ExperimentConfig::load(&request.config, &request.overrides)?;
-    let dir = request.dir.clone().unwrap_or_else(|| Path::new("runs").join(format!("study-{}", base.experiment.name)));
+    let dir = request
+        .dir
+        .clone()
+        .unwrap_or_else(|| Path::new("runs").join(format!("study-{}", base.experiment.name)));
     let curve = match (request.curve_every, &request.closed_loop) {
         (Some(every), Some(spec)) => Some((every, spec)),
-        (Some(_), None) => bail!("--curve-every needs a closed-loop evaluation (--closed-loop pusht or robosuite)"),
+        (Some(_), None) => {
+            bail!("--curve-every needs a closed-loop evaluation (--closed-loop pusht or robosuite)")
+        }
         (None, _) => None,
     };
     if let Some(ClosedLoop { simulator: Simulator::Robosuite(_), .. }) = &request.closed_loop
         && !matches!(base.data, DataSection::Square(_))
     {
-        bail!("--closed-loop robosuite: {} is not a Square config (data.kind = \"square\")", request.config.display());
+        bail!(
+            "--closed-loop robosuite: {} is not a Square config (data.kind = \"square\")",
+            request.config.display()
+        );
     }
     if let Some(spec) = &request.closed_loop
         && spec.checkpoints.contains(&Which::BestScore)
         && !base.train.track_score
     {
-        bail!("--checkpoints best_score: the runs keep no such checkpoint; add --set train.track_score=true (or set it in the config)");
+        bail!(
+            "--checkpoints best_score: the runs keep no such checkpoint; add --set train.track_score=true (or set it in the config)"
+        );
     }
     let mut runs = Vec::new();
     for &seed in &request.seeds {
@@ -211,13 +228,22 @@ pub fn run(request: &StudyRequest, device: &Device, observer: &mut dyn TrainObse
     let samples = SAMPLE_FIGURES
         .iter()
         .filter_map(|&(name, pointer)| {
-            let values: Vec<f64> =
-                runs.iter().filter_map(|run| read_json::<Value>(&RunDir::new(run).metrics()).ok()?.pointer(pointer)?.as_f64()).collect();
-            (values.len() == runs.len()).then(|| SampleFigure { figure: name, across: AcrossSeeds::of(values) })
+            let values: Vec<f64> = runs
+                .iter()
+                .filter_map(|run| {
+                    read_json::<Value>(&RunDir::new(run).metrics()).ok()?.pointer(pointer)?.as_f64()
+                })
+                .collect();
+            (values.len() == runs.len())
+                .then(|| SampleFigure { figure: name, across: AcrossSeeds::of(values) })
         })
         .collect();
     let closed_loop = match &request.closed_loop {
-        Some(spec) => spec.checkpoints.iter().map(|&which| closed_loop_across(&runs, which, spec, device)).collect::<Result<_>>()?,
+        Some(spec) => spec
+            .checkpoints
+            .iter()
+            .map(|&which| closed_loop_across(&runs, which, spec, device))
+            .collect::<Result<_>>()?,
         None => Vec::new(),
     };
     let report = StudyReport {
@@ -230,7 +256,9 @@ pub fn run(request: &StudyRequest, device: &Device, observer: &mut dyn TrainObse
         closed_loop,
         simulator: request.closed_loop.as_ref().map(|spec| spec.simulator.name().into()),
         curve: match curve {
-            Some((every, spec)) => Some(read_curve(&runs[0], request.seeds[0], every, &base, spec)?),
+            Some((every, spec)) => {
+                Some(read_curve(&runs[0], request.seeds[0], every, &base, spec)?)
+            }
             None => None,
         },
     };
@@ -256,7 +284,8 @@ fn train_seed(
     let files = RunDir::new(run_dir);
     let saved = files.config();
     if saved.exists() {
-        let recorded = ExperimentConfig { data: config.data.with_recorded_root(), ..config.clone() };
+        let recorded =
+            ExperimentConfig { data: config.data.with_recorded_root(), ..config.clone() };
         if ExperimentConfig::load_resolved(&saved)? != recorded {
             bail!(
                 "{}: this run was trained with a different config than the study's now (changed --set or config file); \
@@ -272,7 +301,8 @@ fn train_seed(
             && !files.atlas_cache().exists()
             && first.atlas_cache().exists()
         {
-            std::fs::create_dir_all(run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+            std::fs::create_dir_all(run_dir)
+                .with_context(|| format!("creating {}", run_dir.display()))?;
             std::fs::copy(first.atlas_cache(), files.atlas_cache())
                 .with_context(|| format!("copying the atlas into {}", run_dir.display()))?;
         }
@@ -289,7 +319,13 @@ fn train_seed(
     if !outcome.finished {
         bail!("{}: training stopped before its last step", run_dir.display());
     }
-    crate::sample_and_write(run_dir, Which::Best, msfm_train::SampleRequest::default(), device, true)?;
+    crate::sample_and_write(
+        run_dir,
+        Which::Best,
+        msfm_train::SampleRequest::default(),
+        device,
+        true,
+    )?;
     Ok(())
 }
 
@@ -319,7 +355,11 @@ fn train_curve(
                         state.step
                     );
                 }
-                say!("{}: training to step {stop} (seed {}, curve)", run_dir.display(), config.experiment.seed);
+                say!(
+                    "{}: training to step {stop} (seed {}, curve)",
+                    run_dir.display(),
+                    config.experiment.seed
+                );
                 train(config, run_dir, device, true, Some(stop), observer)?;
                 export_bundle(&existing_dir(run_dir, Which::Last), &bundle)?;
             }
@@ -357,14 +397,29 @@ struct Outcome {
 }
 
 /// One checkpoint's closed-loop evaluation in every run (read from its file when it exists).
-fn closed_loop_across(runs: &[PathBuf], which: Which, spec: &ClosedLoop, device: &Device) -> Result<ClosedLoopSummary> {
-    let totals: Vec<(PathBuf, Outcome)> = runs.iter().map(|run| evaluated(run, run, which, spec, None, device)).collect::<Result<_>>()?;
-    let across = |figure: fn(&Outcome) -> f64| AcrossSeeds::of(totals.iter().map(|(_, t)| figure(t)).collect());
-    let (successes, episodes) = totals.iter().fold((0, 0), |(k, n), (_, t)| (k + t.success.count, n + t.episodes));
+fn closed_loop_across(
+    runs: &[PathBuf],
+    which: Which,
+    spec: &ClosedLoop,
+    device: &Device,
+) -> Result<ClosedLoopSummary> {
+    let totals: Vec<(PathBuf, Outcome)> = runs
+        .iter()
+        .map(|run| evaluated(run, run, which, spec, None, device))
+        .collect::<Result<_>>()?;
+    let across = |figure: fn(&Outcome) -> f64| {
+        AcrossSeeds::of(totals.iter().map(|(_, t)| figure(t)).collect())
+    };
+    let (successes, episodes) =
+        totals.iter().fold((0, 0), |(k, n), (_, t)| (k + t.success.count, n + t.episodes));
     let (low, high) = wilson(successes, episodes);
     let epochs: Option<Vec<f64>> = runs
         .iter()
-        .map(|run| Ok(read_json::<Manifest>(&existing_dir(run, which).join(MANIFEST_FILE))?.epoch.map(|e| e as f64)))
+        .map(|run| {
+            Ok(read_json::<Manifest>(&existing_dir(run, which).join(MANIFEST_FILE))?
+                .epoch
+                .map(|e| e as f64))
+        })
         .collect::<Result<_>>()?;
     Ok(ClosedLoopSummary {
         checkpoint: which.name().into(),
@@ -373,7 +428,12 @@ fn closed_loop_across(runs: &[PathBuf], which: Which, spec: &ClosedLoop, device:
         mean_max_reward: across(|t| t.mean_max_reward),
         mean_final_coverage: across(|t| t.mean_final_coverage),
         off_proxy_per_plan: across(|t| t.off_proxy_per_plan.mean),
-        pooled: Pooled { successes, episodes, rate: successes as f64 / episodes.max(1) as f64, wilson95: [low, high] },
+        pooled: Pooled {
+            successes,
+            episodes,
+            rate: successes as f64 / episodes.max(1) as f64,
+            wilson95: [low, high],
+        },
         files: totals.iter().map(|(f, _)| f.display().to_string()).collect(),
     })
 }
@@ -431,17 +491,25 @@ fn evaluated(
 }
 
 /// Where [`evaluated`] writes: `eval pusht`'s or the robosuite client's file name under `output`.
-fn evaluation_file(config: &ExperimentConfig, output: &Path, which: Which, spec: &ClosedLoop) -> Result<PathBuf> {
+fn evaluation_file(
+    config: &ExperimentConfig,
+    output: &Path,
+    which: Which,
+    spec: &ClosedLoop,
+) -> Result<PathBuf> {
     let name = match &spec.simulator {
         Simulator::Pusht { init, disturb, protocol } => {
-            let protocol_path = protocol.clone().unwrap_or_else(|| Protocol::path(&config.data.data_root()));
+            let protocol_path =
+                protocol.clone().unwrap_or_else(|| Protocol::path(&config.data.data_root()));
             let protocol = Protocol::read(&protocol_path)?;
             let max_steps = spec.max_steps.unwrap_or(protocol.max_steps);
             protocol_name(*init, *disturb, which, &spec.episodes, max_steps, &protocol)
         }
-        Simulator::Robosuite(_) => {
-            robosuite::result_name(which.name(), &spec.episodes, spec.max_steps.unwrap_or(robosuite::PROTOCOL_STEPS))
-        }
+        Simulator::Robosuite(_) => robosuite::result_name(
+            which.name(),
+            &spec.episodes,
+            spec.max_steps.unwrap_or(robosuite::PROTOCOL_STEPS),
+        ),
     };
     Ok(RunDir::new(output).eval_file(&format!("{name}.json")))
 }
@@ -462,7 +530,13 @@ fn curve_point(run: &Path, stop: usize) -> PathBuf {
 }
 
 /// The curve's points from their evaluation files.
-fn read_curve(run: &Path, seed: u64, every: usize, config: &ExperimentConfig, spec: &ClosedLoop) -> Result<Curve> {
+fn read_curve(
+    run: &Path,
+    seed: u64,
+    every: usize,
+    config: &ExperimentConfig,
+    spec: &ClosedLoop,
+) -> Result<Curve> {
     let mut points = Vec::new();
     // A run that stops early (patience) ends inside a stage: that stage's point is its last step.
     let last_step = last_step(run)?;
@@ -482,7 +556,9 @@ fn read_curve(run: &Path, seed: u64, every: usize, config: &ExperimentConfig, sp
             file: file.display().to_string(),
         });
     }
-    let selected_step = read_json::<Value>(&RunDir::new(run).metrics()).ok().and_then(|m| m["checkpoint_step"].as_u64());
+    let selected_step = read_json::<Value>(&RunDir::new(run).metrics())
+        .ok()
+        .and_then(|m| m["checkpoint_step"].as_u64());
     let score_manifest = existing_dir(run, Which::BestScore).join(MANIFEST_FILE);
     let score_selected_step = read_json::<Manifest>(&score_manifest).ok().map(|m| m.step as u64);
     Ok(Curve { seed, every, selected_step, score_selected_step, points })
@@ -504,7 +580,11 @@ fn markdown(report: &StudyReport) -> String {
     let mut row = |name: &str, figure: &AcrossSeeds| {
         let values: Vec<String> = figure.values.iter().map(|&v| readable(v)).collect();
         let [low, high] = figure.ci95.map(readable);
-        text.push_str(&format!("| {name} | {} [{low}, {high}] | {} |\n", readable(figure.mean), values.join(" | ")));
+        text.push_str(&format!(
+            "| {name} | {} [{low}, {high}] | {} |\n",
+            readable(figure.mean),
+            values.join(" | ")
+        ));
     };
     for sample in &report.samples {
         row(sample.figure, &sample.across);
@@ -553,7 +633,11 @@ fn markdown(report: &StudyReport) -> String {
 
 /// Four decimals between 0.01 and 10,000, else four significant digits in scientific notation.
 fn readable(value: f64) -> String {
-    if value == 0.0 || (1e-2..1e4).contains(&value.abs()) { format!("{value:.4}") } else { format!("{value:.3e}") }
+    if value == 0.0 || (1e-2..1e4).contains(&value.abs()) {
+        format!("{value:.4}")
+    } else {
+        format!("{value:.3e}")
+    }
 }
 
 /// What [`curve_figure`] reads of a `study.json`.
@@ -581,27 +665,45 @@ pub fn curve_figure(dir: &Path, baseline: Option<&Path>) -> Result<PathBuf> {
         };
         // The run's validation records give the epoch a step completes.
         let records = MetricsLog::read(&RunDir::new(run).metrics_log())?;
-        let epochs: HashMap<u64, u64> = records.iter().filter_map(|r| Some((r.step as u64, r.epoch? as u64))).collect();
+        let epochs: HashMap<u64, u64> =
+            records.iter().filter_map(|r| Some((r.step as u64, r.epoch? as u64))).collect();
         series.push((report.method.to_uppercase(), curve, epochs));
     }
-    let by_epoch = series.iter().all(|(_, curve, epochs)| curve.points.iter().all(|p| epochs.contains_key(&(p.step as u64))));
-    let x_of = |epochs: &HashMap<u64, u64>, step: u64| if by_epoch { epochs[&step] as f64 } else { step as f64 };
+    let by_epoch = series.iter().all(|(_, curve, epochs)| {
+        curve.points.iter().all(|p| epochs.contains_key(&(p.step as u64)))
+    });
+    let x_of = |epochs: &HashMap<u64, u64>, step: u64| {
+        if by_epoch { epochs[&step] as f64 } else { step as f64 }
+    };
     let mut success = Vec::new();
     let mut reward = Vec::new();
     for (method, curve, epochs) in &series {
-        let selected = |step: Option<u64>| step.filter(|s| !by_epoch || epochs.contains_key(s)).map(|s| x_of(epochs, s));
+        let selected = |step: Option<u64>| {
+            step.filter(|s| !by_epoch || epochs.contains_key(s)).map(|s| x_of(epochs, s))
+        };
         let marked_x = selected(curve.selected_step);
         let name = match (marked_x, selected(curve.score_selected_step)) {
-            (Some(x), Some(score)) => format!("{method} (selected: {x}, dashed; by score: {score})"),
+            (Some(x), Some(score)) => {
+                format!("{method} (selected: {x}, dashed; by score: {score})")
+            }
             (Some(x), None) => format!("{method} (selected: {x}, dashed)"),
             _ => method.clone(),
         };
-        let point =
-            |p: &CurvePoint, y: f64, interval: Option<(f64, f64)>| msfm_plot::CurvePoint { x: x_of(epochs, p.step as u64), y, interval };
+        let point = |p: &CurvePoint, y: f64, interval: Option<(f64, f64)>| msfm_plot::CurvePoint {
+            x: x_of(epochs, p.step as u64),
+            y,
+            interval,
+        };
         let rate = curve
             .points
             .iter()
-            .map(|p| point(p, p.successes as f64 / p.episodes.max(1) as f64, Some((p.wilson95[0], p.wilson95[1]))))
+            .map(|p| {
+                point(
+                    p,
+                    p.successes as f64 / p.episodes.max(1) as f64,
+                    Some((p.wilson95[0], p.wilson95[1])),
+                )
+            })
             .collect();
         let max_reward = curve.points.iter().map(|p| point(p, p.mean_max_reward, None)).collect();
         success.push(msfm_plot::Curve { name: name.clone(), points: rate, marked_x });
@@ -611,7 +713,8 @@ pub fn curve_figure(dir: &Path, baseline: Option<&Path>) -> Result<PathBuf> {
         msfm_plot::Panel { y_label: "closed-loop success rate".into(), top: 1.0, curves: success },
         // robosuite's reward is the task's shaped progress (reach, grasp, lift, hover; 1 at success).
         msfm_plot::Panel {
-            y_label: if shaped_progress { "mean max shaped progress" } else { "mean max reward" }.into(),
+            y_label: if shaped_progress { "mean max shaped progress" } else { "mean max reward" }
+                .into(),
             top: 1.0,
             curves: reward,
         },
@@ -619,7 +722,11 @@ pub fn curve_figure(dir: &Path, baseline: Option<&Path>) -> Result<PathBuf> {
     let figures = RunDir::new(dir).figures();
     std::fs::create_dir_all(&figures).with_context(|| format!("creating {}", figures.display()))?;
     let path = figures.join("curve.png");
-    let x_label = if by_epoch { "training epoch (last checkpoint)" } else { "training update (last checkpoint)" };
+    let x_label = if by_epoch {
+        "training epoch (last checkpoint)"
+    } else {
+        "training update (last checkpoint)"
+    };
     msfm_plot::panels(&path, "Closed loop against training", x_label, &panels)?;
     Ok(path)
 }

@@ -9,7 +9,8 @@ use common::{config, json, msfm, stderr};
 use serde_json::Value;
 
 /// A short run: the tiny overrides keep it to a couple of seconds.
-const SHORT: [&str; 6] = ["--set", "train.steps=60", "--set", "train.val_every=20", "--set", "sample.count=50"];
+const SHORT: [&str; 6] =
+    ["--set", "train.steps=60", "--set", "train.val_every=20", "--set", "sample.count=50"];
 
 fn short_run(dir: &Path, method: &str) -> Output {
     let dir = dir.display().to_string();
@@ -54,8 +55,11 @@ fn training_writes_metrics_and_checkpoints() {
     let run = dir.path().join("run");
     let out = short_run(&run, "msfm");
     assert!(out.status.success(), "{}", stderr(&out));
-    let lines: Vec<Value> =
-        std::fs::read_to_string(run.join("metrics.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let lines: Vec<Value> = std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     let train = lines.iter().find(|r| r["split"] == "train").unwrap();
     for key in ["parallel", "normal", "total", "lr"] {
         assert!(train[key].is_number(), "train record lacks {key}: {train}");
@@ -76,14 +80,22 @@ fn training_writes_metrics_and_checkpoints() {
     assert_eq!(metrics["method"], "msfm");
     assert!(metrics["checkpoint_step"].as_u64().unwrap().is_multiple_of(20));
 
-    let out = msfm(&["sample", "--run", &run.display().to_string(), "--checkpoint", "last", "--n", "7"]);
+    let out =
+        msfm(&["sample", "--run", &run.display().to_string(), "--checkpoint", "last", "--n", "7"]);
     assert!(out.status.success(), "{}", stderr(&out));
     let printed: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(printed["samples"], 7);
     // Named by what determines it, beside (not over) what training wrote.
     let step = json(&run.join("checkpoints/last/state.json"))["step"].as_u64().unwrap();
-    let written = stderr(&out).lines().find_map(|l| l.strip_prefix("samples written to ")).map(str::to_string).unwrap();
-    assert!(written.contains(&format!("samples-last-step{step}-")) && written.contains("-n7-"), "{written}");
+    let written = stderr(&out)
+        .lines()
+        .find_map(|l| l.strip_prefix("samples written to "))
+        .map(str::to_string)
+        .unwrap();
+    assert!(
+        written.contains(&format!("samples-last-step{step}-")) && written.contains("-n7-"),
+        "{written}"
+    );
     assert_eq!(json(Path::new(&written))["points"].as_array().unwrap().len(), 7);
     assert!(run.join("samples-best.json").exists(), "training's own samples stay");
 
@@ -150,26 +162,43 @@ fn bad_input_exits_2_and_names_the_key() {
     // Range flags name themselves.
     let out = msfm(&["eval", "pusht", "--run", &run, "--seeds", "a..3"]);
     assert_eq!(out.status.code(), Some(2));
-    assert!(stderr(&out).contains("--seeds \"a..3\"") && !stderr(&out).contains("--episodes"), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("--seeds \"a..3\"") && !stderr(&out).contains("--episodes"),
+        "{}",
+        stderr(&out)
+    );
 }
 
 #[test]
 fn bench_methods_times_both_methods_round_by_round() {
     let dir = tempfile::tempdir().unwrap();
-    let report = common::bench_methods(dir.path(), &["--config", &config("ellipse_msfm.toml")], 3, 20);
+    let report =
+        common::bench_methods(dir.path(), &["--config", &config("ellipse_msfm.toml")], 3, 20);
     assert_eq!(report["training"]["updates_per_round"], 2);
     assert_eq!(report["planning"]["field_evaluations_per_plan"], 80);
     // Without --run the plans come from the bench's own MSFM run, gone with its scratch space.
     assert!(!Path::new(report["planning"]["checkpoint"].as_str().unwrap()).exists());
 
     let missing = dir.path().join("missing").display().to_string();
-    let out = msfm(&["bench", "methods", "--config", &config("ellipse_msfm.toml"), "--run", &missing]);
+    let out =
+        msfm(&["bench", "methods", "--config", &config("ellipse_msfm.toml"), "--run", &missing]);
     assert_ne!(out.status.code(), Some(0));
     assert!(stderr(&out).contains(&missing), "{}", stderr(&out));
     // A config the other method cannot run says which twin and which key.
-    let out = msfm(&["bench", "methods", "--config", &config("ellipse_fm.toml"), "--set", "sample.delta=0"]);
+    let out = msfm(&[
+        "bench",
+        "methods",
+        "--config",
+        &config("ellipse_fm.toml"),
+        "--set",
+        "sample.delta=0",
+    ]);
     assert_ne!(out.status.code(), Some(0));
-    assert!(stderr(&out).contains("as its msfm twin") && stderr(&out).contains("sample.delta"), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("as its msfm twin") && stderr(&out).contains("sample.delta"),
+        "{}",
+        stderr(&out)
+    );
 }
 
 /// The ellipse with a one-level U-Net (2 channels × 1 step) in place of the MLP.
@@ -206,7 +235,15 @@ fn export_writes_pytorch_named_safetensors_for_model_and_ema() {
     // `best` keeps the selected evaluation weights (here the EMA) as its model; `last` keeps
     // the live weights and the EMA.
     for (checkpoint, files) in [("best", vec!["model"]), ("last", vec!["model", "ema"])] {
-        let out = msfm(&["export", "--run", &run_s, "--format", "safetensors", "--checkpoint", checkpoint]);
+        let out = msfm(&[
+            "export",
+            "--run",
+            &run_s,
+            "--format",
+            "safetensors",
+            "--checkpoint",
+            checkpoint,
+        ]);
         assert!(out.status.success(), "{}", stderr(&out));
         let report: Value = serde_json::from_slice(&out.stdout).unwrap();
         assert_eq!(report["ema"].is_null(), files.len() == 1);
@@ -217,9 +254,15 @@ fn export_writes_pytorch_named_safetensors_for_model_and_ema() {
             let header_len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
             let header: Value = serde_json::from_slice(&bytes[8..8 + header_len]).unwrap();
             assert_eq!(header["time_mlp.0.weight"]["shape"], serde_json::json!([16, 8]));
-            assert_eq!(header["down.0.0.block1.conv.weight"]["shape"], serde_json::json!([8, 2, 1]));
+            assert_eq!(
+                header["down.0.0.block1.conv.weight"]["shape"],
+                serde_json::json!([8, 2, 1])
+            );
             assert_eq!(header["head.1.bias"]["shape"], serde_json::json!([2]));
-            assert_eq!(header.as_object().unwrap().len() - 1, report["tensors"].as_u64().unwrap() as usize);
+            assert_eq!(
+                header.as_object().unwrap().len() - 1,
+                report["tensors"].as_u64().unwrap() as usize
+            );
         }
     }
     assert!(!run.join("export/best/model.safetensors.tmp").exists());
@@ -243,7 +286,10 @@ fn bench_unet_reports_each_figure_as_median_and_fastest() {
             (&figures["plan_ms"]["batch_50"], &figures["plan_fastest_ms"]["batch_50"]),
         ];
         for (median, fastest) in pairs.map(|(m, f)| (m.as_f64().unwrap(), f.as_f64().unwrap())) {
-            assert!(0.0 < fastest && fastest <= median, "{preset}: fastest {fastest}, median {median}");
+            assert!(
+                0.0 < fastest && fastest <= median,
+                "{preset}: fastest {fastest}, median {median}"
+            );
         }
         let rate = |key: &str| figures[key].as_f64().unwrap();
         assert!(rate("train_gflops_fastest") >= rate("train_gflops"), "{figures}");

@@ -13,7 +13,17 @@ use common::{config, msfm, stderr};
 fn train(run: &Path, method: &str, extra: &[&str]) -> Output {
     let run_s = run.display().to_string();
     let cfg = config(&format!("ellipse_{method}.toml"));
-    let mut args = vec!["train", "--config", &cfg, "--run-dir", &run_s, "--set", "train.steps=60", "--set", "train.val_every=20"];
+    let mut args = vec![
+        "train",
+        "--config",
+        &cfg,
+        "--run-dir",
+        &run_s,
+        "--set",
+        "train.steps=60",
+        "--set",
+        "train.val_every=20",
+    ];
     args.extend(extra);
     msfm(&args)
 }
@@ -44,7 +54,11 @@ fn resume_refuses_damaged_or_foreign_checkpoints_naming_the_file() {
         flip_a_byte(&last.join(file));
         let out = resume(&run);
         assert_eq!(out.status.code(), Some(2), "{file}");
-        assert!(stderr(&out).contains(file) && stderr(&out).contains("SHA-256"), "{file}: {}", stderr(&out));
+        assert!(
+            stderr(&out).contains(file) && stderr(&out).contains("SHA-256"),
+            "{file}: {}",
+            stderr(&out)
+        );
         std::fs::write(last.join(file), saved).unwrap();
     }
     let saved = std::fs::read(last.join("ema.bpk")).unwrap();
@@ -64,7 +78,11 @@ fn resume_refuses_damaged_or_foreign_checkpoints_naming_the_file() {
     assert!(copy.success());
     let out = resume(&run);
     assert_eq!(out.status.code(), Some(2));
-    assert!(stderr(&out).contains("another run") && stderr(&out).contains("method"), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("another run") && stderr(&out).contains("method"),
+        "{}",
+        stderr(&out)
+    );
     std::fs::remove_dir_all(&last).unwrap();
     std::fs::rename(&own, &last).unwrap();
 
@@ -81,7 +99,17 @@ fn one_writer_per_run_and_stopped_starts_restart_cleanly() {
     // A long run holds the lock; a second writer is refused while it trains.
     let cfg = config("ellipse_msfm.toml");
     let mut first = Command::new(env!("CARGO_BIN_EXE_msfm"))
-        .args(["train", "--config", &cfg, "--run-dir", &run_s, "--set", "train.steps=1000000", "--set", "train.val_every=1000000"])
+        .args([
+            "train",
+            "--config",
+            &cfg,
+            "--run-dir",
+            &run_s,
+            "--set",
+            "train.steps=1000000",
+            "--set",
+            "train.val_every=1000000",
+        ])
         .stderr(Stdio::null())
         .stdout(Stdio::null())
         .spawn()
@@ -104,7 +132,10 @@ fn one_writer_per_run_and_stopped_starts_restart_cleanly() {
     let out = resume(&run);
     assert!(out.status.success(), "{}", stderr(&out));
     let text = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
-    assert!(text.ends_with('\n') && text.lines().all(|l| serde_json::from_str::<serde_json::Value>(l).is_ok()));
+    assert!(
+        text.ends_with('\n')
+            && text.lines().all(|l| serde_json::from_str::<serde_json::Value>(l).is_ok())
+    );
 
     // A start that fails on its data leaves nothing behind.
     let failed = dir.path().join("failed");
@@ -138,8 +169,12 @@ fn readers_always_find_a_whole_checkpoint_while_training_saves() {
             .replace("steps = 60", "steps = 2000"),
     )
     .unwrap();
-    let mut trainer =
-        Command::new(env!("CARGO_BIN_EXE_msfm")).args(cfg_resume).stderr(Stdio::null()).stdout(Stdio::null()).spawn().unwrap();
+    let mut trainer = Command::new(env!("CARGO_BIN_EXE_msfm"))
+        .args(cfg_resume)
+        .stderr(Stdio::null())
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
     let mut reads = 0;
     while trainer.try_wait().unwrap().is_none() {
         let out = msfm(&["sample", "--run", &run_s, "--checkpoint", "last", "--n", "3"]);
@@ -157,14 +192,25 @@ fn readers_always_find_a_whole_checkpoint_while_training_saves() {
 #[test]
 fn damaged_data_and_closed_or_full_streams_end_with_a_clear_exit() {
     let dir = tempfile::tempdir().unwrap();
-    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/robomimic/square_ph_sim_fixture.hdf5");
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/data/robomimic/square_ph_sim_fixture.hdf5");
     let damaged = dir.path().join("damaged.hdf5");
     let mut bytes = std::fs::read(&fixture).unwrap();
     bytes.truncate(bytes.len() / 2);
     std::fs::write(&damaged, bytes).unwrap();
-    let out = msfm(&["inspect", "--config", &config("square_msfm.toml"), "--set", &format!("data.path=\"{}\"", damaged.display())]);
+    let out = msfm(&[
+        "inspect",
+        "--config",
+        &config("square_msfm.toml"),
+        "--set",
+        &format!("data.path=\"{}\"", damaged.display()),
+    ]);
     assert_eq!(out.status.code(), Some(2));
-    assert!(stderr(&out).contains("damaged.hdf5") && !stderr(&out).contains("panicked"), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("damaged.hdf5") && !stderr(&out).contains("panicked"),
+        "{}",
+        stderr(&out)
+    );
 
     // A reader that stops early: quiet, exit 0. A full disk: exit 2, said on stderr.
     let mut child = Command::new(env!("CARGO_BIN_EXE_msfm"))
@@ -178,8 +224,11 @@ fn damaged_data_and_closed_or_full_streams_end_with_a_clear_exit() {
     child.stderr.take().unwrap().read_to_string(&mut err).unwrap();
     assert!(child.wait().unwrap().success() && err.is_empty(), "{err}");
     let full = std::fs::OpenOptions::new().write(true).open("/dev/full").unwrap();
-    let out =
-        Command::new(env!("CARGO_BIN_EXE_msfm")).args(["inspect", "--config", &config("ellipse_msfm.toml")]).stdout(full).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_msfm"))
+        .args(["inspect", "--config", &config("ellipse_msfm.toml")])
+        .stdout(full)
+        .output()
+        .unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(stderr(&out).contains("No space left"), "{}", stderr(&out));
 
@@ -203,7 +252,8 @@ fn killed_at_random_moments_and_resumed_a_run_ends_as_if_never_stopped() {
     let dir = tempfile::tempdir().unwrap();
     // Long enough for about a dozen kills of 150–900 ms on a quiet machine (14 measured; 300
     // steps once gave only two).
-    let overrides = ["--set", "train.steps=2400", "--set", "train.val_every=3", "--set", "sample.count=50"];
+    let overrides =
+        ["--set", "train.steps=2400", "--set", "train.val_every=3", "--set", "sample.count=50"];
     let reference = dir.path().join("reference");
     assert!(train(&reference, "msfm", &overrides).status.success());
 
@@ -215,8 +265,17 @@ fn killed_at_random_moments_and_resumed_a_run_ends_as_if_never_stopped() {
     let mut delay = 0x2545_f491_u64;
     let mut kills = 0;
     loop {
-        let args: Vec<&str> = if run.join("checkpoints/last").exists() { vec!["train", "--resume", &run_s] } else { fresh.clone() };
-        let mut child = Command::new(env!("CARGO_BIN_EXE_msfm")).args(&args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+        let args: Vec<&str> = if run.join("checkpoints/last").exists() {
+            vec!["train", "--resume", &run_s]
+        } else {
+            fresh.clone()
+        };
+        let mut child = Command::new(env!("CARGO_BIN_EXE_msfm"))
+            .args(&args)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
         // A xorshift draw of 150–900 ms.
         delay ^= delay << 13;
         delay ^= delay >> 7;
@@ -260,19 +319,38 @@ fn hostile_flags_and_absurd_sizes_are_refused_naming_themselves() {
         let out = msfm(&["train", "--config", cfg, "--run-dir", &run_s, "--set", set]);
         assert_eq!(out.status.code(), Some(2), "{set}: {}", stderr(&out));
         let err = stderr(&out);
-        assert!(err.contains(key) && !err.contains("train.batch_size") && !err.contains("panicked"), "{set}: {err}");
+        assert!(
+            err.contains(key) && !err.contains("train.batch_size") && !err.contains("panicked"),
+            "{set}: {err}"
+        );
         assert!(!run.exists(), "{set} left {} behind", run.display());
     }
     let threads = msfm(&["--threads", "100000", "inspect", "--config", &ellipse]);
     assert_eq!(threads.status.code(), Some(2));
-    assert!(stderr(&threads).contains("--threads") && stderr(&threads).contains("per core"), "{}", stderr(&threads));
+    assert!(
+        stderr(&threads).contains("--threads") && stderr(&threads).contains("per core"),
+        "{}",
+        stderr(&threads)
+    );
     let steps = msfm(&["sample", "--run", &run_s, "--steps", "100000000"]);
     assert_eq!(steps.status.code(), Some(2));
-    assert!(stderr(&steps).contains("--steps") && stderr(&steps).contains("at most"), "{}", stderr(&steps));
+    assert!(
+        stderr(&steps).contains("--steps") && stderr(&steps).contains("at most"),
+        "{}",
+        stderr(&steps)
+    );
     // An empty token would serve without authentication: refused, from the flag or the environment.
     let bundle = dir.path().join("no-bundle").display().to_string();
     let empty = msfm(&["serve", "--bundle", &bundle, "--token", ""]);
     assert!(!empty.status.success() && stderr(&empty).contains("--token ''"), "{}", stderr(&empty));
-    let empty = Command::new(env!("CARGO_BIN_EXE_msfm")).args(["serve", "--bundle", &bundle]).env("MSFM_TOKEN", "").output().unwrap();
-    assert!(!empty.status.success() && stderr(&empty).contains("MSFM_TOKEN is set but empty"), "{}", stderr(&empty));
+    let empty = Command::new(env!("CARGO_BIN_EXE_msfm"))
+        .args(["serve", "--bundle", &bundle])
+        .env("MSFM_TOKEN", "")
+        .output()
+        .unwrap();
+    assert!(
+        !empty.status.success() && stderr(&empty).contains("MSFM_TOKEN is set but empty"),
+        "{}",
+        stderr(&empty)
+    );
 }

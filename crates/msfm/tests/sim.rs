@@ -24,7 +24,10 @@ fn replaying_the_demonstrations_reproduces_the_reference() {
     let report: Value = serde_json::from_slice(&out.stdout).unwrap();
     let rows = report["rows"].as_array().unwrap();
     assert_eq!(rows.iter().map(|r| r["episode"].as_u64().unwrap()).collect::<Vec<_>>(), [3, 4]);
-    assert!(rows.iter().all(|r| r["steps"].as_u64().unwrap() > 0 && r["max_reward"].as_f64().unwrap() <= 1.0));
+    assert!(
+        rows.iter()
+            .all(|r| r["steps"].as_u64().unwrap() > 0 && r["max_reward"].as_f64().unwrap() <= 1.0)
+    );
 
     for bad in ["300", "5..x", "7..7"] {
         let out = msfm(&["sim", "replay", "--episodes", bad]);
@@ -55,8 +58,19 @@ fn a_bench_report_is_written_and_compared_with_its_baseline() {
     std::fs::write(&broken, "{ not json").unwrap();
     let out = msfm(&["bench", "sim", "--reps", "1", "--baseline", broken.to_str().unwrap()]);
     assert_eq!(out.status.code(), Some(2));
-    assert!(stderr(&out).contains("broken.json") && stderr(&out).contains("--baseline"), "{}", stderr(&out));
-    let out = msfm(&["bench", "sim", "--reps", "1", "--json", dir.path().join("absent/x.json").to_str().unwrap()]);
+    assert!(
+        stderr(&out).contains("broken.json") && stderr(&out).contains("--baseline"),
+        "{}",
+        stderr(&out)
+    );
+    let out = msfm(&[
+        "bench",
+        "sim",
+        "--reps",
+        "1",
+        "--json",
+        dir.path().join("absent/x.json").to_str().unwrap(),
+    ]);
     assert_eq!(out.status.code(), Some(2));
     assert!(stderr(&out).contains("--json"), "{}", stderr(&out));
 }

@@ -47,7 +47,9 @@ impl Activation {
             Self::Tanh => values.iter_mut().for_each(|v| *v = v.tanh()),
             Self::Silu => values.iter_mut().for_each(|v| *v = *v / (1.0 + exp(-*v))),
             // Burn's softplus threshold: above 20, softplus(x) = x to f32 precision.
-            Self::Mish => values.iter_mut().for_each(|v| *v *= if *v > 20.0 { *v } else { exp(*v).ln_1p() }.tanh()),
+            Self::Mish => values
+                .iter_mut()
+                .for_each(|v| *v *= if *v > 20.0 { *v } else { exp(*v).ln_1p() }.tanh()),
             Self::Elu => values.iter_mut().for_each(|v| {
                 let negative = exp(v.min(0.0)) - 1.0;
                 *v = if *v > 0.0 { *v } else { negative };
@@ -60,7 +62,11 @@ impl Activation {
     /// Multiplies `grad` by the activation's derivative, in place, at inputs `pre` whose
     /// activations are `post` (the host training pass, `host_training.rs`).
     pub(crate) fn backward_slice(self, pre: &[f32], post: &[f32], grad: &mut [f32]) {
-        pulp::Arch::new().dispatch(Pointwise { activation: self, values: grad, pass: Pass::Backward { pre, post } });
+        pulp::Arch::new().dispatch(Pointwise {
+            activation: self,
+            values: grad,
+            pass: Pass::Backward { pre, post },
+        });
     }
 
     /// [`Activation::backward_slice`], compiled as [`Activation::apply_in_place`] is.
@@ -77,7 +83,8 @@ impl Activation {
             // x·tanh(sp(x)): tanh(sp) + x·(1 − tanh²(sp))·sp'(x), sp' = σ below Burn's
             // softplus threshold and 1 above it.
             Self::Mish => values.for_each(|((g, z), _)| {
-                let (softplus, slope) = if *z > 20.0 { (*z, 1.0) } else { (exp(*z).ln_1p(), sigmoid(*z)) };
+                let (softplus, slope) =
+                    if *z > 20.0 { (*z, 1.0) } else { (exp(*z).ln_1p(), sigmoid(*z)) };
                 let th = softplus.tanh();
                 *g *= th + z * (1.0 - th * th) * slope;
             }),
@@ -117,7 +124,9 @@ impl pulp::WithSimd for Pointwise<'_> {
     fn with_simd<S: pulp::Simd>(self, _: S) {
         match self.pass {
             Pass::Forward => self.activation.apply_in_place(self.values),
-            Pass::Backward { pre, post } => self.activation.backward_in_place(pre, post, self.values),
+            Pass::Backward { pre, post } => {
+                self.activation.backward_in_place(pre, post, self.values)
+            }
         }
     }
 }
@@ -135,7 +144,10 @@ fn exp(x: f32) -> f32 {
     let shifted = x * std::f32::consts::LOG2_E + ROUND;
     let n = shifted - ROUND;
     let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
-    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 1.666_666_5e-1) * r + 0.5;
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+        + 1.666_666_5e-1)
+        * r
+        + 0.5;
     let e = p * r * r + r + 1.0;
     let biased_exponent = shifted.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127);
     e * f32::from_bits(biased_exponent << 23)
@@ -150,7 +162,10 @@ mod tests {
         for i in -87_000..=88_000 {
             let x = i as f32 / 1000.0 + 3.7e-4;
             let (ours, exact) = (f64::from(exp(x)), f64::from(x).exp());
-            assert!(((ours - exact) / exact).abs() <= 2.0 * f64::from(f32::EPSILON), "exp({x}) = {ours}, exactly {exact}");
+            assert!(
+                ((ours - exact) / exact).abs() <= 2.0 * f64::from(f32::EPSILON),
+                "exp({x}) = {ours}, exactly {exact}"
+            );
         }
         assert_eq!(exp(-1000.0), exp(-87.336_55));
         assert!(exp(1000.0).is_finite());
@@ -158,7 +173,10 @@ mod tests {
 
     #[test]
     fn every_vector_extension_gives_the_same_bits() {
-        let inputs: Vec<f32> = (-3600..=3600).map(|i| i as f32 / 40.0 + 1.3e-3).chain([0.0, -0.0, 1e-30, -1e-30, 25.0, -100.0]).collect();
+        let inputs: Vec<f32> = (-3600..=3600)
+            .map(|i| i as f32 / 40.0 + 1.3e-3)
+            .chain([0.0, -0.0, 1e-30, -1e-30, 25.0, -100.0])
+            .collect();
         let grad: Vec<f32> = inputs.iter().map(|x| 0.5 - x.sin()).collect();
         for activation in [Activation::Tanh, Activation::Silu, Activation::Mish, Activation::Elu] {
             let mut post = inputs.clone();
@@ -167,18 +185,35 @@ mod tests {
                 let mut forward = inputs.clone();
                 simd(Pointwise { activation, values: &mut forward, pass: Pass::Forward });
                 let mut backward = grad.clone();
-                simd(Pointwise { activation, values: &mut backward, pass: Pass::Backward { pre: &inputs, post: &post } });
-                [forward, backward].map(|values| values.iter().map(|v| v.to_bits()).collect::<Vec<u32>>())
+                simd(Pointwise {
+                    activation,
+                    values: &mut backward,
+                    pass: Pass::Backward { pre: &inputs, post: &post },
+                });
+                [forward, backward]
+                    .map(|values| values.iter().map(|v| v.to_bits()).collect::<Vec<u32>>())
             };
             let scalar = run(&|op| pulp::WithSimd::with_simd(op, pulp::Scalar));
-            assert_eq!(run(&|op| pulp::Arch::new().dispatch(op)), scalar, "{activation:?}, dispatched");
+            assert_eq!(
+                run(&|op| pulp::Arch::new().dispatch(op)),
+                scalar,
+                "{activation:?}, dispatched"
+            );
             #[cfg(target_arch = "x86_64")]
             {
                 if let Some(v3) = pulp::x86::V3::try_new() {
-                    assert_eq!(run(&|op| v3.vectorize(|| pulp::WithSimd::with_simd(op, v3))), scalar, "{activation:?}, AVX2");
+                    assert_eq!(
+                        run(&|op| v3.vectorize(|| pulp::WithSimd::with_simd(op, v3))),
+                        scalar,
+                        "{activation:?}, AVX2"
+                    );
                 }
                 if let Some(v4) = pulp::x86::V4::try_new() {
-                    assert_eq!(run(&|op| v4.vectorize(|| pulp::WithSimd::with_simd(op, v4))), scalar, "{activation:?}, AVX-512");
+                    assert_eq!(
+                        run(&|op| v4.vectorize(|| pulp::WithSimd::with_simd(op, v4))),
+                        scalar,
+                        "{activation:?}, AVX-512"
+                    );
                 }
             }
         }
@@ -187,17 +222,24 @@ mod tests {
     #[test]
     fn host_activations_match_burn() {
         let device = crate::cpu_device_from_env();
-        let inputs: Vec<f32> = (-60..=60).map(|i| i as f32 / 4.0).chain([25.0, -30.0, 0.0]).collect();
+        let inputs: Vec<f32> =
+            (-60..=60).map(|i| i as f32 / 4.0).chain([25.0, -30.0, 0.0]).collect();
         for activation in [Activation::Tanh, Activation::Silu, Activation::Mish, Activation::Elu] {
             let burn = activation
-                .forward(Tensor::<1>::from_data(burn::tensor::TensorData::new(inputs.clone(), [inputs.len()]), &device))
+                .forward(Tensor::<1>::from_data(
+                    burn::tensor::TensorData::new(inputs.clone(), [inputs.len()]),
+                    &device,
+                ))
                 .into_data()
                 .try_to_vec::<f32>()
                 .unwrap();
             let mut ours = inputs.clone();
             activation.apply_slice(&mut ours);
             for ((x, a), b) in inputs.iter().zip(&ours).zip(&burn) {
-                assert!((a - b).abs() <= 1e-6 * (1.0 + b.abs()), "{activation:?}({x}) = {a}, Burn {b}");
+                assert!(
+                    (a - b).abs() <= 1e-6 * (1.0 + b.abs()),
+                    "{activation:?}({x}) = {a}, Burn {b}"
+                );
             }
             let mut zero = [0.0];
             activation.apply_slice(&mut zero);

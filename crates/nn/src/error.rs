@@ -16,6 +16,10 @@ pub enum NnError {
     },
 }
 
-pub(crate) fn invalid(field: &'static str, value: impl std::fmt::Debug, reason: impl Into<String>) -> NnError {
+pub(crate) fn invalid(
+    field: &'static str,
+    value: impl std::fmt::Debug,
+    reason: impl Into<String>,
+) -> NnError {
     NnError::Invalid { field, value: format!("{value:?}"), reason: reason.into() }
 }

@@ -32,9 +32,19 @@ pub(crate) enum Stored {
 
 /// `dst += op(lhs) · op(rhs)` for row-major `dst [m, n]`, `op(lhs) [m, k]` and `op(rhs) [k, n]`,
 /// each operand stored as it is read or as its transpose.
-pub(crate) fn add_product_of(dst: &mut [f32], lhs: (&[f32], Stored), rhs: (&[f32], Stored), m: usize, k: usize, n: usize) {
+pub(crate) fn add_product_of(
+    dst: &mut [f32],
+    lhs: (&[f32], Stored),
+    rhs: (&[f32], Stored),
+    m: usize,
+    k: usize,
+    n: usize,
+) {
     let ((lhs, lhs_stored), (rhs, rhs_stored)) = (lhs, rhs);
-    assert!(dst.len() == m * n && lhs.len() == m * k && rhs.len() == k * n, "add_product_of: shapes do not match the buffers");
+    assert!(
+        dst.len() == m * n && lhs.len() == m * k && rhs.len() == k * n,
+        "add_product_of: shapes do not match the buffers"
+    );
     if m == 0 || n == 0 || k == 0 {
         return;
     }
@@ -123,7 +133,8 @@ pub(crate) fn flat_index(co: usize, ci: usize, j: usize, c_in: usize, c_out: usi
 /// convolution with `[even, odd]` outputs side by side: `(tap, half, k)` says that tap `tap`
 /// (input `m − 1`, `m`, `m + 1`) reaches output half `half` through weight `[:, :, k]`; the
 /// other blocks of the `[3·c_in, 2·c_out]` kernel are zero.
-pub(crate) const TRANSPOSED_BLOCKS: [(usize, usize, usize); 4] = [(0, 0, 3), (1, 0, 1), (1, 1, 2), (2, 1, 0)];
+pub(crate) const TRANSPOSED_BLOCKS: [(usize, usize, usize); 4] =
+    [(0, 0, 3), (1, 0, 1), (1, 1, 2), (2, 1, 0)];
 
 /// A convolution as one product: output position `o` reads input positions
 /// `o·stride + j − pad`, `j < taps` (zeros outside), times the `[taps·c_in, c_out]` kernel.
@@ -165,7 +176,8 @@ impl Conv {
         for (tap, half, k) in TRANSPOSED_BLOCKS {
             for ci in 0..c_in {
                 for co in 0..c_out {
-                    kernel[(tap * c_in + ci) * 2 * c_out + half * c_out + co] = weight[(ci * c_out + co) * taps + k];
+                    kernel[(tap * c_in + ci) * 2 * c_out + half * c_out + co] =
+                        weight[(ci * c_out + co) * taps + k];
                 }
             }
         }
@@ -200,7 +212,8 @@ impl Conv {
                 let row = &mut columns[(b * out_length + o) * width..][..width];
                 for j in 0..self.taps {
                     if let Some(i) = self.source(o, j, length) {
-                        row[j * self.c_in..][..self.c_in].copy_from_slice(&sample[i * self.c_in..][..self.c_in]);
+                        row[j * self.c_in..][..self.c_in]
+                            .copy_from_slice(&sample[i * self.c_in..][..self.c_in]);
                     }
                 }
             }
@@ -276,7 +289,11 @@ impl NormAct {
         group_means(mean);
         variance.fill(0.0);
         for step in sample.chunks_exact(channels) {
-            variance.iter_mut().zip(step).zip(&*mean).for_each(|((s, v), m)| *s += (v - m) * (v - m));
+            variance
+                .iter_mut()
+                .zip(step)
+                .zip(&*mean)
+                .for_each(|((s, v), m)| *s += (v - m) * (v - m));
         }
         group_means(variance);
     }
@@ -375,13 +392,24 @@ impl Block {
 
     /// # Shapes
     /// - `x`: `[rows, length, c_in]`, `film`: `[rows, 2·c_out]` → `[rows, length, c_out]`
-    fn forward(&self, x: &[f32], rows: usize, length: usize, film: &[f32], activation: Activation, columns: &mut Vec<f32>) -> Vec<f32> {
+    fn forward(
+        &self,
+        x: &[f32],
+        rows: usize,
+        length: usize,
+        film: &[f32],
+        activation: Activation,
+        columns: &mut Vec<f32>,
+    ) -> Vec<f32> {
         let mut h = self.conv1.forward(x, rows, length, columns);
         self.norm1.apply(&mut h, rows, activation, Some(film));
         let mut out = self.conv2.forward(&h, rows, length, columns);
         self.norm2.apply(&mut out, rows, activation, None);
         match &self.skip {
-            Some(conv) => out.iter_mut().zip(conv.forward(x, rows, length, columns)).for_each(|(o, r)| *o += r),
+            Some(conv) => out
+                .iter_mut()
+                .zip(conv.forward(x, rows, length, columns))
+                .for_each(|(o, r)| *o += r),
             None => out.iter_mut().zip(x).for_each(|(o, r)| *o += r),
         }
         out
@@ -454,7 +482,10 @@ impl HostUnet {
         let rows = encoded_cond.map(|c| c.len() / self.cond_width.max(1));
         let mut activated = encoded_cond.map_or_else(Vec::new, <[f32]>::to_vec);
         self.activation.apply_slice(&mut activated);
-        let film_of_condition = self.blocks().map(|b| b.film_of_condition(&activated, rows.unwrap_or(1), time_dim)).collect();
+        let film_of_condition = self
+            .blocks()
+            .map(|b| b.film_of_condition(&activated, rows.unwrap_or(1), time_dim))
+            .collect();
         HostPlan { net: self, rows, film_of_condition }
     }
 
@@ -495,14 +526,25 @@ impl HostPlan<'_> {
         let net = self.net;
         let rows = x.len() / (net.horizon * net.input_channels);
         if let Some(total) = self.rows {
-            assert!(start + rows <= total, "rows {start}..{} outside the plan's {total}", start + rows);
+            assert!(
+                start + rows <= total,
+                "rows {start}..{} outside the plan's {total}",
+                start + rows
+            );
         }
         let time = net.activated_time(t);
         let mut films = net.blocks().zip(&self.film_of_condition).map(|(block, condition)| {
             let width = block.film.outputs;
             // One `t` for all rows: its share of the FiLM input is one product, added to each row.
             let mut time_share = vec![0.0; width];
-            add_product(&mut time_share, &time, &block.film.weight[..time.len() * width], 1, time.len(), width);
+            add_product(
+                &mut time_share,
+                &time,
+                &block.film.weight[..time.len() * width],
+                1,
+                time.len(),
+                width,
+            );
             let mut film = match self.rows {
                 Some(_) => condition[start * width..][..rows * width].to_vec(),
                 None => condition.repeat(rows),
@@ -518,7 +560,14 @@ impl HostPlan<'_> {
         let mut skips = Vec::with_capacity(net.down.len());
         for (level, blocks) in net.down.iter().enumerate() {
             for block in blocks {
-                x = block.forward(&x, rows, length, &films.next().expect("one FiLM per block"), net.activation, &mut columns);
+                x = block.forward(
+                    &x,
+                    rows,
+                    length,
+                    &films.next().expect("one FiLM per block"),
+                    net.activation,
+                    &mut columns,
+                );
             }
             skips.push(x.clone());
             if let Some(downsample) = net.downsample.get(level) {
@@ -527,10 +576,20 @@ impl HostPlan<'_> {
             }
         }
         for block in &net.mid {
-            x = block.forward(&x, rows, length, &films.next().expect("one FiLM per block"), net.activation, &mut columns);
+            x = block.forward(
+                &x,
+                rows,
+                length,
+                &films.next().expect("one FiLM per block"),
+                net.activation,
+                &mut columns,
+            );
         }
-        for ((blocks, upsample), skip) in net.up.iter().zip(&net.upsample).zip(skips.into_iter().rev()) {
-            let (channels, skip_channels) = (x.len() / (rows * length), skip.len() / (rows * length));
+        for ((blocks, upsample), skip) in
+            net.up.iter().zip(&net.upsample).zip(skips.into_iter().rev())
+        {
+            let (channels, skip_channels) =
+                (x.len() / (rows * length), skip.len() / (rows * length));
             let mut joined = Vec::with_capacity(x.len() + skip.len());
             for (a, b) in x.chunks_exact(channels).zip(skip.chunks_exact(skip_channels)) {
                 joined.extend_from_slice(a);
@@ -538,7 +597,14 @@ impl HostPlan<'_> {
             }
             x = joined;
             for block in blocks {
-                x = block.forward(&x, rows, length, &films.next().expect("one FiLM per block"), net.activation, &mut columns);
+                x = block.forward(
+                    &x,
+                    rows,
+                    length,
+                    &films.next().expect("one FiLM per block"),
+                    net.activation,
+                    &mut columns,
+                );
             }
             // `[rows, length, 2·C]` with even and odd outputs side by side is `[rows, 2·length, C]`.
             x = upsample.forward(&x, rows, length, &mut columns);
@@ -566,7 +632,10 @@ mod tests {
         let x = values(rows * n, 1);
         let cond = values(rows * config.cond_dim, 2);
         let t = 0.37f32;
-        let encoded = unet.encode_condition(Tensor::<2>::from_data(TensorData::new(cond, [rows, config.cond_dim]), &device));
+        let encoded = unet.encode_condition(Tensor::<2>::from_data(
+            TensorData::new(cond, [rows, config.cond_dim]),
+            &device,
+        ));
         let reference = host(unet.forward_rows(
             Tensor::<2>::from_data(TensorData::new(x.clone(), [rows, n]), &device),
             Tensor::<2>::full([rows, 1], t, &device),

@@ -18,7 +18,10 @@ use burn::nn::{GroupNorm, Linear};
 use burn::tensor::TensorData;
 
 use crate::Activation;
-use crate::host::{Block, Conv, Dense, HostUnet, NormAct, Stored, TRANSPOSED_BLOCKS, add_product_of, flat_index, modulate};
+use crate::host::{
+    Block, Conv, Dense, HostUnet, NormAct, Stored, TRANSPOSED_BLOCKS, add_product_of, flat_index,
+    modulate,
+};
 use crate::unet::{ResidualBlock, TemporalUnet};
 
 /// Adds every row of `dy` (`[rows, n]`) into `sum` (`[n]`).
@@ -36,7 +39,14 @@ impl Dense {
     fn add_gradients(&self, x: &[f32], dy: &[f32], grads: &mut Dense) {
         let rows = dy.len() / self.outputs;
         add_row_sums(&mut grads.bias, dy);
-        add_product_of(&mut grads.weight, (x, Stored::Transposed), (dy, Stored::AsIs), self.inputs(), rows, self.outputs);
+        add_product_of(
+            &mut grads.weight,
+            (x, Stored::Transposed),
+            (dy, Stored::AsIs),
+            self.inputs(),
+            rows,
+            self.outputs,
+        );
     }
 
     /// [`Dense::add_gradients`], returning `∂/∂x`.
@@ -47,7 +57,14 @@ impl Dense {
         self.add_gradients(x, dy, grads);
         let rows = dy.len() / self.outputs;
         let mut dx = vec![0.0; rows * self.inputs()];
-        add_product_of(&mut dx, (dy, Stored::AsIs), (&self.weight, Stored::Transposed), rows, self.outputs, self.inputs());
+        add_product_of(
+            &mut dx,
+            (dy, Stored::AsIs),
+            (&self.weight, Stored::Transposed),
+            rows,
+            self.outputs,
+            self.inputs(),
+        );
         dx
     }
 }
@@ -81,9 +98,23 @@ impl Conv {
         let width = self.taps * self.c_in;
         let positions = dy.len() / self.c_out;
         add_row_sums(&mut grads.bias, dy);
-        add_product_of(&mut grads.kernel, (&tape.operand, Stored::Transposed), (dy, Stored::AsIs), width, positions, self.c_out);
+        add_product_of(
+            &mut grads.kernel,
+            (&tape.operand, Stored::Transposed),
+            (dy, Stored::AsIs),
+            width,
+            positions,
+            self.c_out,
+        );
         let mut d_operand = vec![0.0; positions * width];
-        add_product_of(&mut d_operand, (dy, Stored::AsIs), (&self.kernel, Stored::Transposed), positions, self.c_out, width);
+        add_product_of(
+            &mut d_operand,
+            (dy, Stored::AsIs),
+            (&self.kernel, Stored::Transposed),
+            positions,
+            self.c_out,
+            width,
+        );
         if self.reads_input_directly() {
             return d_operand;
         }
@@ -96,7 +127,10 @@ impl Conv {
                 for j in 0..self.taps {
                     if let Some(i) = self.source(o, j, length) {
                         let target = &mut sample[i * self.c_in..][..self.c_in];
-                        target.iter_mut().zip(&row[j * self.c_in..][..self.c_in]).for_each(|(t, g)| *t += g);
+                        target
+                            .iter_mut()
+                            .zip(&row[j * self.c_in..][..self.c_in])
+                            .for_each(|(t, g)| *t += g);
                     }
                 }
             }
@@ -122,7 +156,13 @@ impl NormAct {
     ///
     /// # Shapes
     /// - `h`: `[rows, length, C]`, `film`: `[rows, 2C]` → `[rows, length, C]`
-    fn forward_tape(&self, h: &[f32], rows: usize, activation: Activation, film: Option<&[f32]>) -> (Vec<f32>, NormTape) {
+    fn forward_tape(
+        &self,
+        h: &[f32],
+        rows: usize,
+        activation: Activation,
+        film: Option<&[f32]>,
+    ) -> (Vec<f32>, NormTape) {
         let channels = self.channels();
         let length = h.len() / (rows * channels);
         let (mut mean, mut variance) = (vec![0.0f32; channels], vec![0.0f32; channels]);
@@ -134,8 +174,13 @@ impl NormAct {
             .zip(inverse_std.chunks_exact_mut(channels))
         {
             self.moments(sample, &mut mean, &mut variance);
-            inverse.iter_mut().zip(&variance).for_each(|(i, v)| *i = 1.0 / (v + self.epsilon).sqrt());
-            for (step, out_step) in sample.chunks_exact(channels).zip(out.chunks_exact_mut(channels)) {
+            inverse
+                .iter_mut()
+                .zip(&variance)
+                .for_each(|(i, v)| *i = 1.0 / (v + self.epsilon).sqrt());
+            for (step, out_step) in
+                sample.chunks_exact(channels).zip(out.chunks_exact_mut(channels))
+            {
                 for (((o, v), m), i) in out_step.iter_mut().zip(step).zip(&mean).zip(&*inverse) {
                     *o = (v - m) * i;
                 }
@@ -163,16 +208,33 @@ impl NormAct {
     ///
     /// # Shapes
     /// - `dy`: `[rows, length, C]`, `film`, `film_grad`: `[rows, 2C]`
-    fn backward(&self, tape: &NormTape, dy: &mut [f32], activation: Activation, film: Option<(&[f32], &mut [f32])>, grads: &mut NormAct) {
+    fn backward(
+        &self,
+        tape: &NormTape,
+        dy: &mut [f32],
+        activation: Activation,
+        film: Option<(&[f32], &mut [f32])>,
+        grads: &mut NormAct,
+    ) {
         let channels = self.channels();
         let rows = tape.inverse_std.len() / channels;
         let sample_len = dy.len() / rows;
         if let Some((film, film_grad)) = film {
-            for (b, (grad, post)) in dy.chunks_exact_mut(sample_len).zip(tape.post.chunks_exact(sample_len)).enumerate() {
+            for (b, (grad, post)) in
+                dy.chunks_exact_mut(sample_len).zip(tape.post.chunks_exact(sample_len)).enumerate()
+            {
                 let (scale, _) = film[b * 2 * channels..][..2 * channels].split_at(channels);
-                let (d_scale, d_shift) = film_grad[b * 2 * channels..][..2 * channels].split_at_mut(channels);
-                for (g_step, a_step) in grad.chunks_exact_mut(channels).zip(post.chunks_exact(channels)) {
-                    let lanes = g_step.iter_mut().zip(a_step).zip(d_scale.iter_mut()).zip(d_shift.iter_mut()).zip(scale);
+                let (d_scale, d_shift) =
+                    film_grad[b * 2 * channels..][..2 * channels].split_at_mut(channels);
+                for (g_step, a_step) in
+                    grad.chunks_exact_mut(channels).zip(post.chunks_exact(channels))
+                {
+                    let lanes = g_step
+                        .iter_mut()
+                        .zip(a_step)
+                        .zip(d_scale.iter_mut())
+                        .zip(d_shift.iter_mut())
+                        .zip(scale);
                     for ((((g, a), ds), dt), s) in lanes {
                         *ds += *g * a;
                         *dt += *g;
@@ -182,8 +244,12 @@ impl NormAct {
             }
         }
         activation.backward_slice(&tape.pre, &tape.post, dy);
-        for (g_step, n_step) in dy.chunks_exact(channels).zip(tape.normalised.chunks_exact(channels)) {
-            for (((g, x), dg), db) in g_step.iter().zip(n_step).zip(grads.gamma.iter_mut()).zip(grads.beta.iter_mut()) {
+        for (g_step, n_step) in
+            dy.chunks_exact(channels).zip(tape.normalised.chunks_exact(channels))
+        {
+            for (((g, x), dg), db) in
+                g_step.iter().zip(n_step).zip(grads.gamma.iter_mut()).zip(grads.beta.iter_mut())
+            {
                 *dg += g * x;
                 *db += g;
             }
@@ -192,13 +258,22 @@ impl NormAct {
         let per_group = channels / self.groups;
         let count = (sample_len / channels * per_group) as f32;
         let (mut sum_g, mut sum_gx) = (vec![0.0f32; channels], vec![0.0f32; channels]);
-        for ((grad, normalised), inverse) in
-            dy.chunks_exact_mut(sample_len).zip(tape.normalised.chunks_exact(sample_len)).zip(tape.inverse_std.chunks_exact(channels))
+        for ((grad, normalised), inverse) in dy
+            .chunks_exact_mut(sample_len)
+            .zip(tape.normalised.chunks_exact(sample_len))
+            .zip(tape.inverse_std.chunks_exact(channels))
         {
             sum_g.fill(0.0);
             sum_gx.fill(0.0);
-            for (g_step, n_step) in grad.chunks_exact_mut(channels).zip(normalised.chunks_exact(channels)) {
-                let lanes = g_step.iter_mut().zip(n_step).zip(&self.gamma).zip(sum_g.iter_mut()).zip(sum_gx.iter_mut());
+            for (g_step, n_step) in
+                grad.chunks_exact_mut(channels).zip(normalised.chunks_exact(channels))
+            {
+                let lanes = g_step
+                    .iter_mut()
+                    .zip(n_step)
+                    .zip(&self.gamma)
+                    .zip(sum_g.iter_mut())
+                    .zip(sum_gx.iter_mut());
                 for ((((g, x), gamma), sg), sgx) in lanes {
                     *g *= gamma;
                     *sg += *g;
@@ -211,8 +286,12 @@ impl NormAct {
                     group.fill(mean);
                 }
             }
-            for (g_step, n_step) in grad.chunks_exact_mut(channels).zip(normalised.chunks_exact(channels)) {
-                for ((((g, x), i), sg), sgx) in g_step.iter_mut().zip(n_step).zip(inverse).zip(&sum_g).zip(&sum_gx) {
+            for (g_step, n_step) in
+                grad.chunks_exact_mut(channels).zip(normalised.chunks_exact(channels))
+            {
+                for ((((g, x), i), sg), sgx) in
+                    g_step.iter_mut().zip(n_step).zip(inverse).zip(&sum_g).zip(&sum_gx)
+                {
                     *g = i * (*g - sg - x * sgx);
                 }
             }
@@ -232,7 +311,14 @@ struct BlockTape {
 impl Block {
     /// # Shapes
     /// - `x`: `[rows, length, c_in]`, `film_input` (activated): `[rows, g]` → `[rows, length, c_out]`
-    fn forward_tape(&self, x: &[f32], rows: usize, length: usize, film_input: &[f32], activation: Activation) -> (Vec<f32>, BlockTape) {
+    fn forward_tape(
+        &self,
+        x: &[f32],
+        rows: usize,
+        length: usize,
+        film_input: &[f32],
+        activation: Activation,
+    ) -> (Vec<f32>, BlockTape) {
         let film = self.film.forward(film_input);
         let (h, conv1) = self.conv1.forward_tape(x, rows, length);
         let (h, norm1) = self.norm1.forward_tape(&h, rows, activation, Some(&film));
@@ -264,14 +350,22 @@ impl Block {
         grads: &mut Block,
     ) -> Vec<f32> {
         let mut dx = match (&self.skip, &tape.skip, &mut grads.skip) {
-            (Some(conv), Some(skip_tape), Some(skip_grads)) => conv.backward(skip_tape, d_out, skip_grads),
+            (Some(conv), Some(skip_tape), Some(skip_grads)) => {
+                conv.backward(skip_tape, d_out, skip_grads)
+            }
             _ => d_out.to_vec(),
         };
         let mut dh = d_out.to_vec();
         self.norm2.backward(&tape.norm2, &mut dh, activation, None, &mut grads.norm2);
         let mut dh = self.conv2.backward(&tape.conv2, &dh, &mut grads.conv2);
         let mut film_grad = vec![0.0; tape.film.len()];
-        self.norm1.backward(&tape.norm1, &mut dh, activation, Some((&tape.film, &mut film_grad)), &mut grads.norm1);
+        self.norm1.backward(
+            &tape.norm1,
+            &mut dh,
+            activation,
+            Some((&tape.film, &mut film_grad)),
+            &mut grads.norm1,
+        );
         let d_input = self.conv1.backward(&tape.conv1, &dh, &mut grads.conv1);
         accumulate(&mut dx, &d_input);
         let d_film_input = self.film.backward(film_input, &film_grad, &mut grads.film);
@@ -329,7 +423,8 @@ impl HostUnet {
         let mut film_pre = vec![0.0; rows * width];
         for (b, row) in film_pre.chunks_exact_mut(width).enumerate() {
             row[..time_dim].copy_from_slice(&time[b * time_dim..][..time_dim]);
-            row[time_dim..][..self.cond_width].copy_from_slice(&encoded[b * self.cond_width..][..self.cond_width]);
+            row[time_dim..][..self.cond_width]
+                .copy_from_slice(&encoded[b * self.cond_width..][..self.cond_width]);
         }
         let mut film_input = film_pre.clone();
         act.apply_slice(&mut film_input);
@@ -358,8 +453,11 @@ impl HostUnet {
             x = block(b, &x, length);
         }
         let mut up = Vec::new();
-        for ((level_blocks, upsample), skip) in self.up.iter().zip(&self.upsample).zip(skips.into_iter().rev()) {
-            let (channels, skip_channels) = (x.len() / (rows * length), skip.len() / (rows * length));
+        for ((level_blocks, upsample), skip) in
+            self.up.iter().zip(&self.upsample).zip(skips.into_iter().rev())
+        {
+            let (channels, skip_channels) =
+                (x.len() / (rows * length), skip.len() / (rows * length));
             x = join_channels(&x, &skip, channels, skip_channels);
             for b in level_blocks {
                 x = block(b, &x, length);
@@ -404,7 +502,8 @@ fn join_channels(a: &[f32], b: &[f32], a_channels: usize, b_channels: usize) -> 
 /// The inverse of [`join_channels`].
 fn split_channels(joined: &[f32], a_channels: usize, b_channels: usize) -> (Vec<f32>, Vec<f32>) {
     let steps = joined.len() / (a_channels + b_channels);
-    let (mut a, mut b) = (Vec::with_capacity(steps * a_channels), Vec::with_capacity(steps * b_channels));
+    let (mut a, mut b) =
+        (Vec::with_capacity(steps * a_channels), Vec::with_capacity(steps * b_channels));
     for step in joined.chunks_exact(a_channels + b_channels) {
         a.extend_from_slice(&step[..a_channels]);
         b.extend_from_slice(&step[a_channels..]);
@@ -430,7 +529,18 @@ impl HostTape {
         let act = net.activation;
         let mut grads = HostGradients::zeros(net);
         let HostUnet {
-            cond_encoder, time_hidden, time_output, down, downsample, mid, up, upsample, head_conv, head_norm, head_out, ..
+            cond_encoder,
+            time_hidden,
+            time_output,
+            down,
+            downsample,
+            mid,
+            up,
+            upsample,
+            head_conv,
+            head_norm,
+            head_out,
+            ..
         } = &mut grads.0;
         let mut dh = net.head_out.backward(&self.head_out, d_output, head_out);
         net.head_norm.backward(&self.head_norm, &mut dh, act, None, head_norm);
@@ -439,7 +549,12 @@ impl HostTape {
         // Blocks in exactly the reverse of the forward pass's order, which is `blocks()`'s.
         let mut film_input_grad = vec![0.0; self.film_input.len()];
         let net_blocks: Vec<&Block> = net.blocks().collect();
-        let block_grads: Vec<&mut Block> = down.iter_mut().flatten().chain(mid.iter_mut()).chain(up.iter_mut().flatten()).collect();
+        let block_grads: Vec<&mut Block> = down
+            .iter_mut()
+            .flatten()
+            .chain(mid.iter_mut())
+            .chain(up.iter_mut().flatten())
+            .collect();
         let mut pending = net_blocks.into_iter().zip(&self.blocks).zip(block_grads).rev();
         let mut back = |dx: &[f32]| {
             let ((block, tape), block_grads) = pending.next().expect("one tape per block");
@@ -447,7 +562,14 @@ impl HostTape {
         };
         let levels = net.down.len();
         let mut skip_grads: Vec<Option<Vec<f32>>> = vec![None; levels];
-        let decoder = net.up.iter().zip(&net.upsample).zip(&self.up).zip(upsample.iter_mut()).enumerate().rev();
+        let decoder = net
+            .up
+            .iter()
+            .zip(&net.upsample)
+            .zip(&self.up)
+            .zip(upsample.iter_mut())
+            .enumerate()
+            .rev();
         for (u, (((level_blocks, conv), (channels, skip_channels, tape)), conv_grads)) in decoder {
             dx = conv.backward(tape, &dx, conv_grads);
             for _ in level_blocks {
@@ -477,13 +599,21 @@ impl HostTape {
         let time_dim = net.time_output.outputs;
         let width = film_input_grad.len() / self.rows;
         let row_part = |offset: usize, count: usize| -> Vec<f32> {
-            film_input_grad.chunks_exact(width).flat_map(|row| row[offset..][..count].iter().copied()).collect()
+            film_input_grad
+                .chunks_exact(width)
+                .flat_map(|row| row[offset..][..count].iter().copied())
+                .collect()
         };
-        let mut d_hidden = net.time_output.backward(&self.time_hidden, &row_part(0, time_dim), time_output);
+        let mut d_hidden =
+            net.time_output.backward(&self.time_hidden, &row_part(0, time_dim), time_output);
         act.backward_slice(&self.time_hidden_pre, &self.time_hidden, &mut d_hidden);
         net.time_hidden.add_gradients(&self.embedding, &d_hidden, time_hidden);
         if let (Some(encoder), Some(encoder_grads)) = (&net.cond_encoder, cond_encoder) {
-            encoder.add_gradients(&self.raw_cond, &row_part(time_dim, net.cond_width), encoder_grads);
+            encoder.add_gradients(
+                &self.raw_cond,
+                &row_part(time_dim, net.cond_width),
+                encoder_grads,
+            );
         }
         grads
     }
@@ -534,10 +664,18 @@ impl HostGradients {
         tensors.extend(net.cond_encoder.iter_mut().flat_map(Dense::tensors_mut));
         tensors.extend(net.time_hidden.tensors_mut());
         tensors.extend(net.time_output.tensors_mut());
-        for block in net.down.iter_mut().flatten().chain(net.mid.iter_mut()).chain(net.up.iter_mut().flatten()) {
+        for block in net
+            .down
+            .iter_mut()
+            .flatten()
+            .chain(net.mid.iter_mut())
+            .chain(net.up.iter_mut().flatten())
+        {
             tensors.extend(block.tensors_mut());
         }
-        tensors.extend(net.downsample.iter_mut().chain(net.upsample.iter_mut()).flat_map(Conv::tensors_mut));
+        tensors.extend(
+            net.downsample.iter_mut().chain(net.upsample.iter_mut()).flat_map(Conv::tensors_mut),
+        );
         tensors.extend(net.head_conv.tensors_mut());
         tensors.extend(net.head_norm.tensors_mut());
         tensors.extend(net.head_out.tensors_mut());
@@ -604,13 +742,18 @@ fn conv_gradients(conv: &Conv1d, grads: &Conv, f: &mut dyn FnMut(ParamId, Tensor
 
 /// The three-tap kernel's gradient back in `ConvTranspose1d`'s `[c_in, c_out, 4]` (the zero
 /// blocks are not weights), the bias gradient summed over the even and odd halves.
-fn transposed_gradients(conv: &ConvTranspose1d, grads: &Conv, f: &mut dyn FnMut(ParamId, TensorData)) {
+fn transposed_gradients(
+    conv: &ConvTranspose1d,
+    grads: &Conv,
+    f: &mut dyn FnMut(ParamId, TensorData),
+) {
     let [c_in, c_out, taps] = conv.weight.dims();
     let mut weight = vec![0.0; c_in * c_out * taps];
     for (tap, half, k) in TRANSPOSED_BLOCKS {
         for ci in 0..c_in {
             for co in 0..c_out {
-                weight[(ci * c_out + co) * taps + k] = grads.kernel[(tap * c_in + ci) * 2 * c_out + half * c_out + co];
+                weight[(ci * c_out + co) * taps + k] =
+                    grads.kernel[(tap * c_in + ci) * 2 * c_out + half * c_out + co];
             }
         }
     }
@@ -660,7 +803,8 @@ mod tests {
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
             self.tensors += 1;
             if let Some(g) = param.val().grad(self.grads) {
-                self.found.insert(param.id, g.into_data().convert::<f32>().try_to_vec::<f32>().unwrap());
+                self.found
+                    .insert(param.id, g.into_data().convert::<f32>().try_to_vec::<f32>().unwrap());
             }
         }
     }
@@ -671,13 +815,17 @@ mod tests {
         let device = crate::cpu_device_from_env().autodiff();
         let unet = init_seeded(&device, 5, |d| config.init(d)).unwrap();
         let rows = 5;
-        let (n, out) = (config.horizon * config.input_channels, config.horizon * config.output_channels);
+        let (n, out) =
+            (config.horizon * config.input_channels, config.horizon * config.output_channels);
         let x = values(rows * n, 1);
         let t: Vec<f32> = (0..rows).map(|i| 0.13 + 0.17 * i as f32).collect();
         let cond = values(rows * config.cond_dim, 2);
         let r = values(rows * out, 3);
-        let tensor = |v: &[f32], shape: [usize; 2]| Tensor::<2>::from_data(TensorData::new(v.to_vec(), shape), &device);
-        let cond_tensor = (config.cond_dim > 0).then(|| unet.encode_condition(tensor(&cond, [rows, config.cond_dim])));
+        let tensor = |v: &[f32], shape: [usize; 2]| {
+            Tensor::<2>::from_data(TensorData::new(v.to_vec(), shape), &device)
+        };
+        let cond_tensor = (config.cond_dim > 0)
+            .then(|| unet.encode_condition(tensor(&cond, [rows, config.cond_dim])));
         let w = unet.forward_rows(tensor(&x, [rows, n]), tensor(&t, [rows, 1]), cond_tensor);
         let reference = w.clone().into_data().convert::<f32>().try_to_vec::<f32>().unwrap();
         let burn_grads = (w * tensor(&r, [rows, out])).sum().backward();
@@ -687,10 +835,12 @@ mod tests {
         let net = HostUnet::new(&unet);
         let split = 2;
         let cond_part = |range: std::ops::Range<usize>| {
-            (config.cond_dim > 0).then(|| cond[range.start * config.cond_dim..range.end * config.cond_dim].to_vec())
+            (config.cond_dim > 0)
+                .then(|| cond[range.start * config.cond_dim..range.end * config.cond_dim].to_vec())
         };
         let first = net.forward_tape(&x[..split * n], &t[..split], cond_part(0..split).as_deref());
-        let second = net.forward_tape(&x[split * n..], &t[split..], cond_part(split..rows).as_deref());
+        let second =
+            net.forward_tape(&x[split * n..], &t[split..], cond_part(split..rows).as_deref());
         let output: Vec<f32> = first.output().iter().chain(second.output()).copied().collect();
         for (a, b) in output.iter().zip(&reference) {
             assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "output {a} against Burn's {b}");
@@ -705,7 +855,11 @@ mod tests {
             assert_eq!(ours.len(), theirs.len());
             let scale = theirs.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-3);
             for (a, b) in ours.iter().zip(theirs) {
-                assert!((a - b).abs() <= 2e-4 * scale, "gradient {a} against Burn's {b} (largest {scale}), shape {:?}", data.shape());
+                assert!(
+                    (a - b).abs() <= 2e-4 * scale,
+                    "gradient {a} against Burn's {b} (largest {scale}), shape {:?}",
+                    data.shape()
+                );
             }
         });
         assert_eq!(seen, visitor.tensors, "every parameter has a gradient");

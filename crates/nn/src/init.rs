@@ -21,7 +21,11 @@ impl ModuleVisitor for Materialize {
 /// change the weights. The device RNG is process-wide, so the three steps hold one process-wide
 /// lock: two threads initialising at once (tests side by side, two trainers) would otherwise
 /// interleave their draws and get other weights than either alone.
-pub fn init_seeded<M: Module, E>(device: &Device, seed: u64, build: impl FnOnce(&Device) -> Result<M, E>) -> Result<M, E> {
+pub fn init_seeded<M: Module, E>(
+    device: &Device,
+    seed: u64,
+    build: impl FnOnce(&Device) -> Result<M, E>,
+) -> Result<M, E> {
     static SEEDED: Mutex<()> = Mutex::new(());
     // A panic while holding it leaves nothing half-done that a later call would read.
     let _alone = SEEDED.lock().unwrap_or_else(PoisonError::into_inner);

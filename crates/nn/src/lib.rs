@@ -28,12 +28,17 @@ pub(crate) fn values(count: usize, salt: usize) -> Vec<f32> {
 /// A small unconditional Mish U-Net with zero-fed FiLM inputs: the paths the presets skip.
 #[cfg(test)]
 pub(crate) fn unconditional_mish_config() -> TemporalUnetConfig {
-    TemporalUnetConfig::new(3, 3, 4, vec![8, 16], 3, 4, Activation::Mish, 1, 1, 8, 16, 0).with_film_extra_dims(5)
+    TemporalUnetConfig::new(3, 3, 4, vec![8, 16], 3, 4, Activation::Mish, 1, 1, 8, 16, 0)
+        .with_film_extra_dims(5)
 }
 
 /// The CPU device `$MSFM_DEVICE` names: ndarray for `ndarray`, flex for anything else. Every
 /// test suite of the workspace runs on it, and CI runs them with both.
 pub fn cpu_device_from_env() -> burn::tensor::Device {
     #[allow(deprecated)]
-    if std::env::var("MSFM_DEVICE").as_deref() == Ok("ndarray") { burn::tensor::Device::ndarray() } else { burn::tensor::Device::flex() }
+    if std::env::var("MSFM_DEVICE").as_deref() == Ok("ndarray") {
+        burn::tensor::Device::ndarray()
+    } else {
+        burn::tensor::Device::flex()
+    }
 }

@@ -42,8 +42,10 @@ impl MlpConfig {
     /// Floats one sample's inference pass holds at its peak: the widest layer's input and
     /// output.
     pub fn inference_floats(&self) -> usize {
-        let widths: Vec<usize> =
-            std::iter::once(self.state_dim + self.cond_dim + 1).chain(self.hidden.iter().copied()).chain([self.state_dim]).collect();
+        let widths: Vec<usize> = std::iter::once(self.state_dim + self.cond_dim + 1)
+            .chain(self.hidden.iter().copied())
+            .chain([self.state_dim])
+            .collect();
         widths.windows(2).map(|w| w[0] + 2 * w[1]).max().unwrap_or(0)
     }
 
@@ -52,7 +54,8 @@ impl MlpConfig {
         let mut widths = vec![self.state_dim + 1 + self.cond_dim];
         widths.extend(&self.hidden);
         widths.push(self.state_dim);
-        let layers = widths.windows(2).map(|w| LinearConfig::new(w[0], w[1]).init(device)).collect();
+        let layers =
+            widths.windows(2).map(|w| LinearConfig::new(w[0], w[1]).init(device)).collect();
         Mlp { layers, activation: self.activation }
     }
 }

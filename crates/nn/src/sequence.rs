@@ -79,14 +79,26 @@ impl Kernels<'_> {
 ///
 /// # Shapes
 /// - `x`: `[batch, length, C]` → `[batch, out_length, taps·C]`
-fn gather_taps(x: Tensor<3>, out_length: usize, taps: usize, source: impl Fn(usize, usize) -> Option<usize>) -> Tensor<3> {
+fn gather_taps(
+    x: Tensor<3>,
+    out_length: usize,
+    taps: usize,
+    source: impl Fn(usize, usize) -> Option<usize>,
+) -> Tensor<3> {
     let [batch, length, channels] = x.dims();
     let device = x.device();
     let zero_row = batch * length;
-    let rows = Tensor::cat(vec![x.reshape([batch * length, channels]), Tensor::zeros([1, channels], &device)], 0);
+    let rows = Tensor::cat(
+        vec![x.reshape([batch * length, channels]), Tensor::zeros([1, channels], &device)],
+        0,
+    );
     let source = &source;
     let index: Vec<i64> = (0..batch)
-        .flat_map(|b| (0..out_length).flat_map(move |o| (0..taps).map(move |j| source(o, j).map_or(zero_row, |i| b * length + i) as i64)))
+        .flat_map(|b| {
+            (0..out_length).flat_map(move |o| {
+                (0..taps).map(move |j| source(o, j).map_or(zero_row, |i| b * length + i) as i64)
+            })
+        })
         .collect();
     let count = index.len();
     let index = Tensor::<1, Int>::from_data(TensorData::new(index, [count]), &device);
@@ -97,7 +109,11 @@ fn gather_taps(x: Tensor<3>, out_length: usize, taps: usize, source: impl Fn(usi
 ///
 /// # Shapes
 /// - `columns`: `[batch, length, taps·C_in]` → `[batch, length, C_out]`
-fn columns_times_kernel(columns: Tensor<3>, kernel: Tensor<2>, bias: Option<Tensor<1>>) -> Tensor<3> {
+fn columns_times_kernel(
+    columns: Tensor<3>,
+    kernel: Tensor<2>,
+    bias: Option<Tensor<1>>,
+) -> Tensor<3> {
     let [batch, length, width] = columns.dims();
     let out_channels = kernel.dims()[1];
     let y = columns.reshape([batch * length, width]).matmul(kernel);
@@ -158,12 +174,20 @@ pub(crate) fn conv_stride2(conv: &Conv1d, x: Tensor<3>, kernels: Kernels) -> Ten
 ///
 /// # Shapes
 /// - `x`: `[batch, length, C_in]` → `[batch, 2·length, C_out]`
-pub(crate) fn conv_transpose_double(conv: &ConvTranspose1d, x: Tensor<3>, kernels: Kernels) -> Tensor<3> {
+pub(crate) fn conv_transpose_double(
+    conv: &ConvTranspose1d,
+    x: Tensor<3>,
+    kernels: Kernels,
+) -> Tensor<3> {
     let [batch, length, _] = x.dims();
     let out_channels = conv.weight.dims()[1];
     let columns = gather_taps(x, length, 3, tap_source(1, 1, length));
     let bias = conv.bias.as_ref().map(|b| Tensor::cat(vec![b.val(), b.val()], 0));
-    columns_times_kernel(columns, kernels.transposed(conv), bias).reshape([batch, 2 * length, out_channels])
+    columns_times_kernel(columns, kernels.transposed(conv), bias).reshape([
+        batch,
+        2 * length,
+        out_channels,
+    ])
 }
 
 /// The `[3·in, 2·out]` kernel of [`conv_transpose_double`] from a `[in, out, 4]` weight: rows
@@ -190,9 +214,13 @@ pub(crate) fn group_norm(norm: &GroupNorm, x: Tensor<3>) -> Tensor<3> {
     let mean = grouped.clone().mean_dim(3).mean_dim(1);
     let centred = grouped - mean;
     let variance = centred.clone().square().mean_dim(3).mean_dim(1);
-    let normalised = (centred / (variance + norm.epsilon).sqrt()).reshape([batch, length, channels]);
+    let normalised =
+        (centred / (variance + norm.epsilon).sqrt()).reshape([batch, length, channels]);
     match (&norm.gamma, &norm.beta) {
-        (Some(gamma), Some(beta)) => normalised * gamma.val().reshape([1, 1, channels]) + beta.val().reshape([1, 1, channels]),
+        (Some(gamma), Some(beta)) => {
+            normalised * gamma.val().reshape([1, 1, channels])
+                + beta.val().reshape([1, 1, channels])
+        }
         _ => normalised,
     }
 }
@@ -221,13 +249,23 @@ mod tests {
     #[test]
     fn same_padding_convolutions_match_burn() {
         let device = crate::cpu_device_from_env();
-        for (c_in, c_out, k, length) in [(2, 16, 5, 8), (64, 64, 5, 2), (13, 32, 3, 64), (60, 124, 1, 16)] {
-            let conv = Conv1dConfig::new(c_in, c_out, k).with_padding(PaddingConfig1d::Explicit(k / 2, k / 2)).init(&device);
+        for (c_in, c_out, k, length) in
+            [(2, 16, 5, 8), (64, 64, 5, 2), (13, 32, 3, 64), (60, 124, 1, 16)]
+        {
+            let conv = Conv1dConfig::new(c_in, c_out, k)
+                .with_padding(PaddingConfig1d::Explicit(k / 2, k / 2))
+                .init(&device);
             let x = random([3, c_in, length], &device);
-            assert_matches(conv_same(&conv, x.clone().swap_dims(1, 2), Kernels::Live), conv.forward(x.clone()));
+            assert_matches(
+                conv_same(&conv, x.clone().swap_dims(1, 2), Kernels::Live),
+                conv.forward(x.clone()),
+            );
             let mut prepared = InferenceKernels::default();
             prepared.add_conv(&conv);
-            assert_matches(conv_same(&conv, x.clone().swap_dims(1, 2), Kernels::Prepared(&prepared)), conv.forward(x));
+            assert_matches(
+                conv_same(&conv, x.clone().swap_dims(1, 2), Kernels::Prepared(&prepared)),
+                conv.forward(x),
+            );
         }
     }
 
@@ -235,9 +273,15 @@ mod tests {
     fn strided_downsampling_matches_burn() {
         let device = crate::cpu_device_from_env();
         for (channels, length) in [(16, 8), (60, 32), (32, 2)] {
-            let conv = Conv1dConfig::new(channels, channels, 3).with_stride(2).with_padding(PaddingConfig1d::Explicit(1, 1)).init(&device);
+            let conv = Conv1dConfig::new(channels, channels, 3)
+                .with_stride(2)
+                .with_padding(PaddingConfig1d::Explicit(1, 1))
+                .init(&device);
             let x = random([3, channels, length], &device);
-            assert_matches(conv_stride2(&conv, x.clone().swap_dims(1, 2), Kernels::Live), conv.forward(x));
+            assert_matches(
+                conv_stride2(&conv, x.clone().swap_dims(1, 2), Kernels::Live),
+                conv.forward(x),
+            );
         }
     }
 
@@ -245,12 +289,25 @@ mod tests {
     fn transposed_upsampling_matches_burn() {
         let device = crate::cpu_device_from_env();
         for (c_in, c_out, length) in [(32, 32, 2), (60, 60, 16), (8, 16, 1)] {
-            let conv = ConvTranspose1dConfig::new([c_in, c_out], 4).with_stride(2).with_padding(1).init(&device);
+            let conv = ConvTranspose1dConfig::new([c_in, c_out], 4)
+                .with_stride(2)
+                .with_padding(1)
+                .init(&device);
             let x = random([3, c_in, length], &device);
-            assert_matches(conv_transpose_double(&conv, x.clone().swap_dims(1, 2), Kernels::Live), conv.forward(x.clone()));
+            assert_matches(
+                conv_transpose_double(&conv, x.clone().swap_dims(1, 2), Kernels::Live),
+                conv.forward(x.clone()),
+            );
             let mut prepared = InferenceKernels::default();
             prepared.add_transposed(&conv);
-            assert_matches(conv_transpose_double(&conv, x.clone().swap_dims(1, 2), Kernels::Prepared(&prepared)), conv.forward(x));
+            assert_matches(
+                conv_transpose_double(
+                    &conv,
+                    x.clone().swap_dims(1, 2),
+                    Kernels::Prepared(&prepared),
+                ),
+                conv.forward(x),
+            );
         }
     }
 
@@ -266,7 +323,11 @@ mod tests {
         let r = random(probe.dims(), &x.device());
         let grads_of = |channels_last: bool| {
             let x = x.clone().detach().require_grad();
-            let y = if channels_last { ours(x.clone().swap_dims(1, 2)).swap_dims(1, 2) } else { reference(x.clone()) };
+            let y = if channels_last {
+                ours(x.clone().swap_dims(1, 2)).swap_dims(1, 2)
+            } else {
+                reference(x.clone())
+            };
             let grads = (y * r.clone()).sum().backward();
             (x.grad(&grads).unwrap(), weight.grad(&grads).unwrap())
         };
@@ -282,15 +343,36 @@ mod tests {
     fn gradients_through_the_gathered_taps_match_burn() {
         let device = crate::cpu_device_from_env().autodiff();
         for (c_in, c_out, k, length) in [(2, 16, 5, 8), (13, 32, 3, 4)] {
-            let conv = Conv1dConfig::new(c_in, c_out, k).with_padding(PaddingConfig1d::Explicit(k / 2, k / 2)).init(&device);
+            let conv = Conv1dConfig::new(c_in, c_out, k)
+                .with_padding(PaddingConfig1d::Explicit(k / 2, k / 2))
+                .init(&device);
             let x = random([3, c_in, length], &device);
-            assert_gradients_match(x, &conv.weight, |x| conv_same(&conv, x, Kernels::Live), |x| conv.forward(x));
+            assert_gradients_match(
+                x,
+                &conv.weight,
+                |x| conv_same(&conv, x, Kernels::Live),
+                |x| conv.forward(x),
+            );
         }
-        let conv = Conv1dConfig::new(16, 16, 3).with_stride(2).with_padding(PaddingConfig1d::Explicit(1, 1)).init(&device);
-        assert_gradients_match(random([3, 16, 8], &device), &conv.weight, |x| conv_stride2(&conv, x, Kernels::Live), |x| conv.forward(x));
-        let conv = ConvTranspose1dConfig::new([8, 16], 4).with_stride(2).with_padding(1).init(&device);
+        let conv = Conv1dConfig::new(16, 16, 3)
+            .with_stride(2)
+            .with_padding(PaddingConfig1d::Explicit(1, 1))
+            .init(&device);
+        assert_gradients_match(
+            random([3, 16, 8], &device),
+            &conv.weight,
+            |x| conv_stride2(&conv, x, Kernels::Live),
+            |x| conv.forward(x),
+        );
+        let conv =
+            ConvTranspose1dConfig::new([8, 16], 4).with_stride(2).with_padding(1).init(&device);
         let x = random([3, 8, 4], &device);
-        assert_gradients_match(x, &conv.weight, |x| conv_transpose_double(&conv, x, Kernels::Live), |x| conv.forward(x));
+        assert_gradients_match(
+            x,
+            &conv.weight,
+            |x| conv_transpose_double(&conv, x, Kernels::Live),
+            |x| conv.forward(x),
+        );
     }
 
     #[test]
@@ -301,8 +383,10 @@ mod tests {
             // Non-trivial affine parameters, so a swapped gamma/beta would show.
             let gamma: Vec<f32> = (0..channels).map(|c| 0.5 + c as f32 / channels as f32).collect();
             let beta: Vec<f32> = (0..channels).map(|c| c as f32 * 0.01 - 0.3).collect();
-            norm.gamma = Some(burn::module::Param::from_data(TensorData::new(gamma, [channels]), &device));
-            norm.beta = Some(burn::module::Param::from_data(TensorData::new(beta, [channels]), &device));
+            norm.gamma =
+                Some(burn::module::Param::from_data(TensorData::new(gamma, [channels]), &device));
+            norm.beta =
+                Some(burn::module::Param::from_data(TensorData::new(beta, [channels]), &device));
             let x = random([3, channels, length], &device) * 3.0 + 1.0;
             assert_matches(group_norm(&norm, x.clone().swap_dims(1, 2)), norm.forward(x));
         }

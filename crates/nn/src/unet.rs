@@ -14,7 +14,9 @@ use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::activation::Activation;
 use crate::error::{NnError, invalid};
-use crate::sequence::{InferenceKernels, Kernels, conv_same, conv_stride2, conv_transpose_double, group_norm};
+use crate::sequence::{
+    InferenceKernels, Kernels, conv_same, conv_stride2, conv_transpose_double, group_norm,
+};
 
 /// Configuration of [`TemporalUnet`]. [`TemporalUnetConfig::pusht`] and
 /// [`TemporalUnetConfig::square`] are the paper's presets.
@@ -66,7 +68,8 @@ impl TemporalUnetConfig {
     /// Square: 13 channels × 64 steps, widths 32/60/124, k3, 4 groups, SiLU, two blocks per level,
     /// two middle blocks, d = 78, a 118 → 74 condition encoder.
     pub fn square() -> Self {
-        Self::new(13, 13, 64, vec![32, 60, 124], 3, 4, Activation::Silu, 2, 2, 78, 156, 118).with_cond_embed(Some(74))
+        Self::new(13, 13, 64, vec![32, 60, 124], 3, 4, Activation::Silu, 2, 2, 78, 156, 118)
+            .with_cond_embed(Some(74))
     }
 
     /// Width of the global FiLM vector `g = [time, condition, extra]`.
@@ -83,14 +86,18 @@ impl TemporalUnetConfig {
         let k = self.kernel;
         let conv = |c_in: usize, c_out: usize, length: usize| length * (k * c_in + 4 * c_out);
         let block = |c_in: usize, c_out: usize, length: usize| {
-            conv(c_in, c_out, length) + conv(c_out, c_out, length) + length * (c_out + if c_in == c_out { 0 } else { c_in + c_out })
+            conv(c_in, c_out, length)
+                + conv(c_out, c_out, length)
+                + length * (c_out + if c_in == c_out { 0 } else { c_in + c_out })
         };
         let levels = self.widths.len();
         let length = |i: usize| self.horizon >> i;
         let mut total = 0;
         let mut previous = self.input_channels;
         for (i, &w) in self.widths.iter().enumerate() {
-            total += (0..self.blocks_per_level).map(|j| block(if j == 0 { previous } else { w }, w, length(i))).sum::<usize>();
+            total += (0..self.blocks_per_level)
+                .map(|j| block(if j == 0 { previous } else { w }, w, length(i)))
+                .sum::<usize>();
             if i + 1 < levels {
                 total += length(i) * 3 * w + length(i + 1) * w;
             }
@@ -101,10 +108,15 @@ impl TemporalUnetConfig {
         for i in (1..levels).rev() {
             let (w, target) = (self.widths[i], self.widths[i - 1]);
             total += length(i) * 2 * w;
-            total += (0..self.blocks_per_level).map(|j| block(if j == 0 { 2 * w } else { target }, target, length(i))).sum::<usize>();
+            total += (0..self.blocks_per_level)
+                .map(|j| block(if j == 0 { 2 * w } else { target }, target, length(i)))
+                .sum::<usize>();
             total += length(i - 1) * (4 * target + target);
         }
-        total + self.horizon * (k * self.widths[0] + self.output_channels) + 4 * self.film_dim() + 2 * self.time_hidden
+        total
+            + self.horizon * (k * self.widths[0] + self.output_channels)
+            + 4 * self.film_dim()
+            + 2 * self.time_hidden
     }
 
     /// Multiply-adds of one sample's forward pass: every convolution weight once per output
@@ -115,14 +127,21 @@ impl TemporalUnetConfig {
         let k = self.kernel;
         let film = self.film_dim();
         let block = |c_in: usize, c_out: usize, length: usize| {
-            length * (k * c_in * c_out + k * c_out * c_out + if c_in == c_out { 0 } else { c_in * c_out }) + film * 2 * c_out
+            length
+                * (k * c_in * c_out
+                    + k * c_out * c_out
+                    + if c_in == c_out { 0 } else { c_in * c_out })
+                + film * 2 * c_out
         };
         let levels = self.widths.len();
         let length = |i: usize| self.horizon >> i;
-        let mut total = self.time_dim * self.time_hidden * 2 + self.cond_embed.map_or(0, |e| e * self.cond_dim);
+        let mut total =
+            self.time_dim * self.time_hidden * 2 + self.cond_embed.map_or(0, |e| e * self.cond_dim);
         let mut previous = self.input_channels;
         for (i, &w) in self.widths.iter().enumerate() {
-            total += (0..self.blocks_per_level).map(|j| block(if j == 0 { previous } else { w }, w, length(i))).sum::<usize>();
+            total += (0..self.blocks_per_level)
+                .map(|j| block(if j == 0 { previous } else { w }, w, length(i)))
+                .sum::<usize>();
             if i + 1 < levels {
                 total += length(i + 1) * 3 * w * w;
             }
@@ -132,7 +151,9 @@ impl TemporalUnetConfig {
         total += self.mid_blocks * block(deepest, deepest, length(levels - 1));
         for i in (1..levels).rev() {
             let (w, target) = (self.widths[i], self.widths[i - 1]);
-            total += (0..self.blocks_per_level).map(|j| block(if j == 0 { 2 * w } else { target }, target, length(i))).sum::<usize>();
+            total += (0..self.blocks_per_level)
+                .map(|j| block(if j == 0 { 2 * w } else { target }, target, length(i)))
+                .sum::<usize>();
             total += length(i) * 4 * target * target;
         }
         let w0 = self.widths[0];
@@ -149,8 +170,16 @@ impl TemporalUnetConfig {
         let (mut largest, mut skips) = (0, 0);
         for (i, &w) in self.widths.iter().enumerate() {
             let length = self.horizon >> i;
-            largest =
-                largest.max(length * (self.kernel * previous.max(w).max(if i + 1 < levels { 2 * self.widths[i + 1] } else { w }) + 4 * w));
+            largest = largest.max(
+                length
+                    * (self.kernel
+                        * previous.max(w).max(if i + 1 < levels {
+                            2 * self.widths[i + 1]
+                        } else {
+                            w
+                        })
+                        + 4 * w),
+            );
             skips += length * w;
             previous = w;
         }
@@ -180,11 +209,18 @@ impl TemporalUnetConfig {
             return Err(invalid(
                 "widths",
                 &self.widths,
-                format!("every width must be a positive multiple of groups = {} ({w} is not)", self.groups),
+                format!(
+                    "every width must be a positive multiple of groups = {} ({w} is not)",
+                    self.groups
+                ),
             ));
         }
         if self.kernel.is_multiple_of(2) {
-            return Err(invalid("kernel", self.kernel, "must be odd so that 'same' padding keeps the length"));
+            return Err(invalid(
+                "kernel",
+                self.kernel,
+                "must be odd so that 'same' padding keeps the length",
+            ));
         }
         let factor = 1usize << (self.widths.len() - 1);
         if !self.horizon.is_multiple_of(factor) {
@@ -195,7 +231,11 @@ impl TemporalUnetConfig {
             ));
         }
         if self.time_dim < 4 || !self.time_dim.is_multiple_of(2) {
-            return Err(invalid("time_dim", self.time_dim, "must be even and at least 4 (half sine, half cosine)"));
+            return Err(invalid(
+                "time_dim",
+                self.time_dim,
+                "must be even and at least 4 (half sine, half cosine)",
+            ));
         }
         if !(self.time_scale.is_finite() && self.time_scale > 0.0) {
             return Err(invalid("time_scale", self.time_scale, "must be positive and finite"));
@@ -221,10 +261,17 @@ impl TemporalUnetConfig {
         let mut downsample = Vec::with_capacity(levels - 1);
         let mut previous = self.input_channels;
         for (i, &w) in self.widths.iter().enumerate() {
-            let blocks = (0..self.blocks_per_level).map(|j| block(if j == 0 { previous } else { w }, w)).collect();
+            let blocks = (0..self.blocks_per_level)
+                .map(|j| block(if j == 0 { previous } else { w }, w))
+                .collect();
             down.push(blocks);
             if i + 1 < levels {
-                downsample.push(Conv1dConfig::new(w, w, 3).with_stride(2).with_padding(PaddingConfig1d::Explicit(1, 1)).init(device));
+                downsample.push(
+                    Conv1dConfig::new(w, w, 3)
+                        .with_stride(2)
+                        .with_padding(PaddingConfig1d::Explicit(1, 1))
+                        .init(device),
+                );
             }
             previous = w;
         }
@@ -234,13 +281,22 @@ impl TemporalUnetConfig {
         let mut upsample = Vec::with_capacity(levels - 1);
         for i in (1..levels).rev() {
             let (w, target) = (self.widths[i], self.widths[i - 1]);
-            let blocks = (0..self.blocks_per_level).map(|j| block(if j == 0 { 2 * w } else { target }, target)).collect();
+            let blocks = (0..self.blocks_per_level)
+                .map(|j| block(if j == 0 { 2 * w } else { target }, target))
+                .collect();
             up.push(blocks);
-            upsample.push(ConvTranspose1dConfig::new([target, target], 4).with_stride(2).with_padding(1).init(device));
+            upsample.push(
+                ConvTranspose1dConfig::new([target, target], 4)
+                    .with_stride(2)
+                    .with_padding(1)
+                    .init(device),
+            );
         }
         let w0 = self.widths[0];
         let half = self.time_dim / 2;
-        let frequencies = (0..half).map(|i| (-(10_000f64.ln()) * i as f64 / (half - 1) as f64).exp() as f32).collect();
+        let frequencies = (0..half)
+            .map(|i| (-(10_000f64.ln()) * i as f64 / (half - 1) as f64).exp() as f32)
+            .collect();
         Ok(TemporalUnet {
             time_mlp: TimeMlp {
                 hidden: LinearConfig::new(self.time_dim, self.time_hidden).init(device),
@@ -252,7 +308,10 @@ impl TemporalUnetConfig {
             mid,
             up,
             upsample,
-            head: Head { block: ConvNormAct::new(w0, w0, self, device), out: Conv1dConfig::new(w0, self.output_channels, 1).init(device) },
+            head: Head {
+                block: ConvNormAct::new(w0, w0, self, device),
+                out: Conv1dConfig::new(w0, self.output_channels, 1).init(device),
+            },
             activation: self.activation,
             input_channels: self.input_channels,
             output_channels: self.output_channels,
@@ -282,7 +341,9 @@ impl ConvNormAct {
     fn new(c_in: usize, c_out: usize, config: &TemporalUnetConfig, device: &Device) -> Self {
         let pad = config.kernel / 2;
         Self {
-            conv: Conv1dConfig::new(c_in, c_out, config.kernel).with_padding(PaddingConfig1d::Explicit(pad, pad)).init(device),
+            conv: Conv1dConfig::new(c_in, c_out, config.kernel)
+                .with_padding(PaddingConfig1d::Explicit(pad, pad))
+                .init(device),
             norm: GroupNormConfig::new(config.groups, c_out).init(device),
         }
     }
@@ -305,7 +366,13 @@ pub(crate) struct ResidualBlock {
 }
 
 impl ResidualBlock {
-    fn new(c_in: usize, c_out: usize, film: usize, config: &TemporalUnetConfig, device: &Device) -> Self {
+    fn new(
+        c_in: usize,
+        c_out: usize,
+        film: usize,
+        config: &TemporalUnetConfig,
+        device: &Device,
+    ) -> Self {
         Self {
             block1: ConvNormAct::new(c_in, c_out, config, device),
             film: LinearConfig::new(film, 2 * c_out).init(device),
@@ -320,9 +387,19 @@ impl ResidualBlock {
     /// # Shapes
     /// - `x`: `[batch, length, c_in]`, `film_input` (already activated): `[batch, g]`
     /// - output: `[batch, length, c_out]`
-    fn forward(&self, x: Tensor<3>, film_input: Tensor<2>, activation: Activation, kernels: Kernels) -> Tensor<3> {
+    fn forward(
+        &self,
+        x: Tensor<3>,
+        film_input: Tensor<2>,
+        activation: Activation,
+        kernels: Kernels,
+    ) -> Tensor<3> {
         let h = self.block1.forward(x.clone(), activation, kernels);
-        let h = self.block2.forward(film_modulate(h, self.film.forward(film_input)), activation, kernels);
+        let h = self.block2.forward(
+            film_modulate(h, self.film.forward(film_input)),
+            activation,
+            kernels,
+        );
         let residual = match &self.skip {
             Some(conv) => conv_same(conv, x, kernels),
             None => x,
@@ -427,7 +504,13 @@ impl TemporalUnet {
         self.rows_with(x, t, cond, Kernels::Live)
     }
 
-    fn rows_with(&self, x: Tensor<2>, t: Tensor<2>, cond: Option<Tensor<2>>, kernels: Kernels) -> Tensor<2> {
+    fn rows_with(
+        &self,
+        x: Tensor<2>,
+        t: Tensor<2>,
+        cond: Option<Tensor<2>>,
+        kernels: Kernels,
+    ) -> Tensor<2> {
         let batch = x.dims()[0];
         // Row-major `[horizon, channels]` rows are already the channels-last layout.
         let sequence = x.reshape([batch, self.horizon, self.input_channels]);
@@ -458,7 +541,13 @@ impl TemporalUnet {
     ///
     /// # Shapes
     /// - as [`TemporalUnet::forward_rows`]
-    pub fn forward_rows_prepared(&self, x: Tensor<2>, t: Tensor<2>, cond: Option<Tensor<2>>, kernels: &InferenceKernels) -> Tensor<2> {
+    pub fn forward_rows_prepared(
+        &self,
+        x: Tensor<2>,
+        t: Tensor<2>,
+        cond: Option<Tensor<2>>,
+        kernels: &InferenceKernels,
+    ) -> Tensor<2> {
         self.rows_with(x, t, cond, Kernels::Prepared(kernels))
     }
 
@@ -468,7 +557,10 @@ impl TemporalUnet {
     /// - `t`: `[batch, 1]` → `[batch, d]`
     fn sinusoidal_embedding(&self, t: Tensor<2>) -> Tensor<2> {
         let half = self.frequencies.len();
-        let frequencies = Tensor::<2>::from_data(TensorData::new(self.frequencies.clone(), [1, half]), &t.device());
+        let frequencies = Tensor::<2>::from_data(
+            TensorData::new(self.frequencies.clone(), [1, half]),
+            &t.device(),
+        );
         let phase = (t * self.time_scale) * frequencies;
         Tensor::cat(vec![phase.clone().sin(), phase.cos()], 1)
     }
@@ -478,8 +570,14 @@ impl TemporalUnet {
     /// # Shapes
     /// - `x`: `[batch, input_channels, horizon]`, `t`: `[batch, 1]`, `cond`: `[batch, c]`
     /// - output: `[batch, output_channels, horizon]`
-    pub fn forward_encoded(&self, x: Tensor<3>, t: Tensor<2>, cond: Option<Tensor<2>>) -> Tensor<3> {
-        self.forward_channels_last(x.swap_dims(1, 2), t, cond, Kernels::Live, &mut |_, _, _| {}).swap_dims(1, 2)
+    pub fn forward_encoded(
+        &self,
+        x: Tensor<3>,
+        t: Tensor<2>,
+        cond: Option<Tensor<2>>,
+    ) -> Tensor<3> {
+        self.forward_channels_last(x.swap_dims(1, 2), t, cond, Kernels::Live, &mut |_, _, _| {})
+            .swap_dims(1, 2)
     }
 
     /// The forward pass on `[batch, horizon, channels]` (see `sequence.rs` for why), reporting
@@ -495,7 +593,10 @@ impl TemporalUnet {
     ) -> Tensor<3> {
         let act = self.activation;
         let batch = x.dims()[0];
-        let time = self.time_mlp.output.forward(act.forward(self.time_mlp.hidden.forward(self.sinusoidal_embedding(t))));
+        let time = self
+            .time_mlp
+            .output
+            .forward(act.forward(self.time_mlp.hidden.forward(self.sinusoidal_embedding(t))));
         let mut global = vec![time];
         global.extend(cond);
         if self.film_extra_dims > 0 {
@@ -547,7 +648,8 @@ mod tests {
 
     fn host_tensor<const D: usize>(shape: [usize; D], salt: f32, device: &Device) -> Tensor<D> {
         let n: usize = shape.iter().product();
-        let values = (0..n).map(|i| ((i as f32 * 0.618 + salt).fract() - 0.5) * 2.0).collect::<Vec<_>>();
+        let values =
+            (0..n).map(|i| ((i as f32 * 0.618 + salt).fract() - 0.5) * 2.0).collect::<Vec<_>>();
         Tensor::from_data(TensorData::new(values, shape), device)
     }
 
@@ -556,8 +658,14 @@ mod tests {
         let device = crate::cpu_device_from_env();
         let count = |config: TemporalUnetConfig| config.init(&device).unwrap().parameter_counts();
         let paper = |config: TemporalUnetConfig| config.with_film_extra_dims(5);
-        assert_eq!(count(paper(TemporalUnetConfig::pusht())), ParameterCounts { unet: 156_338, cond_encoder: 0 });
-        assert_eq!(count(paper(TemporalUnetConfig::square())), ParameterCounts { unet: 859_347, cond_encoder: 8_806 });
+        assert_eq!(
+            count(paper(TemporalUnetConfig::pusht())),
+            ParameterCounts { unet: 156_338, cond_encoder: 0 }
+        );
+        assert_eq!(
+            count(paper(TemporalUnetConfig::square())),
+            ParameterCounts { unet: 859_347, cond_encoder: 8_806 }
+        );
         assert_eq!(count(TemporalUnetConfig::pusht()).unet, 154_098);
         assert_eq!(count(TemporalUnetConfig::square()).unet, 850_707);
     }
@@ -571,10 +679,16 @@ mod tests {
         let mut seen = Vec::new();
         let encoded = net.encode_condition(cond);
         let x = x.swap_dims(1, 2);
-        net.forward_channels_last(x, Tensor::full([batch, 1], 0.3, &device), Some(encoded), Kernels::Live, &mut |stage, i, [b, c, h]| {
-            assert_eq!(b, batch);
-            seen.push((stage, i, [c, h]));
-        });
+        net.forward_channels_last(
+            x,
+            Tensor::full([batch, 1], 0.3, &device),
+            Some(encoded),
+            Kernels::Live,
+            &mut |stage, i, [b, c, h]| {
+                assert_eq!(b, batch);
+                seen.push((stage, i, [c, h]));
+            },
+        );
         seen
     }
 
@@ -627,21 +741,30 @@ mod tests {
         // down 1: 2·(3·8·16 + 3·16·16 + 8·16) + 10·32 = 2,880; mid: 2·(2·3·16·16) + 320 = 3,392;
         // up: 2·(3·32·8 + 3·8·8 + 32·8) + 160 = 2,592; upsample 2·4·8·8 = 512;
         // head 4·(3·8·8 + 8·2) = 832; time MLP 2·8·16 = 256; encoder 2·3 = 6.
-        let config = TemporalUnetConfig::new(2, 2, 4, vec![8, 16], 3, 4, Activation::Mish, 1, 1, 8, 16, 3).with_cond_embed(Some(2));
-        assert_eq!(config.multiply_adds(), 1_184 + 384 + 2_880 + 3_392 + 2_592 + 512 + 832 + 256 + 6);
+        let config =
+            TemporalUnetConfig::new(2, 2, 4, vec![8, 16], 3, 4, Activation::Mish, 1, 1, 8, 16, 3)
+                .with_cond_embed(Some(2));
+        assert_eq!(
+            config.multiply_adds(),
+            1_184 + 384 + 2_880 + 3_392 + 2_592 + 512 + 832 + 256 + 6
+        );
     }
 
     #[test]
     fn prepared_kernels_cover_every_convolution_and_change_nothing() {
         let device = crate::cpu_device_from_env();
-        for (config, convolutions) in [(TemporalUnetConfig::pusht(), 23), (TemporalUnetConfig::square(), 35)] {
+        for (config, convolutions) in
+            [(TemporalUnetConfig::pusht(), 23), (TemporalUnetConfig::square(), 35)]
+        {
             let net = config.init(&device).unwrap();
             let kernels = net.inference_kernels();
             assert_eq!(kernels.len(), convolutions);
             let n = config.input_channels * config.horizon;
             let x = host_tensor([2, n, 1], 0.4, &device).reshape([2, n]);
             let t = Tensor::full([2, 1], 0.25, &device);
-            let cond = net.encode_condition(host_tensor([2, config.cond_dim, 1], 0.8, &device).reshape([2, config.cond_dim]));
+            let cond = net.encode_condition(
+                host_tensor([2, config.cond_dim, 1], 0.8, &device).reshape([2, config.cond_dim]),
+            );
             let live = net.forward_rows(x.clone(), t.clone(), Some(cond.clone()));
             let prepared = net.forward_rows_prepared(x, t, Some(cond), &kernels);
             let diff = (live - prepared).abs().max().into_scalar::<f32>();
@@ -653,8 +776,14 @@ mod tests {
     fn film_scale_is_the_first_half_and_shift_the_second() {
         let device = crate::cpu_device_from_env();
         // Channels-last h: two steps of two channels, [[1, 3], [2, 4]].
-        let h = Tensor::<3>::from_data(TensorData::new(vec![1.0f32, 3.0, 2.0, 4.0], [1, 2, 2]), &device);
-        let e = Tensor::<2>::from_data(TensorData::new(vec![10.0f32, 100.0, 0.5, 0.25], [1, 4]), &device);
+        let h = Tensor::<3>::from_data(
+            TensorData::new(vec![1.0f32, 3.0, 2.0, 4.0], [1, 2, 2]),
+            &device,
+        );
+        let e = Tensor::<2>::from_data(
+            TensorData::new(vec![10.0f32, 100.0, 0.5, 0.25], [1, 4]),
+            &device,
+        );
         let out = film_modulate(h, e).into_data().try_to_vec::<f32>().unwrap();
         assert_eq!(out, vec![10.5, 300.25, 20.5, 400.25]);
     }
@@ -683,8 +812,13 @@ mod tests {
             let path = &self.path;
             let name = path.join(".");
             let tensor = param.val();
-            let grad = tensor.grad(self.grads).map(|g| g.into_data().try_to_vec::<f32>().unwrap()).unwrap_or_default();
-            let film_weight = path.len() >= 2 && path[path.len() - 2] == "film" && path[path.len() - 1] == "weight";
+            let grad = tensor
+                .grad(self.grads)
+                .map(|g| g.into_data().try_to_vec::<f32>().unwrap())
+                .unwrap_or_default();
+            let film_weight = path.len() >= 2
+                && path[path.len() - 2] == "film"
+                && path[path.len() - 1] == "weight";
             self.film_weights += film_weight as usize;
             let (live, extra) = if film_weight {
                 // Burn's Linear weight is [in, out]; the extra inputs are the last rows.
@@ -713,13 +847,24 @@ mod tests {
         let target = host_tensor([batch, config.output_channels, config.horizon], 0.9, &device);
         let loss = (net.forward(x, t, Some(cond)) - target).powi_scalar(2).mean();
         let grads = loss.backward();
-        let mut check =
-            GradientCheck { grads: &grads, path: vec![], film_weights: 0, extra_dims: 5, tensors: 0, zero: vec![], extra_nonzero: vec![] };
+        let mut check = GradientCheck {
+            grads: &grads,
+            path: vec![],
+            film_weights: 0,
+            extra_dims: 5,
+            tensors: 0,
+            zero: vec![],
+            extra_nonzero: vec![],
+        };
         net.visit(&mut check);
         assert!(check.tensors > 40, "visited only {} tensors", check.tensors);
         assert_eq!(check.film_weights, residual_blocks);
         assert!(check.zero.is_empty(), "no gradient reaches {:?}", check.zero);
-        assert!(check.extra_nonzero.is_empty(), "zero extra FiLM inputs got gradient in {:?}", check.extra_nonzero);
+        assert!(
+            check.extra_nonzero.is_empty(),
+            "zero extra FiLM inputs got gradient in {:?}",
+            check.extra_nonzero
+        );
     }
 
     #[test]

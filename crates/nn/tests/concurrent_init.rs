@@ -24,11 +24,16 @@ fn initialisations_on_two_threads_at_once_get_the_weights_of_each_alone() {
             let (device, expected, start) = (&device, &alone[k], &start);
             scope.spawn(move || {
                 start.wait();
-                (0..200).all(|_| weights(&init_seeded(device, 3 + k as u64, build).unwrap()) == *expected)
+                (0..200).all(|_| {
+                    weights(&init_seeded(device, 3 + k as u64, build).unwrap()) == *expected
+                })
             })
         });
         for worker in workers {
-            assert!(worker.join().unwrap(), "a thread's weights changed while the other initialised");
+            assert!(
+                worker.join().unwrap(),
+                "a thread's weights changed while the other initialised"
+            );
         }
     });
 }

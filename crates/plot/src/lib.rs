@@ -24,7 +24,8 @@ fn register_font() {
     static ONCE: Once = Once::new();
     ONCE.call_once(|| {
         // Only fails on malformed font bytes, which the embedded font is not.
-        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, ttf_noto_sans::REGULAR);
+        let _ =
+            plotters::style::register_font("sans-serif", FontStyle::Normal, ttf_noto_sans::REGULAR);
     });
 }
 
@@ -39,9 +40,10 @@ const PALETTE: [RGBColor; 6] = [
 
 /// `(x_min, x_max, y_min, y_max)` of the points (infinite when there are none).
 fn bounds<'a>(points: impl Iterator<Item = &'a (f64, f64)>) -> (f64, f64, f64, f64) {
-    points.fold((f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY), |(x0, x1, y0, y1), (x, y)| {
-        (x0.min(*x), x1.max(*x), y0.min(*y), y1.max(*y))
-    })
+    points.fold(
+        (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY),
+        |(x0, x1, y0, y1), (x, y)| (x0.min(*x), x1.max(*x), y0.min(*y), y1.max(*y)),
+    )
 }
 
 fn padded(lo: f64, hi: f64) -> (f64, f64) {
@@ -55,13 +57,22 @@ fn draw_legend<'a, DB: DrawingBackend + 'a, CT: plotters::coord::CoordTranslate>
 }
 
 /// Line chart of named series on a log-scaled y axis (losses span decades).
-pub fn log_lines(path: &Path, title: &str, x_label: &str, series: &[(String, Vec<(f64, f64)>)]) -> Result<(), PlotError> {
+pub fn log_lines(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    series: &[(String, Vec<(f64, f64)>)],
+) -> Result<(), PlotError> {
     register_font();
     let err = fail(path);
-    let points = series.iter().flat_map(|(_, s)| s.iter()).filter(|(_, y)| *y > 0.0 && y.is_finite());
+    let points =
+        series.iter().flat_map(|(_, s)| s.iter()).filter(|(_, y)| *y > 0.0 && y.is_finite());
     let (x0, x1, y0, y1) = bounds(points);
     if !x0.is_finite() {
-        return Err(PlotError { path: path.to_path_buf(), message: "no positive values to plot".into() });
+        return Err(PlotError {
+            path: path.to_path_buf(),
+            message: "no positive values to plot".into(),
+        });
     }
     let root = BitMapBackend::new(path, (900, 560)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
@@ -87,10 +98,15 @@ pub fn log_lines(path: &Path, title: &str, x_label: &str, series: &[(String, Vec
     for (k, (name, s)) in series.iter().enumerate() {
         let color = PALETTE[k % PALETTE.len()];
         chart
-            .draw_series(LineSeries::new(s.iter().copied().filter(|(_, y)| *y > 0.0 && y.is_finite()), color.stroke_width(2)))
+            .draw_series(LineSeries::new(
+                s.iter().copied().filter(|(_, y)| *y > 0.0 && y.is_finite()),
+                color.stroke_width(2),
+            ))
             .map_err(|e| err(&e))?
             .label(name.as_str())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
     }
     draw_legend(&mut chart).map_err(|e| err(&e))?;
     root.present().map_err(|e| err(&e))
@@ -137,7 +153,13 @@ pub fn trajectories_2d(
 }
 
 /// Histogram of `log10(values)` (terminal errors span decades); zeros are counted at the floor.
-pub fn log10_histogram(path: &Path, title: &str, x_label: &str, values: &[f64], bins: usize) -> Result<(), PlotError> {
+pub fn log10_histogram(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    values: &[f64],
+    bins: usize,
+) -> Result<(), PlotError> {
     register_font();
     let err = fail(path);
     let logs: Vec<f64> = values.iter().map(|v| v.max(1e-300).log10().max(-18.0)).collect();
@@ -183,7 +205,13 @@ pub struct Bar {
 }
 
 /// Bars with interval whiskers on a `[0, top]` axis, one colour per bar.
-pub fn bars(path: &Path, title: &str, y_label: &str, top: f64, bars: &[Bar]) -> Result<(), PlotError> {
+pub fn bars(
+    path: &Path,
+    title: &str,
+    y_label: &str,
+    top: f64,
+    bars: &[Bar],
+) -> Result<(), PlotError> {
     register_font();
     let err = fail(path);
     if bars.is_empty() {
@@ -218,11 +246,17 @@ pub fn bars(path: &Path, title: &str, y_label: &str, top: f64, bars: &[Bar]) -> 
     for (i, bar) in bars.iter().enumerate() {
         let (x, color) = (i as f64, PALETTE[i % PALETTE.len()]);
         chart
-            .draw_series(std::iter::once(Rectangle::new([(x + 0.15, 0.0), (x + 0.85, bar.value)], color.mix(0.75).filled())))
+            .draw_series(std::iter::once(Rectangle::new(
+                [(x + 0.15, 0.0), (x + 0.85, bar.value)],
+                color.mix(0.75).filled(),
+            )))
             .map_err(|e| err(&e))?;
         if let Some((lo, hi)) = bar.interval {
             chart
-                .draw_series(std::iter::once(PathElement::new(vec![(x + 0.5, lo), (x + 0.5, hi)], BLACK.stroke_width(2))))
+                .draw_series(std::iter::once(PathElement::new(
+                    vec![(x + 0.5, lo), (x + 0.5, hi)],
+                    BLACK.stroke_width(2),
+                )))
                 .map_err(|e| err(&e))?;
         }
     }
@@ -265,13 +299,18 @@ pub struct Panel {
 pub fn panels(path: &Path, title: &str, x_label: &str, panels: &[Panel]) -> Result<(), PlotError> {
     register_font();
     let err = fail(path);
-    let all = panels.iter().flat_map(|p| &p.curves).flat_map(|c| c.points.iter().map(|p| p.x).chain(c.marked_x));
-    let (x0, x1) = all.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| (lo.min(x), hi.max(x)));
+    let all = panels
+        .iter()
+        .flat_map(|p| &p.curves)
+        .flat_map(|c| c.points.iter().map(|p| p.x).chain(c.marked_x));
+    let (x0, x1) =
+        all.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| (lo.min(x), hi.max(x)));
     if !x0.is_finite() {
         return Err(PlotError { path: path.to_path_buf(), message: "no points to plot".into() });
     }
     let (x0, x1) = padded(x0, x1);
-    let root = BitMapBackend::new(path, (520 * panels.len().max(1) as u32, 480)).into_drawing_area();
+    let root =
+        BitMapBackend::new(path, (520 * panels.len().max(1) as u32, 480)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let root = root.titled(title, ("sans-serif", 22)).map_err(|e| err(&e))?;
     for (area, panel) in root.split_evenly((1, panels.len().max(1))).iter().zip(panels) {
@@ -281,7 +320,12 @@ pub fn panels(path: &Path, title: &str, x_label: &str, panels: &[Panel]) -> Resu
             .y_label_area_size(55)
             .build_cartesian_2d(x0..x1, 0.0..panel.top)
             .map_err(|e| err(&e))?;
-        chart.configure_mesh().x_desc(x_label).y_desc(panel.y_label.as_str()).draw().map_err(|e| err(&e))?;
+        chart
+            .configure_mesh()
+            .x_desc(x_label)
+            .y_desc(panel.y_label.as_str())
+            .draw()
+            .map_err(|e| err(&e))?;
         for (k, curve) in panel.curves.iter().enumerate() {
             let color = PALETTE[k % PALETTE.len()];
             let line = curve.points.iter().map(|p| (p.x, p.y));
@@ -289,10 +333,15 @@ pub fn panels(path: &Path, title: &str, x_label: &str, panels: &[Panel]) -> Resu
                 .draw_series(LineSeries::new(line, color.stroke_width(2)).point_size(3))
                 .map_err(|e| err(&e))?
                 .label(curve.name.as_str())
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
-            let whiskers = curve.points.iter().filter_map(|p| p.interval.map(|(lo, hi)| (p.x, lo, hi)));
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+                });
+            let whiskers =
+                curve.points.iter().filter_map(|p| p.interval.map(|(lo, hi)| (p.x, lo, hi)));
             chart
-                .draw_series(whiskers.map(|(x, lo, hi)| PathElement::new(vec![(x, lo), (x, hi)], color.mix(0.6).stroke_width(1))))
+                .draw_series(whiskers.map(|(x, lo, hi)| {
+                    PathElement::new(vec![(x, lo), (x, hi)], color.mix(0.6).stroke_width(1))
+                }))
                 .map_err(|e| err(&e))?;
             if let Some(x) = curve.marked_x {
                 let dashes = (0..20).map(|i| {
@@ -315,7 +364,10 @@ mod tests {
     fn losses_spanning_hundreds_of_decades_and_infinities_still_draw() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("losses.png");
-        let series = vec![("diverged".to_string(), vec![(0.0, 1e-300), (1.0, 1e300), (2.0, f64::INFINITY), (3.0, f64::MAX), (4.0, 0.5)])];
+        let series = vec![(
+            "diverged".to_string(),
+            vec![(0.0, 1e-300), (1.0, 1e300), (2.0, f64::INFINITY), (3.0, f64::MAX), (4.0, 0.5)],
+        )];
         log_lines(&path, "extreme", "step", &series).unwrap();
         assert!(std::fs::read(&path).unwrap().starts_with(b"\x89PNG"));
     }
@@ -324,15 +376,26 @@ mod tests {
     fn panels_draw_whiskers_and_marks_and_refuse_nothing_to_draw() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("curve.png");
-        let point = |x: f64, y: f64| CurvePoint { x, y, interval: Some((y / 2.0, y.min(0.5) * 2.0)) };
-        let curve = |name: &str| Curve { name: name.into(), points: vec![point(5.0, 0.1), point(10.0, 0.4)], marked_x: Some(7.0) };
-        let panel = |label: &str| Panel { y_label: label.into(), top: 1.0, curves: vec![curve("FM"), curve("MSFM")] };
+        let point =
+            |x: f64, y: f64| CurvePoint { x, y, interval: Some((y / 2.0, y.min(0.5) * 2.0)) };
+        let curve = |name: &str| Curve {
+            name: name.into(),
+            points: vec![point(5.0, 0.1), point(10.0, 0.4)],
+            marked_x: Some(7.0),
+        };
+        let panel = |label: &str| Panel {
+            y_label: label.into(),
+            top: 1.0,
+            curves: vec![curve("FM"), curve("MSFM")],
+        };
         panels(&path, "success", "epoch", &[panel("success rate"), panel("reward")]).unwrap();
         let bytes = std::fs::read(&path).unwrap();
         assert!(bytes.starts_with(b"\x89PNG"));
         // Width 2 × 520 in the IHDR chunk.
         assert_eq!(u32::from_be_bytes(bytes[16..20].try_into().unwrap()), 1040);
         let empty = Panel { y_label: "nothing".into(), top: 1.0, curves: Vec::new() };
-        assert!(panels(&path, "empty", "epoch", &[empty]).unwrap_err().message.contains("no points"));
+        assert!(
+            panels(&path, "empty", "epoch", &[empty]).unwrap_err().message.contains("no points")
+        );
     }
 }

@@ -139,7 +139,9 @@ impl RunDir {
     /// named by everything that determines it, so it never replaces a different one.
     pub fn samples_of(&self, checkpoint: &str, request: &SampleName<'_>) -> PathBuf {
         let SampleName { step, split, count, steps, seed } = request;
-        self.root.join(format!("samples-{checkpoint}-step{step}-{split}-n{count}-steps{steps}-seed{seed}.json"))
+        self.root.join(format!(
+            "samples-{checkpoint}-step{step}-{split}-n{count}-steps{steps}-seed{seed}.json"
+        ))
     }
 
     /// Whether a run was started here: its resolved config is written before anything else.
@@ -177,7 +179,10 @@ mod tests {
         assert_eq!(run.eval_file("pusht.json"), Path::new("runs/x/eval/pusht.json"));
         assert_eq!(run.samples("best"), Path::new("runs/x/samples-best.json"));
         let name = SampleName { step: 40, split: "val", count: 8, steps: 20, seed: 3 };
-        assert_eq!(run.samples_of("last", &name), Path::new("runs/x/samples-last-step40-val-n8-steps20-seed3.json"));
+        assert_eq!(
+            run.samples_of("last", &name),
+            Path::new("runs/x/samples-last-step40-val-n8-steps20-seed3.json")
+        );
     }
 
     #[test]

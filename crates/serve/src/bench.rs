@@ -36,13 +36,21 @@ pub struct LoadReport {
 /// A valid single-observation `/act` body for `keys`: every key a unit vector of its width
 /// (a unit quaternion where the key has four values), with a fixed seed.
 pub fn probe_body(keys: &[ObservationKey]) -> Vec<u8> {
-    let observation: serde_json::Map<String, Value> =
-        keys.iter().map(|k| (k.key.clone(), json!(vec![1.0 / (k.width as f64).sqrt(); k.width]))).collect();
+    let observation: serde_json::Map<String, Value> = keys
+        .iter()
+        .map(|k| (k.key.clone(), json!(vec![1.0 / (k.width as f64).sqrt(); k.width])))
+        .collect();
     serde_json::to_vec(&json!({"observation": observation, "seed": 0})).unwrap_or_default()
 }
 
 /// Sends `requests` copies of `body` to `/act` at `addr` from `clients` concurrent clients.
-pub async fn load(addr: SocketAddr, clients: usize, requests: usize, body: Vec<u8>, token: Option<String>) -> LoadReport {
+pub async fn load(
+    addr: SocketAddr,
+    clients: usize,
+    requests: usize,
+    body: Vec<u8>,
+    token: Option<String>,
+) -> LoadReport {
     let clients = clients.clamp(1, requests.max(1));
     let start = Instant::now();
     let mut tasks = Vec::with_capacity(clients);
@@ -51,7 +59,8 @@ pub async fn load(addr: SocketAddr, clients: usize, requests: usize, body: Vec<u
         let mine = requests / clients + usize::from(c < requests % clients);
         tasks.push(tokio::spawn(async move {
             let auth = token.map(|t| format!("Bearer {t}"));
-            let headers: Vec<(&str, &str)> = auth.iter().map(|a| ("Authorization", a.as_str())).collect();
+            let headers: Vec<(&str, &str)> =
+                auth.iter().map(|a| ("Authorization", a.as_str())).collect();
             let mut results = Vec::with_capacity(mine);
             for _ in 0..mine {
                 let sent = Instant::now();
@@ -84,7 +93,11 @@ pub async fn load(addr: SocketAddr, clients: usize, requests: usize, body: Vec<u
     }
     let seconds = start.elapsed().as_secs_f64();
     latencies.sort_by(f64::total_cmp);
-    let quantile = |q: f64| latencies.get(((latencies.len() as f64 - 1.0) * q).round() as usize).map_or(f64::NAN, |s| 1e3 * s);
+    let quantile = |q: f64| {
+        latencies
+            .get(((latencies.len() as f64 - 1.0) * q).round() as usize)
+            .map_or(f64::NAN, |s| 1e3 * s)
+    };
     LoadReport {
         clients,
         requests,

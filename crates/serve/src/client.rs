@@ -23,9 +23,18 @@ impl Reply {
 }
 
 /// Sends one request to `addr` and reads the whole response.
-pub async fn send(addr: SocketAddr, method: &str, path: &str, headers: &[(&str, &str)], body: &[u8]) -> std::io::Result<Reply> {
+pub async fn send(
+    addr: SocketAddr,
+    method: &str,
+    path: &str,
+    headers: &[(&str, &str)],
+    body: &[u8],
+) -> std::io::Result<Reply> {
     let mut stream = TcpStream::connect(addr).await?;
-    let mut head = format!("{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Length: {}\r\n", body.len());
+    let mut head = format!(
+        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Length: {}\r\n",
+        body.len()
+    );
     if !body.is_empty() {
         head.push_str("Content-Type: application/json\r\n");
     }
@@ -37,9 +46,16 @@ pub async fn send(addr: SocketAddr, method: &str, path: &str, headers: &[(&str, 
     stream.write_all(body).await?;
     let mut raw = Vec::new();
     stream.read_to_end(&mut raw).await?;
-    let malformed = || std::io::Error::new(std::io::ErrorKind::InvalidData, "malformed HTTP response");
+    let malformed =
+        || std::io::Error::new(std::io::ErrorKind::InvalidData, "malformed HTTP response");
     let split = raw.windows(4).position(|w| w == b"\r\n\r\n").ok_or_else(malformed)?;
-    let status_line = std::str::from_utf8(&raw[..split]).map_err(|_| malformed())?.lines().next().unwrap_or_default().to_string();
-    let status = status_line.split_whitespace().nth(1).and_then(|s| s.parse().ok()).ok_or_else(malformed)?;
+    let status_line = std::str::from_utf8(&raw[..split])
+        .map_err(|_| malformed())?
+        .lines()
+        .next()
+        .unwrap_or_default()
+        .to_string();
+    let status =
+        status_line.split_whitespace().nth(1).and_then(|s| s.parse().ok()).ok_or_else(malformed)?;
     Ok(Reply { status, body: raw[split + 4..].to_vec() })
 }

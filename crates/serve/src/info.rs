@@ -71,8 +71,12 @@ impl Info {
             horizon: config.data.section().horizon(),
             actions: policy.deployment.actions(),
             off_manifold: match policy.geometry {
-                ExperimentGeometry::Proxies(_) => "off-proxy error ‖Q_i(z − a_i)‖ of the plan's active proxy (normalised units)",
-                ExperimentGeometry::Rotations(_) => "pre-projection rotation deviation √Σ‖M − Π(M)‖²_F over the plan's rotation blocks",
+                ExperimentGeometry::Proxies(_) => {
+                    "off-proxy error ‖Q_i(z − a_i)‖ of the plan's active proxy (normalised units)"
+                }
+                ExperimentGeometry::Rotations(_) => {
+                    "pre-projection rotation deviation √Σ‖M − Π(M)‖²_F over the plan's rotation blocks"
+                }
             },
             solver: SolverInfo {
                 rule: format!("{:?}", solver.method).to_lowercase(),

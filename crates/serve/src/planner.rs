@@ -64,7 +64,11 @@ fn run_with(plan: &PlanFn<'_>, width: usize, jobs: mpsc::Receiver<Job>, max_rows
                 Err(_) => break,
             }
         }
-        let seeds: Vec<u64> = batch.iter().flat_map(|j| &j.rows).map(|r| r.seed.unwrap_or_else(rand::random)).collect();
+        let seeds: Vec<u64> = batch
+            .iter()
+            .flat_map(|j| &j.rows)
+            .map(|r| r.seed.unwrap_or_else(rand::random))
+            .collect();
         let start = Instant::now();
         match plan_guarded(plan, &batch, &seeds) {
             Ok(decoded) => reply(batch, decoded, &seeds, width, start, rows),
@@ -93,16 +97,22 @@ type PlanFn<'a> = dyn Fn(&[Job], &[u64]) -> Result<Decoded, String> + 'a;
 /// `plan`, with a failure inside the network (or a panic in a backend) reported as an error of
 /// this batch rather than taking the server down.
 fn plan_guarded(plan: &PlanFn<'_>, batch: &[Job], seeds: &[u64]) -> Result<Decoded, String> {
-    std::panic::catch_unwind(AssertUnwindSafe(|| plan(batch, seeds))).unwrap_or_else(|_| Err("the planner panicked on this request".into()))
+    std::panic::catch_unwind(AssertUnwindSafe(|| plan(batch, seeds)))
+        .unwrap_or_else(|_| Err("the planner panicked on this request".into()))
 }
 
 /// Sends each job its share of `decoded`, in job order.
-fn reply(batch: Vec<Job>, (decoded, off_manifold): Decoded, seeds: &[u64], width: usize, start: Instant, rows: usize) {
+fn reply(
+    batch: Vec<Job>,
+    (decoded, off_manifold): Decoded,
+    seeds: &[u64],
+    width: usize,
+    start: Instant,
+    rows: usize,
+) {
     let planning_seconds = start.elapsed().as_secs_f64();
-    let mut plans = decoded.into_iter().zip(off_manifold).zip(seeds).map(|((plan, off), &seed)| Plan {
-        actions: plan.chunks(width).map(<[f64]>::to_vec).collect(),
-        off_manifold: off,
-        seed,
+    let mut plans = decoded.into_iter().zip(off_manifold).zip(seeds).map(|((plan, off), &seed)| {
+        Plan { actions: plan.chunks(width).map(<[f64]>::to_vec).collect(), off_manifold: off, seed }
     });
     for job in batch {
         let mine: Vec<Plan> = plans.by_ref().take(job.rows.len()).collect();
@@ -119,7 +129,12 @@ fn fail(batch: Vec<Job>, message: &str) {
 
 type Decoded = (Vec<Vec<f64>>, Vec<f64>);
 
-fn plan_batch(policy: &Deployed, solver: &Solver, batch: &[Job], seeds: &[u64]) -> Result<Decoded, String> {
+fn plan_batch(
+    policy: &Deployed,
+    solver: &Solver,
+    batch: &[Job],
+    seeds: &[u64],
+) -> Result<Decoded, String> {
     let rows = batch.iter().flat_map(|j| &j.rows);
     let mut conditions = Vec::new();
     for row in rows {
@@ -135,7 +150,13 @@ mod tests {
 
     fn job(first: f64, seed: u64) -> (Job, oneshot::Receiver<Result<Planned, String>>) {
         let (reply, answer) = oneshot::channel();
-        (Job { rows: vec![Row { current: vec![first], previous: None, seed: Some(seed) }], reply }, answer)
+        (
+            Job {
+                rows: vec![Row { current: vec![first], previous: None, seed: Some(seed) }],
+                reply,
+            },
+            answer,
+        )
     }
 
     #[test]
@@ -144,7 +165,10 @@ mod tests {
         let plan = |batch: &[Job], seeds: &[u64]| -> Result<Decoded, String> {
             let rows: Vec<&Row> = batch.iter().flat_map(|j| &j.rows).collect();
             assert!(rows.iter().all(|r| r.current[0] != 13.0), "bad row");
-            Ok((rows.iter().map(|r| vec![r.current[0], 2.0 * r.current[0]]).collect(), seeds.iter().map(|&s| s as f64).collect()))
+            Ok((
+                rows.iter().map(|r| vec![r.current[0], 2.0 * r.current[0]]).collect(),
+                seeds.iter().map(|&s| s as f64).collect(),
+            ))
         };
         let (send, queue) = mpsc::channel();
         let mut answers = Vec::new();
@@ -161,7 +185,11 @@ mod tests {
                 Ok(planned) if first != 13.0 => {
                     assert_eq!(
                         planned.plans,
-                        vec![Plan { actions: vec![vec![first], vec![2.0 * first]], off_manifold: seed as f64, seed }]
+                        vec![Plan {
+                            actions: vec![vec![first], vec![2.0 * first]],
+                            off_manifold: seed as f64,
+                            seed
+                        }]
                     );
                     assert_eq!(planned.batch, 5);
                 }

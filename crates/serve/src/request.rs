@@ -65,21 +65,38 @@ const BATCH: [&str; 3] = ["observations", "previous_observations", "seeds"];
 
 /// Parses and checks an `/act` body against `schema`.
 pub fn parse(body: &[u8], schema: &Schema) -> Result<ActRequest, RequestError> {
-    let value: Value = serde_json::from_slice(body).map_err(|e| RequestError::bad("", format!("malformed JSON: {e}")))?;
-    let Value::Object(top) = value else { return Err(RequestError::bad("", "the body must be a JSON object")) };
-    if let Some(key) = top.keys().find(|k| !SINGLE.contains(&k.as_str()) && !BATCH.contains(&k.as_str())) {
-        return Err(RequestError::bad(key.as_str(), "unknown field (expected observation, previous_observation, seed, or their plurals)"));
+    let value: Value = serde_json::from_slice(body)
+        .map_err(|e| RequestError::bad("", format!("malformed JSON: {e}")))?;
+    let Value::Object(top) = value else {
+        return Err(RequestError::bad("", "the body must be a JSON object"));
+    };
+    if let Some(key) =
+        top.keys().find(|k| !SINGLE.contains(&k.as_str()) && !BATCH.contains(&k.as_str()))
+    {
+        return Err(RequestError::bad(
+            key.as_str(),
+            "unknown field (expected observation, previous_observation, seed, or their plurals)",
+        ));
     }
     let single = SINGLE.iter().any(|k| top.contains_key(*k));
     let batch = BATCH.iter().any(|k| top.contains_key(*k));
     match (single, batch) {
-        (true, true) => Err(RequestError::bad("observations", "give either observation (one plan) or observations (a list), not both")),
+        (true, true) => Err(RequestError::bad(
+            "observations",
+            "give either observation (one plan) or observations (a list), not both",
+        )),
         (false, false) => Err(RequestError::bad("observation", "missing")),
         (true, false) => {
-            let observation = top.get("observation").ok_or_else(|| RequestError::bad("observation", "missing"))?;
+            let observation = top
+                .get("observation")
+                .ok_or_else(|| RequestError::bad("observation", "missing"))?;
             let row = Row {
                 current: observation_values(observation, "observation", schema)?,
-                previous: previous(top.get("previous_observation"), "previous_observation", schema)?,
+                previous: previous(
+                    top.get("previous_observation"),
+                    "previous_observation",
+                    schema,
+                )?,
                 seed: seed(top.get("seed"), "seed")?,
             };
             Ok(ActRequest { rows: vec![row], batched: false })
@@ -101,16 +118,21 @@ fn parse_batch(top: &Map<String, Value>, schema: &Schema) -> Result<ActRequest, 
         return Err(RequestError {
             status: 413,
             field: "observations".into(),
-            message: format!("{} observations; this server plans at most {} per request", observations.len(), schema.max_batch),
+            message: format!(
+                "{} observations; this server plans at most {} per request",
+                observations.len(),
+                schema.max_batch
+            ),
         });
     }
     let list = |name: &str| -> Result<Option<&Vec<Value>>, RequestError> {
         match top.get(name) {
             None => Ok(None),
             Some(Value::Array(items)) if items.len() == observations.len() => Ok(Some(items)),
-            Some(Value::Array(items)) => {
-                Err(RequestError::bad(name, format!("{} entries for {} observations", items.len(), observations.len())))
-            }
+            Some(Value::Array(items)) => Err(RequestError::bad(
+                name,
+                format!("{} entries for {} observations", items.len(), observations.len()),
+            )),
             Some(_) => Err(RequestError::bad(name, "must be a list, one entry per observation")),
         }
     };
@@ -120,7 +142,11 @@ fn parse_batch(top: &Map<String, Value>, schema: &Schema) -> Result<ActRequest, 
         let field = |name: &str| format!("{name}[{i}]");
         rows.push(Row {
             current: observation_values(observation, &field("observations"), schema)?,
-            previous: previous(previous_list.map(|l| &l[i]), &field("previous_observations"), schema)?,
+            previous: previous(
+                previous_list.map(|l| &l[i]),
+                &field("previous_observations"),
+                schema,
+            )?,
             seed: seed(seeds.map(|l| &l[i]), &field("seeds"))?,
         });
     }
@@ -128,10 +154,16 @@ fn parse_batch(top: &Map<String, Value>, schema: &Schema) -> Result<ActRequest, 
 }
 
 /// A previous observation: absent or `null` is the first step.
-fn previous(value: Option<&Value>, field: &str, schema: &Schema) -> Result<Option<Vec<f64>>, RequestError> {
+fn previous(
+    value: Option<&Value>,
+    field: &str,
+    schema: &Schema,
+) -> Result<Option<Vec<f64>>, RequestError> {
     match value {
         None | Some(Value::Null) => Ok(None),
-        Some(_) if !schema.uses_previous => Err(RequestError::bad(field, "this policy reads only the current observation")),
+        Some(_) if !schema.uses_previous => {
+            Err(RequestError::bad(field, "this policy reads only the current observation"))
+        }
         Some(v) => observation_values(v, field, schema).map(Some),
     }
 }
@@ -139,27 +171,47 @@ fn previous(value: Option<&Value>, field: &str, schema: &Schema) -> Result<Optio
 fn seed(value: Option<&Value>, field: &str) -> Result<Option<u64>, RequestError> {
     match value {
         None | Some(Value::Null) => Ok(None),
-        Some(v) => v.as_u64().map(Some).ok_or_else(|| RequestError::bad(field, format!("{v} is not an integer in [0, 2^64)"))),
+        Some(v) => v
+            .as_u64()
+            .map(Some)
+            .ok_or_else(|| RequestError::bad(field, format!("{v} is not an integer in [0, 2^64)"))),
     }
 }
 
 /// The observation's values in schema order; every key present with its width, finite, and
 /// nothing else.
-fn observation_values(value: &Value, field: &str, schema: &Schema) -> Result<Vec<f64>, RequestError> {
+fn observation_values(
+    value: &Value,
+    field: &str,
+    schema: &Schema,
+) -> Result<Vec<f64>, RequestError> {
     let Value::Object(keys) = value else {
-        return Err(RequestError::bad(field, "must be an object of named arrays (see GET /info for the keys)"));
+        return Err(RequestError::bad(
+            field,
+            "must be an object of named arrays (see GET /info for the keys)",
+        ));
     };
     if let Some(unknown) = keys.keys().find(|k| !schema.keys.iter().any(|s| &s.key == *k)) {
         let expected: Vec<&str> = schema.keys.iter().map(|s| s.key.as_str()).collect();
-        return Err(RequestError::bad(format!("{field}.{unknown}"), format!("unknown key (this policy reads {expected:?})")));
+        return Err(RequestError::bad(
+            format!("{field}.{unknown}"),
+            format!("unknown key (this policy reads {expected:?})"),
+        ));
     }
     let mut values = Vec::with_capacity(schema.keys.iter().map(|k| k.width).sum());
     for ObservationKey { key, width } in &schema.keys {
         let path = format!("{field}.{key}");
-        let entry = keys.get(key).ok_or_else(|| RequestError::bad(&path, format!("missing ({width} numbers)")))?;
-        let items = entry.as_array().ok_or_else(|| RequestError::bad(&path, format!("must be a list of {width} numbers")))?;
+        let entry = keys
+            .get(key)
+            .ok_or_else(|| RequestError::bad(&path, format!("missing ({width} numbers)")))?;
+        let items = entry.as_array().ok_or_else(|| {
+            RequestError::bad(&path, format!("must be a list of {width} numbers"))
+        })?;
         if items.len() != *width {
-            return Err(RequestError::bad(&path, format!("{} values; expected {width}", items.len())));
+            return Err(RequestError::bad(
+                &path,
+                format!("{} values; expected {width}", items.len()),
+            ));
         }
         for (k, item) in items.iter().enumerate() {
             match item.as_f64() {
@@ -172,7 +224,12 @@ fn observation_values(value: &Value, field: &str, schema: &Schema) -> Result<Vec
                         ),
                     ));
                 }
-                _ => return Err(RequestError::bad(format!("{path}[{k}]"), format!("{item} is not a finite number"))),
+                _ => {
+                    return Err(RequestError::bad(
+                        format!("{path}[{k}]"),
+                        format!("{item} is not a finite number"),
+                    ));
+                }
             }
         }
     }
@@ -184,11 +241,16 @@ mod tests {
     use super::*;
 
     fn pusht() -> Schema {
-        Schema { keys: vec![ObservationKey { key: "state".into(), width: 5 }], uses_previous: false, max_batch: 4 }
+        Schema {
+            keys: vec![ObservationKey { key: "state".into(), width: 5 }],
+            uses_previous: false,
+            max_batch: 4,
+        }
     }
 
     fn square() -> Schema {
-        let keys = [("a", 2), ("b", 1)].map(|(k, w)| ObservationKey { key: k.into(), width: w }).to_vec();
+        let keys =
+            [("a", 2), ("b", 1)].map(|(k, w)| ObservationKey { key: k.into(), width: w }).to_vec();
         Schema { keys, uses_previous: true, max_batch: 4 }
     }
 
@@ -198,17 +260,31 @@ mod tests {
 
     #[test]
     fn single_and_batched_requests_parse_in_schema_order() {
-        let one = parse(br#"{"observation": {"state": [1, 2, 3, 4, 0.5]}, "seed": 7}"#, &pusht()).unwrap();
+        let one = parse(br#"{"observation": {"state": [1, 2, 3, 4, 0.5]}, "seed": 7}"#, &pusht())
+            .unwrap();
         assert_eq!(
             one,
-            ActRequest { rows: vec![Row { current: vec![1.0, 2.0, 3.0, 4.0, 0.5], previous: None, seed: Some(7) }], batched: false }
+            ActRequest {
+                rows: vec![Row {
+                    current: vec![1.0, 2.0, 3.0, 4.0, 0.5],
+                    previous: None,
+                    seed: Some(7)
+                }],
+                batched: false
+            }
         );
         let body = br#"{"observations": [{"b": [3], "a": [1, 2]}, {"a": [4, 5], "b": [6]}],
                         "previous_observations": [null, {"a": [0, 0], "b": [1]}], "seeds": [1, null]}"#;
         let batch = parse(body, &square()).unwrap();
         assert!(batch.batched);
-        assert_eq!(batch.rows[0], Row { current: vec![1.0, 2.0, 3.0], previous: None, seed: Some(1) });
-        assert_eq!(batch.rows[1], Row { current: vec![4.0, 5.0, 6.0], previous: Some(vec![0.0, 0.0, 1.0]), seed: None });
+        assert_eq!(
+            batch.rows[0],
+            Row { current: vec![1.0, 2.0, 3.0], previous: None, seed: Some(1) }
+        );
+        assert_eq!(
+            batch.rows[1],
+            Row { current: vec![4.0, 5.0, 6.0], previous: Some(vec![0.0, 0.0, 1.0]), seed: None }
+        );
     }
 
     #[test]
@@ -218,10 +294,25 @@ mod tests {
             ("[1, 2]", pusht(), 400, ""),
             ("{}", pusht(), 400, "observation"),
             (r#"{"observation": {"state": [1, 2, 3, 4]}}"#, pusht(), 400, "observation.state"),
-            (r#"{"observation": {"state": [1, 2, 3, 4, "x"]}}"#, pusht(), 400, "observation.state[4]"),
+            (
+                r#"{"observation": {"state": [1, 2, 3, 4, "x"]}}"#,
+                pusht(),
+                400,
+                "observation.state[4]",
+            ),
             (r#"{"observation": {"state": [1, 2, 3, 4, 1e999]}}"#, pusht(), 400, ""),
-            (r#"{"observation": {"state": [1e32, 1, 2, 3, 4]}}"#, pusht(), 400, "observation.state[0]"),
-            (r#"{"observation": {"state": [1, 2, -1000001, 3, 4]}}"#, pusht(), 400, "observation.state[2]"),
+            (
+                r#"{"observation": {"state": [1e32, 1, 2, 3, 4]}}"#,
+                pusht(),
+                400,
+                "observation.state[0]",
+            ),
+            (
+                r#"{"observation": {"state": [1, 2, -1000001, 3, 4]}}"#,
+                pusht(),
+                400,
+                "observation.state[2]",
+            ),
             (r#"{"observation": {"stat": [1, 2, 3, 4, 5]}}"#, pusht(), 400, "observation.stat"),
             (r#"{"observation": {"state": [1, 2, 3, 4, 5]}, "seed": -1}"#, pusht(), 400, "seed"),
             (r#"{"observation": {"state": [1, 2, 3, 4, 5]}, "extra": 1}"#, pusht(), 400, "extra"),
@@ -231,9 +322,24 @@ mod tests {
                 400,
                 "previous_observation",
             ),
-            (r#"{"observations": [{"a": [1, 2], "b": [3]}], "seeds": [1, 2]}"#, square(), 400, "seeds"),
-            (r#"{"observations": [{"a": [1, 2], "b": [3]}, {"a": [1], "b": [3]}]}"#, square(), 400, "observations[1].a"),
-            (r#"{"observations": [{"b": [1]}, {"b": [1]}, {"b": [1]}, {"b": [1]}, {"b": [1]}]}"#, square(), 413, "observations"),
+            (
+                r#"{"observations": [{"a": [1, 2], "b": [3]}], "seeds": [1, 2]}"#,
+                square(),
+                400,
+                "seeds",
+            ),
+            (
+                r#"{"observations": [{"a": [1, 2], "b": [3]}, {"a": [1], "b": [3]}]}"#,
+                square(),
+                400,
+                "observations[1].a",
+            ),
+            (
+                r#"{"observations": [{"b": [1]}, {"b": [1]}, {"b": [1]}, {"b": [1]}, {"b": [1]}]}"#,
+                square(),
+                413,
+                "observations",
+            ),
         ];
         for (body, schema, status, field) in cases {
             let err = refused(body, &schema);
@@ -249,8 +355,20 @@ mod tests {
         use rand::{RngExt, SeedableRng};
         type Rng = rand_chacha::ChaCha8Rng;
         let mut rng = Rng::seed_from_u64(38);
-        let numbers =
-            ["1e32", "-1e200", "1.7976931348623157e308", "5e-324", "1e-300", "0", "-0.0", "999999", "1000001", "1e999", "\"1\"", "null"];
+        let numbers = [
+            "1e32",
+            "-1e200",
+            "1.7976931348623157e308",
+            "5e-324",
+            "1e-300",
+            "0",
+            "-0.0",
+            "999999",
+            "1000001",
+            "1e999",
+            "\"1\"",
+            "null",
+        ];
         let schemas = [pusht(), square()];
         let (mut accepted, mut refused) = (0, 0);
         for _ in 0..3000 {
@@ -265,17 +383,23 @@ mod tests {
             let observation = |rng: &mut Rng, value: &mut dyn FnMut(&mut Rng) -> String| {
                 let mut keys = Vec::new();
                 for k in schema.keys.iter().filter(|_| rng.random_bool(0.95)).collect::<Vec<_>>() {
-                    let width = if rng.random_bool(0.95) { k.width } else { rng.random_range(0..8) };
+                    let width =
+                        if rng.random_bool(0.95) { k.width } else { rng.random_range(0..8) };
                     let values: Vec<String> = (0..width).map(|_| value(rng)).collect();
                     keys.push(format!("\"{}\": [{}]", k.key, values.join(", ")));
                 }
                 format!("{{{}}}", keys.join(", "))
             };
             let mut body = if rng.random_bool(0.5) {
-                format!("{{\"observation\": {}, \"seed\": {}}}", observation(&mut rng, &mut value), rng.random_range(0..5u8))
+                format!(
+                    "{{\"observation\": {}, \"seed\": {}}}",
+                    observation(&mut rng, &mut value),
+                    rng.random_range(0..5u8)
+                )
             } else {
                 let count = rng.random_range(0..6);
-                let list: Vec<String> = (0..count).map(|_| observation(&mut rng, &mut value)).collect();
+                let list: Vec<String> =
+                    (0..count).map(|_| observation(&mut rng, &mut value)).collect();
                 format!("{{\"observations\": [{}]}}", list.join(", "))
             };
             if rng.random_bool(0.05) {

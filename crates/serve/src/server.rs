@@ -40,7 +40,12 @@ pub struct ServeOptions {
 
 impl Default for ServeOptions {
     fn default() -> Self {
-        Self { addr: SocketAddr::from(([127, 0, 0, 1], 8000)), token: None, max_batch: 256, max_body: 1 << 20 }
+        Self {
+            addr: SocketAddr::from(([127, 0, 0, 1], 8000)),
+            token: None,
+            max_batch: 256,
+            max_body: 1 << 20,
+        }
     }
 }
 
@@ -65,8 +70,14 @@ pub struct Server {
 
 impl Server {
     /// Binds `options.addr` and starts the planner thread for `policy` with `solver`.
-    pub async fn bind(policy: Deployed, solver: Solver, source: &str, options: &ServeOptions) -> Result<Self, ServeError> {
-        let info = serde_json::to_value(Info::of(&policy, &solver, source, options.max_batch)).unwrap_or_default();
+    pub async fn bind(
+        policy: Deployed,
+        solver: Solver,
+        source: &str,
+        options: &ServeOptions,
+    ) -> Result<Self, ServeError> {
+        let info = serde_json::to_value(Info::of(&policy, &solver, source, options.max_batch))
+            .unwrap_or_default();
         let schema = Schema {
             keys: policy.deployment.observation(),
             uses_previous: policy.deployment.uses_previous(),
@@ -77,28 +88,49 @@ impl Server {
         let planner = std::thread::Builder::new()
             .name("msfm-planner".into())
             .spawn(move || planner::run(policy, solver, queue, max_rows))
-            .map_err(|e| ServeError::Io { what: "planner thread".into(), message: e.to_string() })?;
-        let app = Arc::new(App { info, schema, token: options.token.clone(), max_body: options.max_body, jobs });
+            .map_err(|e| ServeError::Io {
+                what: "planner thread".into(),
+                message: e.to_string(),
+            })?;
+        let app = Arc::new(App {
+            info,
+            schema,
+            token: options.token.clone(),
+            max_body: options.max_body,
+            jobs,
+        });
         let router = Router::new()
             .route("/health", get(|| async { axum::Json(json!({"status": "ok"})) }))
             .route("/info", get(info_handler))
             .route("/act", post(act))
-            .fallback(|| async { error(StatusCode::NOT_FOUND, "", "no such endpoint (GET /health, GET /info, POST /act)") })
+            .fallback(|| async {
+                error(
+                    StatusCode::NOT_FOUND,
+                    "",
+                    "no such endpoint (GET /health, GET /info, POST /act)",
+                )
+            })
             .layer(middleware::from_fn(log_request))
             .with_state(app);
-        let listener = TcpListener::bind(options.addr)
-            .await
-            .map_err(|e| ServeError::Io { what: format!("--addr {}", options.addr), message: e.to_string() })?;
+        let listener = TcpListener::bind(options.addr).await.map_err(|e| ServeError::Io {
+            what: format!("--addr {}", options.addr),
+            message: e.to_string(),
+        })?;
         Ok(Self { listener, router, planner })
     }
 
     /// Where it listens.
     pub fn local_addr(&self) -> Result<SocketAddr, ServeError> {
-        self.listener.local_addr().map_err(|e| ServeError::Io { what: "listener".into(), message: e.to_string() })
+        self.listener
+            .local_addr()
+            .map_err(|e| ServeError::Io { what: "listener".into(), message: e.to_string() })
     }
 
     /// Serves until `stop` resolves, then finishes the requests in flight and stops the planner.
-    pub async fn run(self, stop: impl Future<Output = ()> + Send + 'static) -> Result<(), ServeError> {
+    pub async fn run(
+        self,
+        stop: impl Future<Output = ()> + Send + 'static,
+    ) -> Result<(), ServeError> {
         let Self { listener, router, planner } = self;
         let served = axum::serve(listener, router).with_graceful_shutdown(stop).await;
         // The router held the last job sender: with it gone the planner's queue closes.
@@ -143,17 +175,31 @@ async fn info_handler(State(app): State<Arc<App>>) -> Response {
 
 fn authorized(app: &App, headers: &HeaderMap) -> bool {
     let Some(token) = &app.token else { return true };
-    let given = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).and_then(|v| v.strip_prefix("Bearer "));
+    let given = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "));
     // Compared in full whatever the first difference, so timing says nothing about the token.
-    given.is_some_and(|g| g.len() == token.len() && g.bytes().zip(token.bytes()).fold(0u8, |acc, (a, b)| acc | (a ^ b)) == 0)
+    given.is_some_and(|g| {
+        g.len() == token.len()
+            && g.bytes().zip(token.bytes()).fold(0u8, |acc, (a, b)| acc | (a ^ b)) == 0
+    })
 }
 
 async fn act(State(app): State<Arc<App>>, headers: HeaderMap, body: Body) -> Response {
     if !authorized(&app, &headers) {
-        return error(StatusCode::UNAUTHORIZED, "Authorization", "POST /act needs Authorization: Bearer <token>");
+        return error(
+            StatusCode::UNAUTHORIZED,
+            "Authorization",
+            "POST /act needs Authorization: Bearer <token>",
+        );
     }
     let Ok(bytes) = to_bytes(body, app.max_body).await else {
-        return error(StatusCode::PAYLOAD_TOO_LARGE, "", &format!("the body exceeds {} bytes (or could not be read)", app.max_body));
+        return error(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "",
+            &format!("the body exceeds {} bytes (or could not be read)", app.max_body),
+        );
     };
     let request = match parse(&bytes, &app.schema) {
         Ok(r) => r,
@@ -186,9 +232,16 @@ async fn log_request(request: Request, next: Next) -> Response {
     let (method, path) = (request.method().clone(), request.uri().path().to_string());
     let start = Instant::now();
     let response = next.run(request).await;
-    let batch = response.extensions().get::<BatchSize>().map_or(String::new(), |b| format!(" batch={}", b.0));
+    let batch = response
+        .extensions()
+        .get::<BatchSize>()
+        .map_or(String::new(), |b| format!(" batch={}", b.0));
     // The request log never takes the server down: a line stderr cannot take is dropped.
-    let _ =
-        writeln!(std::io::stderr(), "{method} {path} {} {:.2}ms{batch}", response.status().as_u16(), 1e3 * start.elapsed().as_secs_f64());
+    let _ = writeln!(
+        std::io::stderr(),
+        "{method} {path} {} {:.2}ms{batch}",
+        response.status().as_u16(),
+        1e3 * start.elapsed().as_secs_f64()
+    );
     response
 }

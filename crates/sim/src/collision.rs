@@ -124,13 +124,15 @@ fn hull_reduce(verts: &mut [Vec2], a: Vec2, pivot: Vec2, b: Vec2, result: &mut [
     }
     let left = hull_partition(verts, a, pivot);
     let first = verts[0];
-    let mut index = if left >= 1 { hull_reduce(&mut verts[1..left], a, first, pivot, result) } else { 0 };
+    let mut index =
+        if left >= 1 { hull_reduce(&mut verts[1..left], a, first, pivot, result) } else { 0 };
     result[index] = pivot;
     index += 1;
     let right = hull_partition(&mut verts[left..], pivot, b);
     if right >= 1 {
         let next = verts[left];
-        index + hull_reduce(&mut verts[left + 1..left + right], pivot, next, b, &mut result[index..])
+        index
+            + hull_reduce(&mut verts[left + 1..left + right], pivot, next, b, &mut result[index..])
     } else {
         index
     }
@@ -138,12 +140,22 @@ fn hull_reduce(verts: &mut [Vec2], a: Vec2, pivot: Vec2, b: Vec2, result: &mut [
 
 impl Shape {
     pub(crate) fn circle(body: usize, hashid: u64, center: Vec2, radius: f64) -> Self {
-        Self { body, hashid, geometry: Geometry::Circle { local: center, radius, center }, bb: Bb::default() }
+        Self {
+            body,
+            hashid,
+            geometry: Geometry::Circle { local: center, radius, center },
+            bb: Bb::default(),
+        }
     }
 
     pub(crate) fn segment(body: usize, hashid: u64, a: Vec2, b: Vec2, radius: f64) -> Self {
         let n = (b - a).normalize().rperp();
-        Self { body, hashid, geometry: Geometry::Segment { local: [a, b, n], radius, a, b, n }, bb: Bb::default() }
+        Self {
+            body,
+            hashid,
+            geometry: Geometry::Segment { local: [a, b, n], radius, a, b, n },
+            bb: Bb::default(),
+        }
     }
 
     /// A polygon of radius 0 from `verts` (any order; the hull is taken).
@@ -156,7 +168,12 @@ impl Shape {
                 Plane { v0: b, n: (b - a).rperp().normalize() }
             })
             .collect();
-        Self { body, hashid, geometry: Geometry::Poly { planes: local.clone(), local }, bb: Bb::default() }
+        Self {
+            body,
+            hashid,
+            geometry: Geometry::Poly { planes: local.clone(), local },
+            bb: Bb::default(),
+        }
     }
 
     /// The local vertices in hull order.
@@ -180,7 +197,12 @@ impl Shape {
         self.bb = match &mut self.geometry {
             Geometry::Circle { local, radius, center } => {
                 *center = t.point(*local);
-                Bb { l: center.x - *radius, b: center.y - *radius, r: center.x + *radius, t: center.y + *radius }
+                Bb {
+                    l: center.x - *radius,
+                    b: center.y - *radius,
+                    r: center.x + *radius,
+                    t: center.y + *radius,
+                }
             }
             Geometry::Segment { local, radius, a, b, n } => {
                 *a = t.point(local[0]);
@@ -191,7 +213,8 @@ impl Shape {
                 Bb { l: l - *radius, b: lo - *radius, r: r + *radius, t: hi + *radius }
             }
             Geometry::Poly { local, planes } => {
-                let (mut l, mut r, mut b, mut top) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+                let (mut l, mut r, mut b, mut top) =
+                    (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
                 for (dst, src) in planes.iter_mut().zip(local.iter()) {
                     let v = t.point(src.v0);
                     *dst = Plane { v0: v, n: t.vect(src.n) };
@@ -245,7 +268,9 @@ fn support_point(shape: &Shape, n: Vec2) -> SupportPoint {
 fn shape_point(shape: &Shape, i: u32) -> SupportPoint {
     match &shape.geometry {
         Geometry::Circle { center, .. } => SupportPoint { p: *center, index: 0 },
-        Geometry::Segment { a, b, .. } => SupportPoint { p: if i == 0 { *a } else { *b }, index: i },
+        Geometry::Segment { a, b, .. } => {
+            SupportPoint { p: if i == 0 { *a } else { *b }, index: i }
+        }
         Geometry::Poly { planes, .. } => {
             let index = if (i as usize) < planes.len() { i } else { 0 };
             SupportPoint { p: planes[index as usize].v0, index }
@@ -337,7 +362,8 @@ fn epa(ctx: &Context, hull: Vec<MinkowskiPoint>, iteration: usize) -> ClosestPoi
     }
     let (v0, v1) = (hull[mini], hull[(mini + 1) % count]);
     let p = ctx.support((v1.ab - v0.ab).perp());
-    if check_area(v1.ab - v0.ab, (p.ab - v0.ab) + (p.ab - v1.ab)) && iteration < MAX_EPA_ITERATIONS {
+    if check_area(v1.ab - v0.ab, (p.ab - v0.ab) + (p.ab - v1.ab)) && iteration < MAX_EPA_ITERATIONS
+    {
         let mut next = Vec::with_capacity(count + 1);
         next.push(p);
         for i in 0..count {
@@ -355,7 +381,12 @@ fn epa(ctx: &Context, hull: Vec<MinkowskiPoint>, iteration: usize) -> ClosestPoi
     }
 }
 
-fn gjk_recurse(ctx: &Context, v0: MinkowskiPoint, v1: MinkowskiPoint, iteration: usize) -> ClosestPoints {
+fn gjk_recurse(
+    ctx: &Context,
+    v0: MinkowskiPoint,
+    v1: MinkowskiPoint,
+    iteration: usize,
+) -> ClosestPoints {
     if iteration > MAX_GJK_ITERATIONS {
         return closest_points(v0, v1);
     }
@@ -382,8 +413,14 @@ fn gjk_recurse(ctx: &Context, v0: MinkowskiPoint, v1: MinkowskiPoint, iteration:
 fn gjk(ctx: &Context, id: &mut u32) -> ClosestPoints {
     let (v0, v1) = if *id != 0 {
         (
-            MinkowskiPoint::new(shape_point(ctx.shape1, (*id >> 24) & 0xFF), shape_point(ctx.shape2, (*id >> 16) & 0xFF)),
-            MinkowskiPoint::new(shape_point(ctx.shape1, (*id >> 8) & 0xFF), shape_point(ctx.shape2, *id & 0xFF)),
+            MinkowskiPoint::new(
+                shape_point(ctx.shape1, (*id >> 24) & 0xFF),
+                shape_point(ctx.shape2, (*id >> 16) & 0xFF),
+            ),
+            MinkowskiPoint::new(
+                shape_point(ctx.shape1, (*id >> 8) & 0xFF),
+                shape_point(ctx.shape2, *id & 0xFF),
+            ),
         )
     } else {
         let axis = (ctx.shape1.bb.center() - ctx.shape2.bb.center()).perp();
@@ -470,13 +507,30 @@ fn contact_points(e1: Edge, e2: Edge, points: ClosestPoints, info: &mut Collisio
             info.contacts.push(Contact { r1: p1, r2: p2, hash, ..Contact::default() });
         }
     };
-    push((d_e2_b - d_e1_a) * e1_denom, (d_e1_a - d_e2_a) * e2_denom, hash_pair(e1.a.hash, e2.b.hash));
-    push((d_e2_a - d_e1_a) * e1_denom, (d_e1_b - d_e2_a) * e2_denom, hash_pair(e1.b.hash, e2.a.hash));
+    push(
+        (d_e2_b - d_e1_a) * e1_denom,
+        (d_e1_a - d_e2_a) * e2_denom,
+        hash_pair(e1.a.hash, e2.b.hash),
+    );
+    push(
+        (d_e2_a - d_e1_a) * e1_denom,
+        (d_e1_b - d_e2_a) * e2_denom,
+        hash_pair(e1.b.hash, e2.a.hash),
+    );
 }
 
 /// Collides two shapes (`cpCollide`); `id` carries GJK's starting simplex between steps.
-pub(crate) fn collide(shapes: &[Shape], first: usize, second: usize, id: &mut u32) -> CollisionInfo {
-    let (a, b) = if shapes[first].kind() > shapes[second].kind() { (second, first) } else { (first, second) };
+pub(crate) fn collide(
+    shapes: &[Shape],
+    first: usize,
+    second: usize,
+    id: &mut u32,
+) -> CollisionInfo {
+    let (a, b) = if shapes[first].kind() > shapes[second].kind() {
+        (second, first)
+    } else {
+        (first, second)
+    };
     let mut info = CollisionInfo { a, b, n: Vec2::ZERO, contacts: Vec::with_capacity(2) };
     let ctx = Context { shape1: &shapes[a], shape2: &shapes[b] };
     match (&shapes[a].geometry, &shapes[b].geometry) {
@@ -485,7 +539,12 @@ pub(crate) fn collide(shapes: &[Shape], first: usize, second: usize, id: &mut u3
             if points.d <= *radius {
                 let n = points.n;
                 info.n = n;
-                info.contacts.push(Contact { r1: points.a + n * *radius, r2: points.b + n * 0.0, hash: 0, ..Contact::default() });
+                info.contacts.push(Contact {
+                    r1: points.a + n * *radius,
+                    r2: points.b + n * 0.0,
+                    hash: 0,
+                    ..Contact::default()
+                });
             }
         }
         (Geometry::Segment { a: ta, b: tb, n: tn, radius, .. }, Geometry::Poly { planes, .. }) => {
@@ -508,11 +567,41 @@ mod tests {
 
     #[test]
     fn hull_is_counter_clockwise_from_the_lowest_x_vertex_with_outward_normals() {
-        let shape = Shape::poly(0, 1, &[Vec2::new(-60.0, 0.0), Vec2::new(60.0, 0.0), Vec2::new(60.0, 30.0), Vec2::new(-60.0, 30.0)]);
+        let shape = Shape::poly(
+            0,
+            1,
+            &[
+                Vec2::new(-60.0, 0.0),
+                Vec2::new(60.0, 0.0),
+                Vec2::new(60.0, 30.0),
+                Vec2::new(-60.0, 30.0),
+            ],
+        );
         let verts = shape.local_vertices();
-        assert_eq!(verts, vec![Vec2::new(-60.0, 0.0), Vec2::new(60.0, 0.0), Vec2::new(60.0, 30.0), Vec2::new(-60.0, 30.0)]);
-        let shuffled = Shape::poly(0, 1, &[Vec2::new(60.0, 30.0), Vec2::new(-60.0, 30.0), Vec2::new(60.0, 0.0), Vec2::new(-60.0, 0.0)]);
-        assert_eq!(shuffled.local_vertices(), verts, "the hull does not depend on the input order here");
+        assert_eq!(
+            verts,
+            vec![
+                Vec2::new(-60.0, 0.0),
+                Vec2::new(60.0, 0.0),
+                Vec2::new(60.0, 30.0),
+                Vec2::new(-60.0, 30.0)
+            ]
+        );
+        let shuffled = Shape::poly(
+            0,
+            1,
+            &[
+                Vec2::new(60.0, 30.0),
+                Vec2::new(-60.0, 30.0),
+                Vec2::new(60.0, 0.0),
+                Vec2::new(-60.0, 0.0),
+            ],
+        );
+        assert_eq!(
+            shuffled.local_vertices(),
+            verts,
+            "the hull does not depend on the input order here"
+        );
         let Geometry::Poly { local, .. } = &shape.geometry else { unreachable!() };
         let centroid = Vec2::new(0.0, 15.0);
         for plane in local {
@@ -524,10 +613,21 @@ mod tests {
     fn disc_against_box_gives_one_contact_at_the_right_depth_even_when_deep() {
         let mut shapes = vec![
             Shape::circle(0, 1, Vec2::ZERO, 15.0),
-            Shape::poly(1, 2, &[Vec2::new(-60.0, 0.0), Vec2::new(60.0, 0.0), Vec2::new(60.0, 30.0), Vec2::new(-60.0, 30.0)]),
+            Shape::poly(
+                1,
+                2,
+                &[
+                    Vec2::new(-60.0, 0.0),
+                    Vec2::new(60.0, 0.0),
+                    Vec2::new(60.0, 30.0),
+                    Vec2::new(-60.0, 30.0),
+                ],
+            ),
         ];
         shapes[1].cache(&Transform::IDENTITY);
-        for (y, depth, normal_y) in [(-14.0, 1.0, 1.0), (-20.0, f64::NAN, 0.0), (10.0, 25.0, 1.0), (20.0, 25.0, -1.0)] {
+        for (y, depth, normal_y) in
+            [(-14.0, 1.0, 1.0), (-20.0, f64::NAN, 0.0), (10.0, 25.0, 1.0), (20.0, 25.0, -1.0)]
+        {
             shapes[0].cache(&Transform::rigid(Vec2::new(3.0, y), 0.0, Vec2::ZERO));
             let mut id = 0;
             let info = collide(&shapes, 0, 1, &mut id);
@@ -547,7 +647,16 @@ mod tests {
     fn segment_against_box_clips_two_contacts() {
         let mut shapes = vec![
             Shape::segment(0, 1, Vec2::new(-100.0, 0.0), Vec2::new(100.0, 0.0), 2.0),
-            Shape::poly(1, 2, &[Vec2::new(-60.0, 0.0), Vec2::new(60.0, 0.0), Vec2::new(60.0, 30.0), Vec2::new(-60.0, 30.0)]),
+            Shape::poly(
+                1,
+                2,
+                &[
+                    Vec2::new(-60.0, 0.0),
+                    Vec2::new(60.0, 0.0),
+                    Vec2::new(60.0, 30.0),
+                    Vec2::new(-60.0, 30.0),
+                ],
+            ),
         ];
         shapes[0].cache(&Transform::IDENTITY);
         shapes[1].cache(&Transform::rigid(Vec2::new(0.0, 16.0), 0.0, Vec2::new(0.0, 15.0)));
@@ -556,7 +665,10 @@ mod tests {
         assert_eq!((info.a, info.b), (0, 1), "the lower shape type comes first");
         assert_eq!(info.contacts.len(), 2);
         for c in &info.contacts {
-            assert!(((c.r2 - c.r1).dot(info.n) + 1.0).abs() < 1e-12, "1 px inside the 2 px capsule");
+            assert!(
+                ((c.r2 - c.r1).dot(info.n) + 1.0).abs() < 1e-12,
+                "1 px inside the 2 px capsule"
+            );
         }
         assert_ne!(info.contacts[0].hash, info.contacts[1].hash);
     }

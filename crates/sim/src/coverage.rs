@@ -45,8 +45,14 @@ mod tests {
     #[test]
     fn overlaps_of_squares() {
         assert_eq!(convex_area(&square(0.0, 0.0, 2.0)), 4.0);
-        assert!((convex_intersection_area(&square(0.0, 0.0, 2.0), &square(1.0, 1.0, 2.0)) - 1.0).abs() < 1e-12);
+        assert!(
+            (convex_intersection_area(&square(0.0, 0.0, 2.0), &square(1.0, 1.0, 2.0)) - 1.0).abs()
+                < 1e-12
+        );
         assert_eq!(convex_intersection_area(&square(0.0, 0.0, 1.0), &square(3.0, 3.0, 1.0)), 0.0);
-        assert!((convex_intersection_area(&square(0.0, 0.0, 4.0), &square(1.0, 1.0, 1.0)) - 1.0).abs() < 1e-12);
+        assert!(
+            (convex_intersection_area(&square(0.0, 0.0, 4.0), &square(1.0, 1.0, 1.0)) - 1.0).abs()
+                < 1e-12
+        );
     }
 }

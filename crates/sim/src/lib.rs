@@ -14,7 +14,10 @@ mod trajectory;
 mod vec2;
 
 pub use error::SimError;
-pub use pusht::{AGENT_RADIUS, DT, GOAL_POSE, K_P, K_V, KEYPOINTS, PushT, SUBSTEPS, SUCCESS_COVERAGE, State, Step, Velocities};
+pub use pusht::{
+    AGENT_RADIUS, DT, GOAL_POSE, K_P, K_V, KEYPOINTS, PushT, SUBSTEPS, SUCCESS_COVERAGE, State,
+    Step, Velocities,
+};
 pub use render::{Frame, write_gif};
 pub use replay::{EpisodeReplay, replay};
 pub use trajectory::{Teleport, Trajectory, read_trajectories, teacher_forced_errors};

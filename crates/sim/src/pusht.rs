@@ -25,8 +25,12 @@ pub const GOAL_POSE: [f64; 3] = [256.0, 256.0, std::f64::consts::FRAC_PI_4];
 /// The T's pieces in gym-pusht's vertex lists (the hull reorders them).
 const BAR: [(f64, f64); 4] = [(-60.0, 30.0), (60.0, 30.0), (60.0, 0.0), (-60.0, 0.0)];
 const STEM: [(f64, f64); 4] = [(-15.0, 30.0), (-15.0, 120.0), (15.0, 120.0), (15.0, 30.0)];
-const WALLS: [((f64, f64), (f64, f64)); 4] =
-    [((5.0, 506.0), (5.0, 5.0)), ((5.0, 5.0), (506.0, 5.0)), ((506.0, 5.0), (506.0, 506.0)), ((5.0, 506.0), (506.0, 506.0))];
+const WALLS: [((f64, f64), (f64, f64)); 4] = [
+    ((5.0, 506.0), (5.0, 5.0)),
+    ((5.0, 5.0), (506.0, 5.0)),
+    ((506.0, 5.0), (506.0, 506.0)),
+    ((5.0, 506.0), (506.0, 506.0)),
+];
 const WALL_RADIUS: f64 = 2.0;
 /// The free interior between the walls' inner faces.
 const INNER: (f64, f64) = (7.0, 504.0);
@@ -124,7 +128,11 @@ impl PushT {
         let walls = space.add_body(Body::new(BodyKind::Static, f64::INFINITY, f64::INFINITY));
         let wall_shapes: Vec<usize> = WALLS
             .iter()
-            .map(|&((ax, ay), (bx, by))| space.add_shape(|id| Shape::segment(walls, id, Vec2::new(ax, ay), Vec2::new(bx, by), WALL_RADIUS)))
+            .map(|&((ax, ay), (bx, by))| {
+                space.add_shape(|id| {
+                    Shape::segment(walls, id, Vec2::new(ax, ay), Vec2::new(bx, by), WALL_RADIUS)
+                })
+            })
             .collect();
         let mut agent_body = Body::new(BodyKind::Kinematic, f64::INFINITY, f64::INFINITY);
         agent_body.set_position(Vec2::new(256.0, 400.0));
@@ -133,12 +141,16 @@ impl PushT {
         let (bar, stem) = (points(&BAR), points(&STEM));
         let moment = moment_for_poly(1.0, &bar) + moment_for_poly(1.0, &bar);
         let mut block_body = Body::new(BodyKind::Dynamic, 1.0, moment);
-        let cog = centroid(&Shape::poly(0, 0, &bar).local_vertices()) + centroid(&Shape::poly(0, 0, &stem).local_vertices());
+        let cog = centroid(&Shape::poly(0, 0, &bar).local_vertices())
+            + centroid(&Shape::poly(0, 0, &stem).local_vertices());
         block_body.set_center_of_gravity(Vec2::new(cog.x / 2.0, cog.y / 2.0));
         block_body.set_position(Vec2::new(256.0, 300.0));
         block_body.set_angle(0.0);
         let block = space.add_body(block_body);
-        let pieces = [space.add_shape(|id| Shape::poly(block, id, &bar)), space.add_shape(|id| Shape::poly(block, id, &stem))];
+        let pieces = [
+            space.add_shape(|id| Shape::poly(block, id, &bar)),
+            space.add_shape(|id| Shape::poly(block, id, &stem)),
+        ];
         // Solve order: the pusher's pairs, then each piece against the walls. Chipmunk's order
         // comes from its bounding-box tree and can put the stem's pair first; that matters only
         // when the disc starts deep in both pieces (episode 186 of the replay data).
@@ -180,8 +192,9 @@ impl PushT {
     pub fn disturb(&mut self, delta: [f64; 2]) -> [f64; 2] {
         let origin = self.space.bodies[self.block].position();
         let vertices: Vec<Vec2> = self.block_polygons().into_iter().flatten().collect();
-        let bound =
-            |offsets: &mut dyn Iterator<Item = f64>| offsets.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+        let bound = |offsets: &mut dyn Iterator<Item = f64>| {
+            offsets.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)))
+        };
         let (x_lo, x_hi) = bound(&mut vertices.iter().map(|v| v.x - origin.x));
         let (y_lo, y_hi) = bound(&mut vertices.iter().map(|v| v.y - origin.y));
         let x = (origin.x + delta[0]).clamp(INNER.0 - x_lo, INNER.1 - x_hi);
@@ -212,7 +225,11 @@ impl PushT {
             self.space.step(DT);
         }
         let coverage = self.coverage();
-        Step { state: self.state(), coverage, reward: (coverage / SUCCESS_COVERAGE).clamp(0.0, 1.0) }
+        Step {
+            state: self.state(),
+            coverage,
+            reward: (coverage / SUCCESS_COVERAGE).clamp(0.0, 1.0),
+        }
     }
 
     /// The observation: pusher position, T origin and angle wrapped to `[0, 2π)`.
@@ -232,12 +249,16 @@ impl PushT {
     /// The T's two pieces in world coordinates (hull order, counter-clockwise).
     pub fn block_polygons(&self) -> [Vec<Vec2>; 2] {
         let t = self.space.bodies[self.block].transform;
-        self.pieces.map(|p| self.space.shapes[p].local_vertices().into_iter().map(|v| t.point(v)).collect())
+        self.pieces.map(|p| {
+            self.space.shapes[p].local_vertices().into_iter().map(|v| t.point(v)).collect()
+        })
     }
 
     /// The goal T's pieces in world coordinates.
     pub fn goal_polygons(&self) -> [Vec<Vec2>; 2] {
-        self.pieces.map(|p| self.space.shapes[p].local_vertices().into_iter().map(|v| self.goal.point(v)).collect())
+        self.pieces.map(|p| {
+            self.space.shapes[p].local_vertices().into_iter().map(|v| self.goal.point(v)).collect()
+        })
     }
 
     /// The 9 keypoints in world coordinates.
@@ -272,7 +293,12 @@ mod tests {
         assert_eq!(moment_for_poly(1.0, &points(&BAR)) * 2.0, 3000.0);
         let env = PushT::new([100.0, 100.0, 300.0, 200.0, 1.0]);
         let s = env.state();
-        assert!((s[2] - 300.0).abs() < 1e-12 && (s[3] - 200.0).abs() < 1e-12 && (s[4] - 1.0).abs() < 1e-15, "{s:?}");
+        assert!(
+            (s[2] - 300.0).abs() < 1e-12
+                && (s[3] - 200.0).abs() < 1e-12
+                && (s[4] - 1.0).abs() < 1e-15,
+            "{s:?}"
+        );
         let body = &env.space.bodies[env.block];
         assert_eq!(body.cog, Vec2::new(0.0, 45.0));
         // The goal pose covers itself exactly.
@@ -301,7 +327,10 @@ mod tests {
         let vertices: Vec<Vec2> = env.block_polygons().into_iter().flatten().collect();
         let max_x = vertices.iter().map(|v| v.x).fold(f64::MIN, f64::max);
         let max_y = vertices.iter().map(|v| v.y).fold(f64::MIN, f64::max);
-        assert!((max_x - 504.0).abs() < 1e-9 && (max_y - 504.0).abs() < 1e-9, "{at:?}: {max_x} {max_y}");
+        assert!(
+            (max_x - 504.0).abs() < 1e-9 && (max_y - 504.0).abs() < 1e-9,
+            "{at:?}: {max_x} {max_y}"
+        );
         assert_eq!(env.velocities()[2..], [0.0; 3]);
         assert_eq!(env.state()[4], 0.5);
     }
@@ -316,7 +345,8 @@ mod tests {
         }
         assert!(last[3] > 305.0, "the T was pushed down: {last:?}");
         assert!(
-            (last[2] - 256.0).abs() < 1e-6 && last[4].min(2.0 * std::f64::consts::PI - last[4]) < 1e-6,
+            (last[2] - 256.0).abs() < 1e-6
+                && last[4].min(2.0 * std::f64::consts::PI - last[4]) < 1e-6,
             "a centred push does not turn it: {last:?}"
         );
         assert!(last[1] - last[3] < -AGENT_RADIUS + 1.0, "the pusher stays at the bar: {last:?}");

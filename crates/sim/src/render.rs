@@ -40,7 +40,10 @@ impl Frame {
         let scale = self.width as f64 / WORLD;
         let lo = |v: f64| ((v * scale).floor().max(0.0)) as usize;
         let (x0, y0) = (lo(bounds.0.x), lo(bounds.0.y));
-        let (x1, y1) = (((bounds.1.x * scale).ceil() as usize).min(self.width), ((bounds.1.y * scale).ceil() as usize).min(self.height));
+        let (x1, y1) = (
+            ((bounds.1.x * scale).ceil() as usize).min(self.width),
+            ((bounds.1.y * scale).ceil() as usize).min(self.height),
+        );
         for py in y0..y1 {
             for px in x0..x1 {
                 let world = Vec2::new((px as f64 + 0.5) / scale, (py as f64 + 0.5) / scale);
@@ -54,7 +57,9 @@ impl Frame {
 
     fn polygon(&mut self, poly: &[Vec2], color: [u8; 3]) {
         let n = poly.len();
-        self.paint(extent(poly, 0.0), color, |p| (0..n).all(|i| (poly[(i + 1) % n] - poly[i]).cross(p - poly[i]) >= 0.0));
+        self.paint(extent(poly, 0.0), color, |p| {
+            (0..n).all(|i| (poly[(i + 1) % n] - poly[i]).cross(p - poly[i]) >= 0.0)
+        });
     }
 
     fn capsule(&mut self, a: Vec2, b: Vec2, radius: f64, color: [u8; 3]) {
@@ -110,7 +115,10 @@ pub fn write_gif(path: &Path, frames: &[Frame], delay: u16) -> Result<(), SimErr
     })
 }
 
-fn write_atomic(path: &Path, write: impl FnOnce(BufWriter<std::fs::File>) -> Result<(), String>) -> Result<(), SimError> {
+fn write_atomic(
+    path: &Path,
+    write: impl FnOnce(BufWriter<std::fs::File>) -> Result<(), String>,
+) -> Result<(), SimError> {
     let io = |e: String| SimError::Io { path: path.to_path_buf(), message: e };
     let tmp = path.with_extension("tmp");
     let file = std::fs::File::create(&tmp).map_err(|e| io(e.to_string()))?;
@@ -119,7 +127,8 @@ fn write_atomic(path: &Path, write: impl FnOnce(BufWriter<std::fs::File>) -> Res
 }
 
 fn extent(points: &[Vec2], pad: f64) -> (Vec2, Vec2) {
-    let (mut lo, mut hi) = (Vec2::new(f64::INFINITY, f64::INFINITY), Vec2::new(f64::NEG_INFINITY, f64::NEG_INFINITY));
+    let (mut lo, mut hi) =
+        (Vec2::new(f64::INFINITY, f64::INFINITY), Vec2::new(f64::NEG_INFINITY, f64::NEG_INFINITY));
     for p in points {
         lo = Vec2::new(lo.x.min(p.x - pad), lo.y.min(p.y - pad));
         hi = Vec2::new(hi.x.max(p.x + pad), hi.y.max(p.y + pad));
@@ -152,7 +161,9 @@ impl PushT {
         }
         let s = self.state();
         let centre = Vec2::new(s[0], s[1]);
-        frame.paint(extent(&[centre], AGENT_RADIUS), AGENT, |p| (p - centre).length() <= AGENT_RADIUS);
+        frame.paint(extent(&[centre], AGENT_RADIUS), AGENT, |p| {
+            (p - centre).length() <= AGENT_RADIUS
+        });
         frame.paint(extent(&[centre], 11.0), AGENT_INNER, |p| (p - centre).length() <= 11.0);
         frame
     }

@@ -36,7 +36,12 @@ fn angle_difference(a: f64, b: f64) -> f64 {
 /// Replays `actions` from `init`, moving the block where `teleports` say; `recorded[t]` is the
 /// state recorded after action `t` (it may be shorter than `actions`: a dataset does not store
 /// the state after its last action).
-pub fn replay(init: State, actions: &[[f64; 2]], recorded: &[State], teleports: &[Teleport]) -> EpisodeReplay {
+pub fn replay(
+    init: State,
+    actions: &[[f64; 2]],
+    recorded: &[State],
+    teleports: &[Teleport],
+) -> EpisodeReplay {
     let mut env = PushT::new(init);
     let mut out = EpisodeReplay {
         steps: actions.len(),
@@ -57,8 +62,12 @@ pub fn replay(init: State, actions: &[[f64; 2]], recorded: &[State], teleports: 
         out.max_reward = out.max_reward.max(step.reward);
         if let Some(want) = recorded.get(t) {
             let s = step.state;
-            out.max_block_error = out.max_block_error.max(((s[2] - want[2]).powi(2) + (s[3] - want[3]).powi(2)).sqrt());
-            out.max_agent_error = out.max_agent_error.max(((s[0] - want[0]).powi(2) + (s[1] - want[1]).powi(2)).sqrt());
+            out.max_block_error = out
+                .max_block_error
+                .max(((s[2] - want[2]).powi(2) + (s[3] - want[3]).powi(2)).sqrt());
+            out.max_agent_error = out
+                .max_agent_error
+                .max(((s[0] - want[0]).powi(2) + (s[1] - want[1]).powi(2)).sqrt());
             out.max_angle_error = out.max_angle_error.max(angle_difference(s[4], want[4]).abs());
         }
     }
@@ -78,11 +87,15 @@ mod tests {
     #[test]
     fn replaying_its_own_trajectory_has_no_error() {
         let init = [200.0, 200.0, 256.0, 300.0, 0.3];
-        let actions: Vec<[f64; 2]> = (0..30).map(|t| [200.0 + 3.0 * t as f64, 260.0 + 2.0 * t as f64]).collect();
+        let actions: Vec<[f64; 2]> =
+            (0..30).map(|t| [200.0 + 3.0 * t as f64, 260.0 + 2.0 * t as f64]).collect();
         let mut env = PushT::new(init);
         let recorded: Vec<State> = actions.iter().map(|&a| env.step(a).state).collect();
         let out = replay(init, &actions, &recorded, &[]);
-        assert_eq!((out.max_block_error, out.max_agent_error, out.max_angle_error), (0.0, 0.0, 0.0));
+        assert_eq!(
+            (out.max_block_error, out.max_agent_error, out.max_angle_error),
+            (0.0, 0.0, 0.0)
+        );
         assert!(out.max_coverage >= out.final_coverage && out.max_reward <= 1.0);
         let moved = replay([200.0, 200.0, 256.0, 301.0, 0.3], &actions, &recorded, &[]);
         assert!(moved.max_block_error >= 1.0 - 1e-9, "a shifted start shows: {moved:?}");

@@ -235,7 +235,8 @@ impl Space {
                 stamp: 0,
                 state: ArbiterState::FirstCollision,
             });
-            let (pa, pb) = (self.bodies[self.shapes[info.a].body].p, self.bodies[self.shapes[info.b].body].p);
+            let (pa, pb) =
+                (self.bodies[self.shapes[info.a].body].p, self.bodies[self.shapes[info.b].body].p);
             let mut contacts = info.contacts;
             for con in &mut contacts {
                 con.r1 = con.r1 - pa;
@@ -273,7 +274,8 @@ impl Space {
         let bias_coef = 1.0 - self.collision_bias.powf(dt);
         for key in &self.active {
             let arb = self.cached.get_mut(key).expect("active arbiters are cached");
-            let (ba, bb) = (&self.bodies[self.shapes[arb.a].body], &self.bodies[self.shapes[arb.b].body]);
+            let (ba, bb) =
+                (&self.bodies[self.shapes[arb.a].body], &self.bodies[self.shapes[arb.b].body]);
             let n = arb.n;
             let body_delta = bb.p - ba.p;
             for con in &mut arb.contacts {

@@ -42,25 +42,38 @@ pub struct Teleport {
 
 /// Reads a `pusht-traj/1` file; blank lines and `#` comments are skipped.
 pub fn read_trajectories(path: &Path) -> Result<Vec<Trajectory>, SimError> {
-    let text = std::fs::read_to_string(path).map_err(|e| SimError::Io { path: path.to_path_buf(), message: e.to_string() })?;
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| SimError::Io { path: path.to_path_buf(), message: e.to_string() })?;
     let mut out = Vec::new();
     for (i, line) in text.lines().enumerate() {
         if line.trim().is_empty() || line.starts_with('#') {
             continue;
         }
-        let format = |message: String| SimError::Format { path: path.to_path_buf(), line: i + 1, message };
-        let trajectory: Trajectory = serde_json::from_str(line).map_err(|e| format(e.to_string()))?;
+        let format =
+            |message: String| SimError::Format { path: path.to_path_buf(), line: i + 1, message };
+        let trajectory: Trajectory =
+            serde_json::from_str(line).map_err(|e| format(e.to_string()))?;
         if trajectory.states.len() != trajectory.actions.len() {
-            return Err(format(format!("{} states for {} actions", trajectory.states.len(), trajectory.actions.len())));
+            return Err(format(format!(
+                "{} states for {} actions",
+                trajectory.states.len(),
+                trajectory.actions.len()
+            )));
         }
         if trajectory.vels.as_ref().is_some_and(|v| v.len() != trajectory.actions.len()) {
             return Err(format("vels must have one row per action".into()));
         }
-        if let Some((k, d)) =
-            trajectory.disturbances.iter().enumerate().find(|(_, d)| d.theta.is_some() || d.step >= trajectory.actions.len())
+        if let Some((k, d)) = trajectory
+            .disturbances
+            .iter()
+            .enumerate()
+            .find(|(_, d)| d.theta.is_some() || d.step >= trajectory.actions.len())
         {
-            let why =
-                if d.theta.is_some() { "rotating disturbances are not applied by this simulator" } else { "comes after the last action" };
+            let why = if d.theta.is_some() {
+                "rotating disturbances are not applied by this simulator"
+            } else {
+                "comes after the last action"
+            };
             return Err(format(format!("disturbances[{k}] (step {}): {why}", d.step)));
         }
         out.push(trajectory);

@@ -6,7 +6,8 @@ use std::path::{Path, PathBuf};
 use msfm_sim::{read_trajectories, replay, teacher_forced_errors};
 
 fn golden() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/pusht/golden/replay_ep0-9.jsonl")
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/data/pusht/golden/replay_ep0-9.jsonl")
 }
 
 #[test]
@@ -14,18 +15,33 @@ fn open_loop_replay_follows_the_reference_to_a_micropixel() {
     let episodes = read_trajectories(&golden()).unwrap();
     assert_eq!(episodes.len(), 10);
     for episode in &episodes {
-        let out = replay(episode.init_state, &episode.actions, &episode.states, &episode.disturbances);
-        eprintln!("{}: max block error {:e} px, angle {:e} rad", episode.id, out.max_block_error, out.max_angle_error);
-        assert!(out.max_block_error < 1e-5 && out.max_angle_error < 1e-7, "{}: {out:?}", episode.id);
+        let out =
+            replay(episode.init_state, &episode.actions, &episode.states, &episode.disturbances);
+        eprintln!(
+            "{}: max block error {:e} px, angle {:e} rad",
+            episode.id, out.max_block_error, out.max_angle_error
+        );
+        assert!(
+            out.max_block_error < 1e-5 && out.max_angle_error < 1e-7,
+            "{}: {out:?}",
+            episode.id
+        );
     }
 }
 
 #[test]
 fn teacher_forced_steps_match_the_reference() {
-    let errors: Vec<f64> = read_trajectories(&golden()).unwrap().iter().flat_map(|e| teacher_forced_errors(e).unwrap()).collect();
+    let errors: Vec<f64> = read_trajectories(&golden())
+        .unwrap()
+        .iter()
+        .flat_map(|e| teacher_forced_errors(e).unwrap())
+        .collect();
     let mean = errors.iter().sum::<f64>() / errors.len() as f64;
     let max = errors.iter().copied().fold(0.0, f64::max);
-    eprintln!("teacher-forced one-step block error over {} steps: mean {mean:e} px, max {max:e} px", errors.len());
+    eprintln!(
+        "teacher-forced one-step block error over {} steps: mean {mean:e} px, max {max:e} px",
+        errors.len()
+    );
     assert!(mean <= 1e-5 && max < 1e-6, "mean {mean} px, max {max} px");
 }
 

@@ -109,10 +109,14 @@ impl Manifest {
         let refuse = |path: PathBuf, message: String| Err(TrainError::Checkpoint { path, message });
         let manifest_path = dir.join(MANIFEST_FILE);
         for name in self.files.keys() {
-            let plain =
-                matches!(Path::new(name).components().collect::<Vec<_>>()[..], [std::path::Component::Normal(n)] if n == name.as_str());
+            let plain = matches!(Path::new(name).components().collect::<Vec<_>>()[..], [std::path::Component::Normal(n)] if n == name.as_str());
             if !plain || name == MANIFEST_FILE {
-                return refuse(manifest_path, format!("files lists {name:?}: a bundle lists plain file names of its own directory"));
+                return refuse(
+                    manifest_path,
+                    format!(
+                        "files lists {name:?}: a bundle lists plain file names of its own directory"
+                    ),
+                );
             }
             let file = dir.join(name);
             match std::fs::symlink_metadata(&file) {
@@ -125,7 +129,11 @@ impl Manifest {
             let entry = entry.map_err(|e| TrainError::io(dir, e))?;
             let name = entry.file_name().to_string_lossy().into_owned();
             if name != MANIFEST_FILE && !self.files.contains_key(&name) {
-                return refuse(entry.path(), "not listed in manifest.json: a bundle holds only the files it vouches for".into());
+                return refuse(
+                    entry.path(),
+                    "not listed in manifest.json: a bundle holds only the files it vouches for"
+                        .into(),
+                );
             }
         }
         Ok(())
@@ -147,12 +155,18 @@ impl Manifest {
         if manifest.format != BUNDLE_FORMAT {
             return Err(TrainError::Checkpoint {
                 path,
-                message: format!("format = {:?}: this msfm reads {BUNDLE_FORMAT:?}", manifest.format),
+                message: format!(
+                    "format = {:?}: this msfm reads {BUNDLE_FORMAT:?}",
+                    manifest.format
+                ),
             });
         }
         for required in [CONFIG_FILE, STATE_FILE, manifest.weights.as_str()] {
             if !manifest.files.contains_key(required) {
-                return Err(TrainError::Checkpoint { path: path.clone(), message: format!("files does not list {required}") });
+                return Err(TrainError::Checkpoint {
+                    path: path.clone(),
+                    message: format!("files does not list {required}"),
+                });
             }
         }
         manifest.check_confined(dir)?;
@@ -175,7 +189,10 @@ impl Manifest {
         if state.step != manifest.step {
             return Err(TrainError::Checkpoint {
                 path,
-                message: format!("step = {}, but the state.json it vouches for is at step {}", manifest.step, state.step),
+                message: format!(
+                    "step = {}, but the state.json it vouches for is at step {}",
+                    manifest.step, state.step
+                ),
             });
         }
         Ok(manifest)
@@ -202,8 +219,13 @@ fn data_digests(config: &ExperimentConfig) -> Result<BTreeMap<String, FileDigest
 
 /// Refuses data that is not what a run trained on (`recorded`), naming the first file that
 /// changed, went missing or is new.
-fn same_data(recorded: &BTreeMap<String, FileDigest>, now: &BTreeMap<String, FileDigest>) -> Result<(), TrainError> {
-    let changed = |name: &str, message: String| Err(TrainError::RunFile { path: PathBuf::from(name), message });
+fn same_data(
+    recorded: &BTreeMap<String, FileDigest>,
+    now: &BTreeMap<String, FileDigest>,
+) -> Result<(), TrainError> {
+    let changed = |name: &str, message: String| {
+        Err(TrainError::RunFile { path: PathBuf::from(name), message })
+    };
     for (name, then) in recorded {
         match now.get(name) {
             Some(found) if found == then => {}
@@ -217,11 +239,17 @@ fn same_data(recorded: &BTreeMap<String, FileDigest>, now: &BTreeMap<String, Fil
                     ),
                 );
             }
-            None => return changed(name, "the run trained on this data file, which is gone".into()),
+            None => {
+                return changed(name, "the run trained on this data file, which is gone".into());
+            }
         }
     }
     match now.keys().find(|name| !recorded.contains_key(*name)) {
-        Some(name) => changed(name, "a data file the run did not train on; restore the data it did, or start a new run".into()),
+        Some(name) => changed(
+            name,
+            "a data file the run did not train on; restore the data it did, or start a new run"
+                .into(),
+        ),
         None => Ok(()),
     }
 }
@@ -229,7 +257,11 @@ fn same_data(recorded: &BTreeMap<String, FileDigest>, now: &BTreeMap<String, Fil
 /// Refuses to measure a policy on data other than what its run trained on: the checkpoint in
 /// `dir` with `manifest` records the data's digests ([`DATA_FILE`], absent in runs from before
 /// them), and `config` says where the data is now.
-pub(crate) fn check_data(dir: &Path, manifest: &Manifest, config: &ExperimentConfig) -> Result<(), TrainError> {
+pub(crate) fn check_data(
+    dir: &Path,
+    manifest: &Manifest,
+    config: &ExperimentConfig,
+) -> Result<(), TrainError> {
     if !manifest.files.contains_key(DATA_FILE) {
         return Ok(());
     }
@@ -257,13 +289,21 @@ pub(crate) struct BundleFiles {
 impl BundleFiles {
     /// The bundle files of a run of `config` on `task` with `geometry`; the atlas bytes are the
     /// run directory's cache file.
-    pub fn of(config: &ExperimentConfig, task: &dyn Task, geometry: &ExperimentGeometry, run_dir: &Path) -> Result<Self, TrainError> {
+    pub fn of(
+        config: &ExperimentConfig,
+        task: &dyn Task,
+        geometry: &ExperimentGeometry,
+        run_dir: &Path,
+    ) -> Result<Self, TrainError> {
         let mut resolved = config.clone();
         resolved.data = task.resolved(&config.data);
         resolved.model = config.model.expanded(config.data.state_dim(), config.data.cond_dim())?;
         let mut files = vec![(CONFIG_FILE, resolved.to_toml()?.into_bytes())];
         if let Some(normalization) = task.normalization() {
-            files.push((NORMALIZATION_FILE, pretty_json(&run_dir.join(NORMALIZATION_FILE), normalization)?.into_bytes()));
+            files.push((
+                NORMALIZATION_FILE,
+                pretty_json(&run_dir.join(NORMALIZATION_FILE), normalization)?.into_bytes(),
+            ));
         }
         if let ExperimentGeometry::Proxies(_) = geometry {
             let path = run_dir.join(ATLAS_CACHE);
@@ -273,22 +313,35 @@ impl BundleFiles {
         if !data.is_empty() {
             files.push((DATA_FILE, pretty_json(&run_dir.join(DATA_FILE), &data)?.into_bytes()));
         }
-        let digests = files.iter().map(|(name, bytes)| ((*name).to_string(), FileDigest::of(bytes))).collect();
+        let digests = files
+            .iter()
+            .map(|(name, bytes)| ((*name).to_string(), FileDigest::of(bytes)))
+            .collect();
         Ok(Self { files, digests, resolved, data })
     }
 
     /// Writes the files into `dir` and the manifest over them, the state and every weight file
     /// there (the evaluation `weights`, and in `last` the live weights and the optimizer, so a
     /// resume checks what it continues from).
-    pub fn write(&self, dir: &Path, weights: &str, step: usize, epoch: Option<usize>) -> Result<(), TrainError> {
+    pub fn write(
+        &self,
+        dir: &Path,
+        weights: &str,
+        step: usize,
+        epoch: Option<usize>,
+    ) -> Result<(), TrainError> {
         for (name, contents) in &self.files {
-            std::fs::write(dir.join(name), contents).map_err(|e| TrainError::io(dir.join(name), e))?;
+            std::fs::write(dir.join(name), contents)
+                .map_err(|e| TrainError::io(dir.join(name), e))?;
         }
         let mut names = vec![STATE_FILE, weights];
-        names.extend(WEIGHT_FILES.iter().filter(|name| **name != weights && dir.join(name).is_file()));
+        names.extend(
+            WEIGHT_FILES.iter().filter(|name| **name != weights && dir.join(name).is_file()),
+        );
         let manifest = Manifest::of(dir, weights, step, epoch, self.digests.clone(), &names)?;
         let text = pretty_json(&dir.join(MANIFEST_FILE), &manifest)?;
-        std::fs::write(dir.join(MANIFEST_FILE), text).map_err(|e| TrainError::io(dir.join(MANIFEST_FILE), e))
+        std::fs::write(dir.join(MANIFEST_FILE), text)
+            .map_err(|e| TrainError::io(dir.join(MANIFEST_FILE), e))
     }
 
     /// Checks that the checkpoint in `dir` belongs to this run: the same method, data, geometry,
@@ -370,14 +423,20 @@ impl Deployed {
     /// Loads `which` checkpoint of the run in `run_dir`. A training run keeps the version before
     /// its newest for readers inside it, but a reader slower than two saves can find its version
     /// deleted under it; it then resolves the link again and reads the newer, whole version.
-    pub fn open_checkpoint(run_dir: &Path, which: Which, device: &Device) -> Result<Self, TrainError> {
+    pub fn open_checkpoint(
+        run_dir: &Path,
+        which: Which,
+        device: &Device,
+    ) -> Result<Self, TrainError> {
         let mut attempts = 0;
         loop {
             let dir = existing_dir(run_dir, which);
             match Self::open(&dir, device) {
                 // The version may still be there half-deleted: what shows the save is that the
                 // link has moved on.
-                Err(_) if existing_dir(run_dir, which) != dir && attempts < REOPEN_ATTEMPTS => attempts += 1,
+                Err(_) if existing_dir(run_dir, which) != dir && attempts < REOPEN_ATTEMPTS => {
+                    attempts += 1
+                }
                 opened => return opened,
             }
         }
@@ -390,18 +449,27 @@ impl Deployed {
         let config = ExperimentConfig::load_resolved(&dir.join(CONFIG_FILE))?;
         let state: TrainerState = read_json(&dir.join(STATE_FILE))?;
         let normalization: Option<Normalization> =
-            if manifest.files.contains_key(NORMALIZATION_FILE) { Some(read_json(&dir.join(NORMALIZATION_FILE))?) } else { None };
+            if manifest.files.contains_key(NORMALIZATION_FILE) {
+                Some(read_json(&dir.join(NORMALIZATION_FILE))?)
+            } else {
+                None
+            };
         let section = config.data.section();
         let deployment = section.deployment(&config, normalization.as_ref())?;
         let geometry = match &config.geometry {
             GeometrySection::AffineProxies(proxies) => {
                 let path = dir.join(ATLAS_CACHE);
                 if !manifest.files.contains_key(ATLAS_CACHE) {
-                    return Err(TrainError::Checkpoint { path, message: "affine-proxy geometry, but the manifest lists no atlas".into() });
+                    return Err(TrainError::Checkpoint {
+                        path,
+                        message: "affine-proxy geometry, but the manifest lists no atlas".into(),
+                    });
                 }
                 let bytes = std::fs::read(&path).map_err(|e| TrainError::io(&path, e))?;
                 let (atlas, _) = AffineProxyAtlas::from_bytes(&bytes, &path)?;
-                if atlas.dim() != config.data.state_dim() || atlas.cond_dim() != config.data.cond_dim() {
+                if atlas.dim() != config.data.state_dim()
+                    || atlas.cond_dim() != config.data.cond_dim()
+                {
                     return Err(TrainError::Checkpoint {
                         path,
                         message: format!(
@@ -413,9 +481,14 @@ impl Deployed {
                         ),
                     });
                 }
-                ExperimentGeometry::Proxies(ProxyGeometry { atlas: Arc::new(atlas), selector: proxies.selector })
+                ExperimentGeometry::Proxies(ProxyGeometry {
+                    atlas: Arc::new(atlas),
+                    selector: proxies.selector,
+                })
             }
-            GeometrySection::RotationBlocks(_) => ExperimentGeometry::Rotations(section.rotation_blocks()?),
+            GeometrySection::RotationBlocks(_) => {
+                ExperimentGeometry::Rotations(section.rotation_blocks()?)
+            }
         };
         let weights = dir.join(&manifest.weights);
         let template = init_network(&config, device, config.experiment.seed)?;
@@ -483,7 +556,12 @@ impl Deployed {
     /// workspace; Square: absolute OSC_POSE commands against each row's current grip-site
     /// pose) and each plan's terminal off-manifold error (the off-proxy error, or the
     /// rotation blocks' largest pre-projection deviation).
-    pub fn plan(&self, conditions: &[f64], x0: Vec<f64>, solver: &Solver) -> Result<(Vec<Vec<f64>>, Vec<f64>), TrainError> {
+    pub fn plan(
+        &self,
+        conditions: &[f64],
+        x0: Vec<f64>,
+        solver: &Solver,
+    ) -> Result<(Vec<Vec<f64>>, Vec<f64>), TrainError> {
         let (n, width) = (self.dim(), self.cond_dim());
         let rows = x0.len() / n;
         if x0.len() != rows * n || conditions.len() != rows * width {
@@ -516,7 +594,10 @@ pub struct ExportedBundle {
 pub fn export_bundle(checkpoint: &Path, out: &Path) -> Result<ExportedBundle, TrainError> {
     let manifest = Manifest::verify(checkpoint)?;
     if out.exists() {
-        return Err(TrainError::Io { path: out.to_path_buf(), message: "already exists; choose another --out or remove it".into() });
+        return Err(TrainError::Io {
+            path: out.to_path_buf(),
+            message: "already exists; choose another --out or remove it".into(),
+        });
     }
     let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     let tmp = out.with_file_name(format!(".{name}.tmp"));
@@ -525,7 +606,8 @@ pub fn export_bundle(checkpoint: &Path, out: &Path) -> Result<ExportedBundle, Tr
     }
     std::fs::create_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
     for file in manifest.files.keys() {
-        std::fs::copy(checkpoint.join(file), tmp.join(file)).map_err(|e| TrainError::io(checkpoint.join(file), e))?;
+        std::fs::copy(checkpoint.join(file), tmp.join(file))
+            .map_err(|e| TrainError::io(checkpoint.join(file), e))?;
     }
     let text = pretty_json(&tmp.join(MANIFEST_FILE), &manifest)?;
     write_atomic(&tmp.join(MANIFEST_FILE), text.as_bytes())?;

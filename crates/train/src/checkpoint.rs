@@ -144,7 +144,10 @@ fn read_whole(path: &Path) -> Result<Bytes, TrainError> {
 /// Network weights from a burnpack file into `template` (its architecture and device), read
 /// whole (see [`read_whole`]).
 pub(crate) fn load_weights(template: VelocityNet, path: &Path) -> Result<VelocityNet, TrainError> {
-    let bad = |e: &dyn std::fmt::Debug| TrainError::Checkpoint { path: path.to_path_buf(), message: format!("{e:?}") };
+    let bad = |e: &dyn std::fmt::Debug| TrainError::Checkpoint {
+        path: path.to_path_buf(),
+        message: format!("{e:?}"),
+    };
     let record = ModuleRecord::from_bytes(read_whole(path)?).map_err(|e| bad(&e))?;
     template.try_load_record(record).map_err(|e| bad(&e))
 }
@@ -163,7 +166,12 @@ pub struct Loaded {
 
 /// Loads a checkpoint into freshly initialised modules (`template` gives the architecture, on
 /// the device the weights should live on). Falls back to the backup left by an interrupted swap.
-pub fn load(run_dir: &Path, which: Which, template: VelocityNet, optimizer: Option<ModuleOptimizer>) -> Result<Loaded, TrainError> {
+pub fn load(
+    run_dir: &Path,
+    which: Which,
+    template: VelocityNet,
+    optimizer: Option<ModuleOptimizer>,
+) -> Result<Loaded, TrainError> {
     let dir = existing_dir(run_dir, which);
     if !dir.join(STATE_FILE).exists() {
         return Err(TrainError::Checkpoint {
@@ -171,13 +179,18 @@ pub fn load(run_dir: &Path, which: Which, template: VelocityNet, optimizer: Opti
             message: "no checkpoint here (was the run started with this run directory?)".into(),
         });
     }
-    let bad = |path: PathBuf, e: &dyn std::fmt::Debug| TrainError::Checkpoint { path, message: format!("{e:?}") };
+    let bad = |path: PathBuf, e: &dyn std::fmt::Debug| TrainError::Checkpoint {
+        path,
+        message: format!("{e:?}"),
+    };
     let state_path = dir.join(STATE_FILE);
     let text = std::fs::read_to_string(&state_path).map_err(|e| TrainError::io(&state_path, e))?;
-    let state: TrainerState = serde_json::from_str(&text).map_err(|e| bad(state_path.clone(), &e))?;
+    let state: TrainerState =
+        serde_json::from_str(&text).map_err(|e| bad(state_path.clone(), &e))?;
     let model = load_weights(template.clone(), &dir.join("model.bpk"))?;
     let ema_path = dir.join("ema.bpk");
-    let ema = if ema_path.exists() { Some(load_weights(template.valid(), &ema_path)?) } else { None };
+    let ema =
+        if ema_path.exists() { Some(load_weights(template.valid(), &ema_path)?) } else { None };
     let optimizer = match optimizer {
         Some(optimizer) if dir.join("optimizer.bpk").exists() => {
             let path = dir.join("optimizer.bpk");

@@ -258,8 +258,17 @@ pub struct UnetSection {
 
 /// The `TemporalUnetConfig` fields `TemporalUnetConfig::new` takes, which a preset-less section
 /// must give (`channels` stands for the two channel counts; `cond_dim` follows the data).
-const UNET_REQUIRED: [&str; 9] =
-    ["horizon", "widths", "kernel", "groups", "activation", "blocks_per_level", "mid_blocks", "time_dim", "time_hidden"];
+const UNET_REQUIRED: [&str; 9] = [
+    "horizon",
+    "widths",
+    "kernel",
+    "groups",
+    "activation",
+    "blocks_per_level",
+    "mid_blocks",
+    "time_dim",
+    "time_hidden",
+];
 
 impl ModelSection {
     /// The same network with every field spelled out and no preset, so a checkpoint's config
@@ -267,8 +276,8 @@ impl ModelSection {
     pub fn expanded(&self, state_dim: usize, cond_dim: usize) -> Result<Self, TrainError> {
         let Self::Unet(unet) = self else { return Ok(self.clone()) };
         let config = unet.unet_config(state_dim, cond_dim)?;
-        let mut fields =
-            toml::Table::try_from(&config).map_err(|e| invalid("model", "", &format!("cannot expand the U-Net config: {e}")))?;
+        let mut fields = toml::Table::try_from(&config)
+            .map_err(|e| invalid("model", "", &format!("cannot expand the U-Net config: {e}")))?;
         for key in ["input_channels", "output_channels", "cond_dim"] {
             fields.remove(key);
         }
@@ -279,26 +288,58 @@ impl ModelSection {
 impl UnetSection {
     /// The U-Net this section describes for a `state_dim`-dimensional state and a
     /// `cond_dim`-dimensional raw condition; errors name the `model.*` key.
-    pub fn unet_config(&self, state_dim: usize, cond_dim: usize) -> Result<TemporalUnetConfig, TrainError> {
+    pub fn unet_config(
+        &self,
+        state_dim: usize,
+        cond_dim: usize,
+    ) -> Result<TemporalUnetConfig, TrainError> {
         let to_table = |config: &TemporalUnetConfig| {
-            toml::Table::try_from(config).map_err(|e| invalid("model", "", &format!("cannot expand the U-Net config: {e}")))
+            toml::Table::try_from(config)
+                .map_err(|e| invalid("model", "", &format!("cannot expand the U-Net config: {e}")))
         };
         // Every field name, with the optional ones filled, and the defaults of `new`.
         let known = to_table(&TemporalUnetConfig::square())?;
         let mut table = match self.preset {
             Some(preset) => to_table(&preset.config())?,
             None => {
-                let given = |key: &str| if key == "channels" { self.channels.is_some() } else { self.fields.contains_key(key) };
-                if let Some(key) = std::iter::once("channels").chain(UNET_REQUIRED).find(|k| !given(k)) {
-                    return Err(invalid(&format!("model.{key}"), "(absent)", "required without model.preset"));
+                let given = |key: &str| {
+                    if key == "channels" {
+                        self.channels.is_some()
+                    } else {
+                        self.fields.contains_key(key)
+                    }
+                };
+                if let Some(key) =
+                    std::iter::once("channels").chain(UNET_REQUIRED).find(|k| !given(k))
+                {
+                    return Err(invalid(
+                        &format!("model.{key}"),
+                        "(absent)",
+                        "required without model.preset",
+                    ));
                 }
-                let mut base = to_table(&TemporalUnetConfig::new(0, 0, 0, Vec::new(), 0, 0, Activation::Tanh, 0, 0, 0, 0, 0))?;
+                let mut base = to_table(&TemporalUnetConfig::new(
+                    0,
+                    0,
+                    0,
+                    Vec::new(),
+                    0,
+                    0,
+                    Activation::Tanh,
+                    0,
+                    0,
+                    0,
+                    0,
+                    0,
+                ))?;
                 base.retain(|k, _| !UNET_REQUIRED.contains(&AsRef::<str>::as_ref(k)));
                 base
             }
         };
         for (key, value) in &self.fields {
-            if !known.contains_key(key) || matches!(key.as_str(), "input_channels" | "output_channels" | "cond_dim") {
+            if !known.contains_key(key)
+                || matches!(key.as_str(), "input_channels" | "output_channels" | "cond_dim")
+            {
                 return Err(invalid(
                     &format!("model.{key}"),
                     value,
@@ -315,12 +356,16 @@ impl UnetSection {
             table.remove("cond_embed");
         }
         table.insert("cond_dim".into(), toml::Value::Integer(cond_dim as i64));
-        let config: TemporalUnetConfig = table.try_into().map_err(|e: toml::de::Error| invalid("model", "", e.message()))?;
+        let config: TemporalUnetConfig =
+            table.try_into().map_err(|e: toml::de::Error| invalid("model", "", e.message()))?;
         if config.input_channels * config.horizon != state_dim {
             return Err(invalid(
                 "model.horizon",
                 config.horizon,
-                &format!("horizon × channels = {} × {} must equal the state dimension {state_dim}", config.horizon, config.input_channels),
+                &format!(
+                    "horizon × channels = {} × {} must equal the state dimension {state_dim}",
+                    config.horizon, config.input_channels
+                ),
             ));
         }
         config.validate().map_err(|e| match e {
@@ -331,7 +376,11 @@ impl UnetSection {
                 };
                 TrainError::Config { key: format!("model.{key}"), value, reason }
             }
-            other => TrainError::Config { key: "model".into(), value: String::new(), reason: other.to_string() },
+            other => TrainError::Config {
+                key: "model".into(),
+                value: String::new(),
+                reason: other.to_string(),
+            },
         })?;
         Ok(config)
     }
@@ -551,11 +600,19 @@ fn default_schedule() -> ScheduleSection {
 }
 
 pub(crate) fn invalid(key: &str, value: impl ToString, reason: &str) -> TrainError {
-    TrainError::Config { key: key.to_string(), value: value.to_string(), reason: reason.to_string() }
+    TrainError::Config {
+        key: key.to_string(),
+        value: value.to_string(),
+        reason: reason.to_string(),
+    }
 }
 
 pub(crate) fn positive(key: &str, v: f64) -> Result<(), TrainError> {
-    if v > 0.0 && v.is_finite() { Ok(()) } else { Err(invalid(key, v, "must be positive and finite")) }
+    if v > 0.0 && v.is_finite() {
+        Ok(())
+    } else {
+        Err(invalid(key, v, "must be positive and finite"))
+    }
 }
 
 pub(crate) fn nonzero(key: &str, v: usize) -> Result<(), TrainError> {
@@ -598,7 +655,11 @@ impl ExperimentConfig {
     pub fn load_resolved(path: &Path) -> Result<Self, TrainError> {
         Self::load(path, &[]).or_else(|first| {
             let mut table = read_table(path)?;
-            if drop_legacy_keys(&mut table) { Self::from_table(path, table).map_err(|_| first) } else { Err(first) }
+            if drop_legacy_keys(&mut table) {
+                Self::from_table(path, table).map_err(|_| first)
+            } else {
+                Err(first)
+            }
         })
     }
 
@@ -606,8 +667,10 @@ impl ExperimentConfig {
         if let Some(geometry) = table.get_mut("geometry").and_then(toml::Value::as_table_mut) {
             geometry.entry("kind").or_insert_with(|| "affine_proxies".into());
         }
-        let config: Self =
-            table.try_into().map_err(|e: toml::de::Error| TrainError::Parse { path: path.to_path_buf(), message: e.to_string() })?;
+        let config: Self = table.try_into().map_err(|e: toml::de::Error| TrainError::Parse {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
         config.validate()?;
         Ok(config)
     }
@@ -625,8 +688,15 @@ impl ExperimentConfig {
     pub fn validate(&self) -> Result<(), TrainError> {
         // A leading '.' would allow `..`, a directory outside `runs/`, or a hidden one.
         let name = &self.experiment.name;
-        if name.is_empty() || name.starts_with('.') || !name.chars().all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c)) {
-            return Err(invalid("experiment.name", name, "use letters, digits, '_', '-' or '.', not starting with '.'"));
+        if name.is_empty()
+            || name.starts_with('.')
+            || !name.chars().all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c))
+        {
+            return Err(invalid(
+                "experiment.name",
+                name,
+                "use letters, digits, '_', '-' or '.', not starting with '.'",
+            ));
         }
         // Before anything multiplies them: a product of absurd sizes would wrap around.
         at_most("data.horizon", self.data.section().horizon(), SHAPE_LIMIT)?;
@@ -634,14 +704,26 @@ impl ExperimentConfig {
         match &self.prior {
             PriorSection::Uniform(u) => {
                 if u.low.len() != dim {
-                    return Err(invalid("prior.low", format!("{:?}", u.low), "needs one value per state dimension"));
+                    return Err(invalid(
+                        "prior.low",
+                        format!("{:?}", u.low),
+                        "needs one value per state dimension",
+                    ));
                 }
                 if u.high.len() != dim {
-                    return Err(invalid("prior.high", format!("{:?}", u.high), "needs one value per state dimension"));
+                    return Err(invalid(
+                        "prior.high",
+                        format!("{:?}", u.high),
+                        "needs one value per state dimension",
+                    ));
                 }
                 for (l, h) in u.low.iter().zip(&u.high) {
                     if h <= l || !l.is_finite() || !h.is_finite() {
-                        return Err(invalid("prior.high", format!("{:?}", u.high), "must exceed prior.low in every coordinate"));
+                        return Err(invalid(
+                            "prior.high",
+                            format!("{:?}", u.high),
+                            "must exceed prior.low in every coordinate",
+                        ));
                     }
                 }
             }
@@ -657,8 +739,20 @@ impl ExperimentConfig {
             ));
         }
         match (self.path.kind, rotations) {
-            (TrainingPath::So3Tubular, false) => return Err(invalid("path.kind", "so3_tubular", "needs geometry.kind = rotation_blocks")),
-            (TrainingPath::AffineProxy, true) => return Err(invalid("path.kind", "affine_proxy", "needs geometry.kind = affine_proxies")),
+            (TrainingPath::So3Tubular, false) => {
+                return Err(invalid(
+                    "path.kind",
+                    "so3_tubular",
+                    "needs geometry.kind = rotation_blocks",
+                ));
+            }
+            (TrainingPath::AffineProxy, true) => {
+                return Err(invalid(
+                    "path.kind",
+                    "affine_proxy",
+                    "needs geometry.kind = affine_proxies",
+                ));
+            }
             _ => {}
         }
         let scored = self.train.select == Selection::IntegratedScore;
@@ -671,8 +765,15 @@ impl ExperimentConfig {
         }
         if scored || self.train.track_score {
             if !self.data.section().has_integrated_score() {
-                let (key, value) = if scored { ("train.select", "integrated_score") } else { ("train.track_score", "true") };
-                let reason = format!("data.kind = \"{}\" defines no integrated score (Push-T and Square do)", self.data.kind());
+                let (key, value) = if scored {
+                    ("train.select", "integrated_score")
+                } else {
+                    ("train.track_score", "true")
+                };
+                let reason = format!(
+                    "data.kind = \"{}\" defines no integrated score (Push-T and Square do)",
+                    self.data.kind()
+                );
                 return Err(invalid(key, value, &reason));
             }
             nonzero("train.score_examples", self.train.score_examples)?;
@@ -680,7 +781,11 @@ impl ExperimentConfig {
             at_most("train.score_draws", self.train.score_draws, DRAWS_LIMIT)?;
             nonzero("train.score_actions", self.train.score_actions)?;
             if self.train.score_actions > self.data.section().horizon() {
-                return Err(invalid("train.score_actions", self.train.score_actions, "must not exceed data.horizon"));
+                return Err(invalid(
+                    "train.score_actions",
+                    self.train.score_actions,
+                    "must not exceed data.horizon",
+                ));
             }
         }
         if let GeometrySection::AffineProxies(proxies) = &self.geometry {
@@ -691,7 +796,11 @@ impl ExperimentConfig {
         match &self.model {
             ModelSection::Mlp(m) => {
                 if m.hidden.is_empty() || m.hidden.contains(&0) {
-                    return Err(invalid("model.hidden", format!("{:?}", m.hidden), "needs at least one layer, all widths >= 1"));
+                    return Err(invalid(
+                        "model.hidden",
+                        format!("{:?}", m.hidden),
+                        "needs at least one layer, all widths >= 1",
+                    ));
                 }
                 m.hidden.iter().try_for_each(|&h| at_most("model.hidden", h, SHAPE_LIMIT))?;
             }
@@ -704,7 +813,9 @@ impl ExperimentConfig {
             }
         }
         positive("optimizer.lr", self.optimizer.lr)?;
-        for (key, v) in [("optimizer.beta1", self.optimizer.beta1), ("optimizer.beta2", self.optimizer.beta2)] {
+        for (key, v) in
+            [("optimizer.beta1", self.optimizer.beta1), ("optimizer.beta2", self.optimizer.beta2)]
+        {
             if !(0.0..1.0).contains(&v) {
                 return Err(invalid(key, v, "must be in [0, 1)"));
             }
@@ -715,7 +826,11 @@ impl ExperimentConfig {
         nonzero("train.steps", t.steps)?;
         nonzero("train.batch_size", t.batch_size)?;
         if t.warmup_steps >= t.steps && t.warmup_steps > 0 {
-            return Err(invalid("train.warmup_steps", t.warmup_steps, "must be smaller than train.steps"));
+            return Err(invalid(
+                "train.warmup_steps",
+                t.warmup_steps,
+                "must be smaller than train.steps",
+            ));
         }
         nonneg("train.min_lr", t.min_lr)?;
         if t.min_lr > self.optimizer.lr {
@@ -740,7 +855,11 @@ impl ExperimentConfig {
             Method::Fm => (0.0..1.0).contains(&s.delta),
         };
         if !delta_ok {
-            return Err(invalid("sample.delta", s.delta, "must be in (0, 1) for msfm and [0, 1) for fm"));
+            return Err(invalid(
+                "sample.delta",
+                s.delta,
+                "must be in (0, 1) for msfm and [0, 1) for fm",
+            ));
         }
         Ok(())
     }
@@ -749,13 +868,21 @@ impl ExperimentConfig {
         if let DataSection::Ellipse(ellipse) = &self.data
             && g.neighbours >= ellipse.count
         {
-            return Err(invalid("geometry.neighbours", g.neighbours, "must be smaller than the number of data points"));
+            return Err(invalid(
+                "geometry.neighbours",
+                g.neighbours,
+                "must be smaller than the number of data points",
+            ));
         }
         nonzero("geometry.neighbours", g.neighbours)?;
         match (g.rank, g.energy) {
             (Some(r), None) => {
                 if r == 0 || r > dim {
-                    return Err(invalid("geometry.rank", r, "must be between 1 and the state dimension"));
+                    return Err(invalid(
+                        "geometry.rank",
+                        r,
+                        "must be between 1 and the state dimension",
+                    ));
                 }
                 // Centred on their mean, k points span at most k − 1 directions.
                 if g.neighbours <= r {
@@ -771,19 +898,31 @@ impl ExperimentConfig {
                     return Err(invalid("geometry.energy", e, "must be in (0, 1]"));
                 }
             }
-            _ => return Err(invalid("geometry.rank", format!("{:?}", g.rank), "set exactly one of geometry.rank and geometry.energy")),
+            _ => {
+                return Err(invalid(
+                    "geometry.rank",
+                    format!("{:?}", g.rank),
+                    "set exactly one of geometry.rank and geometry.energy",
+                ));
+            }
         }
         positive("geometry.action_weight", g.action_weight)?;
         if g.selector == Selector::Joint && self.data.cond_dim() == 0 {
-            return Err(invalid("geometry.selector", "joint", "needs a conditioned dataset; the ellipse has no condition"));
+            return Err(invalid(
+                "geometry.selector",
+                "joint",
+                "needs a conditioned dataset; the ellipse has no condition",
+            ));
         }
         Ok(())
     }
 }
 
 fn read_table(path: &Path) -> Result<toml::Table, TrainError> {
-    let text = std::fs::read_to_string(path).map_err(|e| TrainError::Io { path: path.to_path_buf(), message: e.to_string() })?;
-    toml::from_str(&text).map_err(|e| TrainError::Parse { path: path.to_path_buf(), message: e.to_string() })
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| TrainError::Io { path: path.to_path_buf(), message: e.to_string() })?;
+    toml::from_str(&text)
+        .map_err(|e| TrainError::Parse { path: path.to_path_buf(), message: e.to_string() })
 }
 
 /// The keys the resolved-config writer before the per-kind sections saved for the other kinds:
@@ -807,8 +946,25 @@ const LEGACY_KEYS: [(&str, &str, &[&str]); 6] = [
             "val_mask",
         ],
     ),
-    ("data", "pusht", &["count", "phi_start", "phi_end", "path", "obs_keys", "sigma_p", "train_mask", "val_mask"]),
-    ("data", "square", &["count", "phi_start", "phi_end", "split", "split_file", "val_episodes", "test_episodes", "split_seed"]),
+    (
+        "data",
+        "pusht",
+        &["count", "phi_start", "phi_end", "path", "obs_keys", "sigma_p", "train_mask", "val_mask"],
+    ),
+    (
+        "data",
+        "square",
+        &[
+            "count",
+            "phi_start",
+            "phi_end",
+            "split",
+            "split_file",
+            "val_episodes",
+            "test_episodes",
+            "split_seed",
+        ],
+    ),
     ("prior", "uniform", &["std"]),
     ("prior", "gaussian", &["low", "high"]),
     ("geometry", "rotation_blocks", &["neighbours", "rank", "energy", "selector", "action_weight"]),
@@ -818,7 +974,9 @@ const LEGACY_KEYS: [(&str, &str, &[&str]); 6] = [
 fn drop_legacy_keys(table: &mut toml::Table) -> bool {
     let mut dropped = false;
     for (section, kind, keys) in LEGACY_KEYS {
-        let Some(entry) = table.get_mut(section).and_then(toml::Value::as_table_mut) else { continue };
+        let Some(entry) = table.get_mut(section).and_then(toml::Value::as_table_mut) else {
+            continue;
+        };
         if entry.get("kind").and_then(toml::Value::as_str) == Some(kind) {
             for key in keys {
                 dropped |= entry.remove(*key).is_some();
@@ -830,7 +988,8 @@ fn drop_legacy_keys(table: &mut toml::Table) -> bool {
 
 /// Sets `a.b.c = value` in a TOML table, creating tables on the way.
 fn apply_override(table: &mut toml::Table, item: &str) -> Result<(), TrainError> {
-    let (key, raw) = item.split_once('=').ok_or_else(|| invalid("--set", item, "expected key.path=value"))?;
+    let (key, raw) =
+        item.split_once('=').ok_or_else(|| invalid("--set", item, "expected key.path=value"))?;
     let key = key.trim();
     let value: toml::Value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
         Ok(mut t) => t.remove("v").unwrap_or(toml::Value::String(raw.to_string())),
@@ -842,8 +1001,11 @@ fn apply_override(table: &mut toml::Table, item: &str) -> Result<(), TrainError>
     }
     let mut node = table;
     for part in &parts[..parts.len() - 1] {
-        let entry = node.entry(part.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
-        node = entry.as_table_mut().ok_or_else(|| invalid(key, raw, "a parent of this key is not a table"))?;
+        let entry =
+            node.entry(part.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        node = entry
+            .as_table_mut()
+            .ok_or_else(|| invalid(key, raw, "a parent of this key is not a table"))?;
     }
     node.insert(parts[parts.len() - 1].to_string(), value);
     Ok(())
@@ -897,56 +1059,79 @@ delta = 1e-6
     #[test]
     fn the_integrated_score_is_tracked_only_where_a_task_defines_it_and_not_twice() {
         let (_d, ellipse) = write(MINIMAL);
-        let err = ExperimentConfig::load(&ellipse, &["train.track_score=true".into()]).unwrap_err().to_string();
+        let err = ExperimentConfig::load(&ellipse, &["train.track_score=true".into()])
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("train.track_score") && err.contains("\"ellipse\""), "{err}");
-        let pusht = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pusht_msfm.toml");
+        let pusht =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pusht_msfm.toml");
         let tracked = ExperimentConfig::load(&pusht, &["train.track_score=true".into()]).unwrap();
         assert_eq!((tracked.train.track_score, tracked.train.select), (true, Selection::Velocity));
         let twice = ["train.track_score=true".into(), "train.select=\"integrated_score\"".into()];
         let err = ExperimentConfig::load(&pusht, &twice).unwrap_err().to_string();
         assert!(err.contains("train.track_score") && err.contains("already"), "{err}");
-        let err =
-            ExperimentConfig::load(&pusht, &["train.track_score=true".into(), "train.score_actions=9".into()]).unwrap_err().to_string();
+        let err = ExperimentConfig::load(
+            &pusht,
+            &["train.track_score=true".into(), "train.score_actions=9".into()],
+        )
+        .unwrap_err()
+        .to_string();
         assert!(err.contains("train.score_actions") && err.contains('9'), "{err}");
     }
 
     #[test]
     fn overrides_apply_and_unknown_keys_are_rejected() {
         let (_d, path) = write(MINIMAL);
-        let c = ExperimentConfig::load(&path, &["train.steps=20".into(), "experiment.method=fm".into()]).unwrap();
+        let c = ExperimentConfig::load(
+            &path,
+            &["train.steps=20".into(), "experiment.method=fm".into()],
+        )
+        .unwrap();
         assert_eq!(c.train.steps, 20);
         assert_eq!(c.experiment.method, Method::Fm);
         let err = ExperimentConfig::load(&path, &["train.bogus=1".into()]).unwrap_err().to_string();
         assert!(err.contains("bogus"), "{err}");
-        let err = ExperimentConfig::load(&path, &["optimizer.lr=-1".into()]).unwrap_err().to_string();
+        let err =
+            ExperimentConfig::load(&path, &["optimizer.lr=-1".into()]).unwrap_err().to_string();
         assert!(err.contains("optimizer.lr") && err.contains("-1"), "{err}");
         // Names cannot leave `runs/`; a plane needs more neighbours than its rank.
         for name in ["..", "../x", ".hidden", "a/b", "/abs"] {
-            let err = ExperimentConfig::load(&path, &[format!("experiment.name=\"{name}\"")]).unwrap_err().to_string();
+            let err = ExperimentConfig::load(&path, &[format!("experiment.name=\"{name}\"")])
+                .unwrap_err()
+                .to_string();
             assert!(err.contains("experiment.name"), "{name}: {err}");
         }
         assert!(ExperimentConfig::load(&path, &["experiment.name=\"v1.2_x-y\"".into()]).is_ok());
-        let err = ExperimentConfig::load(&path, &["geometry.neighbours=1".into()]).unwrap_err().to_string();
+        let err = ExperimentConfig::load(&path, &["geometry.neighbours=1".into()])
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("geometry.neighbours") && err.contains("at least 2"), "{err}");
     }
 
     #[test]
     fn unet_sections_start_from_the_preset_and_name_bad_keys() {
         let (_d, path) = write(MINIMAL);
-        let model = |m: &str| ExperimentConfig::load(&path, &[format!("model={m}")]).map(|c| c.model);
+        let model =
+            |m: &str| ExperimentConfig::load(&path, &[format!("model={m}")]).map(|c| c.model);
         let ModelSection::Unet(square) =
             model(r#"{kind = "unet", preset = "square", channels = 2, horizon = 1, widths = [8], groups = 4}"#).unwrap()
         else {
             panic!("a U-Net section");
         };
         let unet = square.unet_config(2, 118).unwrap();
-        assert_eq!((unet.widths.clone(), unet.kernel, unet.time_dim, unet.cond_embed), (vec![8], 3, 78, Some(74)));
+        assert_eq!(
+            (unet.widths.clone(), unet.kernel, unet.time_dim, unet.cond_embed),
+            (vec![8], 3, 78, Some(74))
+        );
         assert_eq!(square.unet_config(2, 0).unwrap().cond_embed, None);
         let err = model(r#"{kind = "unet", preset = "pusht"}"#).unwrap_err().to_string();
         assert!(err.contains("model.horizon") && err.contains("state dimension 2"), "{err}");
         let err = model(r#"{kind = "unet", channels = 2, horizon = 1}"#).unwrap_err().to_string();
         assert!(err.contains("model.widths"), "{err}");
-        let err = model(r#"{kind = "unet", preset = "pusht", channels = 2, horizon = 1, widths = [12]}"#).unwrap_err().to_string();
+        let err =
+            model(r#"{kind = "unet", preset = "pusht", channels = 2, horizon = 1, widths = [12]}"#)
+                .unwrap_err()
+                .to_string();
         assert!(err.contains("model.widths") && err.contains("[12]"), "{err}");
         let err =
             model(r#"{kind = "unet", preset = "pusht", channels = 2, horizon = 1, widths = [16], bogus = 1}"#).unwrap_err().to_string();
@@ -966,7 +1151,8 @@ delta = 1e-6
             c.model = c.model.expanded(2, 0).unwrap();
             let ModelSection::Unet(expanded) = &c.model else { panic!("still a U-Net") };
             assert_eq!(expanded.preset, None);
-            let as_table = |u: &UnetSection| toml::Table::try_from(u.unet_config(2, 0).unwrap()).unwrap();
+            let as_table =
+                |u: &UnetSection| toml::Table::try_from(u.unet_config(2, 0).unwrap()).unwrap();
             assert_eq!(as_table(expanded), as_table(&original), "{m}");
             let (_d2, again) = write(&c.to_toml().unwrap());
             assert_eq!(ExperimentConfig::load(&again, &[]).unwrap(), c, "{m}");
@@ -987,14 +1173,22 @@ delta = 1e-6
         let load = |set: &str| ExperimentConfig::load(&path, &[set.to_string()]);
         // The geometry kind defaults to affine proxies; the selector is the geometry crate's.
         let c = load("train.steps=10").unwrap();
-        assert!(matches!(&c.geometry, GeometrySection::AffineProxies(p) if p.selector == Selector::NearestAnchor));
+        assert!(
+            matches!(&c.geometry, GeometrySection::AffineProxies(p) if p.selector == Selector::NearestAnchor)
+        );
         assert_eq!(c.sample.method, StepRule::Rk4);
         for (set, needle) in [
             ("data.horizon=8", "horizon"),
             ("data.kind=\"bogus\"", "bogus"),
             ("geometry={kind = \"rotation_blocks\", neighbours = 3}", "neighbours"),
-            ("model={kind = \"mlp\", hidden = [8], activation = \"tanh\", preset = \"pusht\"}", "preset"),
-            ("model={kind = \"unet\", preset = \"pusht\", channels = 2, horizon = 1, widths = [16], cond_dim = 3}", "model.cond_dim"),
+            (
+                "model={kind = \"mlp\", hidden = [8], activation = \"tanh\", preset = \"pusht\"}",
+                "preset",
+            ),
+            (
+                "model={kind = \"unet\", preset = \"pusht\", channels = 2, horizon = 1, widths = [16], cond_dim = 3}",
+                "model.cond_dim",
+            ),
             ("prior={kind = \"gaussian\", low = [0.0, 0.0]}", "low"),
             ("model.activation=\"relu\"", "relu"),
             ("path.kind=\"so3_tubular\"", "path.kind"),
@@ -1014,9 +1208,14 @@ delta = 1e-6
         let err = ExperimentConfig::load(&path, &[]).unwrap_err().to_string();
         assert!(err.contains("horizon"), "{err}");
         let (_d2, current) = write(MINIMAL);
-        assert_eq!(ExperimentConfig::load_resolved(&path).unwrap(), ExperimentConfig::load(&current, &[]).unwrap());
+        assert_eq!(
+            ExperimentConfig::load_resolved(&path).unwrap(),
+            ExperimentConfig::load(&current, &[]).unwrap()
+        );
         // Anything else still fails with the first error.
         let (_d3, broken) = write(&legacy.replace("lr = 0.003", "lr = -1.0"));
-        assert!(ExperimentConfig::load_resolved(&broken).unwrap_err().to_string().contains("horizon"));
+        assert!(
+            ExperimentConfig::load_resolved(&broken).unwrap_err().to_string().contains("horizon")
+        );
     }
 }

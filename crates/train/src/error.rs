@@ -81,7 +81,12 @@ impl TrainError {
 
 /// `value` as pretty JSON for the file `path`: a value serde cannot write is an error naming the
 /// file, never an empty file in its place.
-pub(crate) fn pretty_json<T: serde::Serialize + ?Sized>(path: &Path, value: &T) -> Result<String, TrainError> {
-    serde_json::to_string_pretty(value)
-        .map_err(|e| TrainError::RunFile { path: path.to_path_buf(), message: format!("cannot be written as JSON: {e}") })
+pub(crate) fn pretty_json<T: serde::Serialize + ?Sized>(
+    path: &Path,
+    value: &T,
+) -> Result<String, TrainError> {
+    serde_json::to_string_pretty(value).map_err(|e| TrainError::RunFile {
+        path: path.to_path_buf(),
+        message: format!("cannot be written as JSON: {e}"),
+    })
 }

@@ -12,7 +12,9 @@ use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
-use crate::config::{ExperimentConfig, GeometrySection, ModelSection, PriorSection, Split, invalid};
+use crate::config::{
+    ExperimentConfig, GeometrySection, ModelSection, PriorSection, Split, invalid,
+};
 use crate::error::TrainError;
 use crate::network::VelocityNet;
 use crate::task::{ExperimentGeometry, Task};
@@ -41,16 +43,20 @@ impl Prior {
     pub fn of(config: &ExperimentConfig) -> Self {
         match &config.prior {
             PriorSection::Uniform(u) => Self::Uniform { low: u.low.clone(), high: u.high.clone() },
-            PriorSection::Gaussian(g) => Self::Gaussian { dim: config.data.state_dim(), std: g.std },
+            PriorSection::Gaussian(g) => {
+                Self::Gaussian { dim: config.data.state_dim(), std: g.std }
+            }
         }
     }
 
     /// `rows` draws, flattened.
     pub fn sample(&self, rng: &mut ChaCha8Rng, rows: usize) -> Vec<f64> {
         match self {
-            Self::Uniform { low, high } => {
-                (0..rows).flat_map(|_| low.iter().zip(high).map(|(l, h)| rng.random_range(*l..*h)).collect::<Vec<_>>()).collect()
-            }
+            Self::Uniform { low, high } => (0..rows)
+                .flat_map(|_| {
+                    low.iter().zip(high).map(|(l, h)| rng.random_range(*l..*h)).collect::<Vec<_>>()
+                })
+                .collect(),
             Self::Gaussian { dim, std } => (0..rows * dim)
                 .map(|_| {
                     let z: f64 = StandardNormal.sample(rng);
@@ -86,15 +92,29 @@ impl Experiment {
     pub fn build(config: &ExperimentConfig, cache_dir: Option<&Path>) -> Result<Self, TrainError> {
         let task = config.data.section().load(config)?;
         // Empty demos or masks can leave a split with nothing to draw from.
-        for (split, rows) in [("training", task.training().len()), ("validation", task.validation().len())] {
+        for (split, rows) in
+            [("training", task.training().len()), ("validation", task.validation().len())]
+        {
             if rows == 0 {
-                return Err(invalid("data", config.data.kind(), &format!("the {split} split holds no samples (empty episodes or demos?)")));
+                return Err(invalid(
+                    "data",
+                    config.data.kind(),
+                    &format!("the {split} split holds no samples (empty episodes or demos?)"),
+                ));
             }
         }
         let (geometry, atlas_seconds) = task.geometry(&config.geometry, cache_dir)?;
         let prior = Prior::of(config);
         let schedule = ContractionSchedule::new(config.schedule.alpha0, config.schedule.beta)?;
-        Ok(Self { config: config.clone(), task, geometry, atlas_seconds, prior, schedule, path: config.path.kind })
+        Ok(Self {
+            config: config.clone(),
+            task,
+            geometry,
+            atlas_seconds,
+            prior,
+            schedule,
+            path: config.path.kind,
+        })
     }
 
     /// What `msfm inspect` prints: data, splits, normalisation and the geometry's statistics.
@@ -130,7 +150,9 @@ impl Experiment {
                 });
             }
         }
-        if let (Some(summary), serde_json::Value::Object(task)) = (summary.as_object_mut(), self.task.summary()) {
+        if let (Some(summary), serde_json::Value::Object(task)) =
+            (summary.as_object_mut(), self.task.summary())
+        {
             summary.extend(task);
         }
         summary
@@ -160,7 +182,14 @@ impl Experiment {
     ) -> Result<Vec<f64>, TrainError> {
         // Weights that change between calls (the score during training) get a fresh host copy.
         let host = network.host_copy(device);
-        let flow = Flow { config: &self.config, network, host: host.as_ref(), geometry: &self.geometry, schedule: self.schedule, device };
+        let flow = Flow {
+            config: &self.config,
+            network,
+            host: host.as_ref(),
+            geometry: &self.geometry,
+            schedule: self.schedule,
+            device,
+        };
         flow.integrate(x0, conditions, solver, observe)
     }
 
@@ -205,18 +234,40 @@ impl Experiment {
         // The rows the flow trains and validates on; a test split where the data has one (Square
         // has none and says so, which here only means there is nothing more to write).
         let test = self.task.split(Split::Test).ok().flatten().map(|rows| &rows.normalized);
-        let splits = [("train", Some(self.task.training())), ("val", Some(self.task.validation())), ("test", test)];
+        let splits = [
+            ("train", Some(self.task.training())),
+            ("val", Some(self.task.validation())),
+            ("test", test),
+        ];
         for (name, set) in splits {
             let Some(set) = set else { continue };
             let mut files = serde_json::Map::new();
             let f32s = |values: &[f64]| values.iter().map(|&v| v as f32).collect::<Vec<_>>();
-            save(dir, format!("{name}_targets.npy"), [set.len(), set.dim], &f32s(&set.targets), &mut files)?;
+            save(
+                dir,
+                format!("{name}_targets.npy"),
+                [set.len(), set.dim],
+                &f32s(&set.targets),
+                &mut files,
+            )?;
             if set.cond_dim > 0 {
-                save(dir, format!("{name}_conditions.npy"), [set.len(), set.cond_dim], &f32s(&set.conditions), &mut files)?;
+                save(
+                    dir,
+                    format!("{name}_conditions.npy"),
+                    [set.len(), set.cond_dim],
+                    &f32s(&set.conditions),
+                    &mut files,
+                )?;
             }
             if !set.mask.is_empty() {
                 let mask: Vec<u8> = set.mask.iter().map(|&m| u8::from(m)).collect();
-                save(dir, format!("{name}_mask.npy"), [set.len(), mask.len() / set.len().max(1)], &mask, &mut files)?;
+                save(
+                    dir,
+                    format!("{name}_mask.npy"),
+                    [set.len(), mask.len() / set.len().max(1)],
+                    &mask,
+                    &mut files,
+                )?;
             }
             written.insert(name.to_string(), files.into());
         }
@@ -252,7 +303,8 @@ impl Flow<'_> {
         let method = self.config.experiment.method;
         let geometry = self.geometry.as_dyn();
         let field_of = |network, block: std::ops::Range<usize>| {
-            let conditions = conditions.as_ref().map(|all| all[block.start * width..block.end * width].to_vec());
+            let conditions =
+                conditions.as_ref().map(|all| all[block.start * width..block.end * width].to_vec());
             method.field(network, geometry, self.schedule, conditions)
         };
         Ok(planner.integrate(solver, x0, field_of, observe)?)
@@ -261,21 +313,29 @@ impl Flow<'_> {
 
 /// The network `config` describes, initialised from `seed` on `device` with every parameter
 /// drawn at once (see [`init_seeded`]).
-pub fn init_network(config: &ExperimentConfig, device: &Device, seed: u64) -> Result<VelocityNet, TrainError> {
+pub fn init_network(
+    config: &ExperimentConfig,
+    device: &Device,
+    seed: u64,
+) -> Result<VelocityNet, TrainError> {
     let (state_dim, cond_dim) = (config.data.state_dim(), config.data.cond_dim());
     match &config.model {
         ModelSection::Mlp(m) => {
-            let mlp = MlpConfig::new(state_dim).with_cond_dim(cond_dim).with_hidden(m.hidden.clone()).with_activation(m.activation);
+            let mlp = MlpConfig::new(state_dim)
+                .with_cond_dim(cond_dim)
+                .with_hidden(m.hidden.clone())
+                .with_activation(m.activation);
             let net = init_seeded(device, seed, |d| Ok::<_, TrainError>(mlp.init(d)))?;
             Ok(VelocityNet::Mlp(net))
         }
         ModelSection::Unet(u) => {
             let unet = u.unet_config(state_dim, cond_dim)?;
-            let net = init_seeded(device, seed, |d| unet.init(d)).map_err(|e| TrainError::Config {
-                key: "model".into(),
-                value: String::new(),
-                reason: e.to_string(),
-            })?;
+            let net =
+                init_seeded(device, seed, |d| unet.init(d)).map_err(|e| TrainError::Config {
+                    key: "model".into(),
+                    value: String::new(),
+                    reason: e.to_string(),
+                })?;
             Ok(VelocityNet::Unet(net))
         }
     }

@@ -22,8 +22,12 @@ use msfm_run::CONFIG_FILE;
 
 /// Burn field names where a PyTorch `Sequential` numbers its children (the activation between
 /// the two time-MLP layers takes index 1).
-const RENAMES: [(&str, &str); 4] =
-    [("time_mlp.hidden.", "time_mlp.0."), ("time_mlp.output.", "time_mlp.2."), ("head.block.", "head.0."), ("head.out.", "head.1.")];
+const RENAMES: [(&str, &str); 4] = [
+    ("time_mlp.hidden.", "time_mlp.0."),
+    ("time_mlp.output.", "time_mlp.2."),
+    ("head.block.", "head.0."),
+    ("head.out.", "head.1."),
+];
 
 fn store_error(path: &Path, e: impl std::fmt::Display) -> TrainError {
     TrainError::Checkpoint { path: path.to_path_buf(), message: e.to_string() }
@@ -38,11 +42,17 @@ fn architecture(net: &VelocityNet) -> &'static str {
 
 /// Writes `net` to `path` as safetensors (through a temporary file, then a rename).
 /// Returns the number of tensors written.
-pub fn save_safetensors(net: &VelocityNet, path: &Path, config_toml: &str) -> Result<usize, TrainError> {
+pub fn save_safetensors(
+    net: &VelocityNet,
+    path: &Path,
+    config_toml: &str,
+) -> Result<usize, TrainError> {
     let tmp = path.with_extension("safetensors.tmp");
     let mut store = RENAMES
         .iter()
-        .fold(SafetensorsStore::from_file(&tmp), |s, (burn, torch)| s.with_key_remapping(format!("^{}", regex_escape(burn)), *torch))
+        .fold(SafetensorsStore::from_file(&tmp), |s, (burn, torch)| {
+            s.with_key_remapping(format!("^{}", regex_escape(burn)), *torch)
+        })
         .with_to_adapter(BurnToPyTorchAdapter)
         .overwrite(true)
         .metadata("msfm.architecture", architecture(net))
@@ -64,7 +74,9 @@ pub fn load_safetensors(template: VelocityNet, path: &Path) -> Result<VelocityNe
     }
     let mut store = RENAMES
         .iter()
-        .fold(SafetensorsStore::from_file(path), |s, (burn, torch)| s.with_key_remapping(format!("^{}", regex_escape(torch)), *burn))
+        .fold(SafetensorsStore::from_file(path), |s, (burn, torch)| {
+            s.with_key_remapping(format!("^{}", regex_escape(torch)), *burn)
+        })
         .with_from_adapter(PyTorchToBurnAdapter);
     let mut net = template;
     let result = match &mut net {
@@ -76,7 +88,10 @@ pub fn load_safetensors(template: VelocityNet, path: &Path) -> Result<VelocityNe
         let missing: Vec<&str> = result.missing.iter().map(|(p, _)| p.as_str()).collect();
         return Err(store_error(
             path,
-            format!("does not match the network: missing {missing:?}, unexpected {:?}, errors {:?}", result.unused, result.errors),
+            format!(
+                "does not match the network: missing {missing:?}, unexpected {:?}, errors {:?}",
+                result.unused, result.errors
+            ),
         ));
     }
     Ok(net)
@@ -115,7 +130,12 @@ pub struct Exported {
 
 /// Exports `which` checkpoint of `run_dir` into `out_dir` as `model.safetensors` (and
 /// `ema.safetensors`).
-pub fn export_run(run_dir: &Path, which: Which, out_dir: &Path, device: &Device) -> Result<Exported, TrainError> {
+pub fn export_run(
+    run_dir: &Path,
+    which: Which,
+    out_dir: &Path,
+    device: &Device,
+) -> Result<Exported, TrainError> {
     let dir = checkpoint::existing_dir(run_dir, which);
     Manifest::verify(&dir)?;
     let config = ExperimentConfig::load_resolved(&dir.join(CONFIG_FILE))?;
@@ -174,7 +194,8 @@ mod tests {
         let header_len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
         let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + header_len]).unwrap();
         let shape = |name: &str| -> Vec<usize> {
-            let entry = header.get(name).unwrap_or_else(|| panic!("{name} missing from the export"));
+            let entry =
+                header.get(name).unwrap_or_else(|| panic!("{name} missing from the export"));
             serde_json::from_value(entry["shape"].clone()).unwrap()
         };
         assert_eq!(shape("time_mlp.0.weight"), [156, 78]);

@@ -29,13 +29,19 @@ mod selection;
 pub mod task;
 mod trainer;
 
-pub use bundle::{BUNDLE_FORMAT, DATA_FILE, Deployed, ExportedBundle, FileDigest, MANIFEST_FILE, Manifest, export_bundle};
+pub use bundle::{
+    BUNDLE_FORMAT, DATA_FILE, Deployed, ExportedBundle, FileDigest, MANIFEST_FILE, Manifest,
+    export_bundle,
+};
 pub use checkpoint::{STATE_FILE, TrainerState, Which, WindowSums, checkpoint_dir, existing_dir};
 pub use config::*;
 pub use error::TrainError;
 pub use experiment::{Experiment, Prior, init_network};
 pub use export::{Exported, export_run, load_safetensors, save_safetensors};
-pub use metrics::{LogDigest, MetricsLog, MetricsRecord, RecordSplit, nullable, read_json, read_jsonl, write_atomic};
+pub use metrics::{
+    LogDigest, MetricsLog, MetricsRecord, RecordSplit, nullable, read_json, read_jsonl,
+    write_atomic,
+};
 pub use msfm_run::{ATLAS_CACHE, CONFIG_FILE, NORMALIZATION_FILE, RunDir};
 pub use network::{PlanRows, Planner, RegressionInputs, VelocityNet, is_cpu};
 pub use optim::{clip_global_norm, learning_rate, update_ema};
@@ -44,5 +50,10 @@ pub use samples::{Evaluation, Samples, Summary};
 pub use sampling::{SampleRequest, SampledRun, sample_run};
 pub use score::{ScoreTerms, integrated_score, token_score};
 pub use scoring::ScoreSet;
-pub use task::{ActionFormat, Deployment, ExperimentGeometry, ObservationKey, PlanView, SplitRows, Task, TaskMetrics, TaskSection};
-pub use trainer::{Quiet, StepReport, TrainObserver, TrainOutcome, Trainer, selection_metric, train};
+pub use task::{
+    ActionFormat, Deployment, ExperimentGeometry, ObservationKey, PlanView, SplitRows, Task,
+    TaskMetrics, TaskSection,
+};
+pub use trainer::{
+    Quiet, StepReport, TrainObserver, TrainOutcome, Trainer, selection_metric, train,
+};

@@ -8,7 +8,9 @@
 
 use msfm_nn::MlpConfig;
 
-use crate::config::{DataSection, ExperimentConfig, GeometrySection, ModelSection, Selection, invalid};
+use crate::config::{
+    DataSection, ExperimentConfig, GeometrySection, ModelSection, Selection, invalid,
+};
 use crate::error::TrainError;
 
 /// Batches drawn together, one after another, when no idle core can draw the next batch beside
@@ -36,7 +38,8 @@ fn activation_floats(config: &ExperimentConfig) -> Result<(u64, u64), TrainError
     let (state_dim, cond_dim) = (config.data.state_dim(), config.data.cond_dim());
     let floats = match &config.model {
         ModelSection::Mlp(m) => {
-            let mlp = MlpConfig::new(state_dim).with_cond_dim(cond_dim).with_hidden(m.hidden.clone());
+            let mlp =
+                MlpConfig::new(state_dim).with_cond_dim(cond_dim).with_hidden(m.hidden.clone());
             (mlp.activation_floats(), mlp.inference_floats())
         }
         ModelSection::Unet(u) => {
@@ -70,10 +73,19 @@ pub fn estimate(config: &ExperimentConfig) -> Result<Vec<MemoryNeed>, TrainError
     let t = &config.train;
     // Saturating: an absurd value must give an absurd estimate, not wrap around to a small one.
     let times = |count: usize, bytes: u64| (count as u64).saturating_mul(bytes);
-    let trajectories = times(config.sample.trajectories, times(config.sample.steps.saturating_add(1), dim * 8));
+    let trajectories =
+        times(config.sample.trajectories, times(config.sample.steps.saturating_add(1), dim * 8));
     let mut needs = vec![
-        MemoryNeed { key: "train.batch_size", value: t.batch_size, bytes: times(t.batch_size, trained + row + ahead) },
-        MemoryNeed { key: "train.val_size", value: t.val_size, bytes: times(t.val_size, row + inference * 4) },
+        MemoryNeed {
+            key: "train.batch_size",
+            value: t.batch_size,
+            bytes: times(t.batch_size, trained + row + ahead),
+        },
+        MemoryNeed {
+            key: "train.val_size",
+            value: t.val_size,
+            bytes: times(t.val_size, row + inference * 4),
+        },
         MemoryNeed {
             key: "sample.count",
             value: config.sample.count,
@@ -82,13 +94,21 @@ pub fn estimate(config: &ExperimentConfig) -> Result<Vec<MemoryNeed>, TrainError
     ];
     if t.select == Selection::IntegratedScore || t.track_score {
         let plans = t.score_examples.saturating_mul(t.score_draws);
-        needs.push(MemoryNeed { key: "train.score_examples", value: t.score_examples, bytes: times(plans, planned) });
+        needs.push(MemoryNeed {
+            key: "train.score_examples",
+            value: t.score_examples,
+            bytes: times(plans, planned),
+        });
     }
     // The generated ellipse: its points and their atlas (anchor and basis per point), and the
     // neighbour search's block of distances.
     if let DataSection::Ellipse(ellipse) = &config.data {
         let per_point = (dim + dim * dim + 2 * dim) * 8 + 256 * 8;
-        needs.push(MemoryNeed { key: "data.count", value: ellipse.count, bytes: times(ellipse.count, per_point) });
+        needs.push(MemoryNeed {
+            key: "data.count",
+            value: ellipse.count,
+            bytes: times(ellipse.count, per_point),
+        });
     }
     Ok(needs)
 }
@@ -96,7 +116,9 @@ pub fn estimate(config: &ExperimentConfig) -> Result<Vec<MemoryNeed>, TrainError
 /// What a run of `config` may use: `limit` when given, else the memory the system reports
 /// available (`MemAvailable`); `None` when neither is known.
 pub fn budget(limit: Option<u64>) -> Option<(u64, &'static str)> {
-    limit.map(|l| (l, "--max-memory")).or_else(|| available_bytes().map(|a| (a, "available (MemAvailable)")))
+    limit
+        .map(|l| (l, "--max-memory"))
+        .or_else(|| available_bytes().map(|a| (a, "available (MemAvailable)")))
 }
 
 fn available_bytes() -> Option<u64> {
@@ -141,7 +163,11 @@ pub fn check_needs(needs: &[MemoryNeed], limit: Option<u64>) -> Result<(), Train
         return Err(invalid(
             peak.key,
             peak.value,
-            &format!("needs about {:.1} GiB at its peak, more than the {:.1} GiB {source}; lower it", gib(total), gib(budget)),
+            &format!(
+                "needs about {:.1} GiB at its peak, more than the {:.1} GiB {source}; lower it",
+                gib(total),
+                gib(budget)
+            ),
         ));
     }
     Ok(())
@@ -179,7 +205,9 @@ mod tests {
         assert_eq!(parse_bytes("2G"), Ok(2 << 30));
         assert_eq!(parse_bytes("1.5GiB"), Ok(3 << 29));
         assert_eq!(parse_bytes("512m"), Ok(512 << 20));
-        assert!(parse_bytes("3X").is_err() && parse_bytes("-1G").is_err() && parse_bytes("G").is_err());
+        assert!(
+            parse_bytes("3X").is_err() && parse_bytes("-1G").is_err() && parse_bytes("G").is_err()
+        );
     }
 
     #[test]
@@ -200,7 +228,11 @@ mod tests {
             let err = check(&config, Some(4 << 30)).unwrap_err().to_string();
             assert!(err.contains(key) && err.contains("--max-memory"), "{set}: {err}");
         }
-        let ellipse = ExperimentConfig::load(&root.join("ellipse_msfm.toml"), &["data.count=4000000000".to_string()]).unwrap();
+        let ellipse = ExperimentConfig::load(
+            &root.join("ellipse_msfm.toml"),
+            &["data.count=4000000000".to_string()],
+        )
+        .unwrap();
         assert!(check(&ellipse, Some(4 << 30)).unwrap_err().to_string().contains("data.count"));
     }
 }

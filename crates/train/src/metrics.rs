@@ -99,11 +99,15 @@ impl MetricsLog {
     /// written after it (and a line a kill cut short), so a resumed run's log reads as if it
     /// had never stopped; a log that no longer holds them whole is refused. A checkpoint from
     /// before log digests keeps the records up to its step.
-    pub fn open(path: &Path, resume: Option<(usize, Option<&LogDigest>)>) -> Result<Self, TrainError> {
+    pub fn open(
+        path: &Path,
+        resume: Option<(usize, Option<&LogDigest>)>,
+    ) -> Result<Self, TrainError> {
         match resume {
             Some((_, Some(digest))) => {
                 let text = std::fs::read(path).map_err(|e| TrainError::io(path, e))?;
-                let ends = text.iter().enumerate().filter(|(_, b)| **b == b'\n').map(|(i, _)| i + 1);
+                let ends =
+                    text.iter().enumerate().filter(|(_, b)| **b == b'\n').map(|(i, _)| i + 1);
                 let kept = match digest.records {
                     0 => Some(0),
                     n => ends.clone().nth(n - 1),
@@ -127,7 +131,9 @@ impl MetricsLog {
                 let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
                 let kept: String = text
                     .lines()
-                    .filter(|line| serde_json::from_str::<MetricsRecord>(line).is_ok_and(|r| r.step <= step))
+                    .filter(|line| {
+                        serde_json::from_str::<MetricsRecord>(line).is_ok_and(|r| r.step <= step)
+                    })
                     .map(|line| format!("{line}\n"))
                     .collect();
                 write_atomic(path, kept.as_bytes())?;
@@ -146,7 +152,11 @@ impl MetricsLog {
     /// Appends one record.
     pub fn record(&self, record: &MetricsRecord) -> Result<(), TrainError> {
         let line = serde_json::to_string(record).map_err(|e| TrainError::io(&self.path, e))?;
-        let mut file = std::fs::OpenOptions::new().append(true).create(true).open(&self.path).map_err(|e| TrainError::io(&self.path, e))?;
+        let mut file = std::fs::OpenOptions::new()
+            .append(true)
+            .create(true)
+            .open(&self.path)
+            .map_err(|e| TrainError::io(&self.path, e))?;
         // One write of the whole line: a kill cannot leave half of it behind.
         file.write_all(format!("{line}\n").as_bytes()).map_err(|e| TrainError::io(&self.path, e))
     }
@@ -187,7 +197,8 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
 /// Reads a JSON run file into its type; errors name the file.
 pub fn read_json<T: DeserializeOwned>(path: &Path) -> Result<T, TrainError> {
     let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
-    serde_json::from_str(&text).map_err(|e| TrainError::RunFile { path: path.to_path_buf(), message: e.to_string() })
+    serde_json::from_str(&text)
+        .map_err(|e| TrainError::RunFile { path: path.to_path_buf(), message: e.to_string() })
 }
 
 /// Reads a JSON Lines run file, one value of `T` per non-empty line; errors name the file and
@@ -198,8 +209,10 @@ pub fn read_jsonl<T: DeserializeOwned>(path: &Path) -> Result<Vec<T>, TrainError
         .enumerate()
         .filter(|(_, line)| !line.trim().is_empty())
         .map(|(i, line)| {
-            serde_json::from_str(line)
-                .map_err(|e| TrainError::RunFile { path: path.to_path_buf(), message: format!("line {}: {e}", i + 1) })
+            serde_json::from_str(line).map_err(|e| TrainError::RunFile {
+                path: path.to_path_buf(),
+                message: format!("line {}: {e}", i + 1),
+            })
         })
         .collect()
 }
@@ -222,13 +235,23 @@ pub mod nullable {
     /// A list of lists of numbers.
     pub fn vec2<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<Vec<f64>>, D::Error> {
         let rows = Vec::<Vec<Option<f64>>>::deserialize(d)?;
-        Ok(rows.into_iter().map(|r| r.into_iter().map(|v| v.unwrap_or(f64::NAN)).collect()).collect())
+        Ok(rows
+            .into_iter()
+            .map(|r| r.into_iter().map(|v| v.unwrap_or(f64::NAN)).collect())
+            .collect())
     }
 
     /// A list of lists of lists of numbers.
     pub fn vec3<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<Vec<Vec<f64>>>, D::Error> {
         let rows = Vec::<Vec<Vec<Option<f64>>>>::deserialize(d)?;
-        Ok(rows.into_iter().map(|r| r.into_iter().map(|s| s.into_iter().map(|v| v.unwrap_or(f64::NAN)).collect()).collect()).collect())
+        Ok(rows
+            .into_iter()
+            .map(|r| {
+                r.into_iter()
+                    .map(|s| s.into_iter().map(|v| v.unwrap_or(f64::NAN)).collect())
+                    .collect()
+            })
+            .collect())
     }
 }
 
@@ -242,7 +265,8 @@ mod tests {
         let path = dir.path().join("metrics.jsonl");
         let log = MetricsLog::open(&path, None).unwrap();
         let mut train = MetricsRecord::new(10, RecordSplit::Train);
-        (train.lr, train.parallel, train.normal, train.total) = (Some(1e-3), Some(0.5), Some(f64::NAN), Some(0.75));
+        (train.lr, train.parallel, train.normal, train.total) =
+            (Some(1e-3), Some(0.5), Some(f64::NAN), Some(0.75));
         let mut val = MetricsRecord::new(20, RecordSplit::Val);
         (val.val_loss, val.epoch) = (Some(0.25), Some(2));
         log.record(&train).unwrap();
@@ -266,10 +290,18 @@ mod tests {
         for damaged in ["", "{\"step\":10,\"split\":\"train\"}\n"] {
             std::fs::write(&path, damaged).unwrap();
             let err = MetricsLog::open(&path, Some((10, Some(&digest)))).unwrap_err().to_string();
-            assert!(err.contains("metrics.jsonl") && err.contains("vouches for the first 1"), "{err}");
+            assert!(
+                err.contains("metrics.jsonl") && err.contains("vouches for the first 1"),
+                "{err}"
+            );
         }
         std::fs::remove_file(&path).unwrap();
-        assert!(MetricsLog::open(&path, Some((10, Some(&digest)))).unwrap_err().to_string().contains("metrics.jsonl"));
+        assert!(
+            MetricsLog::open(&path, Some((10, Some(&digest))))
+                .unwrap_err()
+                .to_string()
+                .contains("metrics.jsonl")
+        );
         std::fs::write(&path, "{\"step\": 1}\n").unwrap();
         assert!(MetricsLog::read(&path).unwrap_err().to_string().contains("line 1"));
     }

@@ -14,13 +14,20 @@ use rayon::prelude::*;
 /// Whether `device` is one of the CPU backends (flex, ndarray), with or without autodiff, where
 /// work on host buffers beats a chain of small tensor operations.
 pub fn is_cpu(device: &Device) -> bool {
-    matches!(device.as_dispatch().clone().inner(), DispatchDevice::Flex(_) | DispatchDevice::NdArray(_))
+    matches!(
+        device.as_dispatch().clone().inner(),
+        DispatchDevice::Flex(_) | DispatchDevice::NdArray(_)
+    )
 }
 
 /// `f(0), …, f(count − 1)`: in turn on a one-thread pool (where a parallel call gains nothing
 /// and each task would cost a hand-off and a wake-up), on the thread pool otherwise.
 fn map_calls<T: Send>(count: usize, f: impl Fn(usize) -> T + Sync + Send) -> Vec<T> {
-    if rayon::current_num_threads() == 1 { (0..count).map(f).collect() } else { (0..count).into_par_iter().map(f).collect() }
+    if rayon::current_num_threads() == 1 {
+        (0..count).map(f).collect()
+    } else {
+        (0..count).into_par_iter().map(f).collect()
+    }
 }
 
 /// Rows per call of the U-Net's host training pass. Calls run side by side on the thread pool
@@ -60,7 +67,13 @@ impl HostCalls {
     fn new(inputs: &RegressionInputs<'_>) -> Self {
         let (_, n, cond_dim) = inputs.shape();
         let narrow = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-        Self { xt: narrow(inputs.xt), t: narrow(inputs.t), cond: narrow(inputs.conditions), n, cond_dim }
+        Self {
+            xt: narrow(inputs.xt),
+            t: narrow(inputs.t),
+            cond: narrow(inputs.conditions),
+            n,
+            cond_dim,
+        }
     }
 
     fn count(&self) -> usize {
@@ -73,7 +86,8 @@ impl HostCalls {
 
     fn forward_tape(&self, net: &HostUnet, call: usize) -> HostTape {
         let r = self.rows(call);
-        let cond = (self.cond_dim > 0).then(|| &self.cond[r.start * self.cond_dim..r.end * self.cond_dim]);
+        let cond =
+            (self.cond_dim > 0).then(|| &self.cond[r.start * self.cond_dim..r.end * self.cond_dim]);
         net.forward_tape(&self.xt[r.start * self.n..r.end * self.n], &self.t[r], cond)
     }
 }
@@ -134,14 +148,19 @@ impl VelocityNet {
         let net = HostUnet::new(unet);
         let calls = HostCalls::new(inputs);
         let tapes: Vec<HostTape> = map_calls(calls.count(), |i| calls.forward_tape(&net, i));
-        let output: Vec<f32> = tapes.iter().flat_map(|tape| tape.output().iter().copied()).collect();
+        let output: Vec<f32> =
+            tapes.iter().flat_map(|tape| tape.output().iter().copied()).collect();
         let width = output.len() / rows.max(1);
-        let w = Tensor::<2>::from_data(TensorData::new(output, [rows, width]), device).require_grad();
+        let w =
+            Tensor::<2>::from_data(TensorData::new(output, [rows, width]), device).require_grad();
         let loss = loss(w.clone());
         let value = loss.clone().detach().inner();
-        let d_w = w.grad(&loss.backward()).ok_or_else(|| FlowError::Readback("the loss does not depend on w".into()))?;
+        let d_w = w
+            .grad(&loss.backward())
+            .ok_or_else(|| FlowError::Readback("the loss does not depend on w".into()))?;
         let inner = d_w.device();
-        let d_w = d_w.try_into_vec_as::<f32>().map_err(|e| FlowError::Readback(format!("{e:?}")))?;
+        let d_w =
+            d_w.try_into_vec_as::<f32>().map_err(|e| FlowError::Readback(format!("{e:?}")))?;
         let parts: Vec<HostGradients> = map_calls(calls.count(), |i| {
             let r = calls.rows(i);
             tapes[i].backward(&net, &d_w[r.start * width..r.end * width])
@@ -167,7 +186,8 @@ impl VelocityNet {
             Self::Unet(unet) if is_cpu(device) && rows > 0 => {
                 let net = HostUnet::new(unet);
                 let calls = HostCalls::new(inputs);
-                let outputs = map_calls(calls.count(), |i| calls.forward_tape(&net, i).output().to_vec());
+                let outputs =
+                    map_calls(calls.count(), |i| calls.forward_tape(&net, i).output().to_vec());
                 let output = outputs.concat();
                 let width = output.len() / rows;
                 Tensor::from_data(TensorData::new(output, [rows, width]), device)
@@ -179,7 +199,8 @@ impl VelocityNet {
     /// `w_θ(x_t, t, c)` of host rows through Burn's forward pass (tracked on an autodiff device).
     fn burn_forward(&self, inputs: &RegressionInputs<'_>, device: &Device) -> Tensor<2> {
         let (rows, n, cond_dim) = inputs.shape();
-        let cond = (cond_dim > 0).then(|| self.encode_condition(matrix(inputs.conditions, rows, cond_dim, device)));
+        let cond = (cond_dim > 0)
+            .then(|| self.encode_condition(matrix(inputs.conditions, rows, cond_dim, device)));
         self.forward(matrix(inputs.xt, rows, n, device), matrix(inputs.t, rows, 1, device), cond)
     }
 
@@ -222,7 +243,12 @@ impl VelocityNet {
         let cond = cond.map(|c| self.encode_condition(c));
         let engine = match (self, host) {
             (Self::Unet(_), Some(host)) => {
-                let host_cond = cond.map(|c| c.try_into_vec_as::<f32>().map_err(|e| FlowError::Readback(format!("{e:?}")))).transpose()?;
+                let host_cond = cond
+                    .map(|c| {
+                        c.try_into_vec_as::<f32>()
+                            .map_err(|e| FlowError::Readback(format!("{e:?}")))
+                    })
+                    .transpose()?;
                 Engine::Host(host.plan(host_cond.as_deref()))
             }
             (Self::Unet(u), None) => Engine::Burn { kernels: Some(u.inference_kernels()), cond },
@@ -270,7 +296,12 @@ impl<'a> Planner<'a> {
         &'p self,
         solver: &Solver,
         x0: Vec<f64>,
-        field_of: impl Fn(PlanRows<'p, 'a>, Range<usize>) -> Result<Box<dyn VelocityField + 'p>, FlowError> + Sync + Send,
+        field_of: impl Fn(
+            PlanRows<'p, 'a>,
+            Range<usize>,
+        ) -> Result<Box<dyn VelocityField + 'p>, FlowError>
+        + Sync
+        + Send,
         mut observe: impl FnMut(usize, f64, &[f64]),
     ) -> Result<Vec<f64>, FlowError> {
         let (dim, rows) = (self.dim, x0.len() / self.dim);
@@ -282,14 +313,25 @@ impl<'a> Planner<'a> {
             let block = b * ROWS_PER_CALL..((b + 1) * ROWS_PER_CALL).min(rows);
             let field = field_of(PlanRows { planner: self, start: block.start }, block.clone())?;
             let mut states = Vec::new();
-            let x = solver.integrate(field.as_ref(), x0[block.start * dim..block.end * dim].to_vec(), |step, s, x| {
-                states.push((step, s, x.to_vec()));
-            })?;
+            let x = solver.integrate(
+                field.as_ref(),
+                x0[block.start * dim..block.end * dim].to_vec(),
+                |step, s, x| {
+                    states.push((step, s, x.to_vec()));
+                },
+            )?;
             Ok::<_, FlowError>((x, states))
         });
         let blocks = blocks.into_iter().collect::<Result<Vec<_>, _>>()?;
         for (k, &(step, s, _)) in blocks[0].1.iter().enumerate() {
-            observe(step, s, &blocks.iter().flat_map(|(_, states)| states[k].2.iter().copied()).collect::<Vec<f64>>());
+            observe(
+                step,
+                s,
+                &blocks
+                    .iter()
+                    .flat_map(|(_, states)| states[k].2.iter().copied())
+                    .collect::<Vec<f64>>(),
+            );
         }
         Ok(blocks.into_iter().flat_map(|(x, _)| x).collect())
     }
@@ -305,12 +347,20 @@ impl<'a> Planner<'a> {
             return self.evaluate_rows(x, t, start, rows);
         }
         let chunks: Vec<&[f64]> = x.chunks(ROWS_PER_CALL * self.dim).collect();
-        let parts = map_calls(chunks.len(), |i| self.evaluate_rows(chunks[i], t, start + i * ROWS_PER_CALL, chunks[i].len() / self.dim));
+        let parts = map_calls(chunks.len(), |i| {
+            self.evaluate_rows(chunks[i], t, start + i * ROWS_PER_CALL, chunks[i].len() / self.dim)
+        });
         Ok(parts.into_iter().collect::<Result<Vec<_>, _>>()?.concat())
     }
 
     /// `w_θ` for the rows `start..start + rows` of the plan, in one call.
-    fn evaluate_rows(&self, x: &[f64], t: f64, start: usize, rows: usize) -> Result<Vec<f64>, FlowError> {
+    fn evaluate_rows(
+        &self,
+        x: &[f64],
+        t: f64,
+        start: usize,
+        rows: usize,
+    ) -> Result<Vec<f64>, FlowError> {
         let (kernels, cond) = match &self.engine {
             Engine::Host(plan) => {
                 let x: Vec<f32> = x.iter().map(|&v| v as f32).collect();
@@ -375,16 +425,23 @@ mod tests {
         let device = msfm_nn::cpu_device_from_env().autodiff();
         let config = TemporalUnetConfig::square();
         let net = VelocityNet::Unet(init_seeded(&device, 6, |d| config.init(d)).unwrap());
-        let (rows, n, c) = (ROWS_PER_TRAINING_CALL + 5, config.input_channels * config.horizon, config.cond_dim);
-        let wave = |count: usize, salt: usize| (0..count).map(|i| ((i * 37 + salt) % 101) as f64 / 50.0 - 1.0).collect::<Vec<f64>>();
+        let (rows, n, c) =
+            (ROWS_PER_TRAINING_CALL + 5, config.input_channels * config.horizon, config.cond_dim);
+        let wave = |count: usize, salt: usize| {
+            (0..count).map(|i| ((i * 37 + salt) % 101) as f64 / 50.0 - 1.0).collect::<Vec<f64>>()
+        };
         let (xt, conditions, u) = (wave(rows * n, 1), wave(rows * c, 2), wave(rows * n, 3));
         let t: Vec<f64> = (0..rows).map(|i| i as f64 / rows as f64).collect();
         let inputs = RegressionInputs { xt: &xt, t: &t, conditions: &conditions };
         let loss = |w: Tensor<2>| (w - matrix(&u, rows, n, &device)).powi_scalar(2).mean();
         let (host_loss, host) = net.loss_and_gradients(&inputs, &device, loss).unwrap();
         let (burn_loss, burn) = net.burn_loss_and_gradients(&inputs, &device, loss);
-        let (host_loss, burn_loss) = (host_loss.into_scalar::<f64>(), burn_loss.into_scalar::<f64>());
-        assert!((host_loss - burn_loss).abs() <= 1e-5 * burn_loss, "loss {host_loss} against Burn's {burn_loss}");
+        let (host_loss, burn_loss) =
+            (host_loss.into_scalar::<f64>(), burn_loss.into_scalar::<f64>());
+        assert!(
+            (host_loss - burn_loss).abs() <= 1e-5 * burn_loss,
+            "loss {host_loss} against Burn's {burn_loss}"
+        );
         let (ours, theirs) = (collect(&net, &host), collect(&net, &burn));
         assert_eq!(ours.len(), theirs.len());
         for (a, b) in ours.iter().zip(&theirs) {
@@ -397,10 +454,16 @@ mod tests {
         // Validation's forward pass: the host calls' outputs against Burn's.
         let predicted = net.predict(&inputs, &device).try_into_vec_as::<f32>().unwrap();
         let cond = net.encode_condition(matrix(&conditions, rows, c, &device));
-        let burn_w = net.forward(matrix(&xt, rows, n, &device), matrix(&t, rows, 1, &device), Some(cond)).try_into_vec_as::<f32>().unwrap();
+        let burn_w = net
+            .forward(matrix(&xt, rows, n, &device), matrix(&t, rows, 1, &device), Some(cond))
+            .try_into_vec_as::<f32>()
+            .unwrap();
         assert_eq!(predicted.len(), burn_w.len());
         let scale = burn_w.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-        assert!(predicted.iter().zip(&burn_w).all(|(a, b)| (a - b).abs() <= 1e-5 * scale), "the host forward pass differs from Burn's");
+        assert!(
+            predicted.iter().zip(&burn_w).all(|(a, b)| (a - b).abs() <= 1e-5 * scale),
+            "the host forward pass differs from Burn's"
+        );
         // The calls in turn on one thread, in parallel on more: the same bits.
         let (_, alone) = rayon::ThreadPoolBuilder::new()
             .num_threads(1)
@@ -415,7 +478,8 @@ mod tests {
         let device = msfm_nn::cpu_device_from_env();
         let config = TemporalUnetConfig::pusht();
         let net = VelocityNet::Unet(init_seeded(&device, 4, |d| config.init(d)).unwrap());
-        let (rows, n, c) = (2 * ROWS_PER_CALL + 3, config.input_channels * config.horizon, config.cond_dim);
+        let (rows, n, c) =
+            (2 * ROWS_PER_CALL + 3, config.input_channels * config.horizon, config.cond_dim);
         let x: Vec<f64> = (0..rows * n).map(|i| ((i * 37 % 101) as f64 / 50.0) - 1.0).collect();
         let cond: Vec<f64> = (0..rows * c).map(|i| ((i * 13 % 29) as f64 / 14.0) - 1.0).collect();
         let whole = to_host(net.forward(
@@ -427,13 +491,18 @@ mod tests {
         // The host pass (a CPU device's host copy) and Burn's.
         let copy = net.host_copy(&device);
         assert!(copy.is_some(), "a CPU device plans on the host");
-        let host = net.planner(n, Some(matrix(&cond, rows, c, &device)), &device, copy.as_ref()).unwrap();
+        let host =
+            net.planner(n, Some(matrix(&cond, rows, c, &device)), &device, copy.as_ref()).unwrap();
         assert!(matches!(host.engine, Engine::Host(_)));
         let burn = net.planner(n, Some(matrix(&cond, rows, c, &device)), &device, None).unwrap();
         for planner in [host, burn] {
             // The calls in turn on one thread, in parallel on more: the same bits.
             let rows = PlanRows { planner: &planner, start: 0 };
-            let alone = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(|| rows.evaluate(&x, 0.3).unwrap());
+            let alone = rayon::ThreadPoolBuilder::new()
+                .num_threads(1)
+                .build()
+                .unwrap()
+                .install(|| rows.evaluate(&x, 0.3).unwrap());
             let split = rows.evaluate(&x, 0.3).unwrap();
             assert_eq!(alone, split);
             assert_eq!(split.len(), whole.len());

@@ -21,7 +21,8 @@ pub fn learning_rate(train: &TrainSection, peak: f64, step: usize) -> f64 {
         LrDecay::Cosine => {
             let span = (train.steps - train.warmup_steps).saturating_sub(1).max(1) as f64;
             let progress = ((step - train.warmup_steps) as f64 / span).min(1.0);
-            train.min_lr + (peak - train.min_lr) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
+            train.min_lr
+                + (peak - train.min_lr) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
         }
     }
 }

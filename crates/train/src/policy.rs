@@ -30,7 +30,11 @@ impl Policy {
     /// Loads `which` checkpoint of the run in `run_dir` onto `device`, and its data.
     pub fn load(run_dir: &Path, which: Which, device: &Device) -> Result<Self, TrainError> {
         let deployed = Deployed::open_checkpoint(run_dir, which, device)?;
-        crate::bundle::check_data(&checkpoint::existing_dir(run_dir, which), &deployed.manifest, &deployed.config)?;
+        crate::bundle::check_data(
+            &checkpoint::existing_dir(run_dir, which),
+            &deployed.manifest,
+            &deployed.config,
+        )?;
         let task = deployed.config.data.section().load(&deployed.config)?;
         if task.normalization() != deployed.normalization.as_ref() {
             // Sampling must measure with the normalisation the network was trained under.
@@ -45,7 +49,14 @@ impl Policy {
     /// Draws `count` sources with `seed` and integrates them; keeps `keep` trajectories. For
     /// conditioned data the plans are for the first `count` horizons of `sample.split`, each
     /// with its own observed condition (the default split, unless `split` overrides it).
-    pub fn sample(&self, count: usize, seed: u64, solver: &Solver, keep: usize, split: Option<Split>) -> Result<Samples, TrainError> {
+    pub fn sample(
+        &self,
+        count: usize,
+        seed: u64,
+        solver: &Solver,
+        keep: usize,
+        split: Option<Split>,
+    ) -> Result<Samples, TrainError> {
         let deployed = &self.deployed;
         let n = deployed.dim();
         let split = split.unwrap_or(deployed.config.sample.split);
@@ -75,7 +86,8 @@ impl Policy {
             Some(split) => self.task.decode(&end, split)?,
             None => Vec::new(),
         };
-        let source_retention = source_retention(&sources, &end, n, |i| self.task.coordinate_group(i));
+        let source_retention =
+            source_retention(&sources, &end, n, |i| self.task.coordinate_group(i));
         Ok(Samples {
             points: end.chunks(n).map(<[f64]>::to_vec).collect(),
             trajectories,
@@ -103,7 +115,9 @@ impl Policy {
             .iter()
             .map(|z| {
                 (0..training.len())
-                    .map(|i| training.target(i).iter().zip(z).map(|(a, b)| (a - b).powi(2)).sum::<f64>())
+                    .map(|i| {
+                        training.target(i).iter().zip(z).map(|(a, b)| (a - b).powi(2)).sum::<f64>()
+                    })
                     .fold(f64::INFINITY, f64::min)
                     .sqrt()
             })
@@ -126,7 +140,8 @@ impl Policy {
             action_mse_normalized: task.action_mse_normalized,
             integrated_score: task.integrated_score,
             score_terms: task.score_terms,
-            rotation_deviation: (!samples.rotation_deviation.is_empty()).then(|| Summary::of(&samples.rotation_deviation)),
+            rotation_deviation: (!samples.rotation_deviation.is_empty())
+                .then(|| Summary::of(&samples.rotation_deviation)),
             source_retention: samples.source_retention.clone(),
             rotation_deviation_valid: task.rotation_deviation_valid,
             rotation_deviation_padded: task.rotation_deviation_padded,
@@ -151,8 +166,12 @@ mod tests {
         let plans = 100_000;
         let mut normal = || -> f64 { rng.sample(StandardNormal) };
         let x0: Vec<f64> = (0..2 * plans).map(|_| normal()).collect();
-        let x1: Vec<f64> = x0.chunks(2).flat_map(|s| [0.25 * s[0] + 3.0 + 0.5 * normal(), 1.0 + normal()]).collect();
-        let retention = source_retention(&x0, &x1, 2, |i| if i == 0 { "kept" } else { "cancelled" });
+        let x1: Vec<f64> = x0
+            .chunks(2)
+            .flat_map(|s| [0.25 * s[0] + 3.0 + 0.5 * normal(), 1.0 + normal()])
+            .collect();
+        let retention =
+            source_retention(&x0, &x1, 2, |i| if i == 0 { "kept" } else { "cancelled" });
         assert_eq!(retention.len(), 2);
         assert!((retention["kept"] - 0.25).abs() < 0.04, "{retention:?}");
         assert!(retention["cancelled"].abs() < 0.04, "{retention:?}");

@@ -43,7 +43,12 @@ pub struct Samples {
 /// `Σ x₀ᵢ x₁ᵢ / Σ x₀ᵢ²` over the group's coordinates of every plan. A field that turns the
 /// source into data cancels it (≈ 0, since the source is independent of the condition and
 /// centred); a field that carries part `c` of it through to `t = 1` leaves `c`.
-pub fn source_retention(x0: &[f64], x1: &[f64], n: usize, group: impl Fn(usize) -> &'static str) -> BTreeMap<String, f64> {
+pub fn source_retention(
+    x0: &[f64],
+    x1: &[f64],
+    n: usize,
+    group: impl Fn(usize) -> &'static str,
+) -> BTreeMap<String, f64> {
     let mut sums: BTreeMap<&str, (f64, f64)> = BTreeMap::new();
     for (start, end) in x0.chunks(n).zip(x1.chunks(n)) {
         for (i, (a, b)) in start.iter().zip(end).enumerate() {
@@ -78,7 +83,11 @@ impl Summary {
         if len == 0 {
             return Self { mean: f64::NAN, median: f64::NAN, max: f64::NAN };
         }
-        let median = if len % 2 == 1 { sorted[len / 2] } else { 0.5 * (sorted[len / 2 - 1] + sorted[len / 2]) };
+        let median = if len % 2 == 1 {
+            sorted[len / 2]
+        } else {
+            0.5 * (sorted[len / 2 - 1] + sorted[len / 2])
+        };
         Self { mean: sorted.iter().sum::<f64>() / len as f64, median, max: sorted[len - 1] }
     }
 }

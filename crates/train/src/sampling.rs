@@ -52,10 +52,15 @@ pub fn sample_run(
 ) -> Result<SampledRun, TrainError> {
     let policy = Policy::load(run_dir, which, device)?;
     let s = policy.deployed.config.sample.clone();
-    let (count, steps, seed) = (request.n.unwrap_or(s.count), request.steps.unwrap_or(s.steps), request.seed.unwrap_or(s.seed));
+    let (count, steps, seed) = (
+        request.n.unwrap_or(s.count),
+        request.steps.unwrap_or(s.steps),
+        request.seed.unwrap_or(s.seed),
+    );
     let mut planned = policy.deployed.config.clone();
     (planned.sample.count, planned.sample.steps) = (count, steps);
-    let needs: Vec<_> = memory::estimate(&planned)?.into_iter().filter(|need| need.key == "sample.count").collect();
+    let needs: Vec<_> =
+        memory::estimate(&planned)?.into_iter().filter(|need| need.key == "sample.count").collect();
     memory::check_needs(&needs, request.max_memory)?;
     let solver = policy.deployed.solver(steps, s.method, s.delta)?;
     let start = Instant::now();
@@ -68,11 +73,16 @@ pub fn sample_run(
         files.samples(which.name())
     } else {
         let split = format!("{:?}", request.split.unwrap_or(s.split)).to_lowercase();
-        files.samples_of(which.name(), &SampleName { step: policy.deployed.state.step, split: &split, count, steps, seed })
+        files.samples_of(
+            which.name(),
+            &SampleName { step: policy.deployed.state.step, split: &split, count, steps, seed },
+        )
     };
     write_atomic(
         &path,
-        serde_json::to_string(&samples).map_err(|e| TrainError::RunFile { path: path.clone(), message: e.to_string() })?.as_bytes(),
+        serde_json::to_string(&samples)
+            .map_err(|e| TrainError::RunFile { path: path.clone(), message: e.to_string() })?
+            .as_bytes(),
     )?;
     if final_evaluation {
         let metrics = files.metrics();

@@ -38,7 +38,10 @@ pub(crate) fn save(
     let tmp = root.join(format!(".{}.tmp", which.name()));
     remove_if_present(&tmp)?;
     std::fs::create_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
-    let record_err = |path: &Path, e: &dyn std::fmt::Debug| TrainError::Checkpoint { path: path.to_path_buf(), message: format!("{e:?}") };
+    let record_err = |path: &Path, e: &dyn std::fmt::Debug| TrainError::Checkpoint {
+        path: path.to_path_buf(),
+        message: format!("{e:?}"),
+    };
     let model_path = tmp.join("model.bpk");
     model.clone().save_file(&model_path).map_err(|e| record_err(&model_path, &e))?;
     if let Some(ema) = ema {
@@ -50,7 +53,8 @@ pub(crate) fn save(
         optimizer.save(&path).map_err(|e| record_err(&path, &e))?;
     }
     let state_json = pretty_json(&tmp.join(STATE_FILE), state)?;
-    std::fs::write(tmp.join(STATE_FILE), state_json).map_err(|e| TrainError::io(tmp.join(STATE_FILE), e))?;
+    std::fs::write(tmp.join(STATE_FILE), state_json)
+        .map_err(|e| TrainError::io(tmp.join(STATE_FILE), e))?;
     bundle.write(&tmp, if ema.is_some() { "ema.bpk" } else { "model.bpk" }, state.step, epoch)?;
 
     let version = format!("{}.{:08}", which.name(), state.step);
@@ -58,7 +62,9 @@ pub(crate) fn save(
     remove_if_present(&version_dir)?;
     std::fs::rename(&tmp, &version_dir).map_err(|e| TrainError::io(&version_dir, e))?;
     let link = checkpoint_dir(run_dir, which);
-    let mut previous = std::fs::read_link(&link).ok().and_then(|target| target.file_name().map(|n| n.to_string_lossy().into_owned()));
+    let mut previous = std::fs::read_link(&link)
+        .ok()
+        .and_then(|target| target.file_name().map(|n| n.to_string_lossy().into_owned()));
     if previous.is_none() && link.is_dir() {
         // The older layout kept the files in `<name>` itself: it becomes the version before.
         let migrated = format!("{}.legacy", which.name());
@@ -108,6 +114,8 @@ pub(crate) fn damaged(run_dir: &Path, which: Which, versions: &[PathBuf]) -> Tra
     };
     TrainError::Checkpoint {
         path: checkpoint_dir(run_dir, which),
-        message: format!("damaged (no whole checkpoint behind the link), and nothing was deleted; {advice}"),
+        message: format!(
+            "damaged (no whole checkpoint behind the link), and nothing was deleted; {advice}"
+        ),
     }
 }

@@ -41,7 +41,12 @@ impl ScoreTerms {
     }
 
     /// The mean terms over the tokens [`integrated_score`] scores.
-    pub fn of_plans(plans: &[f64], truth: &TargetSet, rows: &[usize], actions: usize) -> Result<Self, TrainError> {
+    pub fn of_plans(
+        plans: &[f64],
+        truth: &TargetSet,
+        rows: &[usize],
+        actions: usize,
+    ) -> Result<Self, TrainError> {
         let (mut sum, mut count) = (Self::default(), 0usize);
         for (token, target) in scored_tokens(plans, truth, rows, actions) {
             let terms = Self::of_token(token, target)?;
@@ -53,7 +58,11 @@ impl ScoreTerms {
             count += 1;
         }
         let n = count.max(1) as f64;
-        Ok(Self { position: sum.position / n, rotation: sum.rotation / n, gripper: sum.gripper / n })
+        Ok(Self {
+            position: sum.position / n,
+            rotation: sum.rotation / n,
+            gripper: sum.gripper / n,
+        })
     }
 }
 
@@ -67,15 +76,20 @@ fn scored_tokens<'a>(
 ) -> impl Iterator<Item = (&'a [f64], &'a [f64])> {
     plans.chunks(truth.dim).zip(rows).flat_map(move |(plan, &row)| {
         let (mask, target) = (truth.row_mask(row), truth.target(row));
-        (0..actions)
-            .filter(move |&j| mask[j])
-            .map(move |j| (&plan[j * TOKEN_DIM..(j + 1) * TOKEN_DIM], &target[j * TOKEN_DIM..(j + 1) * TOKEN_DIM]))
+        (0..actions).filter(move |&j| mask[j]).map(move |j| {
+            (&plan[j * TOKEN_DIM..(j + 1) * TOKEN_DIM], &target[j * TOKEN_DIM..(j + 1) * TOKEN_DIM])
+        })
     })
 }
 
 /// The mean [`token_score`] over the first `actions` valid tokens of every plan; plan `p`
 /// (`horizon × 13` values) is scored against row `rows[p]` of `truth`.
-pub fn integrated_score(plans: &[f64], truth: &TargetSet, rows: &[usize], actions: usize) -> Result<f64, TrainError> {
+pub fn integrated_score(
+    plans: &[f64],
+    truth: &TargetSet,
+    rows: &[usize],
+    actions: usize,
+) -> Result<f64, TrainError> {
     let (mut total, mut count) = (0.0, 0usize);
     for (token, target) in scored_tokens(plans, truth, rows, actions) {
         total += token_score(token, target)?;
@@ -126,6 +140,10 @@ mod tests {
         let plan = [token(0.0, [1.0, 0.0, 0.0], 1.0), good.clone(), good].concat();
         assert!((integrated_score(&plan, &truth, &[0], 2).unwrap() - 1.0 / 7.0).abs() < 1e-12);
         let terms = ScoreTerms::of_plans(&plan, &truth, &[0], 2).unwrap();
-        assert_eq!(terms, ScoreTerms { position: 1.0, rotation: 0.0, gripper: 0.0 }, "token 0 alone is scored, 1 off in x");
+        assert_eq!(
+            terms,
+            ScoreTerms { position: 1.0, rotation: 0.0, gripper: 0.0 },
+            "token 0 alone is scored, 1 off in x"
+        );
     }
 }

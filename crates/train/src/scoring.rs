@@ -32,7 +32,8 @@ impl ScoreSet {
         let mut order: Vec<usize> = (0..validation.len()).collect();
         order.shuffle(&mut rng);
         order.truncate(train.score_examples);
-        let rows: Vec<usize> = order.iter().flat_map(|&r| std::iter::repeat_n(r, train.score_draws)).collect();
+        let rows: Vec<usize> =
+            order.iter().flat_map(|&r| std::iter::repeat_n(r, train.score_draws)).collect();
         let x0 = exp.prior.sample(&mut rng, rows.len());
         let conditions = rows.iter().flat_map(|&r| validation.condition(r).to_vec()).collect();
         Self { rows, x0, conditions }
@@ -40,10 +41,23 @@ impl ScoreSet {
 
     /// Plans every example with `network` under the config's sampler and scores them against
     /// `validation` with the task's integrated score.
-    pub fn score(&self, exp: &Experiment, network: &VelocityNet, validation: &TargetSet, device: &Device) -> Result<f64, TrainError> {
+    pub fn score(
+        &self,
+        exp: &Experiment,
+        network: &VelocityNet,
+        validation: &TargetSet,
+        device: &Device,
+    ) -> Result<f64, TrainError> {
         let s = &exp.config.sample;
         let solver = exp.solver(s.steps, s.method, s.delta)?;
-        let plans = exp.plan(network, self.x0.clone(), Some(self.conditions.clone()), &solver, device, |_, _, _| {})?;
+        let plans = exp.plan(
+            network,
+            self.x0.clone(),
+            Some(self.conditions.clone()),
+            &solver,
+            device,
+            |_, _, _| {},
+        )?;
         exp.task.score(&plans, validation, &self.rows)
     }
 }

@@ -40,13 +40,27 @@ impl TrainingSearch {
 
     /// The active proxy of each row of `points` (with its observed condition): the lowest
     /// index among the keys nearest to the row's query key.
-    pub fn select(&self, geometry: &ProxyGeometry, points: &[f64], conditions: &[f64], device: &Device) -> Result<Vec<usize>, TrainError> {
+    pub fn select(
+        &self,
+        geometry: &ProxyGeometry,
+        points: &[f64],
+        conditions: &[f64],
+        device: &Device,
+    ) -> Result<Vec<usize>, TrainError> {
         let queries = geometry.atlas.query_keys(points, conditions, self.selector);
         let rows = queries.len() / self.width;
-        let augmented: Vec<f64> = queries.chunks(self.width).flat_map(|q| q.iter().map(|v| -2.0 * v).chain([1.0])).collect();
-        let distances = matrix(&augmented, rows, self.width + 1, device).matmul(self.keys_t.clone());
+        let augmented: Vec<f64> = queries
+            .chunks(self.width)
+            .flat_map(|q| q.iter().map(|v| -2.0 * v).chain([1.0]))
+            .collect();
+        let distances =
+            matrix(&augmented, rows, self.width + 1, device).matmul(self.keys_t.clone());
         let nearest: Tensor<2, Int> = distances.argmin(1);
-        let values = nearest.into_data().convert::<i64>().try_into_vec::<i64>().map_err(|e| FlowError::Readback(format!("{e:?}")))?;
+        let values = nearest
+            .into_data()
+            .convert::<i64>()
+            .try_into_vec::<i64>()
+            .map_err(|e| FlowError::Readback(format!("{e:?}")))?;
         Ok(values.into_iter().map(|i| i as usize).collect())
     }
 }
@@ -56,7 +70,8 @@ fn device_keys(keys: &[f64], width: usize, device: &Device) -> Tensor<2> {
     let count = keys.len() / width;
     let norms = keys.chunks(width).map(|k| k.iter().map(|x| x * x).sum::<f64>());
     // Transposed on the host, so the device holds it contiguous and no step copies it.
-    let augmented: Vec<f64> = (0..width).flat_map(|c| keys.iter().skip(c).step_by(width).copied()).chain(norms).collect();
+    let augmented: Vec<f64> =
+        (0..width).flat_map(|c| keys.iter().skip(c).step_by(width).copied()).chain(norms).collect();
     matrix(&augmented, width + 1, count, device)
 }
 
@@ -73,18 +88,29 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let (count, dim, cond_dim) = (501, 6, 3);
         let anchors: Vec<f64> = (0..count * dim).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let conditions: Vec<f64> = (0..count * cond_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let conditions: Vec<f64> =
+            (0..count * cond_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
         let config = AtlasConfig { neighbours: 10, rank: RankRule::Fixed(2), action_weight: 0.3 };
-        let atlas = std::sync::Arc::new(AffineProxyAtlas::build(anchors, dim, Some((conditions, cond_dim)), &config).unwrap());
+        let atlas = std::sync::Arc::new(
+            AffineProxyAtlas::build(anchors, dim, Some((conditions, cond_dim)), &config).unwrap(),
+        );
         let points: Vec<f64> = (0..63 * dim).map(|_| rng.random_range(-1.5..1.5)).collect();
-        let query_conditions: Vec<f64> = (0..63 * cond_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let query_conditions: Vec<f64> =
+            (0..63 * cond_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
         for selector in [Selector::Joint, Selector::NearestAnchor] {
             let geometry = ProxyGeometry { atlas: atlas.clone(), selector };
-            assert!(TrainingSearch::new(&geometry, &device).is_none(), "a CPU device searches on the host");
+            assert!(
+                TrainingSearch::new(&geometry, &device).is_none(),
+                "a CPU device searches on the host"
+            );
             let expected = atlas.select(&points, Some(&query_conditions), selector).unwrap();
             // The GPU path, run on the CPU device.
             let on_device = TrainingSearch::on_device(&geometry, &device).unwrap();
-            assert_eq!(on_device.select(&geometry, &points, &query_conditions, &device).unwrap(), expected, "{selector:?}");
+            assert_eq!(
+                on_device.select(&geometry, &points, &query_conditions, &device).unwrap(),
+                expected,
+                "{selector:?}"
+            );
         }
         let residual = ProxyGeometry { atlas, selector: Selector::MinResidual };
         assert!(TrainingSearch::on_device(&residual, &device).is_none());

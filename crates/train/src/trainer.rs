@@ -11,7 +11,8 @@ use burn::tensor::{Device, Tensor, TensorData};
 use msfm_data::TargetSet;
 use msfm_flow::tensor::{matrix, projectors};
 use msfm_flow::{
-    LossWeights, PathGeometry, PathSample, TrainingPath, flow_matching_loss, normal_residual, parallel_loss, rotation_parallel_loss,
+    LossWeights, PathGeometry, PathSample, TrainingPath, flow_matching_loss, normal_residual,
+    parallel_loss, rotation_parallel_loss,
 };
 use msfm_run::RunDir;
 use rand::seq::SliceRandom;
@@ -116,7 +117,9 @@ fn draw_rows(
     let conditions: Vec<f64> = index.iter().flat_map(|&i| source.condition(i).to_vec()).collect();
     // Only the affine-compatible path needs the targets' own proxies (training rows only).
     let target_projectors: Option<Vec<f64>> = match (exp.path, &exp.geometry) {
-        (TrainingPath::AffineProxy, ExperimentGeometry::Proxies(proxies)) => Some(proxies.projectors_at(&index)),
+        (TrainingPath::AffineProxy, ExperimentGeometry::Proxies(proxies)) => {
+            Some(proxies.projectors_at(&index))
+        }
         _ => None,
     };
     let path = exp.path.sample(
@@ -125,7 +128,10 @@ fn draw_rows(
         &t,
         n,
         &exp.schedule,
-        PathGeometry { target_projectors: target_projectors.as_deref(), rotation_offsets: exp.geometry.rotation_offsets() },
+        PathGeometry {
+            target_projectors: target_projectors.as_deref(),
+            rotation_offsets: exp.geometry.rotation_offsets(),
+        },
     )?;
     let weights = exp.loss_weights(source, &index);
     let alpha: Vec<f64> = t.iter().map(|&ti| exp.schedule.alpha(ti)).collect();
@@ -134,20 +140,34 @@ fn draw_rows(
 
 /// The proxies active at a drawn batch's `x_t` (and observed conditions) under the sampling
 /// selector, for MSFM on proxies; `None` otherwise.
-fn active_proxies(exp: &Experiment, selection: Option<&(TrainingSearch, Device)>, drawn: &Drawn) -> Result<Option<Vec<usize>>, TrainError> {
-    let (Method::Msfm, ExperimentGeometry::Proxies(proxies)) = (exp.config.experiment.method, &exp.geometry) else {
+fn active_proxies(
+    exp: &Experiment,
+    selection: Option<&(TrainingSearch, Device)>,
+    drawn: &Drawn,
+) -> Result<Option<Vec<usize>>, TrainError> {
+    let (Method::Msfm, ExperimentGeometry::Proxies(proxies)) =
+        (exp.config.experiment.method, &exp.geometry)
+    else {
         return Ok(None);
     };
     let (xt, conditions) = (&drawn.path.xt, &drawn.conditions);
     Ok(Some(match selection {
         Some((search, device)) => search.select(proxies, xt, conditions, device)?,
-        None => proxies.atlas.select(xt, (drawn.cond_dim > 0).then_some(conditions.as_slice()), proxies.selector)?,
+        None => proxies.atlas.select(
+            xt,
+            (drawn.cond_dim > 0).then_some(conditions.as_slice()),
+            proxies.selector,
+        )?,
     }))
 }
 
 /// The regression batch of `drawn`, with the geometry evaluated at its `x_t` (Algorithm 2: with
 /// the sampling selector, never at the target); `active` is what [`active_proxies`] found.
-fn with_geometry(exp: &Experiment, drawn: Drawn, active: Option<Vec<usize>>) -> Result<Batch, TrainError> {
+fn with_geometry(
+    exp: &Experiment,
+    drawn: Drawn,
+    active: Option<Vec<usize>>,
+) -> Result<Batch, TrainError> {
     let n = exp.dim();
     let Drawn { rows, t, path, conditions, weights, alpha, .. } = drawn;
     let (tangent, normal) = match (exp.config.experiment.method, &exp.geometry, active) {
@@ -155,14 +175,19 @@ fn with_geometry(exp: &Experiment, drawn: Drawn, active: Option<Vec<usize>>) -> 
         (Method::Msfm, ExperimentGeometry::Proxies(proxies), Some(active)) => {
             // The mismatch through the proxies' bases; only the loss needs their dense projectors.
             let mismatch = proxies.normal_mismatch_at(&path.xt, &active, &path.ut, &alpha)?;
-            (Tangent::Dense(proxies.projectors_at(&active)), normal_residual(&mismatch, n, &weights))
+            (
+                Tangent::Dense(proxies.projectors_at(&active)),
+                normal_residual(&mismatch, n, &weights),
+            )
         }
         (Method::Msfm, ExperimentGeometry::Rotations(blocks), _) => {
             let rotations = blocks.rotations(&path.xt)?;
             let mismatch = blocks.normal_mismatch_at(&path.xt, &rotations, &path.ut, &alpha)?;
             (Tangent::Rotations(rotations), normal_residual(&mismatch, n, &weights))
         }
-        (Method::Msfm, ExperimentGeometry::Proxies(_), None) => unreachable!("active_proxies selects for MSFM on proxies"),
+        (Method::Msfm, ExperimentGeometry::Proxies(_), None) => {
+            unreachable!("active_proxies selects for MSFM on proxies")
+        }
     };
     Ok(Batch { rows, xt: path.xt, t, ut: path.ut, conditions, tangent, weights, normal })
 }
@@ -195,19 +220,25 @@ fn draw_ahead(
     let mut rng = rng.clone();
     let mut drawn = Vec::with_capacity(steps.len());
     for step in steps {
-        let rows = draw_rows(exp, exp.training(), indices.rows_at(step), &mut rng, |r| indices.at(step, r));
+        let rows = draw_rows(exp, exp.training(), indices.rows_at(step), &mut rng, |r| {
+            indices.at(step, r)
+        });
         let failed = rows.is_err();
         drawn.push((step, rows, rng.clone()));
         if failed {
             break;
         }
     }
-    let active: Vec<_> = drawn.iter().map(|(_, rows, _)| rows.as_ref().ok().map(|rows| active_proxies(exp, selection, rows))).collect();
+    let active: Vec<_> = drawn
+        .iter()
+        .map(|(_, rows, _)| rows.as_ref().ok().map(|rows| active_proxies(exp, selection, rows)))
+        .collect();
     drawn
         .into_iter()
         .zip(active)
         .map(|((step, rows, rng), active)| {
-            let batch = rows.and_then(|rows| with_geometry(exp, rows, active.transpose()?.flatten()));
+            let batch =
+                rows.and_then(|rows| with_geometry(exp, rows, active.transpose()?.flatten()));
             Prefetched { step, batch, rng }
         })
         .collect()
@@ -258,7 +289,8 @@ impl BatchIndices {
         match self.order {
             BatchOrder::Random => (0..self.batch).map(|_| rng.random_range(0..self.rows)).collect(),
             BatchOrder::Epochs => {
-                let (epoch, within) = (step / self.steps_per_epoch(), step % self.steps_per_epoch());
+                let (epoch, within) =
+                    (step / self.steps_per_epoch(), step % self.steps_per_epoch());
                 if self.epoch.as_ref().is_none_or(|(e, _)| *e != epoch) {
                     // A pure function of (seed, epoch), so a resumed run walks the same order.
                     let mut epoch_rng = ChaCha8Rng::seed_from_u64(self.seed ^ EPOCH_SEED_SALT);
@@ -291,12 +323,17 @@ fn velocity_loss(exp: &Experiment, w: Tensor<2>, batch: &Batch, device: &Device)
     let u = matrix(&batch.ut, batch.rows, n, device);
     match (&batch.tangent, &exp.geometry) {
         (Tangent::Full, _) => flow_matching_loss(w, u, &batch.weights),
-        (Tangent::Dense(p), _) => parallel_loss(projectors(p, batch.rows, n, device), w, u, &batch.weights),
+        (Tangent::Dense(p), _) => {
+            parallel_loss(projectors(p, batch.rows, n, device), w, u, &batch.weights)
+        }
         (Tangent::Rotations(r), ExperimentGeometry::Rotations(blocks)) => {
-            let rotations = Tensor::<3>::from_data(TensorData::new(r.clone(), [r.len() / 9, 3, 3]), device);
+            let rotations =
+                Tensor::<3>::from_data(TensorData::new(r.clone(), [r.len() / 9, 3, 3]), device);
             rotation_parallel_loss(rotations, blocks.offsets(), w, u, &batch.weights)
         }
-        (Tangent::Rotations(_), ExperimentGeometry::Proxies(_)) => unreachable!("rotations come from rotation blocks"),
+        (Tangent::Rotations(_), ExperimentGeometry::Proxies(_)) => {
+            unreachable!("rotations come from rotation blocks")
+        }
     }
 }
 
@@ -349,7 +386,9 @@ impl Window {
             return Ok(None);
         }
         let loss = self.loss_sum();
-        for (metric, value) in [("train loss", loss), ("normal residual", self.normal), ("gradient norm", self.grad)] {
+        for (metric, value) in
+            [("train loss", loss), ("normal residual", self.normal), ("gradient norm", self.grad)]
+        {
             if !value.is_finite() {
                 return Err(TrainError::Diverged { step, metric, value });
             }
@@ -407,17 +446,30 @@ pub struct Trainer {
 impl Trainer {
     /// A fresh run of `config` in `run_dir` on `device` (a plain device; autodiff is added
     /// here). Refuses a directory that already holds checkpoints.
-    pub fn start(config: &ExperimentConfig, run_dir: &Path, device: &Device) -> Result<Self, TrainError> {
+    pub fn start(
+        config: &ExperimentConfig,
+        run_dir: &Path,
+        device: &Device,
+    ) -> Result<Self, TrainError> {
         Self::open(config, run_dir, device, false)
     }
 
     /// Continues the run in `run_dir` from `checkpoints/last` exactly: weights, EMA, optimizer
     /// moments, step, RNG position, selection state.
-    pub fn resume(config: &ExperimentConfig, run_dir: &Path, device: &Device) -> Result<Self, TrainError> {
+    pub fn resume(
+        config: &ExperimentConfig,
+        run_dir: &Path,
+        device: &Device,
+    ) -> Result<Self, TrainError> {
         Self::open(config, run_dir, device, true)
     }
 
-    fn open(config: &ExperimentConfig, run_dir: &Path, device: &Device, resume: bool) -> Result<Self, TrainError> {
+    fn open(
+        config: &ExperimentConfig,
+        run_dir: &Path,
+        device: &Device,
+        resume: bool,
+    ) -> Result<Self, TrainError> {
         let config = &ExperimentConfig { data: config.data.with_recorded_root(), ..config.clone() };
         let autodiff = device.clone().autodiff();
         let train_cfg = &config.train;
@@ -427,7 +479,9 @@ impl Trainer {
             if checkpoint::is_complete(run_dir, Which::Last) {
                 return Err(TrainError::Checkpoint {
                     path: run_dir.to_path_buf(),
-                    message: "already holds a run; resume it with --resume or choose another --run-dir".into(),
+                    message:
+                        "already holds a run; resume it with --resume or choose another --run-dir"
+                            .into(),
                 });
             }
             // A start that stopped before its first checkpoint left nothing to continue; a
@@ -476,7 +530,8 @@ impl Trainer {
                     resumed = Some(manifest);
                 }
             }
-            let loaded = checkpoint::load(run_dir, Which::Last, model.clone(), Some(optim.clone()))?;
+            let loaded =
+                checkpoint::load(run_dir, Which::Last, model.clone(), Some(optim.clone()))?;
             model = loaded.model;
             ema = loaded.ema.or(ema);
             optim = loaded.optimizer.ok_or_else(|| TrainError::Checkpoint {
@@ -486,21 +541,34 @@ impl Trainer {
             state = loaded.state;
             let pos: u128 = state.rng_word_pos.parse().map_err(|_| TrainError::Checkpoint {
                 path: checkpoint::checkpoint_dir(run_dir, Which::Last),
-                message: format!("state.json rng_word_pos = {:?} is not an integer", state.rng_word_pos),
+                message: format!(
+                    "state.json rng_word_pos = {:?} is not an integer",
+                    state.rng_word_pos
+                ),
             })?;
             rng.set_word_pos(pos);
         }
-        let log = MetricsLog::open(&RunDir::new(run_dir).metrics_log(), resume.then_some((state.step, state.log.as_ref())))?;
+        let log = MetricsLog::open(
+            &RunDir::new(run_dir).metrics_log(),
+            resume.then_some((state.step, state.log.as_ref())),
+        )?;
 
         let mut val_rng = ChaCha8Rng::seed_from_u64(config.experiment.seed ^ VALIDATION_SEED_SALT);
         let selection = match (config.experiment.method, &exp.geometry) {
-            (Method::Msfm, ExperimentGeometry::Proxies(proxies)) => TrainingSearch::new(proxies, device).map(|s| (s, device.clone())),
+            (Method::Msfm, ExperimentGeometry::Proxies(proxies)) => {
+                TrainingSearch::new(proxies, device).map(|s| (s, device.clone()))
+            }
             _ => None,
         };
         let val_rows = exp.validation_rows();
-        let validation = draw_batch(&exp, selection.as_ref(), val_rows, train_cfg.val_size, &mut val_rng, |r| {
-            (0..train_cfg.val_size).map(|_| r.random_range(0..val_rows.len())).collect()
-        })?;
+        let validation = draw_batch(
+            &exp,
+            selection.as_ref(),
+            val_rows,
+            train_cfg.val_size,
+            &mut val_rng,
+            |r| (0..train_cfg.val_size).map(|_| r.random_range(0..val_rows.len())).collect(),
+        )?;
         let scored = train_cfg.select == Selection::IntegratedScore || train_cfg.track_score;
         let score_set = scored.then(|| ScoreSet::draw(&exp, val_rows, config.experiment.seed));
         let indices = BatchIndices {
@@ -579,7 +647,9 @@ impl Trainer {
         if self.prefetched.front().is_none_or(|next| next.step != step) {
             let ahead = if overlap { 1 } else { DRAWN_AHEAD };
             let steps = step..(step + ahead).min(train_cfg.steps).max(step + 1);
-            self.prefetched = draw_ahead(exp, self.selection.as_ref(), &mut self.indices, steps, &self.rng).into();
+            self.prefetched =
+                draw_ahead(exp, self.selection.as_ref(), &mut self.indices, steps, &self.rng)
+                    .into();
         }
         let next = self.prefetched.pop_front().expect("a batch is drawn for every step");
         self.rng = next.rng;
@@ -587,7 +657,9 @@ impl Trainer {
         // The weights are taken for the update and put back on every path out, failures included.
         let model = self.model.take().expect("the weights are back after every update");
         let autodiff = &self.autodiff;
-        let (loss, mut grads) = match model.loss_and_gradients(&batch.inputs(), autodiff, |w| velocity_loss(exp, w, &batch, autodiff)) {
+        let (loss, mut grads) = match model.loss_and_gradients(&batch.inputs(), autodiff, |w| {
+            velocity_loss(exp, w, &batch, autodiff)
+        }) {
             Ok(done) => done,
             Err(e) => {
                 self.model = Some(model);
@@ -640,7 +712,11 @@ impl Trainer {
         let steps = window.steps as f64;
         let mean = window.loss_sum() / steps;
         if !mean.is_finite() {
-            return Err(TrainError::Diverged { step: self.state.step, metric: "train loss", value: mean });
+            return Err(TrainError::Diverged {
+                step: self.state.step,
+                metric: "train loss",
+                value: mean,
+            });
         }
         let mut record = MetricsRecord::new(self.state.step, RecordSplit::Train);
         record.lr = Some(lr);
@@ -648,7 +724,8 @@ impl Trainer {
         match self.exp.config.experiment.method {
             Method::Msfm => {
                 let normal = window.normal / steps;
-                (record.parallel, record.normal, record.total) = (Some(mean), Some(normal), Some(mean + normal));
+                (record.parallel, record.normal, record.total) =
+                    (Some(mean), Some(normal), Some(mean + normal));
                 shown.extend([("parallel", mean), ("normal", normal), ("total", mean + normal)]);
             }
             Method::Fm => {
@@ -662,7 +739,8 @@ impl Trainer {
             shown.push(("grad_norm", grad));
         }
         self.log.record(&record)?;
-        self.summary = shown.iter().map(|(k, v)| format!("{k} {v:.4}")).collect::<Vec<_>>().join(" ");
+        self.summary =
+            shown.iter().map(|(k, v)| format!("{k} {v:.4}")).collect::<Vec<_>>().join(" ");
         Ok(record)
     }
 
@@ -674,12 +752,14 @@ impl Trainer {
         let exp = &self.exp;
         let train_cfg = &exp.config.train;
         let eval_net = self.ema.clone().unwrap_or_else(|| self.live().valid());
-        let velocity = batch_loss(exp, &eval_net, &self.validation, &self.device).into_scalar::<f64>();
+        let velocity =
+            batch_loss(exp, &eval_net, &self.validation, &self.device).into_scalar::<f64>();
         let mut record = MetricsRecord::new(self.state.step, RecordSplit::Val);
         match exp.config.experiment.method {
             Method::Msfm => {
                 let normal = self.validation.normal;
-                (record.val_parallel, record.val_normal, record.val_total) = (Some(velocity), Some(normal), Some(velocity + normal));
+                (record.val_parallel, record.val_normal, record.val_total) =
+                    (Some(velocity), Some(normal), Some(velocity + normal));
             }
             Method::Fm => record.val_loss = Some(velocity),
         }
@@ -691,7 +771,9 @@ impl Trainer {
         record.epoch = self.indices.epoch_of(self.state.step);
         self.log.record(&record)?;
         let value = match train_cfg.select {
-            Selection::IntegratedScore => score.expect("the score set exists when the score selects"),
+            Selection::IntegratedScore => {
+                score.expect("the score set exists when the score selects")
+            }
             Selection::Velocity => velocity,
         };
         let state = &mut self.state;
@@ -701,15 +783,34 @@ impl Trainer {
         if state.best_metric.is_none_or(|best| value < best) {
             state.best_metric = Some(value);
             state.best_step = state.step;
-            saving::save(&self.run_dir, Which::Best, &eval_net, None, None, state, &self.bundle, epoch)?;
+            saving::save(
+                &self.run_dir,
+                Which::Best,
+                &eval_net,
+                None,
+                None,
+                state,
+                &self.bundle,
+                epoch,
+            )?;
         }
         if let (true, Some(score)) = (train_cfg.track_score, score)
             && state.best_score.is_none_or(|(best, _)| score < best)
         {
             state.best_score = Some((score, state.step));
-            saving::save(&self.run_dir, Which::BestScore, &eval_net, None, None, state, &self.bundle, epoch)?;
+            saving::save(
+                &self.run_dir,
+                Which::BestScore,
+                &eval_net,
+                None,
+                None,
+                state,
+                &self.bundle,
+                epoch,
+            )?;
         }
-        if train_cfg.patience_steps > 0 && state.step - state.best_step >= train_cfg.patience_steps {
+        if train_cfg.patience_steps > 0 && state.step - state.best_step >= train_cfg.patience_steps
+        {
             state.stopped_early = true;
         }
         self.save_last()?;
@@ -720,15 +821,29 @@ impl Trainer {
         self.state.rng_word_pos = self.rng.get_word_pos().to_string();
         self.state.log = Some(self.log.digest()?);
         let epoch = self.indices.epoch_of(self.state.step);
-        let state = TrainerState { window: self.window.sums(self.state.step)?, ..self.state.clone() };
-        saving::save(&self.run_dir, Which::Last, self.live(), self.ema.as_ref(), Some(&self.optim), &state, &self.bundle, epoch)?;
+        let state =
+            TrainerState { window: self.window.sums(self.state.step)?, ..self.state.clone() };
+        saving::save(
+            &self.run_dir,
+            Which::Last,
+            self.live(),
+            self.ema.as_ref(),
+            Some(&self.optim),
+            &state,
+            &self.bundle,
+            epoch,
+        )?;
         self.saved_at = self.state.step;
         Ok(())
     }
 
     /// Steps until the end of the run (or `until_step` updates, leaving a resumable
     /// checkpoint), then writes `timing.json`.
-    pub fn run(&mut self, until_step: Option<usize>, observer: &mut dyn TrainObserver) -> Result<TrainOutcome, TrainError> {
+    pub fn run(
+        &mut self,
+        until_step: Option<usize>,
+        observer: &mut dyn TrainObserver,
+    ) -> Result<TrainOutcome, TrainError> {
         let total = self.exp.config.train.steps;
         let stop_at = until_step.unwrap_or(total).min(total);
         // Wall time of this call (a resumed run starts counting again).
@@ -789,8 +904,12 @@ pub fn train(
     // A run resumed before its first checkpoint starts over; one whose checkpoint is damaged
     // is refused by `Trainer::start`, which names the versions that remain.
     let resume = resume && checkpoint::is_complete(run_dir, Which::Last);
-    let outcome = if resume { Trainer::resume(config, run_dir, device) } else { Trainer::start(config, run_dir, device) }
-        .and_then(|mut trainer| trainer.run(until_step, observer));
+    let outcome = if resume {
+        Trainer::resume(config, run_dir, device)
+    } else {
+        Trainer::start(config, run_dir, device)
+    }
+    .and_then(|mut trainer| trainer.run(until_step, observer));
     if outcome.is_err() && created && !checkpoint::is_complete(run_dir, Which::Last) {
         let _ = std::fs::remove_dir_all(run_dir);
     }
@@ -800,7 +919,12 @@ pub fn train(
 /// Locks `run_dir/.lock` for the caller's lifetime; a second writer is refused.
 fn lock_run(run_dir: &Path) -> Result<std::fs::File, TrainError> {
     let path = RunDir::new(run_dir).lock();
-    let file = std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&path).map_err(|e| TrainError::io(&path, e))?;
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .map_err(|e| TrainError::io(&path, e))?;
     match file.try_lock() {
         Ok(()) => Ok(file),
         Err(std::fs::TryLockError::WouldBlock) => Err(TrainError::Checkpoint {

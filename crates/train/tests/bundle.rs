@@ -6,7 +6,10 @@
 
 use std::path::{Path, PathBuf};
 
-use msfm_train::{Deployed, ExperimentConfig, MANIFEST_FILE, Manifest, Policy, Quiet, Which, checkpoint_dir, export_bundle, train};
+use msfm_train::{
+    Deployed, ExperimentConfig, MANIFEST_FILE, Manifest, Policy, Quiet, Which, checkpoint_dir,
+    export_bundle, train,
+};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -14,7 +17,8 @@ use msfm_nn::cpu_device_from_env as device;
 
 fn config(name: &str, overrides: &[&str]) -> ExperimentConfig {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs").join(name);
-    ExperimentConfig::load(&path, &overrides.iter().map(|s| s.to_string()).collect::<Vec<_>>()).unwrap()
+    ExperimentConfig::load(&path, &overrides.iter().map(|s| s.to_string()).collect::<Vec<_>>())
+        .unwrap()
 }
 
 fn error_of(result: Result<Deployed, msfm_train::TrainError>) -> String {
@@ -25,7 +29,8 @@ fn error_of(result: Result<Deployed, msfm_train::TrainError>) -> String {
 fn a_checkpoint_plans_alone_what_the_policy_samples_with_its_data() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let config = config("ellipse_msfm.toml", &["train.steps=30", "train.val_every=10", "train.val_size=64"]);
+    let config =
+        config("ellipse_msfm.toml", &["train.steps=30", "train.val_every=10", "train.val_size=64"]);
     let device = device();
     train(&config, &run, &device, false, None, &mut Quiet).unwrap();
 
@@ -34,7 +39,9 @@ fn a_checkpoint_plans_alone_what_the_policy_samples_with_its_data() {
     let samples = policy.sample(40, 5, &solver, 0, None).unwrap();
     let exported = dir.path().join("bundle");
     let summary = export_bundle(&checkpoint_dir(&run, Which::Best), &exported).unwrap();
-    assert!(summary.files.contains_key("atlas.bin") && !summary.files.contains_key("optimizer.bpk"));
+    assert!(
+        summary.files.contains_key("atlas.bin") && !summary.files.contains_key("optimizer.bpk")
+    );
     std::fs::remove_dir_all(&run).unwrap();
 
     let deployed = Deployed::open(&exported, &device).unwrap();
@@ -71,7 +78,8 @@ fn a_checkpoint_plans_alone_what_the_policy_samples_with_its_data() {
     std::fs::remove_file(missing.join("state.json")).unwrap();
     assert!(error_of(Deployed::open(&missing, &device)).contains("state.json"));
     let other = copy("other");
-    let mut manifest: Manifest = serde_json::from_str(&std::fs::read_to_string(other.join(MANIFEST_FILE)).unwrap()).unwrap();
+    let mut manifest: Manifest =
+        serde_json::from_str(&std::fs::read_to_string(other.join(MANIFEST_FILE)).unwrap()).unwrap();
     manifest.format = "msfm-policy/99".into();
     std::fs::write(other.join(MANIFEST_FILE), serde_json::to_string(&manifest).unwrap()).unwrap();
     let err = error_of(Deployed::open(&other, &device));
@@ -81,13 +89,17 @@ fn a_checkpoint_plans_alone_what_the_policy_samples_with_its_data() {
 
 /// A short ellipse run with a checkpoint every 10 steps, trained to its end.
 fn short_run(run: &Path) -> ExperimentConfig {
-    let config = config("ellipse_fm.toml", &["train.steps=20", "train.val_every=10", "train.val_size=64"]);
+    let config =
+        config("ellipse_fm.toml", &["train.steps=20", "train.val_every=10", "train.val_size=64"]);
     train(&config, run, &device(), false, None, &mut Quiet).unwrap();
     config
 }
 
 fn resume_error(config: &ExperimentConfig, run: &Path) -> String {
-    train(config, run, &device(), true, None, &mut Quiet).map(|_| ()).expect_err("the resume is refused").to_string()
+    train(config, run, &device(), true, None, &mut Quiet)
+        .map(|_| ())
+        .expect_err("the resume is refused")
+        .to_string()
 }
 
 fn flip_last_byte(path: &Path) {
@@ -116,12 +128,15 @@ fn a_checkpoint_without_its_manifest_or_with_a_false_step_is_never_read() {
     flip_last_byte(&best.join("model.bpk"));
     assert!(resume_error(&config, &run).contains("no manifest"));
     assert!(!best.join(MANIFEST_FILE).exists());
-    assert!(Policy::load(&run, Which::Best, &device).err().unwrap().to_string().contains("no manifest"));
+    assert!(
+        Policy::load(&run, Which::Best, &device).err().unwrap().to_string().contains("no manifest")
+    );
     // A step no digest covers is checked against the state.json that one does.
     let run = dir.path().join("false-step");
     short_run(&run);
     let path = checkpoint_dir(&run, Which::Best).join(MANIFEST_FILE);
-    let mut manifest: Manifest = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let mut manifest: Manifest =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
     manifest.step = 999;
     std::fs::write(&path, serde_json::to_string(&manifest).unwrap()).unwrap();
     let err = error_of(Deployed::open(&checkpoint_dir(&run, Which::Best), &device));
@@ -132,7 +147,10 @@ fn a_checkpoint_without_its_manifest_or_with_a_false_step_is_never_read() {
 fn a_resume_refuses_a_cut_log_and_never_deletes_an_intact_version() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let config = config("ellipse_fm.toml", &["train.steps=40", "train.val_every=10", "train.val_size=64", "train.log_every=5"]);
+    let config = config(
+        "ellipse_fm.toml",
+        &["train.steps=40", "train.val_every=10", "train.val_size=64", "train.log_every=5"],
+    );
     let device = device();
     train(&config, &run, &device, false, Some(30), &mut Quiet).unwrap();
     let log = run.join("metrics.jsonl");
@@ -158,8 +176,14 @@ fn a_resume_refuses_a_cut_log_and_never_deletes_an_intact_version() {
     assert_eq!(versions(), ["last.00000020", "last.00000030"]);
     std::fs::remove_file(checkpoint_dir(&run, Which::Last).join("state.json")).unwrap();
     for resume in [true, false] {
-        let err = train(&config, &run, &device, resume, None, &mut Quiet).map(|_| ()).expect_err("refused").to_string();
-        assert!(err.contains("intact: last.00000020") && err.contains("nothing was deleted"), "{err}");
+        let err = train(&config, &run, &device, resume, None, &mut Quiet)
+            .map(|_| ())
+            .expect_err("refused")
+            .to_string();
+        assert!(
+            err.contains("intact: last.00000020") && err.contains("nothing was deleted"),
+            "{err}"
+        );
         assert_eq!(versions(), ["last.00000020", "last.00000030"]);
     }
     // So does a link to a version that is gone; the advice then works.
@@ -191,9 +215,12 @@ fn a_bundle_is_a_closed_box() {
     let case = |name: &str, change: &dyn Fn(&Path, &mut Manifest)| {
         let copy = dir.path().join(name);
         export_bundle(&exported, &copy).unwrap();
-        let mut manifest: Manifest = serde_json::from_str(&std::fs::read_to_string(copy.join(MANIFEST_FILE)).unwrap()).unwrap();
+        let mut manifest: Manifest =
+            serde_json::from_str(&std::fs::read_to_string(copy.join(MANIFEST_FILE)).unwrap())
+                .unwrap();
         change(&copy, &mut manifest);
-        std::fs::write(copy.join(MANIFEST_FILE), serde_json::to_string(&manifest).unwrap()).unwrap();
+        std::fs::write(copy.join(MANIFEST_FILE), serde_json::to_string(&manifest).unwrap())
+            .unwrap();
         error_of(Deployed::open(&copy, &device))
     };
     let renamed = |to: &'static str| {
@@ -203,7 +230,9 @@ fn a_bundle_is_a_closed_box() {
             m.weights = to.into();
         }
     };
-    for (i, to) in ["../outside/model.bpk", "/etc/passwd", "./model.bpk", ""].into_iter().enumerate() {
+    for (i, to) in
+        ["../outside/model.bpk", "/etc/passwd", "./model.bpk", ""].into_iter().enumerate()
+    {
         let err = case(&format!("names-{i}"), &renamed(to));
         assert!(err.contains("plain file names") && !err.contains("SHA-256"), "{to}: {err}");
     }
@@ -219,16 +248,24 @@ fn a_bundle_is_a_closed_box() {
 #[test]
 fn neither_a_resume_nor_a_sample_reads_data_that_changed_since_training() {
     let dir = tempfile::tempdir().unwrap();
-    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/robomimic/square_ph_sim_fixture.hdf5");
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/data/robomimic/square_ph_sim_fixture.hdf5");
     let data = dir.path().join("square.hdf5");
     std::fs::copy(&fixture, &data).unwrap();
     let path = format!("data.path={:?}", data.display().to_string());
     let config = config(
         "square_msfm.toml",
-        &[&path, "train.steps=4", "train.val_every=2", "train.val_size=16", "train.batch_size=16", "train.score_examples=4"]
-            .into_iter()
-            .chain(["train.score_draws=1", "sample.count=4", "train.warmup_steps=0"])
-            .collect::<Vec<_>>(),
+        &[
+            &path,
+            "train.steps=4",
+            "train.val_every=2",
+            "train.val_size=16",
+            "train.batch_size=16",
+            "train.score_examples=4",
+        ]
+        .into_iter()
+        .chain(["train.score_draws=1", "sample.count=4", "train.warmup_steps=0"])
+        .collect::<Vec<_>>(),
     );
     let run = dir.path().join("run");
     let device = device();
@@ -238,10 +275,16 @@ fn neither_a_resume_nor_a_sample_reads_data_that_changed_since_training() {
     let mut bytes = std::fs::read(&data).unwrap();
     bytes.push(0);
     std::fs::write(&data, bytes).unwrap();
-    let sampled = Policy::load(&run, Which::Best, &device).err().expect("changed data is refused").to_string();
+    let sampled = Policy::load(&run, Which::Best, &device)
+        .err()
+        .expect("changed data is refused")
+        .to_string();
     let resumed = resume_error(&config, &run);
     for err in [sampled, resumed] {
-        assert!(err.contains("square.hdf5") && err.contains("changed since the run trained on it"), "{err}");
+        assert!(
+            err.contains("square.hdf5") && err.contains("changed since the run trained on it"),
+            "{err}"
+        );
     }
 }
 
@@ -256,12 +299,24 @@ fn damaged_bundles_are_refused_without_a_panic() {
     let device = device();
     assert!(Deployed::open(&exported, &device).is_ok());
     let mut rng = ChaCha8Rng::seed_from_u64(38);
-    let names = ["../model.bpk", "/dev/zero", "a/b", "..", ".", "", "model.bpk\0", "x".repeat(300).leak(), "ünïcode.bpk", "manifest.json"];
+    let names = [
+        "../model.bpk",
+        "/dev/zero",
+        "a/b",
+        "..",
+        ".",
+        "",
+        "model.bpk\0",
+        "x".repeat(300).leak(),
+        "ünïcode.bpk",
+        "manifest.json",
+    ];
     for case in 0..120 {
         let copy = dir.path().join(format!("case{case}"));
         export_bundle(&exported, &copy).unwrap();
         let path = copy.join(MANIFEST_FILE);
-        let mut manifest: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        let mut manifest: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
         let files: Vec<String> = manifest["files"].as_object().unwrap().keys().cloned().collect();
         let file = files[rng.random_range(0..files.len())].clone();
         match rng.random_range(0..8) {
@@ -269,15 +324,23 @@ fn damaged_bundles_are_refused_without_a_panic() {
                 let digest = manifest["files"].as_object_mut().unwrap().remove(&file).unwrap();
                 manifest["files"][names[rng.random_range(0..names.len())]] = digest;
             }
-            1 => manifest["step"] = serde_json::json!(rng.random_range(0..u32::MAX) as u64 * 4_000_000_001),
+            1 => {
+                manifest["step"] =
+                    serde_json::json!(rng.random_range(0..u32::MAX) as u64 * 4_000_000_001)
+            }
             2 => {
-                manifest["epoch"] =
-                    serde_json::json!([serde_json::json!(-1), serde_json::json!(1e300), serde_json::json!("x")][rng.random_range(0..3)])
+                manifest["epoch"] = serde_json::json!(
+                    [serde_json::json!(-1), serde_json::json!(1e300), serde_json::json!("x")]
+                        [rng.random_range(0..3)]
+                )
             }
             3 => {
                 manifest["files"].as_object_mut().unwrap().remove(&file);
             }
-            4 => manifest["files"][&file]["bytes"] = serde_json::json!(rng.random_range(0..1u64 << 40)),
+            4 => {
+                manifest["files"][&file]["bytes"] =
+                    serde_json::json!(rng.random_range(0..1u64 << 40))
+            }
             5 => {
                 let target = copy.join(&file);
                 let mut bytes = std::fs::read(&target).unwrap();
@@ -296,9 +359,13 @@ fn damaged_bundles_are_refused_without_a_panic() {
             _ => std::fs::write(copy.join(format!("extra{case}")), b"?").unwrap(),
         }
         let text = serde_json::to_string(&manifest).unwrap();
-        let text = if rng.random_bool(0.1) { &text[..rng.random_range(0..text.len())] } else { &text[..] };
+        let text =
+            if rng.random_bool(0.1) { &text[..rng.random_range(0..text.len())] } else { &text[..] };
         std::fs::write(&path, text).unwrap();
         let result = std::panic::catch_unwind(|| Deployed::open(&copy, &device).map(|_| ()));
-        assert!(matches!(result, Ok(Err(_))), "case {case}: {file} was damaged and the bundle opened (or panicked)");
+        assert!(
+            matches!(result, Ok(Err(_))),
+            "case {case}: {file} was damaged and the bundle opened (or panicked)"
+        );
     }
 }

@@ -18,7 +18,10 @@ fn deployment(experiment: &Experiment) -> Result<Box<dyn Deployment>, msfm_train
 /// directory, so the default root would not find it).
 fn fixture() -> Vec<String> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
-    vec![format!("data.root={:?}", root.display().to_string()), "data.path=\"robomimic/square_ph_sim_fixture.hdf5\"".into()]
+    vec![
+        format!("data.root={:?}", root.display().to_string()),
+        "data.path=\"robomimic/square_ph_sim_fixture.hdf5\"".into(),
+    ]
 }
 
 #[test]

@@ -13,7 +13,11 @@ use serde_json::Value;
 
 /// Runs the binary with `args` in the workspace root.
 pub fn msfm(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_msfm")).args(args).current_dir(workspace()).output().expect("the msfm binary runs")
+    Command::new(env!("CARGO_BIN_EXE_msfm"))
+        .args(args)
+        .current_dir(workspace())
+        .output()
+        .expect("the msfm binary runs")
 }
 
 /// The workspace root.
@@ -109,9 +113,15 @@ impl Drop for Server {
 /// The interpreter of client venv `name`, made by `clients/setup.sh` (under
 /// `$MSFM_CLIENT_VENVS`, default `clients/.venv`).
 pub fn client_python(name: &str) -> PathBuf {
-    let venvs = std::env::var_os("MSFM_CLIENT_VENVS").map(PathBuf::from).unwrap_or_else(|| workspace().join("clients/.venv"));
+    let venvs = std::env::var_os("MSFM_CLIENT_VENVS")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| workspace().join("clients/.venv"));
     let python = venvs.join(name).join("bin/python");
-    assert!(python.exists(), "{}: run clients/setup.sh {name} (or set MSFM_CLIENT_VENVS)", python.display());
+    assert!(
+        python.exists(),
+        "{}: run clients/setup.sh {name} (or set MSFM_CLIENT_VENVS)",
+        python.display()
+    );
     python
 }
 
@@ -120,18 +130,41 @@ pub fn client_python(name: &str) -> PathBuf {
 /// timed for both methods, and each ratio the quotient of its round's figures. Returns it.
 pub fn bench_methods(dir: &Path, args: &[&str], rounds: usize, plans: usize) -> Value {
     let path = dir.join("methods.json");
-    let (rounds_s, plans_s, path_s) = (rounds.to_string(), plans.to_string(), path.display().to_string());
-    let mut all = vec!["bench", "methods", "--reps", &rounds_s, "--steps", "2", "--samples", &plans_s, "--json", &path_s];
+    let (rounds_s, plans_s, path_s) =
+        (rounds.to_string(), plans.to_string(), path.display().to_string());
+    let mut all = vec![
+        "bench",
+        "methods",
+        "--reps",
+        &rounds_s,
+        "--steps",
+        "2",
+        "--samples",
+        &plans_s,
+        "--json",
+        &path_s,
+    ];
     all.extend(args);
     let out = msfm(&all);
     assert!(out.status.success(), "{}", stderr(&out));
     let report = json(&path);
-    assert_eq!(report, serde_json::from_slice::<Value>(&out.stdout).unwrap(), "the printed report is the written one");
+    assert_eq!(
+        report,
+        serde_json::from_slice::<Value>(&out.stdout).unwrap(),
+        "the printed report is the written one"
+    );
     let planning = &report["planning"];
     assert_eq!(planning["plans_per_round"].as_u64(), Some(plans as u64));
     let figures = ["batch_1", "batch_10", "batch_50"].map(|b| &planning[b]);
     for figure in figures.into_iter().chain([&report["training"]["per_update"]]) {
-        let rows = |key: &str| figure["rounds"][key].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect::<Vec<_>>();
+        let rows = |key: &str| {
+            figure["rounds"][key]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect::<Vec<_>>()
+        };
         let (fm, msfm, ratios) = (rows("fm_ms"), rows("msfm_ms"), rows("msfm_over_fm"));
         assert_eq!((fm.len(), msfm.len(), ratios.len()), (rounds, rounds, rounds), "{figure}");
         for k in 0..rounds {
@@ -139,7 +172,10 @@ pub fn bench_methods(dir: &Path, args: &[&str], rounds: usize, plans: usize) -> 
             assert!((ratios[k] - msfm[k] / fm[k]).abs() < 1e-9 * ratios[k], "{figure}");
         }
         let ratio = figure["msfm_over_fm"].as_f64().unwrap();
-        assert!(ratios.iter().any(|r| *r <= ratio) && ratios.iter().any(|r| *r >= ratio), "the median lies among the rounds: {figure}");
+        assert!(
+            ratios.iter().any(|r| *r <= ratio) && ratios.iter().any(|r| *r >= ratio),
+            "the median lies among the rounds: {figure}"
+        );
     }
     report
 }

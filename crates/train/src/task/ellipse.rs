@@ -4,7 +4,9 @@
 use msfm_data::{EllipseConfig, Normalization, TargetSet};
 use msfm_geometry::ellipse_residual;
 
-use super::{ActionFormat, Deployment, ObservationKey, PlanView, SplitRows, Task, TaskMetrics, TaskSection};
+use super::{
+    ActionFormat, Deployment, ObservationKey, PlanView, SplitRows, Task, TaskMetrics, TaskSection,
+};
 use crate::config::{ExperimentConfig, Split};
 use crate::error::TrainError;
 use crate::samples::Samples;
@@ -26,7 +28,11 @@ impl TaskSection for EllipseConfig {
         Ok(Box::new(Ellipse { points: self.generate()? }))
     }
 
-    fn deployment(&self, _config: &ExperimentConfig, _normalization: Option<&Normalization>) -> Result<Box<dyn Deployment>, TrainError> {
+    fn deployment(
+        &self,
+        _config: &ExperimentConfig,
+        _normalization: Option<&Normalization>,
+    ) -> Result<Box<dyn Deployment>, TrainError> {
         Ok(Box::new(EllipseDeployment))
     }
 }
@@ -47,12 +53,21 @@ impl Deployment for EllipseDeployment {
         raw.to_vec()
     }
 
-    fn decode_observed(&self, plans: &[f64], _raw_conditions: &[f64]) -> Result<Vec<Vec<f64>>, TrainError> {
+    fn decode_observed(
+        &self,
+        plans: &[f64],
+        _raw_conditions: &[f64],
+    ) -> Result<Vec<Vec<f64>>, TrainError> {
         Ok(plans.chunks(2).map(<[f64]>::to_vec).collect())
     }
 
     fn actions(&self) -> ActionFormat {
-        ActionFormat { width: 2, count: 1, execute: 1, layout: "a point [z1, z2] of the ellipse (z1/2)² + z2² = 1".into() }
+        ActionFormat {
+            width: 2,
+            count: 1,
+            execute: 1,
+            layout: "a point [z1, z2] of the ellipse (z1/2)² + z2² = 1".into(),
+        }
     }
 }
 
@@ -80,7 +95,8 @@ impl Task for Ellipse {
     }
 
     fn metrics(&self, samples: &Samples) -> Result<TaskMetrics, TrainError> {
-        let residual = samples.points.iter().map(|z| ellipse_residual(z)).sum::<f64>() / samples.points.len() as f64;
+        let residual = samples.points.iter().map(|z| ellipse_residual(z)).sum::<f64>()
+            / samples.points.len() as f64;
         Ok(TaskMetrics { analytic_residual_mean: Some(residual), ..TaskMetrics::default() })
     }
 

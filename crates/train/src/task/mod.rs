@@ -16,7 +16,9 @@ use std::sync::Arc;
 
 use msfm_data::{Normalization, TargetSet};
 use msfm_flow::LossWeights;
-use msfm_geometry::{AffineProxyAtlas, AtlasConfig, Geometry, ProxyGeometry, RankRule, RotationBlocks};
+use msfm_geometry::{
+    AffineProxyAtlas, AtlasConfig, Geometry, ProxyGeometry, RankRule, RotationBlocks,
+};
 use msfm_run::RunDir;
 use serde::Serialize;
 
@@ -45,7 +47,11 @@ pub trait TaskSection {
     fn load(&self, config: &ExperimentConfig) -> Result<Box<dyn Task>, TrainError>;
     /// Planning for raw observations from the config and the saved normalisation alone, with no
     /// data: what a deployed policy runs.
-    fn deployment(&self, config: &ExperimentConfig, normalization: Option<&Normalization>) -> Result<Box<dyn Deployment>, TrainError>;
+    fn deployment(
+        &self,
+        config: &ExperimentConfig,
+        normalization: Option<&Normalization>,
+    ) -> Result<Box<dyn Deployment>, TrainError>;
     /// Whether the task's [`Task::score`] is defined, so `train.select = "integrated_score"`
     /// and `train.track_score` can use it.
     fn has_integrated_score(&self) -> bool {
@@ -58,7 +64,11 @@ pub trait TaskSection {
     }
     /// The known SO(3) blocks of the task's states, for `geometry.kind = "rotation_blocks"`.
     fn rotation_blocks(&self) -> Result<RotationBlocks, TrainError> {
-        Err(invalid("geometry.kind", "rotation_blocks", "this task has no rotation blocks; use affine_proxies"))
+        Err(invalid(
+            "geometry.kind",
+            "rotation_blocks",
+            "this task has no rotation blocks; use affine_proxies",
+        ))
     }
 }
 
@@ -106,7 +116,11 @@ pub trait Deployment: Send + Sync {
 
     /// Plans (normalised, one per row of `raw_conditions`) decoded to commands against the raw
     /// conditions they were planned from.
-    fn decode_observed(&self, plans: &[f64], raw_conditions: &[f64]) -> Result<Vec<Vec<f64>>, TrainError>;
+    fn decode_observed(
+        &self,
+        plans: &[f64],
+        raw_conditions: &[f64],
+    ) -> Result<Vec<Vec<f64>>, TrainError>;
 
     /// What the decoded commands are.
     fn actions(&self) -> ActionFormat;
@@ -199,12 +213,20 @@ pub trait Task: Send + Sync {
 
     /// The geometry MSFM projects with; returns the seconds spent building it (0 if cached).
     /// Proxy atlases are read from `cache_dir` when built from the same data and config.
-    fn geometry(&self, section: &GeometrySection, cache_dir: Option<&Path>) -> Result<(ExperimentGeometry, f64), TrainError> {
+    fn geometry(
+        &self,
+        section: &GeometrySection,
+        cache_dir: Option<&Path>,
+    ) -> Result<(ExperimentGeometry, f64), TrainError> {
         match section {
-            GeometrySection::AffineProxies(proxies) => proxy_geometry(proxies, self.training(), cache_dir),
-            GeometrySection::RotationBlocks(_) => {
-                Err(invalid("geometry.kind", "rotation_blocks", "this task has no rotation blocks; use affine_proxies"))
+            GeometrySection::AffineProxies(proxies) => {
+                proxy_geometry(proxies, self.training(), cache_dir)
             }
+            GeometrySection::RotationBlocks(_) => Err(invalid(
+                "geometry.kind",
+                "rotation_blocks",
+                "this task has no rotation blocks; use affine_proxies",
+            )),
         }
     }
 
@@ -223,7 +245,12 @@ pub trait Task: Send + Sync {
     /// The integrated score of `plans` (one per entry of `rows`) against rows of `truth`, which
     /// `train.select = "integrated_score"` selects checkpoints by and `train.track_score`
     /// tracks; defined where [`TaskSection::has_integrated_score`].
-    fn score(&self, _plans: &[f64], _truth: &TargetSet, _rows: &[usize]) -> Result<f64, TrainError> {
+    fn score(
+        &self,
+        _plans: &[f64],
+        _truth: &TargetSet,
+        _rows: &[usize],
+    ) -> Result<f64, TrainError> {
         Err(invalid("train.select", "integrated_score", "this task defines no integrated score"))
     }
 
@@ -247,14 +274,30 @@ pub trait Task: Send + Sync {
 
 /// The proxy atlas of `targets` with the section's selector, from the cache in `cache_dir` when
 /// it was built from the same data and geometry config; returns the build time (0 if cached).
-pub fn proxy_geometry(g: &ProxySection, targets: &TargetSet, cache_dir: Option<&Path>) -> Result<(ExperimentGeometry, f64), TrainError> {
+pub fn proxy_geometry(
+    g: &ProxySection,
+    targets: &TargetSet,
+    cache_dir: Option<&Path>,
+) -> Result<(ExperimentGeometry, f64), TrainError> {
     let rank = match (g.rank, g.energy) {
         (Some(r), _) => RankRule::Fixed(r),
         (None, Some(e)) => RankRule::Energy(e),
-        (None, None) => return Err(invalid("geometry.rank", "None", "set exactly one of geometry.rank and geometry.energy")),
+        (None, None) => {
+            return Err(invalid(
+                "geometry.rank",
+                "None",
+                "set exactly one of geometry.rank and geometry.energy",
+            ));
+        }
     };
-    let atlas_config = AtlasConfig { neighbours: g.neighbours, rank, action_weight: g.action_weight };
-    let fingerprint = AffineProxyAtlas::fingerprint(&targets.targets, targets.dim, &targets.conditions, &atlas_config);
+    let atlas_config =
+        AtlasConfig { neighbours: g.neighbours, rank, action_weight: g.action_weight };
+    let fingerprint = AffineProxyAtlas::fingerprint(
+        &targets.targets,
+        targets.dim,
+        &targets.conditions,
+        &atlas_config,
+    );
     let cache = cache_dir.map(|d| RunDir::new(d).atlas_cache());
     let cached = match &cache {
         Some(path) => AffineProxyAtlas::load(path, fingerprint)?,
@@ -276,7 +319,10 @@ pub fn proxy_geometry(g: &ProxySection, targets: &TargetSet, cache_dir: Option<&
             (atlas, start.elapsed().as_secs_f64())
         }
     };
-    Ok((ExperimentGeometry::Proxies(ProxyGeometry { atlas: Arc::new(atlas), selector: g.selector }), seconds))
+    Ok((
+        ExperimentGeometry::Proxies(ProxyGeometry { atlas: Arc::new(atlas), selector: g.selector }),
+        seconds,
+    ))
 }
 
 /// Mean squared error per value over pairs of equally long slices: plans (or their leading

@@ -7,7 +7,10 @@ use std::path::{Path, PathBuf};
 use msfm_data::{EpisodeSplit, MinMax, Normalization, PushtReplay, TargetSet, pusht};
 use serde::{Deserialize, Serialize};
 
-use super::{ActionFormat, Deployment, ObservationKey, PlanView, SplitRows, Task, TaskMetrics, TaskSection, mean_squared_error};
+use super::{
+    ActionFormat, Deployment, ObservationKey, PlanView, SplitRows, Task, TaskMetrics, TaskSection,
+    mean_squared_error,
+};
 use crate::config::{ExperimentConfig, Split, invalid, nonzero};
 use crate::error::TrainError;
 use crate::samples::Samples;
@@ -65,7 +68,11 @@ impl PushtSection {
     }
 
     fn split_path(&self, root: &Path) -> PathBuf {
-        if self.split_file.is_absolute() { self.split_file.clone() } else { root.join(&self.split_file) }
+        if self.split_file.is_absolute() {
+            self.split_file.clone()
+        } else {
+            root.join(&self.split_file)
+        }
     }
 }
 
@@ -112,10 +119,22 @@ impl TaskSection for PushtSection {
         Ok(Box::new(Pusht::load(self, config.train.score_actions)?))
     }
 
-    fn deployment(&self, _config: &ExperimentConfig, normalization: Option<&Normalization>) -> Result<Box<dyn Deployment>, TrainError> {
-        let normalization = normalization
-            .ok_or_else(|| invalid("normalization", "(absent)", "a Push-T policy decodes with the normalisation it was trained under"))?;
-        Ok(Box::new(PushtDeployment { normalization: normalization.clone(), horizon: self.horizon }))
+    fn deployment(
+        &self,
+        _config: &ExperimentConfig,
+        normalization: Option<&Normalization>,
+    ) -> Result<Box<dyn Deployment>, TrainError> {
+        let normalization = normalization.ok_or_else(|| {
+            invalid(
+                "normalization",
+                "(absent)",
+                "a Push-T policy decodes with the normalisation it was trained under",
+            )
+        })?;
+        Ok(Box::new(PushtDeployment {
+            normalization: normalization.clone(),
+            horizon: self.horizon,
+        }))
     }
 }
 
@@ -151,7 +170,11 @@ impl Deployment for PushtDeployment {
         normalized
     }
 
-    fn decode_observed(&self, plans: &[f64], _raw_conditions: &[f64]) -> Result<Vec<Vec<f64>>, TrainError> {
+    fn decode_observed(
+        &self,
+        plans: &[f64],
+        _raw_conditions: &[f64],
+    ) -> Result<Vec<Vec<f64>>, TrainError> {
         Ok(self.pixels(plans))
     }
 
@@ -171,7 +194,12 @@ impl Deployment for PushtDeployment {
 /// (2 · actions · plans)`, in the units of `truth`; plan `p` is scored against row `rows[p]`.
 fn leading_action_mse(plans: &[f64], truth: &TargetSet, rows: &[usize], actions: usize) -> f64 {
     let width = actions * pusht::ACTION_DIM;
-    mean_squared_error(plans.chunks(truth.dim).zip(rows).map(|(plan, &row)| (&plan[..width], &truth.target(row)[..width])))
+    mean_squared_error(
+        plans
+            .chunks(truth.dim)
+            .zip(rows)
+            .map(|(plan, &row)| (&plan[..width], &truth.target(row)[..width])),
+    )
 }
 
 /// Side of the Push-T workspace in pixels: decoded targets are clipped to `[0, 512]`.
@@ -195,26 +223,54 @@ impl Pusht {
         let root = section.data_root();
         let replay = PushtReplay::open(&pusht::replay_path(&root))?;
         let split = match section.split {
-            SplitKind::File => EpisodeSplit::from_file(&section.split_path(&root), replay.episodes())?,
-            SplitKind::Random => EpisodeSplit::random(replay.episodes(), section.val_episodes, section.test_episodes, section.split_seed)?,
+            SplitKind::File => {
+                EpisodeSplit::from_file(&section.split_path(&root), replay.episodes())?
+            }
+            SplitKind::Random => EpisodeSplit::random(
+                replay.episodes(),
+                section.val_episodes,
+                section.test_episodes,
+                section.split_seed,
+            )?,
         };
         let train = replay.horizons(&split.train, section.horizon);
         // cos θ and sin θ (features 4 and 5) are already in [-1, 1].
         let normalization = Normalization {
-            target: MinMax::fit(&train.set.targets, pusht::ACTION_DIM, &[], "data (pusher actions)")?,
-            condition: MinMax::fit(&train.set.conditions, pusht::COND_DIM, &[4, 5], "data (states)")?,
+            target: MinMax::fit(
+                &train.set.targets,
+                pusht::ACTION_DIM,
+                &[],
+                "data (pusher actions)",
+            )?,
+            condition: MinMax::fit(
+                &train.set.conditions,
+                pusht::COND_DIM,
+                &[4, 5],
+                "data (states)",
+            )?,
         };
         let rows = |episodes: &[usize], horizons: msfm_data::Horizons| {
             let mut normalized = horizons.set.clone();
             normalization.target.apply(&mut normalized.targets);
             normalization.condition.apply(&mut normalized.conditions);
-            (SplitRows { normalized, raw: horizons.set, episodes: episodes.len() }, horizons.dropped)
+            (
+                SplitRows { normalized, raw: horizons.set, episodes: episodes.len() },
+                horizons.dropped,
+            )
         };
         let (val, val_dropped) = rows(&split.val, replay.horizons(&split.val, section.horizon));
         let (test, test_dropped) = rows(&split.test, replay.horizons(&split.test, section.horizon));
         let (train, train_dropped) = rows(&split.train, train);
         let deployment = PushtDeployment { normalization, horizon: section.horizon };
-        Ok(Self { root, train, val, test, dropped: [train_dropped, val_dropped, test_dropped], deployment, score_actions })
+        Ok(Self {
+            root,
+            train,
+            val,
+            test,
+            dropped: [train_dropped, val_dropped, test_dropped],
+            deployment,
+            score_actions,
+        })
     }
 
     fn rows(&self, split: Split) -> &SplitRows {
@@ -251,7 +307,9 @@ impl Task for Pusht {
         let Some(split) = samples.split else { return Ok(TaskMetrics::default()) };
         let rows = self.rows(split);
         let against = |plans: &'_ [Vec<f64>], truth: &'_ TargetSet| {
-            mean_squared_error(plans.iter().enumerate().map(|(i, plan)| (plan.as_slice(), truth.target(i))))
+            mean_squared_error(
+                plans.iter().enumerate().map(|(i, plan)| (plan.as_slice(), truth.target(i))),
+            )
         };
         Ok(TaskMetrics {
             action_mse: Some(against(&samples.decoded, &rows.raw)),

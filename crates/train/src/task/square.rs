@@ -10,8 +10,14 @@ use msfm_flow::LossWeights;
 use msfm_geometry::RotationBlocks;
 use serde::{Deserialize, Serialize};
 
-use super::{ActionFormat, Deployment, ExperimentGeometry, ObservationKey, PlanView, SplitRows, Task, TaskMetrics, TaskSection};
-use crate::config::{DataSection, ExperimentConfig, GeometrySection, SampleSection, Split, invalid, nonzero, positive};
+use super::{
+    ActionFormat, Deployment, ExperimentGeometry, ObservationKey, PlanView, SplitRows, Task,
+    TaskMetrics, TaskSection,
+};
+use crate::config::{
+    DataSection, ExperimentConfig, GeometrySection, SampleSection, Split, invalid, nonzero,
+    positive,
+};
 use crate::error::TrainError;
 use crate::samples::{Samples, Summary};
 use crate::score::{ScoreTerms, integrated_score};
@@ -44,7 +50,10 @@ pub struct SquareSection {
     pub val_mask: String,
     /// The loss weight of each rotation-matrix entry against 1 for the position and gripper
     /// entries: the paper's canonical ½ unless set (an ablation key, not a tuning knob).
-    #[serde(default = "default_rotation_weight", skip_serializing_if = "is_canonical_rotation_weight")]
+    #[serde(
+        default = "default_rotation_weight",
+        skip_serializing_if = "is_canonical_rotation_weight"
+    )]
     pub rotation_weight: f64,
 }
 
@@ -84,15 +93,23 @@ impl SquareSection {
     pub fn demo_goals(&self, demo: &str) -> Result<DemoGoals, TrainError> {
         let file = RobomimicFile::open(&self.file(), &self.obs_keys)?;
         let Some(found) = file.demos.iter().find(|d| d.name == demo) else {
-            let names = file.demos.iter().map(|d| d.name.as_str()).take(5).collect::<Vec<_>>().join(", ");
-            return Err(invalid("--demo", demo, &format!("{} has no such demo (it has {names}, …)", file.path.display())));
+            let names =
+                file.demos.iter().map(|d| d.name.as_str()).take(5).collect::<Vec<_>>().join(", ");
+            return Err(invalid(
+                "--demo",
+                demo,
+                &format!("{} has no such demo (it has {names}, …)", file.path.display()),
+            ));
         };
         Ok(DemoGoals {
             // Absolute, so that a client started elsewhere finds the file and its .meta.json.
             file: std::fs::canonicalize(&file.path).unwrap_or_else(|_| file.path.clone()),
             demo: demo.to_string(),
             env_args: file.env_args.clone(),
-            commands: robomimic::absolute_goals(found).iter().map(robomimic::Goal::command).collect(),
+            commands: robomimic::absolute_goals(found)
+                .iter()
+                .map(robomimic::Goal::command)
+                .collect(),
         })
     }
 
@@ -105,7 +122,11 @@ impl SquareSection {
             }
             offset += w;
         }
-        Err(invalid("data.obs_keys", name, &format!("planning from observations needs {name} ({width} values) in the observation")))
+        Err(invalid(
+            "data.obs_keys",
+            name,
+            &format!("planning from observations needs {name} ({width} values) in the observation"),
+        ))
     }
 
     fn check(&self, sample: &SampleSection) -> Result<(), TrainError> {
@@ -115,10 +136,18 @@ impl SquareSection {
             positive("data.sigma_p", sigma)?;
         }
         if self.obs_keys.is_empty() || self.obs_keys.iter().any(|(k, w)| k.is_empty() || *w == 0) {
-            return Err(invalid("data.obs_keys", format!("{:?}", self.obs_keys), "needs at least one [name, width] pair, widths >= 1"));
+            return Err(invalid(
+                "data.obs_keys",
+                format!("{:?}", self.obs_keys),
+                "needs at least one [name, width] pair, widths >= 1",
+            ));
         }
         if sample.split == Split::Test {
-            return Err(invalid("sample.split", "test", "square_ph has no test partition (train/valid masks only); use \"val\""));
+            return Err(invalid(
+                "sample.split",
+                "test",
+                "square_ph has no test partition (train/valid masks only); use \"val\"",
+            ));
         }
         Ok(())
     }
@@ -166,14 +195,31 @@ impl TaskSection for SquareSection {
         Ok(Box::new(Square::load(self, config.train.score_actions)?))
     }
 
-    fn deployment(&self, config: &ExperimentConfig, normalization: Option<&Normalization>) -> Result<Box<dyn Deployment>, TrainError> {
-        let normalization = normalization
-            .ok_or_else(|| invalid("normalization", "(absent)", "a Square policy normalises observations as it was trained"))?;
+    fn deployment(
+        &self,
+        config: &ExperimentConfig,
+        normalization: Option<&Normalization>,
+    ) -> Result<Box<dyn Deployment>, TrainError> {
+        let normalization = normalization.ok_or_else(|| {
+            invalid(
+                "normalization",
+                "(absent)",
+                "a Square policy normalises observations as it was trained",
+            )
+        })?;
         let sigma_p = self.sigma_p.ok_or_else(|| {
-            invalid("data.sigma_p", "(absent)", "a deployed Square policy needs the σ_p it was trained with (checkpoints write it)")
+            invalid(
+                "data.sigma_p",
+                "(absent)",
+                "a deployed Square policy needs the σ_p it was trained with (checkpoints write it)",
+            )
         })?;
         Ok(Box::new(SquareDeployment {
-            decoder: TokenDecoder { sigma_p, actions: config.train.score_actions, dim: self.state_dim() },
+            decoder: TokenDecoder {
+                sigma_p,
+                actions: config.train.score_actions,
+                dim: self.state_dim(),
+            },
             normalization: normalization.clone(),
             pos: self.offset_of("robot0_eef_pos", 3)?,
             quat: self.offset_of("robot0_eef_quat", 4)?,
@@ -202,7 +248,11 @@ struct TokenDecoder {
 impl TokenDecoder {
     /// The leading tokens of each plan against its anchor, as absolute OSC_POSE commands
     /// `[p, axis-angle, g]` after one final projection.
-    fn commands<'a>(&self, plans: &[f64], anchors: impl Iterator<Item = &'a Anchor>) -> Result<Vec<Vec<f64>>, TrainError> {
+    fn commands<'a>(
+        &self,
+        plans: &[f64],
+        anchors: impl Iterator<Item = &'a Anchor>,
+    ) -> Result<Vec<Vec<f64>>, TrainError> {
         let mut decoded = Vec::new();
         for (plan, anchor) in plans.chunks(self.dim).zip(anchors) {
             let mut commands = Vec::with_capacity(self.actions * 7);
@@ -228,7 +278,10 @@ struct SquareDeployment {
 
 impl Deployment for SquareDeployment {
     fn observation(&self) -> Vec<ObservationKey> {
-        self.obs_keys.iter().map(|(key, width)| ObservationKey { key: key.clone(), width: *width }).collect()
+        self.obs_keys
+            .iter()
+            .map(|(key, width)| ObservationKey { key: key.clone(), width: *width })
+            .collect()
     }
 
     fn uses_previous(&self) -> bool {
@@ -248,13 +301,20 @@ impl Deployment for SquareDeployment {
 
     /// Each plan's anchor is the grip-site pose of its current observation `o_k`, the second
     /// half of the raw condition `[o_{k−1}, o_k]`.
-    fn decode_observed(&self, plans: &[f64], raw_conditions: &[f64]) -> Result<Vec<Vec<f64>>, TrainError> {
+    fn decode_observed(
+        &self,
+        plans: &[f64],
+        raw_conditions: &[f64],
+    ) -> Result<Vec<Vec<f64>>, TrainError> {
         let width = 2 * self.obs_keys.iter().map(|(_, w)| w).sum::<usize>();
         let anchors: Vec<Anchor> = raw_conditions
             .chunks(width)
             .map(|c| {
                 let current = &c[width / 2..];
-                site_anchor(&current[self.pos..self.pos + 3], std::array::from_fn(|k| current[self.quat + k]))
+                site_anchor(
+                    &current[self.pos..self.pos + 3],
+                    std::array::from_fn(|k| current[self.quat + k]),
+                )
             })
             .collect();
         self.decoder.commands(plans, anchors.iter())
@@ -306,7 +366,8 @@ impl Square {
         let file = RobomimicFile::open(&section.file(), &section.obs_keys)?;
         let train = file.masked(&section.train_mask)?;
         let val = file.masked(&section.val_mask)?;
-        let sigma_p = section.sigma_p.unwrap_or_else(|| robomimic::sigma_p_rule(&train, section.horizon));
+        let sigma_p =
+            section.sigma_p.unwrap_or_else(|| robomimic::sigma_p_rule(&train, section.horizon));
         if !(sigma_p > 0.0 && sigma_p.is_finite()) {
             return Err(invalid(
                 "data.sigma_p",
@@ -318,24 +379,40 @@ impl Square {
         let token_features: Vec<usize> = (0..TOKEN_DIM).collect();
         let normalization = Normalization {
             target: MinMax::fit(&[], TOKEN_DIM, &token_features, "data (tokens)")?,
-            condition: MinMax::fit(&train_samples.set.conditions, section.cond_dim(), &[], "data (observations)")?,
+            condition: MinMax::fit(
+                &train_samples.set.conditions,
+                section.cond_dim(),
+                &[],
+                "data (observations)",
+            )?,
         };
         let rows = |demos: usize, samples: robomimic::TokenSamples| {
             let mut normalized = samples.set.clone();
             normalization.condition.apply(&mut normalized.conditions);
             (SplitRows { normalized, raw: samples.set, episodes: demos }, samples.anchors)
         };
-        let (val, val_anchors) = rows(val.len(), robomimic::token_samples(&val, section.horizon, sigma_p));
+        let (val, val_anchors) =
+            rows(val.len(), robomimic::token_samples(&val, section.horizon, sigma_p));
         let (train, train_anchors) = rows(train.len(), train_samples);
         let decoder = TokenDecoder { sigma_p, actions, dim: section.state_dim() };
-        Ok(Self { section: section.clone(), train, val, train_anchors, val_anchors, normalization, decoder })
+        Ok(Self {
+            section: section.clone(),
+            train,
+            val,
+            train_anchors,
+            val_anchors,
+            normalization,
+            decoder,
+        })
     }
 
     fn rows(&self, split: Split) -> Result<(&SplitRows, &[Anchor]), TrainError> {
         match split {
             Split::Train => Ok((&self.train, &self.train_anchors)),
             Split::Val => Ok((&self.val, &self.val_anchors)),
-            Split::Test => Err(invalid("split", "test", "this dataset has no test partition; use val")),
+            Split::Test => {
+                Err(invalid("split", "test", "this dataset has no test partition; use val"))
+            }
         }
     }
 }
@@ -357,12 +434,20 @@ impl Task for Square {
         Some(&self.normalization)
     }
 
-    fn geometry(&self, section: &GeometrySection, _cache_dir: Option<&Path>) -> Result<(ExperimentGeometry, f64), TrainError> {
+    fn geometry(
+        &self,
+        section: &GeometrySection,
+        _cache_dir: Option<&Path>,
+    ) -> Result<(ExperimentGeometry, f64), TrainError> {
         match section {
-            GeometrySection::RotationBlocks(_) => Ok((ExperimentGeometry::Rotations(self.section.rotation_blocks()?), 0.0)),
-            GeometrySection::AffineProxies(_) => {
-                Err(invalid("geometry.kind", "affine_proxies", "square tokens lie on known SO(3) blocks; use rotation_blocks"))
+            GeometrySection::RotationBlocks(_) => {
+                Ok((ExperimentGeometry::Rotations(self.section.rotation_blocks()?), 0.0))
             }
+            GeometrySection::AffineProxies(_) => Err(invalid(
+                "geometry.kind",
+                "affine_proxies",
+                "square tokens lie on known SO(3) blocks; use rotation_blocks",
+            )),
         }
     }
 
@@ -386,7 +471,13 @@ impl Task for Square {
         // One deviation per token, in plan order, beside the tokens' validity flags.
         let valid = &truth.mask[..samples.rotation_deviation.len().min(truth.mask.len())];
         let mean_where = |want: bool| {
-            let picked: Vec<f64> = samples.rotation_deviation.iter().zip(valid).filter(|(_, m)| **m == want).map(|(d, _)| *d).collect();
+            let picked: Vec<f64> = samples
+                .rotation_deviation
+                .iter()
+                .zip(valid)
+                .filter(|(_, m)| **m == want)
+                .map(|(d, _)| *d)
+                .collect();
             (!picked.is_empty()).then(|| picked.iter().sum::<f64>() / picked.len() as f64)
         };
         Ok(TaskMetrics {
@@ -444,7 +535,10 @@ impl Task for Square {
 
     fn resolved(&self, data: &DataSection) -> DataSection {
         match data {
-            DataSection::Square(section) => DataSection::Square(SquareSection { sigma_p: Some(self.decoder.sigma_p), ..section.clone() }),
+            DataSection::Square(section) => DataSection::Square(SquareSection {
+                sigma_p: Some(self.decoder.sigma_p),
+                ..section.clone()
+            }),
             other => other.clone(),
         }
     }
@@ -465,7 +559,8 @@ impl Task for Square {
 /// Statistics of valid tokens: translation (σ_p units), rotation angle of `M` from the
 /// identity (rad), and the share of closing gripper commands.
 fn token_statistics(rows: &TargetSet) -> serde_json::Value {
-    let (mut squares, mut largest, mut angles, mut closed, mut count) = ([0.0; 3], 0.0f64, Vec::new(), 0usize, 0usize);
+    let (mut squares, mut largest, mut angles, mut closed, mut count) =
+        ([0.0; 3], 0.0f64, Vec::new(), 0usize, 0usize);
     let per_row = rows.mask.len() / rows.len().max(1);
     for i in 0..rows.len() {
         for (j, token) in rows.target(i).chunks(TOKEN_DIM).enumerate() {
@@ -477,7 +572,10 @@ fn token_statistics(rows: &TargetSet) -> serde_json::Value {
                 largest = largest.max(token[axis].abs());
             }
             let m = msfm_geometry::so3::from_row_major(&token[3..12]);
-            angles.push(msfm_geometry::so3::geodesic_angle(&msfm_geometry::so3::Mat3::identity(), &m));
+            angles.push(msfm_geometry::so3::geodesic_angle(
+                &msfm_geometry::so3::Mat3::identity(),
+                &m,
+            ));
             closed += usize::from(token[12] > 0.0);
             count += 1;
         }
