@@ -14,8 +14,8 @@ integrated score (squared geodesic angle between Pi(M) and the demonstration ove
 tokens).
 
     bash clients/setup.sh pytorch
-    target/release/msfm inspect --config configs/square_fm_scripted.toml --rows /tmp/square-rows
-    clients/.venv/pytorch/bin/python clients/reference_fm_square.py --rows /tmp/square-rows \
+    target/release/msfm inspect --config configs/square_fm_scripted.toml --rows runs/square-rows
+    clients/.venv/pytorch/bin/python clients/reference_fm_square.py --rows runs/square-rows \
         --eval-at 1000 2500 5000 --json fm-reference.json
 """
 

@@ -1,7 +1,6 @@
 //! NumPy `.npy` (format 1.0) files of the rows a dataset gives, so that another framework can
 //! read exactly what msfm trains on (`msfm inspect --rows DIR`).
 
-use std::io::Write;
 use std::path::Path;
 
 use crate::DataError;
@@ -65,21 +64,15 @@ pub fn npy_bytes<T: NpyElement>(shape: &[usize], values: &[T]) -> Result<Vec<u8>
     Ok(out)
 }
 
-/// Writes `values` as a `.npy` array of `shape` to `path`, through a temporary file renamed into
-/// place, so that a failed write leaves no partial array.
+/// Writes `values` as a `.npy` array of `shape` to `path` atomically
+/// ([`msfm_run::write_atomic`]), so that a failed write leaves no partial array.
 pub fn write_npy<T: NpyElement>(
     path: &Path,
     shape: &[usize],
     values: &[T],
 ) -> Result<(), DataError> {
-    let bytes = npy_bytes(shape, values)?;
-    let io = |e: std::io::Error| DataError::Io { path: path.to_path_buf(), message: e.to_string() };
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = std::path::PathBuf::from(tmp);
-    let mut file = std::fs::File::create(&tmp).map_err(io)?;
-    file.write_all(&bytes).and_then(|()| file.sync_all()).map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(io)
+    msfm_run::write_atomic(path, &npy_bytes(shape, values)?)
+        .map_err(|e| DataError::Io { path: path.to_path_buf(), message: e.to_string() })
 }
 
 #[cfg(test)]

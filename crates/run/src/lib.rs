@@ -43,6 +43,15 @@ pub const EVAL_DIR: &str = "eval";
 /// The figures folder.
 pub const FIGURES_DIR: &str = "figures";
 
+/// Writes `bytes` to `path` through `.<name>.tmp` beside it, renamed into place, so a reader
+/// (or a crash) finds the old file or the new one, never part of one.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = path.parent().unwrap_or(Path::new(".")).join(format!(".{name}.tmp"));
+    std::fs::write(&tmp, bytes)?;
+    std::fs::rename(&tmp, path)
+}
+
 /// What determines a `msfm sample` of a checkpoint, and so its file name.
 #[derive(Clone, Copy, Debug)]
 pub struct SampleName<'a> {
@@ -183,6 +192,17 @@ mod tests {
             run.samples_of("last", &name),
             Path::new("runs/x/samples-last-step40-val-n8-steps20-seed3.json")
         );
+    }
+
+    #[test]
+    fn an_atomic_write_replaces_the_file_and_leaves_no_temporary_beside_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("state.json");
+        write_atomic(&path, b"one").unwrap();
+        write_atomic(&path, b"two").unwrap();
+        assert_eq!(std::fs::read(&path).unwrap(), b"two");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+        assert!(write_atomic(&dir.path().join("missing/state.json"), b"x").is_err());
     }
 
     #[test]
