@@ -4,11 +4,15 @@
 //! `cargo xtask pusht` (an experiment end to end: MSFM, the FM baseline, and their figures;
 //! for Push-T also the disturbed closed-loop evaluation of both in the native simulator), and
 //! `cargo xtask square` (the paper's protocol of both methods on the scripted set, a study each,
-//! evaluated in robosuite along training). Training steps resume a run that is already there.
+//! evaluated in robosuite along training), and `cargo xtask unchanged <BASELINE_BIN>` (a
+//! refactor's proof: fixed short runs by both binaries give the same results, and what the
+//! baseline wrote still loads). Training steps resume a run that is already there.
 
 use std::process::{Command, ExitCode};
 
 use msfm_run::RunDir;
+
+mod unchanged;
 
 const MSFM: &str = "target/release/msfm";
 
@@ -110,8 +114,16 @@ fn experiment(name: &str) -> Result<(), String> {
 
 /// Crates that never meet a burn backend: the ndarray pass leaves them out, since running them
 /// again would repeat the flex pass exactly.
-const BACKEND_FREE: [&str; 7] =
-    ["msfm-data", "msfm-eval", "msfm-geometry", "msfm-plot", "msfm-run", "msfm-sim", "xtask"];
+const BACKEND_FREE: [&str; 8] = [
+    "msfm-data",
+    "msfm-eval",
+    "msfm-geometry",
+    "msfm-plot",
+    "msfm-run",
+    "msfm-sim",
+    "msfm-testkit",
+    "xtask",
+];
 
 /// The test command: the serve and Square tests drive the Python clients, so their pinned venvs
 /// are made first (kept when up to date); then the workspace tests on each backend asked for
@@ -156,7 +168,10 @@ fn main() -> ExitCode {
         "test" => test(&args[1..]),
         "ci" => run("bash", &[".ci/run"]),
         "ellipse" | "pusht" | "square" => experiment(&task),
-        _ => Err(format!("unknown task {task:?}; tasks: test, ci, ellipse, pusht, square")),
+        "unchanged" => unchanged::unchanged(&args[1..]),
+        _ => Err(format!(
+            "unknown task {task:?}; tasks: test, ci, ellipse, pusht, square, unchanged"
+        )),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

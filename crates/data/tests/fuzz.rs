@@ -11,7 +11,7 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 fn shared(relative: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data").join(relative)
+    msfm_testkit::shared_data().join(relative)
 }
 
 /// Opens `path` with `open`, failing the test on a panic or on an error that does not name a

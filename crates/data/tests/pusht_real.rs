@@ -6,7 +6,7 @@ use msfm_data::pusht::{ACTION_DIM, COND_DIM, replay_path};
 use msfm_data::{EpisodeSplit, PushtReplay};
 
 fn data_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data")
+    msfm_testkit::shared_data()
 }
 
 #[test]

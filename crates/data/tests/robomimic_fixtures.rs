@@ -9,7 +9,7 @@ use msfm_geometry::so3::{from_row_major, geodesic_angle, quaternion_xyzw_to_matr
 use serde_json::Value;
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/robomimic").join(name)
+    msfm_testkit::shared_data().join("robomimic").join(name)
 }
 
 fn expected(name: &str) -> Value {

@@ -31,6 +31,16 @@ pub enum EvalError {
         /// Why it is refused.
         reason: String,
     },
+    /// A range flag (`--seeds`, `--episodes`) that cannot be read or is out of bounds.
+    #[error("{flag} {text:?}: {reason}")]
+    Range {
+        /// The flag.
+        flag: String,
+        /// What was given.
+        text: String,
+        /// Why it is refused.
+        reason: String,
+    },
     /// Loading or running the policy failed.
     #[error(transparent)]
     Train(#[from] msfm_train::TrainError),

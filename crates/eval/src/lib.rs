@@ -9,11 +9,13 @@
 mod environment;
 mod error;
 pub mod pusht;
+mod range;
 pub mod replay;
 mod rollout;
 mod stats;
 
 pub use environment::{Environment, NativePushT, Outcome, Reset};
 pub use error::EvalError;
+pub use range::parse_range;
 pub use rollout::{EpisodeRecord, EpisodeSpec, Moved, Rollout, plan_seed, plan_sources, rollout};
 pub use stats::{mean_interval, student_t_975, wilson};

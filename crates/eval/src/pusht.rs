@@ -402,8 +402,7 @@ mod tests {
     #[test]
     fn mutated_protocols_never_panic_and_what_is_read_keeps_the_rules() {
         use rand::{RngExt, SeedableRng};
-        let real = Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../../shared/data/pusht/eval_protocol.json");
+        let real = msfm_testkit::shared_data().join("pusht/eval_protocol.json");
         let original: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(real).unwrap()).unwrap();
         let extremes = [

@@ -8,7 +8,7 @@ use msfm_geometry::{
     AffineProxyAtlas, AtlasConfig, Geometry, ProxyGeometry, RankRule, RotationBlocks, Selector,
 };
 
-use msfm_nn::cpu_device_from_env as device;
+use msfm_testkit::device;
 
 /// Deterministic pseudo-random values in [-1, 1).
 fn values(count: usize, seed: u64) -> Vec<f64> {

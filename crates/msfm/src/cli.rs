@@ -4,10 +4,9 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
-use clap::{Parser, Subcommand, ValueEnum};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use msfm_eval::pusht::InitMapping;
 use msfm_train::{Split, Which, memory};
-
-use crate::{eval, sim};
 
 #[derive(Parser)]
 #[command(
@@ -116,269 +115,333 @@ impl From<CheckpointKind> for Which {
 #[derive(Subcommand)]
 pub(crate) enum Command {
     /// Train a policy from a config (or resume a run) and evaluate the selected checkpoint.
-    Train {
-        /// The experiment config (TOML).
-        #[arg(long, required_unless_present = "resume", conflicts_with = "resume")]
-        config: Option<PathBuf>,
-        /// Override a config value: `--set train.steps=200` (repeatable).
-        #[arg(long = "set", value_name = "KEY=VALUE", conflicts_with = "resume")]
-        overrides: Vec<String>,
-        /// Continue the run in this directory from its last checkpoint.
-        #[arg(long, value_name = "RUN_DIR")]
-        resume: Option<PathBuf>,
-        /// Where outputs go (default `runs/<experiment.name>`).
-        #[arg(long, conflicts_with = "resume")]
-        run_dir: Option<PathBuf>,
-        /// Compute device (default: `$MSFM_DEVICE`, else flex).
-        #[arg(long, value_enum)]
-        device: Option<DeviceKind>,
-        /// Pause after this many updates, leaving a checkpoint to `--resume` from.
-        #[arg(long, value_parser = at_least_one)]
-        until_step: Option<usize>,
-        /// Refuse a config whose estimated peak memory exceeds this (e.g. `8G`; default: the
-        /// memory the system has available).
-        #[arg(long, value_parser = memory::parse_bytes)]
-        max_memory: Option<u64>,
-    },
+    Train(TrainArgs),
     /// Train one config over several seeds, evaluate every run (sampled plans, and closed loop
     /// with `--closed-loop pusht`), and write a table of means with 95 % intervals across seeds
     /// and the pooled Wilson interval; rerun the same command to resume a stopped study.
-    Study {
-        /// The experiment config (TOML).
-        #[arg(long)]
-        config: PathBuf,
-        /// Override a config value for every seed (repeatable).
-        #[arg(long = "set", value_name = "KEY=VALUE")]
-        overrides: Vec<String>,
-        /// Training seeds (`experiment.seed`): `a..b` (end excluded) or a comma list.
-        #[arg(long, default_value = "0..3")]
-        seeds: String,
-        /// Study directory, one run per seed in `seed<k>/` (default `runs/study-<experiment.name>`).
-        #[arg(long)]
-        dir: Option<PathBuf>,
-        /// Closed-loop evaluation of each run.
-        #[arg(long, value_enum, default_value = "none")]
-        closed_loop: ClosedLoopArg,
-        /// Checkpoints evaluated closed loop.
-        #[arg(long, value_enum, value_delimiter = ',', default_value = "best,last")]
-        checkpoints: Vec<CheckpointKind>,
-        /// Episodes, `a..b` (end excluded): Push-T protocol seeds (default 0..50) or robosuite
-        /// reset seeds (default 1000..1050, which no demonstration starts from).
-        #[arg(long)]
-        episodes: Option<String>,
-        /// The checkpoint's `clients/` folder, with the robosuite client and its venv.
-        #[arg(long, default_value = "clients")]
-        clients: PathBuf,
-        #[command(flatten)]
-        protocol: eval::ProtocolArgs,
-        /// Train the first seed in stages of this many updates, evaluating its last checkpoint
-        /// closed loop after each: success against training.
-        #[arg(long, value_parser = at_least_one)]
-        curve_every: Option<usize>,
-        /// Compute device (default: `$MSFM_DEVICE`, else flex).
-        #[arg(long, value_enum)]
-        device: Option<DeviceKind>,
-        /// Refuse a config whose estimated peak memory exceeds this (e.g. `8G`).
-        #[arg(long, value_parser = memory::parse_bytes)]
-        max_memory: Option<u64>,
-    },
+    Study(StudyArgs),
     /// Sample from a trained run and print its geometric metrics.
-    Sample {
-        /// The run directory.
-        #[arg(long)]
-        run: PathBuf,
-        /// Which checkpoint.
-        #[arg(long, value_enum, default_value = "best")]
-        checkpoint: CheckpointKind,
-        /// Number of samples (default: the config's `sample.count`).
-        #[arg(long, value_parser = at_least_one)]
-        n: Option<usize>,
-        /// Seed of the source draws (default: the config's `sample.seed`).
-        #[arg(long)]
-        seed: Option<u64>,
-        /// Compute device.
-        #[arg(long, value_enum)]
-        device: Option<DeviceKind>,
-        /// Conditioned data: plan for this split's horizons (default: the config's `sample.split`).
-        #[arg(long, value_enum)]
-        split: Option<SplitArg>,
-        /// Solver steps (default: the config's `sample.steps`).
-        #[arg(long, value_parser = solver_steps)]
-        steps: Option<usize>,
-        /// Refuse a sample count whose estimated memory exceeds this (e.g. `8G`; default: the
-        /// memory the system has available).
-        #[arg(long, value_parser = memory::parse_bytes)]
-        max_memory: Option<u64>,
-    },
+    Sample(SampleArgs),
     /// Print what a config will train on, as JSON: splits, normalisation, atlas statistics.
-    Inspect {
-        /// The experiment config (TOML).
-        #[arg(long)]
-        config: PathBuf,
-        /// Override a config value (repeatable).
-        #[arg(long = "set", value_name = "KEY=VALUE")]
-        overrides: Vec<String>,
-        /// Square: print this demo's reconstructed absolute OSC_POSE commands instead (what
-        /// `clients/robosuite_square.py --replay` executes).
-        #[arg(long)]
-        demo: Option<String>,
-        /// Also write the rows training sees, normalised, as NumPy arrays in this directory:
-        /// `<split>_targets.npy` (`[rows, state_dim]`, f32), `<split>_conditions.npy` and, for
-        /// token sequences, `<split>_mask.npy` (`[rows, tokens]`, 1 where a token is valid).
-        #[arg(long, conflicts_with = "demo")]
-        rows: Option<PathBuf>,
-    },
+    Inspect(InspectArgs),
     /// Draw the run's figures as PNG: losses, trajectories or plans, terminal errors, and the
     /// closed-loop results beside a baseline run.
-    Report {
-        /// The run directory.
-        #[arg(long, required_unless_present = "study", conflicts_with = "study")]
-        run: Option<PathBuf>,
-        /// A study directory instead (`msfm study --curve-every`): draws its closed-loop curve
-        /// against training into `<study>/figures/curve.png`.
-        #[arg(long)]
-        study: Option<PathBuf>,
-        /// Another run (or study, with `--study`) drawn beside this one (e.g. FM for MSFM).
-        #[arg(long)]
-        baseline: Option<PathBuf>,
-    },
+    Report(ReportArgs),
     /// Write a checkpoint's weights in a portable format (PyTorch names and layouts).
-    Export {
-        /// The run directory.
-        #[arg(long)]
-        run: PathBuf,
-        /// Which checkpoint.
-        #[arg(long, value_enum, default_value = "best")]
-        checkpoint: CheckpointKind,
-        /// Weight format.
-        #[arg(long, value_enum, default_value = "safetensors")]
-        format: WeightFormat,
-        /// Output directory (default `<run>/export/<checkpoint>`, or `<run>/export/<checkpoint>-bundle`).
-        #[arg(long)]
-        out: Option<PathBuf>,
-    },
+    Export(ExportArgs),
     /// Closed-loop evaluation in the native simulator.
-    Eval {
-        #[command(subcommand)]
-        command: EvalCommand,
-    },
+    #[command(subcommand)]
+    Eval(EvalCommand),
     /// Serve a policy over HTTP/JSON: `GET /health`, `GET /info`, `POST /act`.
-    Serve {
-        /// The run directory (its `--checkpoint` is served).
-        #[arg(long, required_unless_present = "bundle", conflicts_with = "bundle")]
-        run: Option<PathBuf>,
-        /// Which checkpoint of `--run`.
-        #[arg(long, value_enum, default_value = "best")]
-        checkpoint: CheckpointKind,
-        /// A bundle directory (`msfm export --format bundle`) instead of a run.
-        #[arg(long)]
-        bundle: Option<PathBuf>,
-        /// Where to listen; port 0 picks a free one (the address is printed). Loopback unless
-        /// told otherwise.
-        #[arg(long, default_value = "127.0.0.1:8000")]
-        addr: std::net::SocketAddr,
-        /// Require `Authorization: Bearer <token>` on `/act` (default: `$MSFM_TOKEN` if set).
-        #[arg(long)]
-        token: Option<String>,
-        /// The most observations per request, and plans per batch.
-        #[arg(long, value_parser = at_least_one, default_value_t = 256)]
-        max_batch: usize,
-        /// Compute device.
-        #[arg(long, value_enum)]
-        device: Option<DeviceKind>,
-    },
+    Serve(ServeArgs),
     /// The Push-T simulator.
-    Sim {
-        #[command(subcommand)]
-        command: SimCommand,
-    },
+    #[command(subcommand)]
+    Sim(SimCommand),
     /// Measure throughput: the ellipse experiment, the U-Net presets, the Push-T simulator,
     /// serving, or MSFM against FM on a config.
-    Bench {
-        /// What to measure.
-        #[arg(value_enum, default_value = "ellipse")]
-        target: BenchTarget,
-        /// U-Net and sim: timed repetitions per figure (the median is reported); methods:
-        /// rounds per method.
-        #[arg(long, value_parser = at_least_one, default_value_t = 10)]
-        reps: usize,
-        /// U-Net and ellipse/config: measure only this backend (default: flex and ndarray,
-        /// with ratios); serve: the backend.
-        #[arg(long, value_enum)]
-        device: Option<DeviceKind>,
-        /// Training steps per measurement (methods: per round).
-        #[arg(long, value_parser = at_least_one, default_value_t = 200)]
-        steps: usize,
-        /// Samples per sampling measurement (methods: plans per round and batch size).
-        #[arg(long, value_parser = at_least_one, default_value_t = 700)]
-        samples: usize,
-        /// The config to measure.
-        #[arg(long, default_value = "configs/ellipse_msfm.toml")]
-        config: PathBuf,
-        /// Methods: overrides of the config, `key.path=value` (repeatable).
-        #[arg(long = "set")]
-        overrides: Vec<String>,
-        /// Serve: the run whose best checkpoint is served; methods: the run whose best
-        /// checkpoint plans.
-        #[arg(long)]
-        run: Option<PathBuf>,
-        /// Serve: concurrent clients.
-        #[arg(long, value_parser = at_least_one, default_value_t = 50)]
-        clients: usize,
-        /// Serve: requests in all.
-        #[arg(long, value_parser = at_least_one, default_value_t = 1000)]
-        requests: usize,
-        /// Serve: the `/act` body every request sends (default: a unit vector per observation
-        /// key; a real observation measures what a deployment sees).
-        #[arg(long)]
-        body: Option<PathBuf>,
-        /// Also write the report to this file, for a later `--baseline`.
-        #[arg(long)]
-        json: Option<PathBuf>,
-        /// An earlier `--json` report: adds the ratio now / before of every figure both share.
-        #[arg(long)]
-        baseline: Option<PathBuf>,
-    },
+    Bench(BenchArgs),
+}
+
+#[derive(Args)]
+pub(crate) struct TrainArgs {
+    /// The experiment config (TOML).
+    #[arg(long, required_unless_present = "resume", conflicts_with = "resume")]
+    pub(crate) config: Option<PathBuf>,
+    /// Override a config value: `--set train.steps=200` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE", conflicts_with = "resume")]
+    pub(crate) overrides: Vec<String>,
+    /// Continue the run in this directory from its last checkpoint.
+    #[arg(long, value_name = "RUN_DIR")]
+    pub(crate) resume: Option<PathBuf>,
+    /// Where outputs go (default `runs/<experiment.name>`).
+    #[arg(long, conflicts_with = "resume")]
+    pub(crate) run_dir: Option<PathBuf>,
+    /// Compute device (default: `$MSFM_DEVICE`, else flex).
+    #[arg(long, value_enum)]
+    pub(crate) device: Option<DeviceKind>,
+    /// Pause after this many updates, leaving a checkpoint to `--resume` from.
+    #[arg(long, value_parser = at_least_one)]
+    pub(crate) until_step: Option<usize>,
+    /// Refuse a config whose estimated peak memory exceeds this (e.g. `8G`; default: the
+    /// memory the system has available).
+    #[arg(long, value_parser = memory::parse_bytes)]
+    pub(crate) max_memory: Option<u64>,
+}
+
+#[derive(Args)]
+pub(crate) struct StudyArgs {
+    /// The experiment config (TOML).
+    #[arg(long)]
+    pub(crate) config: PathBuf,
+    /// Override a config value for every seed (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub(crate) overrides: Vec<String>,
+    /// Training seeds (`experiment.seed`): `a..b` (end excluded) or a comma list.
+    #[arg(long, default_value = "0..3")]
+    pub(crate) seeds: String,
+    /// Study directory, one run per seed in `seed<k>/` (default `runs/study-<experiment.name>`).
+    #[arg(long)]
+    pub(crate) dir: Option<PathBuf>,
+    /// Closed-loop evaluation of each run.
+    #[arg(long, value_enum, default_value = "none")]
+    pub(crate) closed_loop: ClosedLoopArg,
+    /// Checkpoints evaluated closed loop.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "best,last")]
+    pub(crate) checkpoints: Vec<CheckpointKind>,
+    /// Episodes, `a..b` (end excluded): Push-T protocol seeds (default 0..50) or robosuite
+    /// reset seeds (default 1000..1050, which no demonstration starts from).
+    #[arg(long)]
+    pub(crate) episodes: Option<String>,
+    /// The checkpoint's `clients/` folder, with the robosuite client and its venv.
+    #[arg(long, default_value = "clients")]
+    pub(crate) clients: PathBuf,
+    #[command(flatten)]
+    pub(crate) protocol: ProtocolArgs,
+    /// Train the first seed in stages of this many updates, evaluating its last checkpoint
+    /// closed loop after each: success against training.
+    #[arg(long, value_parser = at_least_one)]
+    pub(crate) curve_every: Option<usize>,
+    /// Compute device (default: `$MSFM_DEVICE`, else flex).
+    #[arg(long, value_enum)]
+    pub(crate) device: Option<DeviceKind>,
+    /// Refuse a config whose estimated peak memory exceeds this (e.g. `8G`).
+    #[arg(long, value_parser = memory::parse_bytes)]
+    pub(crate) max_memory: Option<u64>,
+}
+
+#[derive(Args)]
+pub(crate) struct SampleArgs {
+    /// The run directory.
+    #[arg(long)]
+    pub(crate) run: PathBuf,
+    /// Which checkpoint.
+    #[arg(long, value_enum, default_value = "best")]
+    pub(crate) checkpoint: CheckpointKind,
+    /// Number of samples (default: the config's `sample.count`).
+    #[arg(long, value_parser = at_least_one)]
+    pub(crate) n: Option<usize>,
+    /// Seed of the source draws (default: the config's `sample.seed`).
+    #[arg(long)]
+    pub(crate) seed: Option<u64>,
+    /// Compute device.
+    #[arg(long, value_enum)]
+    pub(crate) device: Option<DeviceKind>,
+    /// Conditioned data: plan for this split's horizons (default: the config's `sample.split`).
+    #[arg(long, value_enum)]
+    pub(crate) split: Option<SplitArg>,
+    /// Solver steps (default: the config's `sample.steps`).
+    #[arg(long, value_parser = solver_steps)]
+    pub(crate) steps: Option<usize>,
+    /// Refuse a sample count whose estimated memory exceeds this (e.g. `8G`; default: the
+    /// memory the system has available).
+    #[arg(long, value_parser = memory::parse_bytes)]
+    pub(crate) max_memory: Option<u64>,
+}
+
+#[derive(Args)]
+pub(crate) struct InspectArgs {
+    /// The experiment config (TOML).
+    #[arg(long)]
+    pub(crate) config: PathBuf,
+    /// Override a config value (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub(crate) overrides: Vec<String>,
+    /// Square: print this demo's reconstructed absolute OSC_POSE commands instead (what
+    /// `clients/robosuite_square.py --replay` executes).
+    #[arg(long)]
+    pub(crate) demo: Option<String>,
+    /// Also write the rows training sees, normalised, as NumPy arrays in this directory:
+    /// `<split>_targets.npy` (`[rows, state_dim]`, f32), `<split>_conditions.npy` and, for
+    /// token sequences, `<split>_mask.npy` (`[rows, tokens]`, 1 where a token is valid).
+    #[arg(long, conflicts_with = "demo")]
+    pub(crate) rows: Option<PathBuf>,
+}
+
+#[derive(Args)]
+pub(crate) struct ReportArgs {
+    /// The run directory.
+    #[arg(long, required_unless_present = "study", conflicts_with = "study")]
+    pub(crate) run: Option<PathBuf>,
+    /// A study directory instead (`msfm study --curve-every`): draws its closed-loop curve
+    /// against training into `<study>/figures/curve.png`.
+    #[arg(long)]
+    pub(crate) study: Option<PathBuf>,
+    /// Another run (or study, with `--study`) drawn beside this one (e.g. FM for MSFM).
+    #[arg(long)]
+    pub(crate) baseline: Option<PathBuf>,
+}
+
+#[derive(Args)]
+pub(crate) struct ExportArgs {
+    /// The run directory.
+    #[arg(long)]
+    pub(crate) run: PathBuf,
+    /// Which checkpoint.
+    #[arg(long, value_enum, default_value = "best")]
+    pub(crate) checkpoint: CheckpointKind,
+    /// Weight format.
+    #[arg(long, value_enum, default_value = "safetensors")]
+    pub(crate) format: WeightFormat,
+    /// Output directory (default `<run>/export/<checkpoint>`, or `<run>/export/<checkpoint>-bundle`).
+    #[arg(long)]
+    pub(crate) out: Option<PathBuf>,
+}
+
+#[derive(Args)]
+pub(crate) struct ServeArgs {
+    /// The run directory (its `--checkpoint` is served).
+    #[arg(long, required_unless_present = "bundle", conflicts_with = "bundle")]
+    pub(crate) run: Option<PathBuf>,
+    /// Which checkpoint of `--run`.
+    #[arg(long, value_enum, default_value = "best")]
+    pub(crate) checkpoint: CheckpointKind,
+    /// A bundle directory (`msfm export --format bundle`) instead of a run.
+    #[arg(long)]
+    pub(crate) bundle: Option<PathBuf>,
+    /// Where to listen; port 0 picks a free one (the address is printed). Loopback unless
+    /// told otherwise.
+    #[arg(long, default_value = "127.0.0.1:8000")]
+    pub(crate) addr: std::net::SocketAddr,
+    /// Require `Authorization: Bearer <token>` on `/act` (default: `$MSFM_TOKEN` if set).
+    #[arg(long)]
+    pub(crate) token: Option<String>,
+    /// The most observations per request, and plans per batch.
+    #[arg(long, value_parser = at_least_one, default_value_t = 256)]
+    pub(crate) max_batch: usize,
+    /// Compute device.
+    #[arg(long, value_enum)]
+    pub(crate) device: Option<DeviceKind>,
+}
+
+#[derive(Args)]
+pub(crate) struct BenchArgs {
+    /// What to measure.
+    #[arg(value_enum, default_value = "ellipse")]
+    pub(crate) target: BenchTarget,
+    /// U-Net and sim: timed repetitions per figure (the median is reported); methods:
+    /// rounds per method.
+    #[arg(long, value_parser = at_least_one, default_value_t = 10)]
+    pub(crate) reps: usize,
+    /// U-Net and ellipse/config: measure only this backend (default: flex and ndarray,
+    /// with ratios); serve: the backend.
+    #[arg(long, value_enum)]
+    pub(crate) device: Option<DeviceKind>,
+    /// Training steps per measurement (methods: per round).
+    #[arg(long, value_parser = at_least_one, default_value_t = 200)]
+    pub(crate) steps: usize,
+    /// Samples per sampling measurement (methods: plans per round and batch size).
+    #[arg(long, value_parser = at_least_one, default_value_t = 700)]
+    pub(crate) samples: usize,
+    /// The config to measure.
+    #[arg(long, default_value = "configs/ellipse_msfm.toml")]
+    pub(crate) config: PathBuf,
+    /// Methods: overrides of the config, `key.path=value` (repeatable).
+    #[arg(long = "set")]
+    pub(crate) overrides: Vec<String>,
+    /// Serve: the run whose best checkpoint is served; methods: the run whose best
+    /// checkpoint plans.
+    #[arg(long)]
+    pub(crate) run: Option<PathBuf>,
+    /// Serve: a bundle directory (`msfm export --format bundle`) instead of `--run`.
+    #[arg(long, conflicts_with = "run")]
+    pub(crate) bundle: Option<PathBuf>,
+    /// Serve: concurrent clients.
+    #[arg(long, value_parser = at_least_one, default_value_t = 50)]
+    pub(crate) clients: usize,
+    /// Serve: requests in all.
+    #[arg(long, value_parser = at_least_one, default_value_t = 1000)]
+    pub(crate) requests: usize,
+    /// Serve: the `/act` body every request sends (default: a unit vector per observation
+    /// key; a real observation measures what a deployment sees).
+    #[arg(long)]
+    pub(crate) body: Option<PathBuf>,
+    /// Also write the report to this file, for a later `--baseline`.
+    #[arg(long)]
+    pub(crate) json: Option<PathBuf>,
+    /// An earlier `--json` report: adds the ratio now / before of every figure both share.
+    #[arg(long)]
+    pub(crate) baseline: Option<PathBuf>,
+}
+/// Which reset mapping the initial states come from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub(crate) enum InitArg {
+    /// diffusion_policy / gym-pusht ≤ 0.1.5: seed i is demonstration i's start state.
+    Legacy,
+    /// gym-pusht ≥ 0.1.6 `reset(seed=i)`.
+    #[value(name = "gym0.1.8")]
+    Gym018,
+}
+
+impl From<InitArg> for InitMapping {
+    fn from(arg: InitArg) -> Self {
+        match arg {
+            InitArg::Legacy => Self::Legacy,
+            InitArg::Gym018 => Self::Gym018,
+        }
+    }
+}
+
+/// The closed-loop protocol flags that `eval pusht` and `study` share.
+#[derive(clap::Args)]
+pub(crate) struct ProtocolArgs {
+    /// Initial-state mapping.
+    #[arg(long, value_enum, default_value = "legacy")]
+    pub(crate) init: InitArg,
+    /// Apply the protocol's ten block translations per episode.
+    #[arg(long)]
+    pub(crate) disturb: bool,
+    /// Step limit per episode (default: the protocol's 1,000).
+    #[arg(long, value_parser = at_least_one)]
+    pub(crate) max_steps: Option<usize>,
+    /// The protocol file (default: `pusht/eval_protocol.json` under the run's data root).
+    #[arg(long)]
+    pub(crate) protocol: Option<PathBuf>,
 }
 
 #[derive(Subcommand)]
 pub(crate) enum EvalCommand {
     /// Receding-horizon Push-T episodes (plan 8 targets, execute the first, replan).
-    Pusht {
-        /// The run directory.
-        #[arg(long)]
-        run: PathBuf,
-        /// Which checkpoint.
-        #[arg(long, value_enum, default_value = "best")]
-        checkpoint: CheckpointKind,
-        /// Seeds of eval_protocol.json, `a..b` (end excluded).
-        #[arg(long, default_value = "0..50")]
-        seeds: String,
-        #[command(flatten)]
-        protocol: eval::ProtocolArgs,
-        /// Compute device.
-        #[arg(long, value_enum)]
-        device: Option<DeviceKind>,
-        /// Replace an earlier evaluation with the same parameters.
-        #[arg(long)]
-        force: bool,
-    },
+    Pusht(EvalPushtArgs),
+}
+
+#[derive(Args)]
+pub(crate) struct EvalPushtArgs {
+    /// The run directory.
+    #[arg(long)]
+    pub(crate) run: PathBuf,
+    /// Which checkpoint.
+    #[arg(long, value_enum, default_value = "best")]
+    pub(crate) checkpoint: CheckpointKind,
+    /// Seeds of eval_protocol.json, `a..b` (end excluded).
+    #[arg(long, default_value = "0..50")]
+    pub(crate) seeds: String,
+    #[command(flatten)]
+    pub(crate) protocol: ProtocolArgs,
+    /// Compute device.
+    #[arg(long, value_enum)]
+    pub(crate) device: Option<DeviceKind>,
+    /// Replace an earlier evaluation with the same parameters.
+    #[arg(long)]
+    pub(crate) force: bool,
 }
 
 #[derive(Subcommand)]
 pub(crate) enum SimCommand {
     /// Replay the Push-T demonstrations open-loop and print the fidelity figures as JSON.
-    Replay {
-        /// Episodes, `a..b` (end excluded) or one number.
-        #[arg(long, default_value = "0..206")]
-        episodes: String,
-        /// Add one row per episode.
-        #[arg(long)]
-        verbose: bool,
-        /// The data root (default `../shared/data` when present, else `data/`).
-        #[arg(long)]
-        root: Option<PathBuf>,
-    },
+    Replay(ReplayArgs),
+}
+
+#[derive(Args)]
+pub(crate) struct ReplayArgs {
+    /// Episodes, `a..b` (end excluded) or one number.
+    #[arg(long, default_value = "0..206")]
+    pub(crate) episodes: String,
+    /// Add one row per episode.
+    #[arg(long)]
+    pub(crate) verbose: bool,
+    /// The data root (default `../shared/data` when present, else `data/`).
+    #[arg(long)]
+    pub(crate) root: Option<PathBuf>,
 }
 
 /// A count flag: zero would do nothing (or divide by it), so it is refused at parse time.
@@ -419,7 +482,7 @@ pub(crate) fn thread_count(text: &str) -> Result<usize, String> {
 /// `--seeds` of a study: `a..b` (end excluded) or a comma list, each seed once.
 pub(crate) fn parse_seeds(text: &str) -> Result<Vec<u64>> {
     let seeds: Vec<u64> = if text.contains("..") {
-        sim::parse_range("--seeds", text, usize::MAX)?.map(|s| s as u64).collect()
+        msfm_eval::parse_range("--seeds", text, usize::MAX)?.map(|s| s as u64).collect()
     } else {
         text.split(',')
             .map(|s| {

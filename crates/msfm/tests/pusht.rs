@@ -9,16 +9,11 @@ use common::{json, msfm, stderr, workspace};
 use serde_json::Value;
 
 /// Three epochs (76 steps each), validated every epoch, 256 test plans.
-const SHORT: [&str; 10] = [
-    "--set",
+const SHORT: [&str; 5] = [
     "train.steps=228",
-    "--set",
     "train.patience_steps=0",
-    "--set",
     "sample.count=256",
-    "--set",
     "sample.trajectories=2",
-    "--set",
     "train.val_size=1024",
 ];
 

@@ -192,8 +192,7 @@ fn readers_always_find_a_whole_checkpoint_while_training_saves() {
 #[test]
 fn damaged_data_and_closed_or_full_streams_end_with_a_clear_exit() {
     let dir = tempfile::tempdir().unwrap();
-    let fixture = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared/data/robomimic/square_ph_sim_fixture.hdf5");
+    let fixture = msfm_testkit::shared_data().join("robomimic/square_ph_sim_fixture.hdf5");
     let damaged = dir.path().join("damaged.hdf5");
     let mut bytes = std::fs::read(&fixture).unwrap();
     bytes.truncate(bytes.len() / 2);

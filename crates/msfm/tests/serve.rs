@@ -14,18 +14,6 @@ use msfm_eval::plan_seed;
 use msfm_serve::{Reply, send};
 use serde_json::{Value, json};
 
-/// One epoch of 76 updates, validated once, 64 test plans.
-const TINY: [&str; 8] = [
-    "--set",
-    "train.steps=76",
-    "--set",
-    "train.patience_steps=0",
-    "--set",
-    "sample.count=64",
-    "--set",
-    "train.val_size=256",
-];
-
 /// Runs the binary in `cwd`, where the default data root (`../shared/data`, else `data/`) does
 /// not exist.
 fn msfm_in(cwd: &Path, args: &[&str]) -> Output {
@@ -48,7 +36,7 @@ fn episodes(path: &Path) -> Vec<Value> {
 fn a_served_bundle_plans_what_the_native_evaluation_planned() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    common::train(&run, "pusht_msfm.toml", &TINY);
+    common::train(&run, "pusht_msfm.toml", &msfm_testkit::PUSHT_TINY);
     let run_s = run.display().to_string();
     let eval_args = ["eval", "pusht", "--run", &run_s, "--seeds", "0..3", "--max-steps", "12"];
     let out = msfm(&eval_args);
@@ -85,7 +73,7 @@ fn a_served_bundle_plans_what_the_native_evaluation_planned() {
     let elsewhere = dir.path().join("elsewhere/deeper");
     std::fs::create_dir_all(&elsewhere).unwrap();
     let protocol = dir.path().join("protocol.json");
-    std::fs::copy(workspace().join("../shared/data/pusht/eval_protocol.json"), &protocol).unwrap();
+    std::fs::copy(msfm_testkit::shared_data().join("pusht/eval_protocol.json"), &protocol).unwrap();
     std::fs::remove_file(&native_file).unwrap();
     let mut moved = eval_args.to_vec();
     let protocol_s = protocol.display().to_string();

@@ -14,32 +14,7 @@ fn config(method: &str) -> String {
     common::config(&format!("square_{method}.toml"))
 }
 
-const SIM_FIXTURE: &str = "data.path=\"robomimic/square_ph_sim_fixture.hdf5\"";
-
-/// 40 updates of 32 (8 epochs of the 158 fixture horizons), scored every 20 on 8 examples × 2
-/// draws, then one plan per validation horizon (43) with the configs' 20-step RK4 sampler.
-const SHORT: [&str; 20] = [
-    "--set",
-    SIM_FIXTURE,
-    "--set",
-    "train.steps=40",
-    "--set",
-    "train.batch_size=32",
-    "--set",
-    "train.warmup_steps=5",
-    "--set",
-    "train.val_every=20",
-    "--set",
-    "train.log_every=10",
-    "--set",
-    "train.val_size=64",
-    "--set",
-    "train.score_examples=8",
-    "--set",
-    "train.score_draws=2",
-    "--set",
-    "sample.trajectories=1",
-];
+use msfm_testkit::{SQUARE_FIXTURE as SIM_FIXTURE, SQUARE_SHORT as SHORT};
 
 fn short_run(run: &Path, method: &str) -> Value {
     common::train(run, &format!("square_{method}.toml"), &SHORT)
@@ -149,8 +124,8 @@ fn msfm_plans_stay_on_so3_while_fm_plans_do_not() {
         ])
         .args([
             "--hdf5",
-            &workspace()
-                .join("../shared/data/robomimic/square_ph_sim_fixture.hdf5")
+            &msfm_testkit::shared_data()
+                .join("robomimic/square_ph_sim_fixture.hdf5")
                 .display()
                 .to_string(),
         ])
@@ -212,7 +187,7 @@ fn msfm_plans_stay_on_so3_while_fm_plans_do_not() {
 #[test]
 fn inspect_reports_demos_horizons_sigma_and_the_observation_layout() {
     let expected =
-        json(&workspace().join("../shared/data/robomimic/square_ph_sim_fixture.expected.json"));
+        json(&msfm_testkit::shared_data().join("robomimic/square_ph_sim_fixture.expected.json"));
     let out = msfm(&["inspect", "--config", &config("msfm"), "--set", SIM_FIXTURE]);
     assert!(out.status.success(), "{}", stderr(&out));
     let summary: Value = serde_json::from_slice(&out.stdout).unwrap();
@@ -387,7 +362,8 @@ fn a_study_draws_its_curve_in_robosuite_from_the_kept_stages() {
     );
     let mut args =
         vec!["study", "--config", &cfg, "--dir", &study_dir, "--seeds", "0", "--clients", &clients];
-    args.extend(SHORT);
+    let sets = msfm_testkit::sets(&SHORT);
+    args.extend(sets.iter().map(String::as_str));
     args.extend([
         "--closed-loop",
         "robosuite",

@@ -221,7 +221,7 @@ mod tests {
 
     #[test]
     fn host_activations_match_burn() {
-        let device = crate::cpu_device_from_env();
+        let device = msfm_testkit::device();
         let inputs: Vec<f32> =
             (-60..=60).map(|i| i as f32 / 4.0).chain([25.0, -30.0, 0.0]).collect();
         for activation in [Activation::Tanh, Activation::Silu, Activation::Mish, Activation::Elu] {

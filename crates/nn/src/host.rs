@@ -625,7 +625,7 @@ mod tests {
 
     /// The host pass against Burn's for `rows` rows evaluated as two plan slices.
     fn assert_matches_burn(config: TemporalUnetConfig) {
-        let device = crate::cpu_device_from_env();
+        let device = msfm_testkit::device();
         let unet = init_seeded(&device, 7, |d| config.init(d)).unwrap();
         let rows = 5;
         let n = config.horizon * config.input_channels;
@@ -666,7 +666,7 @@ mod tests {
     #[test]
     fn zero_fed_film_inputs_and_an_unconditional_net_match_burn() {
         let config = crate::unconditional_mish_config();
-        let device = crate::cpu_device_from_env();
+        let device = msfm_testkit::device();
         let unet = init_seeded(&device, 3, |d| config.init(d)).unwrap();
         let x = values(2 * 12, 4);
         let reference = host(unet.forward_rows(

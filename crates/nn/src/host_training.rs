@@ -812,7 +812,7 @@ mod tests {
     /// The host gradients of `Σ r·w` (rows split in two tapes) against Burn's, parameter by
     /// parameter, relative to each parameter's largest gradient.
     fn assert_gradients_match_burn(config: TemporalUnetConfig) {
-        let device = crate::cpu_device_from_env().autodiff();
+        let device = msfm_testkit::device().autodiff();
         let unet = init_seeded(&device, 5, |d| config.init(d)).unwrap();
         let rows = 5;
         let (n, out) =

@@ -31,14 +31,3 @@ pub(crate) fn unconditional_mish_config() -> TemporalUnetConfig {
     TemporalUnetConfig::new(3, 3, 4, vec![8, 16], 3, 4, Activation::Mish, 1, 1, 8, 16, 0)
         .with_film_extra_dims(5)
 }
-
-/// The CPU device `$MSFM_DEVICE` names: ndarray for `ndarray`, flex for anything else. Every
-/// test suite of the workspace runs on it, and CI runs them with both.
-pub fn cpu_device_from_env() -> burn::tensor::Device {
-    #[allow(deprecated)]
-    if std::env::var("MSFM_DEVICE").as_deref() == Ok("ndarray") {
-        burn::tensor::Device::ndarray()
-    } else {
-        burn::tensor::Device::flex()
-    }
-}

@@ -87,7 +87,7 @@ mod tests {
 
     #[test]
     fn ellipse_network_has_the_papers_parameter_count() {
-        let device = crate::cpu_device_from_env();
+        let device = msfm_testkit::device();
         let mlp = MlpConfig::new(2).init(&device);
         assert_eq!(mlp.num_params(), 4_546);
         let out = mlp.forward(Tensor::zeros([5, 2], &device), Tensor::ones([5, 1], &device), None);

@@ -248,7 +248,7 @@ mod tests {
 
     #[test]
     fn same_padding_convolutions_match_burn() {
-        let device = crate::cpu_device_from_env();
+        let device = msfm_testkit::device();
         for (c_in, c_out, k, length) in
             [(2, 16, 5, 8), (64, 64, 5, 2), (13, 32, 3, 64), (60, 124, 1, 16)]
         {
@@ -271,7 +271,7 @@ mod tests {
 
     #[test]
     fn strided_downsampling_matches_burn() {
-        let device = crate::cpu_device_from_env();
+        let device = msfm_testkit::device();
         for (channels, length) in [(16, 8), (60, 32), (32, 2)] {
             let conv = Conv1dConfig::new(channels, channels, 3)
                 .with_stride(2)
@@ -287,7 +287,7 @@ mod tests {
 
     #[test]
     fn transposed_upsampling_matches_burn() {
-        let device = crate::cpu_device_from_env();
+        let device = msfm_testkit::device();
         for (c_in, c_out, length) in [(32, 32, 2), (60, 60, 16), (8, 16, 1)] {
             let conv = ConvTranspose1dConfig::new([c_in, c_out], 4)
                 .with_stride(2)
@@ -341,7 +341,7 @@ mod tests {
 
     #[test]
     fn gradients_through_the_gathered_taps_match_burn() {
-        let device = crate::cpu_device_from_env().autodiff();
+        let device = msfm_testkit::device().autodiff();
         for (c_in, c_out, k, length) in [(2, 16, 5, 8), (13, 32, 3, 4)] {
             let conv = Conv1dConfig::new(c_in, c_out, k)
                 .with_padding(PaddingConfig1d::Explicit(k / 2, k / 2))
@@ -377,7 +377,7 @@ mod tests {
 
     #[test]
     fn group_norm_matches_burn() {
-        let device = crate::cpu_device_from_env();
+        let device = msfm_testkit::device();
         for (groups, channels, length) in [(8, 16, 8), (4, 124, 16), (8, 64, 2)] {
             let mut norm = GroupNormConfig::new(groups, channels).init(&device);
             // Non-trivial affine parameters, so a swapped gamma/beta would show.

@@ -655,7 +655,7 @@ mod tests {
 
     #[test]
     fn presets_reproduce_the_papers_parameter_counts() {
-        let device = crate::cpu_device_from_env();
+        let device = msfm_testkit::device();
         let count = |config: TemporalUnetConfig| config.init(&device).unwrap().parameter_counts();
         let paper = |config: TemporalUnetConfig| config.with_film_extra_dims(5);
         assert_eq!(
@@ -671,7 +671,7 @@ mod tests {
     }
 
     fn stages(config: TemporalUnetConfig) -> Vec<(&'static str, usize, [usize; 2])> {
-        let device = crate::cpu_device_from_env();
+        let device = msfm_testkit::device();
         let net = config.init(&device).unwrap();
         let batch = 3;
         let x = host_tensor([batch, config.input_channels, config.horizon], 0.1, &device);
@@ -752,7 +752,7 @@ mod tests {
 
     #[test]
     fn prepared_kernels_cover_every_convolution_and_change_nothing() {
-        let device = crate::cpu_device_from_env();
+        let device = msfm_testkit::device();
         for (config, convolutions) in
             [(TemporalUnetConfig::pusht(), 23), (TemporalUnetConfig::square(), 35)]
         {
@@ -774,7 +774,7 @@ mod tests {
 
     #[test]
     fn film_scale_is_the_first_half_and_shift_the_second() {
-        let device = crate::cpu_device_from_env();
+        let device = msfm_testkit::device();
         // Channels-last h: two steps of two channels, [[1, 3], [2, 4]].
         let h = Tensor::<3>::from_data(
             TensorData::new(vec![1.0f32, 3.0, 2.0, 4.0], [1, 2, 2]),
@@ -837,7 +837,7 @@ mod tests {
     }
 
     fn gradients_reach_every_parameter(config: TemporalUnetConfig, residual_blocks: usize) {
-        let device = crate::cpu_device_from_env().autodiff();
+        let device = msfm_testkit::device().autodiff();
         let config = config.with_film_extra_dims(5);
         let net = config.init(&device).unwrap();
         let batch = 4;
@@ -879,7 +879,7 @@ mod tests {
 
     #[test]
     fn impossible_configs_name_the_field() {
-        let device = crate::cpu_device_from_env();
+        let device = msfm_testkit::device();
         let message = |config: TemporalUnetConfig| config.init(&device).unwrap_err().to_string();
         let pusht = TemporalUnetConfig::pusht;
         let cases = [

@@ -13,7 +13,7 @@ fn weights(layer: &Linear) -> Vec<f32> {
 
 #[test]
 fn initialisations_on_two_threads_at_once_get_the_weights_of_each_alone() {
-    let device = msfm_nn::cpu_device_from_env();
+    let device = msfm_testkit::device();
     let build = |d: &Device| Ok::<_, ()>(LinearConfig::new(256, 256).init(d));
     let alone = [3, 4].map(|seed| weights(&init_seeded(&device, seed, build).unwrap()));
     assert_ne!(alone[0], alone[1]);

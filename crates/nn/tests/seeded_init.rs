@@ -23,7 +23,7 @@ fn values(net: &impl Module) -> Vec<f32> {
 #[test]
 fn the_same_seed_gives_identical_weights() {
     let config = TemporalUnetConfig::square();
-    let base = msfm_nn::cpu_device_from_env();
+    let base = msfm_testkit::device();
     for device in [base.clone(), base.autodiff()] {
         // Two initialisations before either is read: lazy parameters would draw both from one
         // continuing stream and differ.

@@ -1,13 +1,12 @@
 //! Against the reference simulator's own trajectories (gym-pusht 0.1.8 on pymunk 6.11.1) for
 //! dataset episodes 0–9, which carry velocities: open-loop and teacher-forced.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use msfm_sim::{read_trajectories, replay, teacher_forced_errors};
 
 fn golden() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared/data/pusht/golden/replay_ep0-9.jsonl")
+    msfm_testkit::shared_data().join("pusht/golden/replay_ep0-9.jsonl")
 }
 
 #[test]

@@ -1,13 +1,11 @@
 //! The 9 keypoints computed from each recorded state against the dataset's own keypoint array.
 
-use std::path::Path;
-
 use msfm_data::PushtReplay;
 use msfm_sim::PushT;
 
 #[test]
 fn keypoints_agree_with_the_dataset() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
+    let root = msfm_testkit::shared_data();
     let zarr = msfm_data::pusht::replay_path(&root);
     let data = PushtReplay::open(&zarr).unwrap();
     let recorded = PushtReplay::read_keypoints(&zarr).unwrap();

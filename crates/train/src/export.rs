@@ -181,7 +181,7 @@ mod tests {
 
     fn unet(seed: u64) -> VelocityNet {
         let config = TemporalUnetConfig::square();
-        VelocityNet::Unet(init_seeded(&Device::flex(), seed, |d| config.init(d)).unwrap())
+        VelocityNet::Unet(init_seeded(&msfm_testkit::device(), seed, |d| config.init(d)).unwrap())
     }
 
     #[test]
@@ -221,7 +221,8 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("model.safetensors");
         let config = TemporalUnetConfig::pusht();
-        let pusht = VelocityNet::Unet(init_seeded(&Device::flex(), 0, |d| config.init(d)).unwrap());
+        let pusht =
+            VelocityNet::Unet(init_seeded(&msfm_testkit::device(), 0, |d| config.init(d)).unwrap());
         save_safetensors(&pusht, &path, "").unwrap();
         let err = load_safetensors(unet(0), &path).unwrap_err().to_string();
         assert!(err.contains("model.safetensors"), "{err}");

@@ -212,12 +212,11 @@ mod tests {
 
     #[test]
     fn the_paper_configs_fit_and_absurd_sizes_are_named() {
-        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
         for name in ["ellipse_msfm.toml", "pusht_msfm.toml", "square_msfm.toml"] {
-            let config = ExperimentConfig::load(&root.join(name), &[]).unwrap();
+            let config = ExperimentConfig::load(&msfm_testkit::config(name), &[]).unwrap();
             check(&config, Some(4 << 30)).unwrap_or_else(|e| panic!("{name}: {e}"));
         }
-        let square = root.join("square_msfm.toml");
+        let square = msfm_testkit::config("square_msfm.toml");
         for (set, key) in [
             ("train.batch_size=200000", "train.batch_size"),
             ("train.val_size=2000000", "train.val_size"),
@@ -229,7 +228,7 @@ mod tests {
             assert!(err.contains(key) && err.contains("--max-memory"), "{set}: {err}");
         }
         let ellipse = ExperimentConfig::load(
-            &root.join("ellipse_msfm.toml"),
+            &msfm_testkit::config("ellipse_msfm.toml"),
             &["data.count=4000000000".to_string()],
         )
         .unwrap();

@@ -422,7 +422,7 @@ mod tests {
 
     #[test]
     fn the_host_training_step_and_forward_pass_match_burns_and_ignore_the_thread_count() {
-        let device = msfm_nn::cpu_device_from_env().autodiff();
+        let device = msfm_testkit::device().autodiff();
         let config = TemporalUnetConfig::square();
         let net = VelocityNet::Unet(init_seeded(&device, 6, |d| config.init(d)).unwrap());
         let (rows, n, c) =
@@ -475,7 +475,7 @@ mod tests {
 
     #[test]
     fn a_split_batch_plans_what_the_whole_batch_does() {
-        let device = msfm_nn::cpu_device_from_env();
+        let device = msfm_testkit::device();
         let config = TemporalUnetConfig::pusht();
         let net = VelocityNet::Unet(init_seeded(&device, 4, |d| config.init(d)).unwrap());
         let (rows, n, c) =

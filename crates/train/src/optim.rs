@@ -151,7 +151,7 @@ mod tests {
 
     #[test]
     fn global_norm_clipping_rescales_all_gradients_together() {
-        let device = Device::flex().autodiff();
+        let device = msfm_testkit::device().autodiff();
         let model = net(&device);
         let x = Tensor::<2>::ones([4, 2], &device).mul_scalar(3.0);
         let loss = model.forward(x, Tensor::ones([4, 1], &device), None).powi_scalar(2).sum();
@@ -174,7 +174,7 @@ mod tests {
 
     #[test]
     fn ema_blends_towards_the_live_weights_with_warmup() {
-        let device = Device::flex();
+        let device = msfm_testkit::device();
         let ema = net(&device).valid();
         let start = flat(&ema);
         // Same parameter ids, every weight one larger.

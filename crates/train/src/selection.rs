@@ -84,7 +84,7 @@ mod tests {
 
     #[test]
     fn the_device_search_finds_the_host_argmin() {
-        let device = msfm_nn::cpu_device_from_env();
+        let device = msfm_testkit::device();
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let (count, dim, cond_dim) = (501, 6, 3);
         let anchors: Vec<f64> = (0..count * dim).map(|_| rng.random_range(-1.0..1.0)).collect();

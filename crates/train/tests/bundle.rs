@@ -13,12 +13,10 @@ use msfm_train::{
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use msfm_nn::cpu_device_from_env as device;
+use msfm_testkit::device;
 
 fn config(name: &str, overrides: &[&str]) -> ExperimentConfig {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs").join(name);
-    ExperimentConfig::load(&path, &overrides.iter().map(|s| s.to_string()).collect::<Vec<_>>())
-        .unwrap()
+    ExperimentConfig::load(&msfm_testkit::config(name), &msfm_testkit::owned(overrides)).unwrap()
 }
 
 fn error_of(result: Result<Deployed, msfm_train::TrainError>) -> String {
@@ -27,10 +25,8 @@ fn error_of(result: Result<Deployed, msfm_train::TrainError>) -> String {
 
 #[test]
 fn a_checkpoint_plans_alone_what_the_policy_samples_with_its_data() {
-    let dir = tempfile::tempdir().unwrap();
-    let run = dir.path().join("run");
-    let config =
-        config("ellipse_msfm.toml", &["train.steps=30", "train.val_every=10", "train.val_size=64"]);
+    let (dir, run) = msfm_testkit::scratch_run();
+    let config = config("ellipse_msfm.toml", &msfm_testkit::ELLIPSE_TINY);
     let device = device();
     train(&config, &run, &device, false, None, &mut Quiet).unwrap();
 
@@ -248,8 +244,7 @@ fn a_bundle_is_a_closed_box() {
 #[test]
 fn neither_a_resume_nor_a_sample_reads_data_that_changed_since_training() {
     let dir = tempfile::tempdir().unwrap();
-    let fixture = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared/data/robomimic/square_ph_sim_fixture.hdf5");
+    let fixture = msfm_testkit::shared_data().join("robomimic/square_ph_sim_fixture.hdf5");
     let data = dir.path().join("square.hdf5");
     std::fs::copy(&fixture, &data).unwrap();
     let path = format!("data.path={:?}", data.display().to_string());

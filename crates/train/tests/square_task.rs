@@ -2,8 +2,6 @@
 //! each condition's current observation gives the same commands as decoding against the
 //! dataset's own anchors.
 
-use std::path::Path;
-
 use msfm_train::{Deployment, Experiment, ExperimentConfig, Split};
 
 /// The task's deployment, as a checkpoint would build it: from the resolved config and the
@@ -17,7 +15,7 @@ fn deployment(experiment: &Experiment) -> Result<Box<dyn Deployment>, msfm_train
 /// The sim fixture under the shared data root beside the checkout (tests run in the crate's
 /// directory, so the default root would not find it).
 fn fixture() -> Vec<String> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
+    let root = msfm_testkit::shared_data();
     vec![
         format!("data.root={:?}", root.display().to_string()),
         "data.path=\"robomimic/square_ph_sim_fixture.hdf5\"".into(),
@@ -26,7 +24,7 @@ fn fixture() -> Vec<String> {
 
 #[test]
 fn observed_anchors_decode_like_the_dataset_anchors() {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/square_msfm.toml");
+    let path = msfm_testkit::config("square_msfm.toml");
     let config = ExperimentConfig::load(&path, &fixture()).unwrap();
     let experiment = Experiment::build(&config, None).unwrap();
     let task = &experiment.task;

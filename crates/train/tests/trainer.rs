@@ -10,10 +10,10 @@ use msfm_train::{
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use msfm_nn::cpu_device_from_env as device;
+use msfm_testkit::device;
 
 fn config() -> ExperimentConfig {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/ellipse_msfm.toml");
+    let path = msfm_testkit::config("ellipse_msfm.toml");
     let overrides =
         ["train.steps=30", "train.val_every=10", "train.log_every=5", "train.val_size=64"]
             .map(String::from);
@@ -97,7 +97,7 @@ fn a_run_paused_between_train_records_logs_what_an_unpaused_run_logs() {
 
 /// A tiny Push-T MSFM run, with or without `train.track_score`.
 fn pusht(track_score: bool) -> ExperimentConfig {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pusht_msfm.toml");
+    let path = msfm_testkit::config("pusht_msfm.toml");
     let overrides = [
         "train.steps=24".into(),
         "train.val_every=4".into(),
@@ -135,9 +135,8 @@ fn a_batch_drawn_beside_the_update_is_the_batch_drawn_after_it() {
 #[test]
 fn a_plan_split_into_row_blocks_integrates_each_row_as_alone_and_ignores_the_thread_count() {
     // 53 rows: blocks of 25, 25 and 3 integrated side by side, each with its rows' conditions.
-    let dir = tempfile::tempdir().unwrap();
+    let (_dir, run) = msfm_testkit::scratch_run();
     let device = device();
-    let run = dir.path().join("run");
     train(&pusht(false), &run, &device, false, None, &mut Quiet).unwrap();
     let policy = Policy::load(&run, Which::Last, &device).unwrap();
     let (deployed, rows) = (&policy.deployed, policy.split_rows(Split::Test).unwrap().unwrap());

@@ -20,14 +20,11 @@ pub fn msfm(args: &[&str]) -> Output {
         .expect("the msfm binary runs")
 }
 
-/// The workspace root.
-pub fn workspace() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
+pub use msfm_testkit::workspace;
 
 /// `configs/<name>` as an argument.
 pub fn config(name: &str) -> String {
-    workspace().join("configs").join(name).display().to_string()
+    msfm_testkit::config(name).display().to_string()
 }
 
 /// A JSON file.
@@ -50,12 +47,14 @@ pub fn records(run: &Path, split: &str) -> Vec<Value> {
         .collect()
 }
 
-/// Trains `configs/<name>` into `run` with `overrides` and returns its `metrics.json`.
+/// Trains `configs/<name>` into `run` with `overrides` (`key=value` each) and returns its
+/// `metrics.json`.
 pub fn train(run: &Path, name: &str, overrides: &[&str]) -> Value {
     let config = config(name);
     let run_s = run.display().to_string();
+    let sets = msfm_testkit::sets(overrides);
     let mut args = vec!["train", "--config", &config, "--run-dir", &run_s];
-    args.extend(overrides);
+    args.extend(sets.iter().map(String::as_str));
     let out = msfm(&args);
     assert!(out.status.success(), "{}", stderr(&out));
     json(&run.join("metrics.json"))

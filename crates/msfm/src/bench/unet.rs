@@ -174,7 +174,7 @@ fn figures_json(config: &TemporalUnetConfig, f: &Figures) -> serde_json::Value {
 }
 
 /// Runs the benchmark on `only` (a named device) or on flex and ndarray; returns the report.
-pub fn run(reps: usize, only: Option<(String, Device)>) -> Result<serde_json::Value> {
+pub(super) fn run(reps: usize, only: Option<(String, Device)>) -> Result<serde_json::Value> {
     let mut presets = serde_json::Map::new();
     for (name, config) in
         [("pusht", TemporalUnetConfig::pusht()), ("square", TemporalUnetConfig::square())]

@@ -5,14 +5,17 @@
 //! `M̂_i = x_i* + range(T_i)`. Points may carry a condition vector `c_i` (an observation); then
 //! neighbours and the joint selector use `‖c − c_i‖² + w‖x − x_i*‖²`.
 
-use std::path::Path;
-
 use nalgebra::DMatrix;
 use rayon::prelude::*;
 
 use crate::error::GeometryError;
 use crate::pca::leading_directions;
 use crate::search::{Best, KeyDistance, KeyTree};
+
+mod codec;
+mod select;
+
+pub(crate) use select::search_in_parallel;
 
 /// How many tangent directions each proxy keeps.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -107,22 +110,6 @@ impl KeyIndex {
         }
         d
     }
-}
-
-/// First bytes of an atlas cache file (format version 1).
-const CACHE_MAGIC: &[u8; 8] = b"MSFMATL1";
-
-/// Fewest rows a search splits across the pool.
-const PARALLEL_ROWS: usize = 32;
-
-/// Whether a search of `rows` rows splits them across the pool. A closed loop's few rows (a
-/// plan's batch, at each of its evaluations) cost less than waking the pool: on two threads,
-/// splitting ten rows made a Push-T evaluation 1.6× slower than one thread. Fifty rows are
-/// worth it: the planner already runs their network pass as two calls side by side, and a
-/// serial search left the second core idle (`msfm --threads 2 bench methods`, plans of 50
-/// rows: MSFM ÷ FM 1.27 with the split from 64 rows, 1.15 with it from 32).
-pub(crate) fn search_in_parallel(rows: usize) -> bool {
-    rayon::current_num_threads() > 1 && rows >= PARALLEL_ROWS
 }
 
 /// Query rows handled per distance block; bounds memory at `CHUNK × N` doubles.
@@ -249,124 +236,6 @@ impl AffineProxyAtlas {
             .collect();
     }
 
-    /// FNV-1a over the inputs of [`AffineProxyAtlas::build`]: a cache written for other data or
-    /// another config has another fingerprint.
-    pub fn fingerprint(
-        anchors: &[f64],
-        dim: usize,
-        conditions: &[f64],
-        config: &AtlasConfig,
-    ) -> u64 {
-        let (rank_kind, rank_value) = match config.rank {
-            RankRule::Fixed(d) => (1u64, d as f64),
-            RankRule::Energy(e) => (2u64, e),
-        };
-        let header = [
-            dim as u64,
-            config.neighbours as u64,
-            rank_kind,
-            rank_value.to_bits(),
-            config.action_weight.to_bits(),
-        ];
-        let words = header.into_iter().chain(anchors.iter().chain(conditions).map(|v| v.to_bits()));
-        words.fold(0xcbf2_9ce4_8422_2325u64, |hash, word| {
-            word.to_le_bytes()
-                .iter()
-                .fold(hash, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
-        })
-    }
-
-    /// The atlas (anchors, conditions, ranks, bases) as bytes, headed by `fingerprint`.
-    pub fn to_bytes(&self, fingerprint: u64) -> Vec<u8> {
-        let mut bytes = Vec::with_capacity(
-            8 * (8 + self.anchors.len() + self.conditions.len() + self.bases.len()),
-        );
-        bytes.extend_from_slice(CACHE_MAGIC);
-        let header = [
-            fingerprint,
-            self.dim as u64,
-            self.cond_dim as u64,
-            self.action_weight.to_bits(),
-            self.len() as u64,
-        ];
-        for word in header.into_iter().chain(self.ranks.iter().map(|&r| r as u64)) {
-            bytes.extend_from_slice(&word.to_le_bytes());
-        }
-        for v in self.anchors.iter().chain(&self.conditions).chain(&self.bases) {
-            bytes.extend_from_slice(&v.to_le_bytes());
-        }
-        bytes
-    }
-
-    /// Writes the atlas to `path` through a temporary file.
-    pub fn save(&self, path: &Path, fingerprint: u64) -> Result<(), GeometryError> {
-        let cache_error = |e: std::io::Error| GeometryError::Cache {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        };
-        let tmp = path.with_extension("tmp");
-        std::fs::write(&tmp, self.to_bytes(fingerprint)).map_err(cache_error)?;
-        std::fs::rename(&tmp, path).map_err(cache_error)
-    }
-
-    /// Reads an atlas written by [`AffineProxyAtlas::save`]; `None` when the file is absent or was
-    /// written for another fingerprint (the caller rebuilds).
-    pub fn load(path: &Path, fingerprint: u64) -> Result<Option<Self>, GeometryError> {
-        let Ok(bytes) = std::fs::read(path) else { return Ok(None) };
-        let (atlas, written_for) = Self::from_bytes(&bytes, path)?;
-        Ok((written_for == fingerprint).then_some(atlas))
-    }
-
-    /// Parses [`AffineProxyAtlas::to_bytes`]; returns the atlas and the fingerprint it was written
-    /// with. `path` names the source in errors.
-    pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<(Self, u64), GeometryError> {
-        let corrupt = |what: &str| GeometryError::Cache {
-            path: path.to_path_buf(),
-            message: format!("corrupt: {what}"),
-        };
-        let body = bytes.strip_prefix(CACHE_MAGIC.as_slice()).ok_or_else(|| corrupt("magic"))?;
-        if body.len() % 8 != 0 {
-            return Err(corrupt("length"));
-        }
-        let mut words =
-            body.chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")));
-        let mut next = || words.next().ok_or_else(|| corrupt("truncated"));
-        let fingerprint = next()?;
-        let (dim, cond_dim) = (next()? as usize, next()? as usize);
-        let action_weight = f64::from_bits(next()?);
-        let count = next()? as usize;
-        let ranks =
-            (0..count).map(|_| next().map(|r| r as usize)).collect::<Result<Vec<_>, _>>()?;
-        if ranks.iter().any(|&r| r > dim) {
-            return Err(corrupt("rank above the dimension"));
-        }
-        let mut floats = |len: usize| {
-            (0..len).map(|_| next().map(f64::from_bits)).collect::<Result<Vec<_>, _>>()
-        };
-        let size = |a: usize, b: usize| a.checked_mul(b).ok_or_else(|| corrupt("sizes"));
-        let anchors = floats(size(count, dim)?)?;
-        let conditions = floats(size(count, cond_dim)?)?;
-        let bases = floats(size(ranks.iter().sum::<usize>(), dim)?)?;
-        if next().is_ok() {
-            return Err(corrupt("trailing bytes"));
-        }
-        let mut atlas = Self {
-            dim,
-            cond_dim,
-            action_weight,
-            anchors,
-            conditions,
-            ranks,
-            bases,
-            basis_offsets: Vec::new(),
-            action_tree: KeyTree::default(),
-            joint_tree: KeyTree::default(),
-        };
-        atlas.build_trees();
-        atlas.finish();
-        Ok((atlas, fingerprint))
-    }
-
     /// Action dimension `n`.
     pub fn dim(&self) -> usize {
         self.dim
@@ -460,153 +329,6 @@ impl AffineProxyAtlas {
                 .sum();
             row.iter_mut().zip(direction).for_each(|(o, t)| *o += coeff * t);
         }
-    }
-
-    /// Active proxy for each query row.
-    ///
-    /// `points` holds `B` rows of `n`; `conditions` `B` rows of the condition width, required by
-    /// [`Selector::Joint`] and ignored otherwise.
-    pub fn select(
-        &self,
-        points: &[f64],
-        conditions: Option<&[f64]>,
-        selector: Selector,
-    ) -> Result<Vec<usize>, GeometryError> {
-        if !points.len().is_multiple_of(self.dim) {
-            return Err(GeometryError::Shape {
-                what: "query points",
-                expected: self.dim,
-                got: points.len(),
-            });
-        }
-        let batch = points.len() / self.dim;
-        match selector {
-            Selector::NearestAnchor => self.nearest_keys(selector, points, &[]),
-            Selector::Joint => {
-                let conditions = match conditions {
-                    Some(c) if c.len() == batch * self.cond_dim => c,
-                    other => {
-                        return Err(GeometryError::Shape {
-                            what: "query conditions",
-                            expected: batch * self.cond_dim,
-                            got: other.map_or(0, <[f64]>::len),
-                        });
-                    }
-                };
-                self.nearest_keys(selector, points, conditions)
-            }
-            Selector::MinResidual => Ok(self.argmin_residual(points)),
-        }
-    }
-
-    /// The nearest key of each row of `points` (and `conditions`, rows of the condition width
-    /// or empty) under a distance selector. Shapes are the caller's to check.
-    fn nearest_keys(
-        &self,
-        selector: Selector,
-        points: &[f64],
-        conditions: &[f64],
-    ) -> Result<Vec<usize>, GeometryError> {
-        let distance = self.key_distance(selector);
-        let tree = if distance.cond_dim > 0 { &self.joint_tree } else { &self.action_tree };
-        let c = distance.cond_dim;
-        let nearest = |(b, x): (usize, &[f64])| {
-            tree.nearest(&conditions[b * c..(b + 1) * c], x, Best::NONE).key
-        };
-        let keys: Vec<usize> = if search_in_parallel(points.len() / self.dim) {
-            points.par_chunks(self.dim).enumerate().map(nearest).collect()
-        } else {
-            points.chunks(self.dim).enumerate().map(nearest).collect()
-        };
-        // Only a state with a NaN coordinate compares with no key at all.
-        if keys.contains(&usize::MAX) {
-            return Err(GeometryError::NonFinite { what: "query points" });
-        }
-        Ok(keys)
-    }
-
-    /// The joint selector's nearest key to `(condition, x)`, the search started from `start`,
-    /// with a lower bound on every other key's distance ([`KeyTree::nearest_with_others`]);
-    /// `usize::MAX` for a state no key compares with (a NaN coordinate).
-    pub(crate) fn joint_nearest_with_others(
-        &self,
-        condition: &[f64],
-        x: &[f64],
-        start: Option<usize>,
-    ) -> (usize, f64) {
-        let distance = self.key_distance(Selector::Joint);
-        let mut best = Best::NONE;
-        if let Some(key) = start {
-            best.offer(distance.of_key(key, condition, x), key);
-        }
-        let (best, others) = self.joint_tree.nearest_with_others(condition, x, best);
-        (best.key, others)
-    }
-
-    /// The keys a distance selector compares queries against, `N` rows of `width` (row-major),
-    /// for callers that run the nearest-key search elsewhere (the trainer does it on a GPU);
-    /// `None` for [`Selector::MinResidual`], which is not a nearest-key search.
-    pub fn selection_keys(&self, selector: Selector) -> Option<(Vec<f64>, usize)> {
-        match selector {
-            Selector::NearestAnchor => Some((self.anchors.clone(), self.dim)),
-            Selector::Joint => Some((self.joint_keys(), self.dim + self.cond_dim)),
-            Selector::MinResidual => None,
-        }
-    }
-
-    /// Query keys matching [`AffineProxyAtlas::selection_keys`]: the points, or for
-    /// [`Selector::Joint`] `[c, √w·x]` per row.
-    pub fn query_keys(&self, points: &[f64], conditions: &[f64], selector: Selector) -> Vec<f64> {
-        match selector {
-            Selector::Joint => {
-                joint_keys(points, self.dim, conditions, self.cond_dim, self.action_weight)
-            }
-            Selector::NearestAnchor | Selector::MinResidual => points.to_vec(),
-        }
-    }
-
-    /// `‖Q_i(x − x_i*)‖² = ‖x − x_i*‖² − ‖T_iᵀx − T_iᵀx_i*‖²`, minimized over `i` with two matrix
-    /// products per block of queries.
-    fn argmin_residual(&self, points: &[f64]) -> Vec<usize> {
-        let n = self.dim;
-        let count = self.len();
-        let anchors = DMatrix::from_row_slice(count, n, &self.anchors);
-        let total_rank = self.bases.len() / n;
-        let stacked = DMatrix::from_row_slice(total_rank, n, &self.bases);
-        let projected_anchors: Vec<f64> = (0..count)
-            .flat_map(|i| {
-                let a = self.anchor(i);
-                self.basis(i).chunks(n).map(move |t| t.iter().zip(a).map(|(x, y)| x * y).sum())
-            })
-            .collect();
-        let anchor_norms: Vec<f64> =
-            (0..count).map(|i| self.anchor(i).iter().map(|v| v * v).sum()).collect();
-        points
-            .par_chunks(CHUNK * n)
-            .flat_map_iter(|block| {
-                let rows = block.len() / n;
-                let q = DMatrix::from_row_slice(rows, n, block);
-                let cross = &q * anchors.transpose();
-                let along = &q * stacked.transpose();
-                (0..rows)
-                    .map(|b| {
-                        let qn: f64 = q.row(b).iter().map(|v| v * v).sum();
-                        let mut best = (f64::INFINITY, 0);
-                        for i in 0..count {
-                            let mut res = qn - 2.0 * cross[(b, i)] + anchor_norms[i];
-                            for j in self.basis_offsets[i] / n..self.basis_offsets[i + 1] / n {
-                                let c = along[(b, j)] - projected_anchors[j];
-                                res -= c * c;
-                            }
-                            if res < best.0 {
-                                best = (res, i);
-                            }
-                        }
-                        best.1
-                    })
-                    .collect::<Vec<_>>()
-            })
-            .collect()
     }
 
     fn basis(&self, i: usize) -> &[f64] {
@@ -732,7 +454,7 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     /// Points on a random 2-plane in R^5 through a random offset, plus tiny noise.
-    fn planar_points(count: usize, seed: u64) -> (Vec<f64>, [f64; 5], [[f64; 5]; 2]) {
+    pub(super) fn planar_points(count: usize, seed: u64) -> (Vec<f64>, [f64; 5], [[f64; 5]; 2]) {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let offset: [f64; 5] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
         let e1 = [1.0, 1.0, 0.0, 0.0, 0.0].map(|v: f64| v / 2f64.sqrt());
@@ -747,7 +469,7 @@ mod tests {
         (pts, offset, [e1, e2])
     }
 
-    fn config(rank: RankRule) -> AtlasConfig {
+    pub(super) fn config(rank: RankRule) -> AtlasConfig {
         AtlasConfig { neighbours: 12, rank, action_weight: 1.0 }
     }
 
@@ -834,94 +556,6 @@ mod tests {
                 .to_string()
                 .contains("alpha")
         );
-    }
-
-    #[test]
-    fn batched_selectors_match_brute_force() {
-        let (pts, _, _) = planar_points(300, 3);
-        let mut rng = ChaCha8Rng::seed_from_u64(9);
-        let conditions: Vec<f64> = (0..300 * 3).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let cfg = AtlasConfig { neighbours: 10, rank: RankRule::Fixed(1), action_weight: 0.1 };
-        let atlas = AffineProxyAtlas::build(pts, 5, Some((conditions.clone(), 3)), &cfg).unwrap();
-        let queries: Vec<f64> = (0..600 * 5).map(|_| rng.random_range(-1.5..1.5)).collect();
-        let qc: Vec<f64> = (0..600 * 3).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let norm2 = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>();
-        let sub = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x - y).collect::<Vec<f64>>();
-        let brute = |f: &dyn Fn(usize, usize) -> f64| -> Vec<usize> {
-            (0..600)
-                .map(|q| (0..300).min_by(|&a, &b| f(q, a).total_cmp(&f(q, b))).unwrap())
-                .collect()
-        };
-        let q = |b: usize| &queries[b * 5..b * 5 + 5];
-        let c = |b: usize| &qc[b * 3..b * 3 + 3];
-        let nearest = brute(&|b, i| norm2(&sub(q(b), atlas.anchor(i))));
-        let joint = brute(&|b, i| {
-            norm2(&sub(c(b), &conditions[i * 3..i * 3 + 3]))
-                + 0.1 * norm2(&sub(q(b), atlas.anchor(i)))
-        });
-        let residual = brute(&|b, i| norm2(&atlas.residual(i, q(b))));
-        assert_eq!(atlas.select(&queries, None, Selector::NearestAnchor).unwrap(), nearest);
-        assert_eq!(atlas.select(&queries, Some(&qc), Selector::Joint).unwrap(), joint);
-        assert_eq!(atlas.select(&queries, None, Selector::MinResidual).unwrap(), residual);
-    }
-
-    #[test]
-    fn the_cache_round_trips_and_refuses_other_fingerprints() {
-        let (points, _, _) = planar_points(120, 4);
-        let conditions: Vec<f64> = points.chunks(5).map(|p| p[0] * 0.5).collect();
-        let config = config(RankRule::Energy(0.9));
-        let atlas =
-            AffineProxyAtlas::build(points.clone(), 5, Some((conditions.clone(), 1)), &config)
-                .unwrap();
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("atlas.bin");
-        let print = AffineProxyAtlas::fingerprint(&points, 5, &conditions, &config);
-        atlas.save(&path, print).unwrap();
-        let loaded = AffineProxyAtlas::load(&path, print).unwrap().unwrap();
-        assert_eq!(loaded.ranks, atlas.ranks);
-        assert_eq!((&loaded.bases, &loaded.basis_offsets), (&atlas.bases, &atlas.basis_offsets));
-        let query: Vec<f64> = points[..50].iter().map(|v| v + 0.01).collect();
-        let query_conditions = &conditions[..10];
-        let (keys, width) = atlas.selection_keys(Selector::Joint).unwrap();
-        let queries = atlas.query_keys(&query, query_conditions, Selector::Joint);
-        let nearest: Vec<usize> = queries
-            .chunks(width)
-            .map(|q| {
-                let d = |k: &[f64]| k.iter().zip(q).map(|(a, b)| (a - b).powi(2)).sum::<f64>();
-                (0..keys.len() / width)
-                    .min_by(|&a, &b| {
-                        d(&keys[a * width..][..width]).total_cmp(&d(&keys[b * width..][..width]))
-                    })
-                    .unwrap()
-            })
-            .collect();
-        assert_eq!(nearest, atlas.select(&query, Some(query_conditions), Selector::Joint).unwrap());
-        assert_eq!(
-            loaded.select(&query, Some(query_conditions), Selector::Joint).unwrap(),
-            atlas.select(&query, Some(query_conditions), Selector::Joint).unwrap()
-        );
-        let other = AffineProxyAtlas::fingerprint(
-            &points,
-            5,
-            &conditions,
-            &AtlasConfig { neighbours: 9, ..config },
-        );
-        assert_ne!(other, print);
-        assert!(AffineProxyAtlas::load(&path, other).unwrap().is_none());
-        assert!(AffineProxyAtlas::load(&dir.path().join("absent.bin"), print).unwrap().is_none());
-        let bytes = std::fs::read(&path).unwrap();
-        std::fs::write(&path, &bytes[..bytes.len() - 12]).unwrap();
-        assert!(
-            AffineProxyAtlas::load(&path, print).unwrap_err().to_string().contains("atlas.bin")
-        );
-        let longer = [bytes.as_slice(), &[0; 8]].concat();
-        assert!(
-            AffineProxyAtlas::from_bytes(&longer, &path)
-                .unwrap_err()
-                .to_string()
-                .contains("trailing")
-        );
-        assert_eq!(AffineProxyAtlas::from_bytes(&bytes, &path).unwrap().1, print);
     }
 
     #[test]

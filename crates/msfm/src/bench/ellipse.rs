@@ -1,7 +1,7 @@
-//! `msfm bench`: training steps/s and samples/s of a config on flex and ndarray, with ndarray's
-//! figures as ratios to flex measured in the same process.
+//! `msfm bench ellipse`: training steps/s and samples/s of a config on flex and ndarray, with
+//! ndarray's figures as ratios to flex measured in the same process, and the proxy atlas at
+//! Push-T scale.
 
-use crate::emit;
 use std::path::Path;
 use std::time::Instant;
 
@@ -9,7 +9,7 @@ use anyhow::{Context, Result};
 use burn::tensor::Device;
 use msfm_geometry::{AffineProxyAtlas, AtlasConfig, Geometry, ProxyGeometry, RankRule, Selector};
 use msfm_run::RunDir;
-use msfm_train::{ExperimentConfig, Policy, Quiet, Which, read_json, train, write_atomic};
+use msfm_train::{ExperimentConfig, Policy, Quiet, Which, read_json, train};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -49,7 +49,7 @@ fn figures_json(f: &Figures) -> serde_json::Value {
 
 /// Trains and samples the config on `only` (a named device) or on flex and ndarray; the atlas
 /// at Push-T scale after it. Returns the report.
-pub fn run(
+pub(super) fn run(
     config_path: &Path,
     steps: usize,
     samples: usize,
@@ -91,56 +91,6 @@ pub fn run(
     report["field_evaluations_per_sample"] = evaluations.into();
     report["atlas_at_pusht_scale"] = atlas_benchmark()?;
     Ok(report)
-}
-
-/// Prints `report` and writes it to `json` (atomically); with a `baseline` report (an earlier
-/// `--json` file), first adds the ratio now / before of every figure the two share.
-pub fn publish(
-    mut report: serde_json::Value,
-    json: Option<&Path>,
-    baseline: Option<(&Path, &serde_json::Value)>,
-) -> Result<()> {
-    if let Some((path, before)) = baseline {
-        let mut ratios = serde_json::Map::new();
-        shared_ratios(before, &report, String::new(), &mut ratios);
-        report["against_baseline"] =
-            serde_json::json!({"file": path.display().to_string(), "now_over_before": ratios});
-    }
-    let text = serde_json::to_string_pretty(&report)?;
-    if let Some(path) = json {
-        write_atomic(path, format!("{text}\n").as_bytes())
-            .with_context(|| format!("--json {}", path.display()))?;
-    }
-    emit(text)
-}
-
-/// `now / before` for every number at the same path (`a.b.c`) in both reports.
-fn shared_ratios(
-    before: &serde_json::Value,
-    now: &serde_json::Value,
-    path: String,
-    out: &mut serde_json::Map<String, serde_json::Value>,
-) {
-    use serde_json::Value;
-    match (before, now) {
-        (Value::Object(b), Value::Object(n)) => {
-            for (key, value) in n {
-                if let Some(old) = b.get(key) {
-                    let child = if path.is_empty() { key.clone() } else { format!("{path}.{key}") };
-                    shared_ratios(old, value, child, out);
-                }
-            }
-        }
-        // Equal integers are settings (batch sizes, counts), not measurements.
-        (Value::Number(b), Value::Number(n)) if !(b.is_u64() && b == n) => {
-            if let (Some(b), Some(n)) = (b.as_f64(), n.as_f64())
-                && b != 0.0
-            {
-                out.insert(path, (n / b).into());
-            }
-        }
-        _ => {}
-    }
 }
 
 /// Algorithm 1 and batched selection at Push-T scale: 20,000 anchors with 16-d actions and 6-d

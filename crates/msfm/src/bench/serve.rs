@@ -1,38 +1,18 @@
-//! `msfm serve` and `msfm bench serve`: load a bundle, run the server on a tokio runtime.
+//! `msfm bench serve`: `msfm serve` under concurrent loopback clients.
 
 use std::path::Path;
 
 use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
-use msfm_serve::{ServeOptions, Server, load, probe_body, shutdown_signal};
+use msfm_serve::{ServeOptions, Server, load, probe_body};
 use msfm_train::Deployed;
 
-fn runtime() -> Result<tokio::runtime::Runtime> {
-    Ok(tokio::runtime::Builder::new_multi_thread().enable_all().build()?)
-}
-
-/// Serves the bundle in `dir` until SIGINT or SIGTERM.
-pub fn run(dir: &Path, options: &ServeOptions, device: &Device) -> Result<()> {
-    if options.max_batch == 0 {
-        bail!("--max-batch 0: a batch needs at least one plan");
-    }
-    let policy = Deployed::open(dir, device)?;
-    let solver = policy.default_solver()?;
-    runtime()?.block_on(async {
-        let server = Server::bind(policy, solver, &dir.display().to_string(), options).await?;
-        let addr = server.local_addr()?;
-        let auth = if options.token.is_some() { " (POST /act needs the bearer token)" } else { "" };
-        say!("msfm serve: {} on http://{addr}{auth}", dir.display());
-        server.run(shutdown_signal()).await?;
-        say!("msfm serve: stopped");
-        Ok(())
-    })
-}
+use crate::commands::serve::runtime;
 
 /// Serves the bundle in `dir` on a free loopback port and loads it with `body` (or a probe):
 /// one client alone (the baseline), then `clients` concurrent ones, `requests` each run; prints
 /// JSON.
-pub fn bench(
+pub(super) fn run(
     dir: &Path,
     clients: usize,
     requests: usize,

@@ -36,7 +36,7 @@ fn frames(episode: &EpisodeRecord, every: usize, size: usize) -> Vec<Frame> {
 
 /// Draws `eval_<protocol>_success.png`, `_reward.png`, `_episode.png` and one GIF per run for
 /// every protocol file the run has (with the baseline's, when it has the same file).
-pub fn write(run: &Path, baseline: Option<&Path>, figures: &Path) -> Result<()> {
+pub(super) fn write(run: &Path, baseline: Option<&Path>, figures: &Path) -> Result<()> {
     let dir = RunDir::new(run).eval_dir();
     let Ok(entries) = std::fs::read_dir(&dir) else { return Ok(()) };
     let mut names: Vec<String> = entries

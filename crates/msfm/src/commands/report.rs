@@ -9,6 +9,11 @@ use msfm_train::{
     Experiment, ExperimentConfig, MetricsLog, MetricsRecord, PlanView, RecordSplit, Samples, Which,
 };
 
+use crate::cli::ReportArgs;
+use crate::emit;
+
+mod eval;
+
 /// Plans drawn in `plans.png`.
 const PLANS_SHOWN: usize = 48;
 
@@ -22,10 +27,21 @@ fn points(states: &[Vec<f64>]) -> Vec<(f64, f64)> {
     states.iter().filter(|z| z.len() >= 2).map(|z| (z[0], z[1])).collect()
 }
 
+pub(crate) fn run(args: ReportArgs) -> Result<()> {
+    match (args.run, args.study) {
+        (Some(run), _) => write(&run, args.baseline.as_deref()),
+        (None, Some(dir)) => {
+            let figure = super::study::curve_figure(&dir, args.baseline.as_deref())?;
+            emit(serde_json::json!({ "figure": figure.display().to_string() }).to_string())
+        }
+        (None, None) => bail!("give --run <RUN_DIR> or --study <DIR>"),
+    }
+}
+
 /// Writes `figures/losses.png`, `figures/terminal_errors.png`, and `figures/trajectories.png`
 /// (2-D states) or `figures/plans.png` (decoded 2-D waypoints) or
 /// `figures/rotation_deviation.png` (SO(3) blocks).
-pub fn write(run: &Path, baseline: Option<&Path>) -> Result<()> {
+fn write(run: &Path, baseline: Option<&Path>) -> Result<()> {
     let metrics_path = RunDir::new(run).metrics_log();
     if !metrics_path.exists() {
         bail!("{}: cannot read (is this a run directory?)", metrics_path.display());
@@ -115,7 +131,7 @@ pub fn write(run: &Path, baseline: Option<&Path>) -> Result<()> {
             30,
         )?;
     }
-    crate::report_eval::write(run, baseline, &figures)?;
+    eval::write(run, baseline, &figures)?;
     say!("figures written to {}", figures.display());
     Ok(())
 }

@@ -119,7 +119,7 @@ fn twin(
 /// `steps` training updates each, then `rounds` rounds of planning `plans` rows of the sample
 /// split at each of [`PLAN_BATCHES`] rows per call, with `run`'s best checkpoint (or, without
 /// one, the MSFM trainer's weights after its updates). Returns the report.
-pub fn run(
+pub(super) fn run(
     config_path: &Path,
     overrides: &[String],
     run: Option<&Path>,

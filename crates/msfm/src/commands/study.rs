@@ -25,23 +25,28 @@ use msfm_train::{
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
-use crate::{emit, robosuite};
+use super::Bar;
+use super::sample::sample_and_write;
+use crate::cli::{ClosedLoopArg, InitArg, StudyArgs, parse_seeds};
+use crate::{device, emit};
+
+mod robosuite;
 
 /// The closed-loop part of a study.
 #[derive(Clone, Debug)]
-pub struct ClosedLoop {
+struct ClosedLoop {
     /// Checkpoints to evaluate in each run.
-    pub checkpoints: Vec<Which>,
+    checkpoints: Vec<Which>,
     /// Episodes: protocol seeds (Push-T) or reset seeds (robosuite).
-    pub episodes: std::ops::Range<usize>,
+    episodes: std::ops::Range<usize>,
     /// Step limit per episode (default: the protocol's).
-    pub max_steps: Option<usize>,
-    pub simulator: Simulator,
+    max_steps: Option<usize>,
+    simulator: Simulator,
 }
 
 /// Where the episodes run.
 #[derive(Clone, Debug)]
-pub enum Simulator {
+enum Simulator {
     /// The native Push-T simulator (`msfm eval pusht`).
     Pusht {
         init: InitMapping,
@@ -63,16 +68,16 @@ impl Simulator {
 }
 
 /// What `msfm study` was asked for.
-pub struct StudyRequest {
-    pub config: PathBuf,
-    pub overrides: Vec<String>,
-    pub seeds: Vec<u64>,
-    pub dir: Option<PathBuf>,
-    pub closed_loop: Option<ClosedLoop>,
+struct StudyRequest {
+    config: PathBuf,
+    overrides: Vec<String>,
+    seeds: Vec<u64>,
+    dir: Option<PathBuf>,
+    closed_loop: Option<ClosedLoop>,
     /// Train the first seed in stages of this many updates and evaluate its last checkpoint
     /// closed loop after each: the success-against-training curve.
-    pub curve_every: Option<usize>,
-    pub max_memory: Option<u64>,
+    curve_every: Option<usize>,
+    max_memory: Option<u64>,
 }
 
 /// The figures of the runs' sampled-plan evaluations (`metrics.json`) that the table carries,
@@ -177,13 +182,57 @@ struct CurvePoint {
     file: String,
 }
 
+pub(crate) fn run(args: StudyArgs) -> Result<()> {
+    let checkpoints = args.checkpoints.into_iter().map(Which::from).collect();
+    let episodes = |default: std::ops::Range<usize>| match &args.episodes {
+        Some(text) => msfm_eval::parse_range("--episodes", text, usize::MAX),
+        None => Ok(default),
+    };
+    let p = args.protocol;
+    let closed_loop = match args.closed_loop {
+        ClosedLoopArg::None => None,
+        ClosedLoopArg::Pusht => Some(ClosedLoop {
+            checkpoints,
+            episodes: episodes(0..50)?,
+            max_steps: p.max_steps,
+            simulator: Simulator::Pusht {
+                init: p.init.into(),
+                disturb: p.disturb,
+                protocol: p.protocol,
+            },
+        }),
+        ClosedLoopArg::Robosuite => {
+            if p.disturb || p.protocol.is_some() || p.init != InitArg::Legacy {
+                bail!(
+                    "--disturb, --protocol and --init are Push-T protocol flags; --closed-loop robosuite takes none of them"
+                );
+            }
+            Some(ClosedLoop {
+                checkpoints,
+                episodes: episodes(robosuite::PROTOCOL_SEEDS)?,
+                max_steps: p.max_steps,
+                simulator: Simulator::Robosuite(robosuite::Client::find(&args.clients)?),
+            })
+        }
+    };
+    let request = StudyRequest {
+        config: args.config,
+        overrides: args.overrides,
+        seeds: parse_seeds(&args.seeds)?,
+        dir: args.dir,
+        closed_loop,
+        curve_every: args.curve_every,
+        max_memory: args.max_memory,
+    };
+    let mut bar = Bar::new();
+    let done = study(&request, &device(args.device)?, &mut bar);
+    bar.finish();
+    done
+}
+
 /// Trains and evaluates every seed (resuming whatever is there), then writes `study.json` and
 /// `study.md` in the study directory and prints the JSON.
-pub fn run(
-    request: &StudyRequest,
-    device: &Device,
-    observer: &mut dyn TrainObserver,
-) -> Result<()> {
+fn study(request: &StudyRequest, device: &Device, observer: &mut dyn TrainObserver) -> Result<()> {
     if request.seeds.is_empty() {
         bail!("--seeds: a study needs at least one seed");
     }
@@ -319,13 +368,7 @@ fn train_seed(
     if !outcome.finished {
         bail!("{}: training stopped before its last step", run_dir.display());
     }
-    crate::sample_and_write(
-        run_dir,
-        Which::Best,
-        msfm_train::SampleRequest::default(),
-        device,
-        true,
-    )?;
+    sample_and_write(run_dir, Which::Best, msfm_train::SampleRequest::default(), device, true)?;
     Ok(())
 }
 
@@ -653,7 +696,7 @@ struct StudyCurve {
 /// Draws `<dir>/figures/curve.png` from a study's curve (and a baseline study's beside it):
 /// closed-loop success with Wilson whiskers and mean max reward against the training epoch
 /// (the update where the runs have no epochs), the velocity-selected epoch dashed.
-pub fn curve_figure(dir: &Path, baseline: Option<&Path>) -> Result<PathBuf> {
+pub(crate) fn curve_figure(dir: &Path, baseline: Option<&Path>) -> Result<PathBuf> {
     let mut series = Vec::new();
     let mut shaped_progress = false;
     for study in baseline.into_iter().chain([dir]) {

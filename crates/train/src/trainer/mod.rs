@@ -8,25 +8,20 @@ use std::path::{Path, PathBuf};
 use burn::module::Module;
 use burn::optim::{AdamWConfig, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
-use msfm_data::TargetSet;
 use msfm_flow::tensor::{matrix, projectors};
-use msfm_flow::{
-    LossWeights, PathGeometry, PathSample, TrainingPath, flow_matching_loss, normal_residual,
-    parallel_loss, rotation_parallel_loss,
-};
+use msfm_flow::{flow_matching_loss, parallel_loss, rotation_parallel_loss};
 use msfm_run::RunDir;
-use rand::seq::SliceRandom;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::bundle::{BundleFiles, MANIFEST_FILE, Manifest};
-use crate::checkpoint::{self, TrainerState, Which, WindowSums};
-use crate::config::{BatchOrder, ExperimentConfig, Method, Selection};
+use crate::checkpoint::{self, TrainerState, Which};
+use crate::config::{ExperimentConfig, Method, Selection};
 use crate::error::{TrainError, pretty_json};
 use crate::experiment::Experiment;
 use crate::memory::{self, DRAWN_AHEAD};
 use crate::metrics::{MetricsLog, MetricsRecord, RecordSplit, write_atomic};
-use crate::network::{RegressionInputs, VelocityNet};
+use crate::network::VelocityNet;
 use crate::optim::{clip_global_norm, learning_rate, update_ema};
 use crate::saving;
 use crate::scoring::ScoreSet;
@@ -66,251 +61,11 @@ pub struct TrainOutcome {
     pub finished: bool,
 }
 
-/// What the parallel loss projects with, host side.
-enum Tangent {
-    /// FM: nothing, the full error is regressed.
-    Full,
-    /// Proxies: one dense `n × n` projector per row.
-    Dense(Vec<f64>),
-    /// SO(3) blocks: the nearest rotation of every block of every row (`rows × blocks × 9`).
-    Rotations(Vec<f64>),
-}
+mod batches;
+mod window;
 
-/// One batch of regression data, host side.
-struct Batch {
-    rows: usize,
-    xt: Vec<f64>,
-    t: Vec<f64>,
-    ut: Vec<f64>,
-    conditions: Vec<f64>,
-    tangent: Tangent,
-    weights: LossWeights,
-    normal: f64,
-}
-
-/// A batch's draws and the path through them, before the geometry at its `x_t`.
-struct Drawn {
-    rows: usize,
-    t: Vec<f64>,
-    path: PathSample,
-    conditions: Vec<f64>,
-    cond_dim: usize,
-    weights: LossWeights,
-    alpha: Vec<f64>,
-}
-
-/// `rows` rows of `source` and their path: sources, then the rows `pick` chooses, then times,
-/// all from `rng` in that order (nothing after this takes from `rng`).
-fn draw_rows(
-    exp: &Experiment,
-    source: &TargetSet,
-    rows: usize,
-    rng: &mut ChaCha8Rng,
-    pick: impl FnOnce(&mut ChaCha8Rng) -> Vec<usize>,
-) -> Result<Drawn, TrainError> {
-    let n = exp.dim();
-    let x0 = exp.prior.sample(rng, rows);
-    let index = pick(rng);
-    let t_max = 1.0 - exp.config.train.t_gap;
-    let t: Vec<f64> = (0..rows).map(|_| rng.random_range(0.0..t_max)).collect();
-    let x1: Vec<f64> = index.iter().flat_map(|&i| source.target(i).to_vec()).collect();
-    let conditions: Vec<f64> = index.iter().flat_map(|&i| source.condition(i).to_vec()).collect();
-    // Only the affine-compatible path needs the targets' own proxies (training rows only).
-    let target_projectors: Option<Vec<f64>> = match (exp.path, &exp.geometry) {
-        (TrainingPath::AffineProxy, ExperimentGeometry::Proxies(proxies)) => {
-            Some(proxies.projectors_at(&index))
-        }
-        _ => None,
-    };
-    let path = exp.path.sample(
-        &x0,
-        &x1,
-        &t,
-        n,
-        &exp.schedule,
-        PathGeometry {
-            target_projectors: target_projectors.as_deref(),
-            rotation_offsets: exp.geometry.rotation_offsets(),
-        },
-    )?;
-    let weights = exp.loss_weights(source, &index);
-    let alpha: Vec<f64> = t.iter().map(|&ti| exp.schedule.alpha(ti)).collect();
-    Ok(Drawn { rows, t, path, conditions, cond_dim: source.cond_dim, weights, alpha })
-}
-
-/// The proxies active at a drawn batch's `x_t` (and observed conditions) under the sampling
-/// selector, for MSFM on proxies; `None` otherwise.
-fn active_proxies(
-    exp: &Experiment,
-    selection: Option<&(TrainingSearch, Device)>,
-    drawn: &Drawn,
-) -> Result<Option<Vec<usize>>, TrainError> {
-    let (Method::Msfm, ExperimentGeometry::Proxies(proxies)) =
-        (exp.config.experiment.method, &exp.geometry)
-    else {
-        return Ok(None);
-    };
-    let (xt, conditions) = (&drawn.path.xt, &drawn.conditions);
-    Ok(Some(match selection {
-        Some((search, device)) => search.select(proxies, xt, conditions, device)?,
-        None => proxies.atlas.select(
-            xt,
-            (drawn.cond_dim > 0).then_some(conditions.as_slice()),
-            proxies.selector,
-        )?,
-    }))
-}
-
-/// The regression batch of `drawn`, with the geometry evaluated at its `x_t` (Algorithm 2: with
-/// the sampling selector, never at the target); `active` is what [`active_proxies`] found.
-fn with_geometry(
-    exp: &Experiment,
-    drawn: Drawn,
-    active: Option<Vec<usize>>,
-) -> Result<Batch, TrainError> {
-    let n = exp.dim();
-    let Drawn { rows, t, path, conditions, weights, alpha, .. } = drawn;
-    let (tangent, normal) = match (exp.config.experiment.method, &exp.geometry, active) {
-        (Method::Fm, _, _) => (Tangent::Full, 0.0),
-        (Method::Msfm, ExperimentGeometry::Proxies(proxies), Some(active)) => {
-            // The mismatch through the proxies' bases; only the loss needs their dense projectors.
-            let mismatch = proxies.normal_mismatch_at(&path.xt, &active, &path.ut, &alpha)?;
-            (
-                Tangent::Dense(proxies.projectors_at(&active)),
-                normal_residual(&mismatch, n, &weights),
-            )
-        }
-        (Method::Msfm, ExperimentGeometry::Rotations(blocks), _) => {
-            let rotations = blocks.rotations(&path.xt)?;
-            let mismatch = blocks.normal_mismatch_at(&path.xt, &rotations, &path.ut, &alpha)?;
-            (Tangent::Rotations(rotations), normal_residual(&mismatch, n, &weights))
-        }
-        (Method::Msfm, ExperimentGeometry::Proxies(_), None) => {
-            unreachable!("active_proxies selects for MSFM on proxies")
-        }
-    };
-    Ok(Batch { rows, xt: path.xt, t, ut: path.ut, conditions, tangent, weights, normal })
-}
-
-/// A regression batch of `rows` rows of `source` ([`draw_rows`]) with its geometry.
-fn draw_batch(
-    exp: &Experiment,
-    selection: Option<&(TrainingSearch, Device)>,
-    source: &TargetSet,
-    rows: usize,
-    rng: &mut ChaCha8Rng,
-    pick: impl FnOnce(&mut ChaCha8Rng) -> Vec<usize>,
-) -> Result<Batch, TrainError> {
-    let drawn = draw_rows(exp, source, rows, rng, pick)?;
-    let active = active_proxies(exp, selection, &drawn)?;
-    with_geometry(exp, drawn, active)
-}
-
-/// The batches of `steps`, drawn one after another from a copy of `rng`, each with the RNG as
-/// it is after it; the draws stop at the first that fails. Their proxy searches run back to
-/// back, after every draw and before the rest of any batch's geometry, whose projectors would
-/// push the atlas out of cache between them.
-fn draw_ahead(
-    exp: &Experiment,
-    selection: Option<&(TrainingSearch, Device)>,
-    indices: &mut BatchIndices,
-    steps: std::ops::Range<usize>,
-    rng: &ChaCha8Rng,
-) -> Vec<Prefetched> {
-    let mut rng = rng.clone();
-    let mut drawn = Vec::with_capacity(steps.len());
-    for step in steps {
-        let rows = draw_rows(exp, exp.training(), indices.rows_at(step), &mut rng, |r| {
-            indices.at(step, r)
-        });
-        let failed = rows.is_err();
-        drawn.push((step, rows, rng.clone()));
-        if failed {
-            break;
-        }
-    }
-    let active: Vec<_> = drawn
-        .iter()
-        .map(|(_, rows, _)| rows.as_ref().ok().map(|rows| active_proxies(exp, selection, rows)))
-        .collect();
-    drawn
-        .into_iter()
-        .zip(active)
-        .map(|((step, rows, rng), active)| {
-            let batch =
-                rows.and_then(|rows| with_geometry(exp, rows, active.transpose()?.flatten()));
-            Prefetched { step, batch, rng }
-        })
-        .collect()
-}
-
-/// A step's batch drawn before its step, with the RNG as it is after the draw.
-struct Prefetched {
-    step: usize,
-    batch: Result<Batch, TrainError>,
-    rng: ChaCha8Rng,
-}
-
-/// Rows of one training step under the config's batch order.
-struct BatchIndices {
-    order: BatchOrder,
-    rows: usize,
-    batch: usize,
-    seed: u64,
-    epoch: Option<(usize, Vec<usize>)>,
-}
-
-/// Seeds each epoch's permutation apart from the sources and times.
-const EPOCH_SEED_SALT: u64 = 0x0e90_c4ba_7c4e_5eed;
-
-impl BatchIndices {
-    /// Steps per epoch: `ceil(rows / batch)`.
-    fn steps_per_epoch(&self) -> usize {
-        self.rows.div_ceil(self.batch)
-    }
-
-    /// With epoch batches, the epoch `step` updates complete.
-    fn epoch_of(&self, step: usize) -> Option<usize> {
-        (self.order == BatchOrder::Epochs).then(|| step / self.steps_per_epoch())
-    }
-
-    /// Rows in the batch of `step`.
-    fn rows_at(&self, step: usize) -> usize {
-        match self.order {
-            BatchOrder::Random => self.batch,
-            BatchOrder::Epochs => {
-                let within = step % self.steps_per_epoch();
-                ((within + 1) * self.batch).min(self.rows) - within * self.batch
-            }
-        }
-    }
-
-    fn at(&mut self, step: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
-        match self.order {
-            BatchOrder::Random => (0..self.batch).map(|_| rng.random_range(0..self.rows)).collect(),
-            BatchOrder::Epochs => {
-                let (epoch, within) =
-                    (step / self.steps_per_epoch(), step % self.steps_per_epoch());
-                if self.epoch.as_ref().is_none_or(|(e, _)| *e != epoch) {
-                    // A pure function of (seed, epoch), so a resumed run walks the same order.
-                    let mut epoch_rng = ChaCha8Rng::seed_from_u64(self.seed ^ EPOCH_SEED_SALT);
-                    epoch_rng.set_stream(epoch as u64);
-                    let mut order: Vec<usize> = (0..self.rows).collect();
-                    order.shuffle(&mut epoch_rng);
-                    self.epoch = Some((epoch, order));
-                }
-                let order = &self.epoch.as_ref().expect("set above").1;
-                order[within * self.batch..((within + 1) * self.batch).min(self.rows)].to_vec()
-            }
-        }
-    }
-}
-
-impl Batch {
-    fn inputs(&self) -> RegressionInputs<'_> {
-        RegressionInputs { xt: &self.xt, t: &self.t, conditions: &self.conditions }
-    }
-}
+use batches::{Batch, BatchIndices, Prefetched, Tangent, draw_ahead, draw_batch};
+use window::Window;
 
 /// The loss on one batch: MSFM's parallel loss or FM's full loss, `[1]`.
 fn batch_loss(exp: &Experiment, net: &VelocityNet, batch: &Batch, device: &Device) -> Tensor<1> {
@@ -353,52 +108,6 @@ pub fn selection_metric(config: &ExperimentConfig) -> &'static str {
         (Selection::IntegratedScore, _) => "val_score",
         (Selection::Velocity, Method::Msfm) => "val_parallel",
         (Selection::Velocity, Method::Fm) => "val_loss",
-    }
-}
-
-/// Training metrics summed since the last train record.
-#[derive(Default)]
-struct Window {
-    loss: Option<Tensor<1>>,
-    normal: f64,
-    grad: f64,
-    steps: usize,
-}
-
-impl Window {
-    /// A window a paused run left part-way, continued on `device`: the loss sum goes back
-    /// into a tensor of the device's float type, which holds it exactly (it was read from one),
-    /// so the next additions round as an unpaused run's do.
-    fn resumed(sums: Option<WindowSums>, device: &Device) -> Self {
-        let Some(sums) = sums else { return Self::default() };
-        Self {
-            loss: Some(Tensor::from_data(TensorData::from([sums.loss]), device)),
-            normal: sums.normal,
-            grad: sums.grad,
-            steps: sums.steps,
-        }
-    }
-
-    /// The sums to save with a checkpoint; none when the window is empty. A sum that is not
-    /// finite would not survive JSON, and the next record would stop the run for it anyway.
-    fn sums(&self, step: usize) -> Result<Option<WindowSums>, TrainError> {
-        if self.steps == 0 {
-            return Ok(None);
-        }
-        let loss = self.loss_sum();
-        for (metric, value) in
-            [("train loss", loss), ("normal residual", self.normal), ("gradient norm", self.grad)]
-        {
-            if !value.is_finite() {
-                return Err(TrainError::Diverged { step, metric, value });
-            }
-        }
-        Ok(Some(WindowSums { loss, normal: self.normal, grad: self.grad, steps: self.steps }))
-    }
-
-    /// The training losses summed on the device, read back (one sync).
-    fn loss_sum(&self) -> f64 {
-        self.loss.clone().map_or(0.0, |w| w.into_scalar::<f64>())
     }
 }
 
@@ -464,6 +173,8 @@ impl Trainer {
         Self::open(config, run_dir, device, true)
     }
 
+    /// Opens a run in a few steps: claim the directory, write the run's files, start from
+    /// fresh weights or restore the last checkpoint, then draw what validation holds fixed.
     fn open(
         config: &ExperimentConfig,
         run_dir: &Path,
@@ -472,105 +183,16 @@ impl Trainer {
     ) -> Result<Self, TrainError> {
         let config = &ExperimentConfig { data: config.data.with_recorded_root(), ..config.clone() };
         let autodiff = device.clone().autodiff();
-        let train_cfg = &config.train;
-        std::fs::create_dir_all(run_dir).map_err(|e| TrainError::io(run_dir, e))?;
-        let lock = lock_run(run_dir)?;
-        if !resume {
-            if checkpoint::is_complete(run_dir, Which::Last) {
-                return Err(TrainError::Checkpoint {
-                    path: run_dir.to_path_buf(),
-                    message:
-                        "already holds a run; resume it with --resume or choose another --run-dir"
-                            .into(),
-                });
-            }
-            // A start that stopped before its first checkpoint left nothing to continue; a
-            // run with a saved version, however damaged, is never cleared to start again.
-            let versions = checkpoint::versions(run_dir, Which::Last);
-            if !versions.is_empty() {
-                return Err(saving::damaged(run_dir, Which::Last, &versions));
-            }
-            let partial = RunDir::new(run_dir).checkpoints();
-            if partial.exists() {
-                std::fs::remove_dir_all(&partial).map_err(|e| TrainError::io(&partial, e))?;
-            }
-        }
-        write_atomic(&RunDir::new(run_dir).config(), config.to_toml()?.as_bytes())?;
-        let exp = Experiment::build(config, Some(run_dir))?;
-        if let Some(normalization) = exp.task.normalization() {
-            let path = RunDir::new(run_dir).normalization();
-            write_atomic(&path, pretty_json(&path, normalization)?.as_bytes())?;
-        }
-        let bundle = BundleFiles::of(config, exp.task.as_ref(), &exp.geometry, run_dir)?;
-
-        let mut model = exp.init_network(&autodiff, config.experiment.seed)?;
-        let mut ema = (train_cfg.ema_decay > 0.0).then(|| model.valid());
-        let mut optim = optimizer(config);
-        let mut rng = ChaCha8Rng::seed_from_u64(config.experiment.seed);
-        let mut state = TrainerState {
-            step: 0,
-            rng_word_pos: "0".into(),
-            best_metric: None,
-            best_step: 0,
-            stopped_early: false,
-            select_metric: selection_metric(config).into(),
-            best_score: None,
-            window: None,
-            log: None,
-        };
-        let mut resumed = None;
-        if resume {
-            // Every checkpoint is checked byte for byte and against this run before anything
-            // continues from it; the best too, which the run's last evaluation reads.
-            for which in [Which::Best, Which::Last] {
-                let dir = checkpoint::existing_dir(run_dir, which);
-                if which == Which::Last || dir.exists() {
-                    let manifest = Manifest::verify(&dir)?;
-                    bundle.check_same_run(&dir, &manifest)?;
-                    resumed = Some(manifest);
-                }
-            }
-            let loaded =
-                checkpoint::load(run_dir, Which::Last, model.clone(), Some(optim.clone()))?;
-            model = loaded.model;
-            ema = loaded.ema.or(ema);
-            optim = loaded.optimizer.ok_or_else(|| TrainError::Checkpoint {
-                path: checkpoint::checkpoint_dir(run_dir, Which::Last),
-                message: "optimizer.bpk missing".into(),
-            })?;
-            state = loaded.state;
-            let pos: u128 = state.rng_word_pos.parse().map_err(|_| TrainError::Checkpoint {
-                path: checkpoint::checkpoint_dir(run_dir, Which::Last),
-                message: format!(
-                    "state.json rng_word_pos = {:?} is not an integer",
-                    state.rng_word_pos
-                ),
-            })?;
-            rng.set_word_pos(pos);
-        }
+        let lock = claim(run_dir, resume)?;
+        let (exp, bundle) = write_run_files(config, run_dir)?;
+        let mut start = Start::fresh(&exp, &autodiff)?;
+        let verified = if resume { Some(start.restore(run_dir, &bundle)?) } else { None };
         let log = MetricsLog::open(
             &RunDir::new(run_dir).metrics_log(),
-            resume.then_some((state.step, state.log.as_ref())),
+            resume.then_some((start.state.step, start.state.log.as_ref())),
         )?;
-
-        let mut val_rng = ChaCha8Rng::seed_from_u64(config.experiment.seed ^ VALIDATION_SEED_SALT);
-        let selection = match (config.experiment.method, &exp.geometry) {
-            (Method::Msfm, ExperimentGeometry::Proxies(proxies)) => {
-                TrainingSearch::new(proxies, device).map(|s| (s, device.clone()))
-            }
-            _ => None,
-        };
-        let val_rows = exp.validation_rows();
-        let validation = draw_batch(
-            &exp,
-            selection.as_ref(),
-            val_rows,
-            train_cfg.val_size,
-            &mut val_rng,
-            |r| (0..train_cfg.val_size).map(|_| r.random_range(0..val_rows.len())).collect(),
-        )?;
-        let scored = train_cfg.select == Selection::IntegratedScore || train_cfg.track_score;
-        let score_set = scored.then(|| ScoreSet::draw(&exp, val_rows, config.experiment.seed));
+        let HeldOut { selection, validation, score_set } = held_out(&exp, device)?;
+        let train_cfg = &config.train;
         let indices = BatchIndices {
             order: train_cfg.batches,
             rows: exp.training().len(),
@@ -578,20 +200,10 @@ impl Trainer {
             seed: config.experiment.seed,
             epoch: None,
         };
-        // The last checkpoint's manifest (verified above) claims an epoch no digest covers.
-        if let Some(manifest) = resumed
-            && manifest.epoch != indices.epoch_of(state.step)
-        {
-            return Err(TrainError::Checkpoint {
-                path: checkpoint::existing_dir(run_dir, Which::Last).join(MANIFEST_FILE),
-                message: format!(
-                    "epoch = {:?}, but step {} of this run completes epoch {:?}",
-                    manifest.epoch,
-                    state.step,
-                    indices.epoch_of(state.step)
-                ),
-            });
+        if let Some(manifest) = verified {
+            check_epoch(&manifest, &indices, start.state.step, run_dir)?;
         }
+        let Start { model, ema, optim, rng, mut state } = start;
         let saved_at = state.step;
         let window = Window::resumed(state.window.take(), device);
         Ok(Self {
@@ -780,34 +392,21 @@ impl Trainer {
         state.rng_word_pos = self.rng.get_word_pos().to_string();
         state.log = Some(self.log.digest()?);
         let epoch = self.indices.epoch_of(state.step);
+        // The evaluation weights alone: a best checkpoint is never resumed from.
+        let (run_dir, bundle) = (&self.run_dir, &self.bundle);
+        let save_best = |which: Which, state: &TrainerState| {
+            saving::save(run_dir, which, &eval_net, None, None, state, bundle, epoch)
+        };
         if state.best_metric.is_none_or(|best| value < best) {
             state.best_metric = Some(value);
             state.best_step = state.step;
-            saving::save(
-                &self.run_dir,
-                Which::Best,
-                &eval_net,
-                None,
-                None,
-                state,
-                &self.bundle,
-                epoch,
-            )?;
+            save_best(Which::Best, state)?;
         }
         if let (true, Some(score)) = (train_cfg.track_score, score)
             && state.best_score.is_none_or(|(best, _)| score < best)
         {
             state.best_score = Some((score, state.step));
-            saving::save(
-                &self.run_dir,
-                Which::BestScore,
-                &eval_net,
-                None,
-                None,
-                state,
-                &self.bundle,
-                epoch,
-            )?;
+            save_best(Which::BestScore, state)?;
         }
         if train_cfg.patience_steps > 0 && state.step - state.best_step >= train_cfg.patience_steps
         {
@@ -916,6 +515,166 @@ pub fn train(
     outcome
 }
 
+/// Makes and locks `run_dir`. A fresh start refuses a directory that holds a run, or any saved
+/// version of one however damaged, and clears what a start that stopped before its first
+/// checkpoint left.
+fn claim(run_dir: &Path, resume: bool) -> Result<std::fs::File, TrainError> {
+    std::fs::create_dir_all(run_dir).map_err(|e| TrainError::io(run_dir, e))?;
+    let lock = lock_run(run_dir)?;
+    if resume {
+        return Ok(lock);
+    }
+    if checkpoint::is_complete(run_dir, Which::Last) {
+        return Err(TrainError::Checkpoint {
+            path: run_dir.to_path_buf(),
+            message: "already holds a run; resume it with --resume or choose another --run-dir"
+                .into(),
+        });
+    }
+    let versions = checkpoint::versions(run_dir, Which::Last);
+    if !versions.is_empty() {
+        return Err(saving::damaged(run_dir, Which::Last, &versions));
+    }
+    let partial = RunDir::new(run_dir).checkpoints();
+    if partial.exists() {
+        std::fs::remove_dir_all(&partial).map_err(|e| TrainError::io(&partial, e))?;
+    }
+    Ok(lock)
+}
+
+/// Writes the resolved config and the normalisation into the run, and builds the experiment
+/// and the files every checkpoint bundles.
+fn write_run_files(
+    config: &ExperimentConfig,
+    run_dir: &Path,
+) -> Result<(Experiment, BundleFiles), TrainError> {
+    write_atomic(&RunDir::new(run_dir).config(), config.to_toml()?.as_bytes())?;
+    let exp = Experiment::build(config, Some(run_dir))?;
+    if let Some(normalization) = exp.task.normalization() {
+        let path = RunDir::new(run_dir).normalization();
+        write_atomic(&path, pretty_json(&path, normalization)?.as_bytes())?;
+    }
+    let bundle = BundleFiles::of(config, exp.task.as_ref(), &exp.geometry, run_dir)?;
+    Ok((exp, bundle))
+}
+
+/// What the loop starts from: weights, EMA, optimizer moments, RNG and loop state.
+struct Start {
+    model: VelocityNet,
+    ema: Option<VelocityNet>,
+    optim: ModuleOptimizer,
+    rng: ChaCha8Rng,
+    state: TrainerState,
+}
+
+impl Start {
+    /// Step 0: the seeded initial weights (the EMA a copy of them) and fresh moments.
+    fn fresh(exp: &Experiment, autodiff: &Device) -> Result<Self, TrainError> {
+        let config = &exp.config;
+        let model = exp.init_network(autodiff, config.experiment.seed)?;
+        let ema = (config.train.ema_decay > 0.0).then(|| model.valid());
+        let state = TrainerState {
+            step: 0,
+            rng_word_pos: "0".into(),
+            best_metric: None,
+            best_step: 0,
+            stopped_early: false,
+            select_metric: selection_metric(config).into(),
+            best_score: None,
+            window: None,
+            log: None,
+        };
+        let rng = ChaCha8Rng::seed_from_u64(config.experiment.seed);
+        Ok(Self { model, ema, optim: optimizer(config), rng, state })
+    }
+
+    /// Continues from `checkpoints/last` exactly. Every checkpoint, the best too (which the
+    /// run's last evaluation reads), is checked byte for byte and against this run before
+    /// anything continues from it; returns the last one's manifest.
+    fn restore(&mut self, run_dir: &Path, bundle: &BundleFiles) -> Result<Manifest, TrainError> {
+        let verified = |which: Which| -> Result<Manifest, TrainError> {
+            let dir = checkpoint::existing_dir(run_dir, which);
+            let manifest = Manifest::verify(&dir)?;
+            bundle.check_same_run(&dir, &manifest)?;
+            Ok(manifest)
+        };
+        if checkpoint::existing_dir(run_dir, Which::Best).exists() {
+            verified(Which::Best)?;
+        }
+        let last = verified(Which::Last)?;
+        let at_last = || checkpoint::checkpoint_dir(run_dir, Which::Last);
+        let loaded =
+            checkpoint::load(run_dir, Which::Last, self.model.clone(), Some(self.optim.clone()))?;
+        self.model = loaded.model;
+        self.ema = loaded.ema.or(self.ema.take());
+        self.optim = loaded.optimizer.ok_or_else(|| TrainError::Checkpoint {
+            path: at_last(),
+            message: "optimizer.bpk missing".into(),
+        })?;
+        self.state = loaded.state;
+        let pos: u128 = self.state.rng_word_pos.parse().map_err(|_| TrainError::Checkpoint {
+            path: at_last(),
+            message: format!(
+                "state.json rng_word_pos = {:?} is not an integer",
+                self.state.rng_word_pos
+            ),
+        })?;
+        self.rng.set_word_pos(pos);
+        Ok(last)
+    }
+}
+
+/// What validation holds fixed for the whole run.
+struct HeldOut {
+    /// MSFM's proxy search on the device, which training batches use too.
+    selection: Option<(TrainingSearch, Device)>,
+    validation: Batch,
+    score_set: Option<ScoreSet>,
+}
+
+/// [`HeldOut`], drawn from the validation's own seeded stream: the search, the validation
+/// tuples and (when scored) the integrated score's set.
+fn held_out(exp: &Experiment, device: &Device) -> Result<HeldOut, TrainError> {
+    let config = &exp.config;
+    let train_cfg = &config.train;
+    let mut val_rng = ChaCha8Rng::seed_from_u64(config.experiment.seed ^ VALIDATION_SEED_SALT);
+    let selection = match (config.experiment.method, &exp.geometry) {
+        (Method::Msfm, ExperimentGeometry::Proxies(proxies)) => {
+            TrainingSearch::new(proxies, device).map(|s| (s, device.clone()))
+        }
+        _ => None,
+    };
+    let val_rows = exp.validation_rows();
+    let validation =
+        draw_batch(exp, selection.as_ref(), val_rows, train_cfg.val_size, &mut val_rng, |r| {
+            (0..train_cfg.val_size).map(|_| r.random_range(0..val_rows.len())).collect()
+        })?;
+    let scored = train_cfg.select == Selection::IntegratedScore || train_cfg.track_score;
+    let score_set = scored.then(|| ScoreSet::draw(exp, val_rows, config.experiment.seed));
+    Ok(HeldOut { selection, validation, score_set })
+}
+
+/// The last checkpoint's manifest (verified, but its epoch is a claim no digest covers) must
+/// name the epoch its step completes.
+fn check_epoch(
+    manifest: &Manifest,
+    indices: &BatchIndices,
+    step: usize,
+    run_dir: &Path,
+) -> Result<(), TrainError> {
+    if manifest.epoch == indices.epoch_of(step) {
+        return Ok(());
+    }
+    Err(TrainError::Checkpoint {
+        path: checkpoint::existing_dir(run_dir, Which::Last).join(MANIFEST_FILE),
+        message: format!(
+            "epoch = {:?}, but step {step} of this run completes epoch {:?}",
+            manifest.epoch,
+            indices.epoch_of(step)
+        ),
+    })
+}
+
 /// Locks `run_dir/.lock` for the caller's lifetime; a second writer is refused.
 fn lock_run(run_dir: &Path) -> Result<std::fs::File, TrainError> {
     let path = RunDir::new(run_dir).lock();
@@ -932,38 +691,5 @@ fn lock_run(run_dir: &Path) -> Result<std::fs::File, TrainError> {
             message: "another msfm train owns this run directory (its lock is held); wait for it or choose another --run-dir".into(),
         }),
         Err(std::fs::TryLockError::Error(e)) => Err(TrainError::io(&path, e)),
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn epochs(rows: usize, batch: usize) -> BatchIndices {
-        BatchIndices { order: BatchOrder::Epochs, rows, batch, seed: 3, epoch: None }
-    }
-
-    #[test]
-    fn epoch_batches_cover_every_row_once_and_resume_identically() {
-        let (rows, batch) = (1_000, 64);
-        let mut walk = epochs(rows, batch);
-        let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let spe = walk.steps_per_epoch();
-        assert_eq!(spe, 16);
-        let all: Vec<Vec<usize>> = (0..3 * spe).map(|s| walk.at(s, &mut rng)).collect();
-        for (s, b) in all.iter().enumerate() {
-            assert_eq!(b.len(), walk.rows_at(s));
-        }
-        for epoch in all.chunks(spe) {
-            let mut seen: Vec<usize> = epoch.iter().flatten().copied().collect();
-            seen.sort_unstable();
-            assert_eq!(seen, (0..rows).collect::<Vec<_>>());
-        }
-        assert_ne!(all[0], all[spe], "each epoch has its own order");
-        // A fresh walker (a resumed run) starting mid-epoch draws the same rows.
-        let mut resumed = epochs(rows, batch);
-        for (s, rows) in all.iter().enumerate().skip(20) {
-            assert_eq!(&resumed.at(s, &mut rng), rows);
-        }
     }
 }
