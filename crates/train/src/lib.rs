@@ -20,6 +20,7 @@ mod metrics;
 mod network;
 mod optim;
 mod policy;
+mod resolve;
 mod samples;
 mod sampling;
 mod saving;

@@ -1,12 +1,13 @@
-//! Experiment configuration: TOML with every key known, every value validated, and `--set`
-//! overrides applied before validation. The resolved config is saved into the run directory.
+//! The experiment configuration's schema: every section and key, with its defaults. Reading a
+//! file, `--set` overrides and validation are `crate::resolve`'s, which sits above the tasks;
+//! the resolved config is saved into the run directory.
 //!
 //! Sections that choose between alternatives are tagged by their `kind` key, each variant holding
 //! only its own keys; the enums of the lower crates (`Method`, `StepRule`, `TrainingPath`,
 //! `Selector`, `Activation`) are the values, and the U-Net section overrides
 //! `TemporalUnetConfig`'s own fields by name.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
@@ -15,17 +16,16 @@ pub use msfm_flow::{Method, StepRule, TrainingPath};
 pub use msfm_geometry::Selector;
 pub use msfm_nn::Activation;
 
-use crate::task::TaskSection;
-pub use crate::task::pusht::{PushtSection, SplitKind};
-pub use crate::task::square::SquareSection;
+use crate::error::TrainError;
 
-mod load;
+mod data;
 mod model;
-mod validate;
+mod rules;
 
+pub use data::{CANONICAL_ROTATION_WEIGHT, PushtSection, SplitKind, SquareSection};
 pub use model::{MlpSection, ModelSection, UnetPreset, UnetSection};
-pub use validate::{SHAPE_LIMIT, STEPS_LIMIT};
-pub(crate) use validate::{invalid, nonzero, positive};
+pub(crate) use rules::{DRAWS_LIMIT, at_most, invalid, nonneg, nonzero, positive};
+pub use rules::{SHAPE_LIMIT, STEPS_LIMIT};
 
 /// `[experiment]`.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
@@ -67,15 +67,6 @@ pub enum DataSection {
 }
 
 impl DataSection {
-    /// The task's section.
-    pub fn section(&self) -> &dyn TaskSection {
-        match self {
-            Self::Ellipse(e) => e,
-            Self::Pusht(p) => p,
-            Self::Square(s) => s,
-        }
-    }
-
     /// The task's name, as `data.kind` spells it.
     pub fn kind(&self) -> &'static str {
         match self {
@@ -85,18 +76,6 @@ impl DataSection {
         }
     }
 
-    /// The data root: `root` if set, else [`msfm_data::default_root`].
-    pub fn data_root(&self) -> PathBuf {
-        self.section().root().map_or_else(msfm_data::default_root, Path::to_path_buf)
-    }
-
-    /// The section with its data root written in, as a run records it, so that a resumed or
-    /// sampled run reads the files it trained on whatever `$MSFM_DATA` or the current
-    /// directory say later. The ellipse reads no files.
-    pub fn with_recorded_root(&self) -> Self {
-        self.with_root(Some(self.data_root()))
-    }
-
     /// The section with `root` as its data root (none: the default).
     pub fn with_root(&self, root: Option<PathBuf>) -> Self {
         match self {
@@ -104,16 +83,6 @@ impl DataSection {
             Self::Pusht(p) => Self::Pusht(PushtSection { root, ..p.clone() }),
             Self::Square(q) => Self::Square(SquareSection { root, ..q.clone() }),
         }
-    }
-
-    /// State dimension `n` of the dataset.
-    pub fn state_dim(&self) -> usize {
-        self.section().state_dim()
-    }
-
-    /// Condition dimension of the dataset (0: unconditioned).
-    pub fn cond_dim(&self) -> usize {
-        self.section().cond_dim()
     }
 }
 
@@ -413,6 +382,17 @@ pub struct ExperimentConfig {
     pub train: TrainSection,
     /// `[sample]`.
     pub sample: SampleSection,
+}
+
+impl ExperimentConfig {
+    /// The config as TOML; a value TOML cannot hold is an error, never an empty file.
+    pub fn to_toml(&self) -> Result<String, TrainError> {
+        toml::to_string_pretty(self).map_err(|e| TrainError::Config {
+            key: "experiment".into(),
+            value: self.experiment.name.clone(),
+            reason: format!("the config cannot be written as TOML: {e}"),
+        })
+    }
 }
 
 fn default_schedule() -> ScheduleSection {

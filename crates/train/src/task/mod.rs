@@ -1,11 +1,12 @@
 //! The seam between the trainer and what it learns: one [`Task`] per dataset (the ellipse,
-//! Push-T, Square). A task owns its config section, loading and splits, its geometry, its
-//! condition and decoder, its metrics, what `msfm inspect` shows, and planning for raw
-//! observations. The trainer and [`crate::Policy`] only call this trait.
+//! Push-T, Square). A task owns what its config section means (validation, the files it reads,
+//! its deployment), loading and splits, its geometry, its condition and decoder, its metrics,
+//! what `msfm inspect` shows, and planning for raw observations. The trainer and
+//! [`crate::Policy`] only call this trait.
 //!
-//! A new task is one [`TaskSection`] (its `[data] kind = "..."` keys, a variant of
-//! [`crate::DataSection`]) and one [`Task`] implementation; a new world to act in is one
-//! `msfm_eval::Environment`.
+//! A new task is its `[data] kind = "..."` keys (a section in `config/data.rs`, a variant of
+//! [`crate::DataSection`]), one [`TaskSection`] implementation for them and one [`Task`]; a new
+//! world to act in is one `msfm_eval::Environment`.
 
 pub mod ellipse;
 pub mod pusht;
@@ -26,6 +27,49 @@ use crate::config::{DataSection, ExperimentConfig, GeometrySection, ProxySection
 use crate::error::TrainError;
 use crate::samples::Samples;
 use crate::score::ScoreTerms;
+
+/// What a `[data]` section means, asked of its task.
+impl DataSection {
+    /// The task's section.
+    pub fn section(&self) -> &dyn TaskSection {
+        match self {
+            Self::Ellipse(e) => e,
+            Self::Pusht(p) => p,
+            Self::Square(s) => s,
+        }
+    }
+
+    /// The data root: `root` if set, else [`msfm_data::default_root`].
+    pub fn data_root(&self) -> PathBuf {
+        self.section().root().map_or_else(msfm_data::default_root, Path::to_path_buf)
+    }
+
+    /// The section with its data root written in, as a run records it, so that a resumed or
+    /// sampled run reads the files it trained on whatever `$MSFM_DATA` or the current
+    /// directory say later. The ellipse reads no files.
+    pub fn with_recorded_root(&self) -> Self {
+        self.with_root(Some(self.data_root()))
+    }
+
+    /// State dimension `n` of the dataset.
+    pub fn state_dim(&self) -> usize {
+        self.section().state_dim()
+    }
+
+    /// Condition dimension of the dataset (0: unconditioned).
+    pub fn cond_dim(&self) -> usize {
+        self.section().cond_dim()
+    }
+}
+
+/// The normalisation saved with a policy, which a deployment of a demonstration task needs;
+/// its absence is refused with `why`.
+fn saved_normalization<'a>(
+    normalization: Option<&'a Normalization>,
+    why: &str,
+) -> Result<&'a Normalization, TrainError> {
+    normalization.ok_or_else(|| invalid("normalization", "(absent)", why))
+}
 
 /// A task's `[data]` keys: what the config needs to know before any data is read.
 pub trait TaskSection {

@@ -5,62 +5,14 @@
 use std::path::{Path, PathBuf};
 
 use msfm_data::{EpisodeSplit, MinMax, Normalization, PushtReplay, TargetSet, pusht};
-use serde::{Deserialize, Serialize};
 
 use super::{
     ActionFormat, Deployment, ObservationKey, PlanView, SplitRows, Task, TaskMetrics, TaskSection,
-    mean_squared_error,
+    mean_squared_error, saved_normalization,
 };
-use crate::config::{ExperimentConfig, Split, invalid, nonzero};
+use crate::config::{ExperimentConfig, PushtSection, Split, SplitKind, nonzero};
 use crate::error::TrainError;
 use crate::samples::Samples;
-
-/// How the episodes of the replay are split.
-#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
-#[serde(rename_all = "snake_case")]
-pub enum SplitKind {
-    /// The episode lists in `data.split_file`.
-    File,
-    /// A seeded random split with `data.val_episodes` and `data.test_episodes`.
-    Random,
-}
-
-/// `[data] kind = "pusht"`.
-#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct PushtSection {
-    /// Where datasets live (default `../shared/data` when it exists, else `data/`).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub root: Option<PathBuf>,
-    /// Actions per horizon.
-    #[serde(default = "default_horizon")]
-    pub horizon: usize,
-    /// How episodes are split.
-    #[serde(default = "default_split")]
-    pub split: SplitKind,
-    /// The split file, relative to the data root unless absolute.
-    #[serde(default = "default_split_file")]
-    pub split_file: PathBuf,
-    /// Random split: validation episodes.
-    #[serde(default)]
-    pub val_episodes: usize,
-    /// Random split: test episodes.
-    #[serde(default)]
-    pub test_episodes: usize,
-    /// Random split: its seed.
-    #[serde(default)]
-    pub split_seed: u64,
-}
-
-fn default_horizon() -> usize {
-    8
-}
-fn default_split() -> SplitKind {
-    SplitKind::File
-}
-fn default_split_file() -> PathBuf {
-    "pusht/split_episodes.json".into()
-}
 
 impl PushtSection {
     fn data_root(&self) -> PathBuf {
@@ -124,13 +76,10 @@ impl TaskSection for PushtSection {
         _config: &ExperimentConfig,
         normalization: Option<&Normalization>,
     ) -> Result<Box<dyn Deployment>, TrainError> {
-        let normalization = normalization.ok_or_else(|| {
-            invalid(
-                "normalization",
-                "(absent)",
-                "a Push-T policy decodes with the normalisation it was trained under",
-            )
-        })?;
+        let normalization = saved_normalization(
+            normalization,
+            "a Push-T policy decodes with the normalisation it was trained under",
+        )?;
         Ok(Box::new(PushtDeployment {
             normalization: normalization.clone(),
             horizon: self.horizon,

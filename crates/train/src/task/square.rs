@@ -8,74 +8,19 @@ use msfm_data::robomimic::{self, Anchor, RobomimicFile, TOKEN_DIM, decode_token,
 use msfm_data::{MinMax, Normalization, TargetSet};
 use msfm_flow::LossWeights;
 use msfm_geometry::RotationBlocks;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
 use super::{
     ActionFormat, Deployment, ExperimentGeometry, ObservationKey, PlanView, SplitRows, Task,
-    TaskMetrics, TaskSection,
+    TaskMetrics, TaskSection, saved_normalization,
 };
 use crate::config::{
-    DataSection, ExperimentConfig, GeometrySection, SampleSection, Split, invalid, nonzero,
-    positive,
+    DataSection, ExperimentConfig, GeometrySection, SampleSection, Split, SquareSection, invalid,
+    nonzero, positive,
 };
 use crate::error::TrainError;
 use crate::samples::{Samples, Summary};
 use crate::score::{ScoreTerms, integrated_score};
-
-/// `[data] kind = "square"`.
-#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct SquareSection {
-    /// Where datasets live (default `../shared/data` when it exists, else `data/`).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub root: Option<PathBuf>,
-    /// The HDF5 file, relative to the data root unless absolute.
-    #[serde(default = "default_path")]
-    pub path: PathBuf,
-    /// Tokens per horizon.
-    #[serde(default = "default_horizon")]
-    pub horizon: usize,
-    /// The observation keys and widths, concatenated in this order.
-    #[serde(default = "robomimic::square_obs_keys")]
-    pub obs_keys: Vec<(String, usize)>,
-    /// The translation scale `σ_p` in metres (absent: the training-data rule,
-    /// `msfm_data::robomimic::sigma_p_rule`; the paper's value is 0.106773).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub sigma_p: Option<f64>,
-    /// The filter key under `mask/` of the training demos.
-    #[serde(default = "default_train_mask")]
-    pub train_mask: String,
-    /// The filter key of the validation demos.
-    #[serde(default = "default_val_mask")]
-    pub val_mask: String,
-    /// The loss weight of each rotation-matrix entry against 1 for the position and gripper
-    /// entries: the paper's canonical ½ unless set (an ablation key, not a tuning knob).
-    #[serde(
-        default = "default_rotation_weight",
-        skip_serializing_if = "is_canonical_rotation_weight"
-    )]
-    pub rotation_weight: f64,
-}
-
-fn default_path() -> PathBuf {
-    "robomimic/square_ph_low_dim.hdf5".into()
-}
-fn default_horizon() -> usize {
-    8
-}
-fn default_train_mask() -> String {
-    "train".into()
-}
-fn default_val_mask() -> String {
-    "valid".into()
-}
-fn default_rotation_weight() -> f64 {
-    CANONICAL_ROTATION_WEIGHT
-}
-// Kept out of the resolved config at its default, so runs from before the key resume unchanged.
-fn is_canonical_rotation_weight(weight: &f64) -> bool {
-    *weight == CANONICAL_ROTATION_WEIGHT
-}
 
 impl SquareSection {
     fn data_root(&self) -> PathBuf {
@@ -200,13 +145,10 @@ impl TaskSection for SquareSection {
         config: &ExperimentConfig,
         normalization: Option<&Normalization>,
     ) -> Result<Box<dyn Deployment>, TrainError> {
-        let normalization = normalization.ok_or_else(|| {
-            invalid(
-                "normalization",
-                "(absent)",
-                "a Square policy normalises observations as it was trained",
-            )
-        })?;
+        let normalization = saved_normalization(
+            normalization,
+            "a Square policy normalises observations as it was trained",
+        )?;
         let sigma_p = self.sigma_p.ok_or_else(|| {
             invalid(
                 "data.sigma_p",
@@ -331,10 +273,6 @@ impl Deployment for SquareDeployment {
         }
     }
 }
-
-/// The canonical factor on rotation-matrix errors (Appendix H): `½‖ΔM‖²_F` is the squared
-/// geodesic distance to first order.
-pub const CANONICAL_ROTATION_WEIGHT: f64 = 0.5;
 
 /// Loss weights of one token `(u, vec(M), g)`: 1 for position and gripper, `rotation` for each of
 /// the nine matrix entries.

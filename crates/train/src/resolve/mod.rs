@@ -1,9 +1,13 @@
-//! Reading a config: the TOML file, `--set` overrides applied to its table before it is
-//! typed and validated, and resolved configs saved by older writers.
+//! A config resolved from its file: the TOML read, `--set` overrides applied to its table
+//! before it is typed, every value checked ([`validate`]), and resolved configs saved by older
+//! writers read. It sits above the config's schema and the tasks, whose sections check their
+//! own keys.
+
+mod validate;
 
 use std::path::Path;
 
-use super::{ExperimentConfig, invalid};
+use crate::config::{ExperimentConfig, invalid};
 use crate::error::TrainError;
 
 impl ExperimentConfig {
@@ -42,15 +46,6 @@ impl ExperimentConfig {
         })?;
         config.validate()?;
         Ok(config)
-    }
-
-    /// The config as TOML; a value TOML cannot hold is an error, never an empty file.
-    pub fn to_toml(&self) -> Result<String, TrainError> {
-        toml::to_string_pretty(self).map_err(|e| TrainError::Config {
-            key: "experiment".into(),
-            value: self.experiment.name.clone(),
-            reason: format!("the config cannot be written as TOML: {e}"),
-        })
     }
 }
 
