@@ -2,6 +2,7 @@
 //! sampling and training passes on host buffers for CPU devices ([`HostUnet`]).
 
 mod activation;
+mod cpu;
 mod error;
 mod host;
 mod host_training;
@@ -11,6 +12,7 @@ mod sequence;
 mod unet;
 
 pub use activation::Activation;
+pub use cpu::{CpuReport, KernelLevels, SimdLevel, fma_peak_gflops};
 pub use error::NnError;
 pub use host::{HostPlan, HostUnet};
 pub use host_training::{HostGradients, HostTape};

@@ -3,8 +3,11 @@
 //! stopping, atomic checkpoints, exact resume) and a `Policy` that samples from a checkpoint.
 //!
 //! Everything that differs between datasets sits behind the [`Task`] trait (`task/`): a new
-//! task is a [`TaskSection`] for its `[data]` keys (one variant of [`DataSection`]) and a
-//! [`Task`] implementation; the [`Trainer`] and the [`Policy`] never look at the data kind.
+//! task is its `[data]` keys (`config/data.rs`, one variant of [`DataSection`]), a
+//! [`TaskSection`] for them and a [`Task`] implementation; the [`Trainer`] and the [`Policy`]
+//! never look at the data kind. The modules layer without circles: the config's schema
+//! (`config/`) at the bottom, the tasks above it, and reading and validating a config
+//! (`resolve/`) above both.
 //!
 //! Every checkpoint is a self-contained policy bundle ([`Manifest`]): [`Deployed`] plans from
 //! one with no data at hand, through the task's [`Deployment`] (observation in, commands out).

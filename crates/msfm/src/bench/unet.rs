@@ -4,7 +4,9 @@
 //! runs after a warm-up; ndarray is reported as a ratio to flex measured in the same process,
 //! and on a CPU device the host training and sampling passes as ratios to Burn's passes on the
 //! same batches and plans. Training steps also report their FLOP rate
-//! (`TemporalUnetConfig::multiply_adds`).
+//! (`TemporalUnetConfig::multiply_adds`) and its share of the CPU's f32 FMA peak, measured in the
+//! same process on every pool thread; the report names the CPU and each kernel family's vector
+//! extension.
 
 use std::time::Instant;
 
@@ -13,7 +15,7 @@ use burn::module::Module;
 use burn::optim::AdamWConfig;
 use burn::tensor::{Device, Tensor, TensorData};
 use msfm_flow::{FlowMatchingField, Solver, StepRule, TimeGrid};
-use msfm_nn::{TemporalUnetConfig, init_seeded};
+use msfm_nn::{CpuReport, TemporalUnetConfig, fma_peak_gflops, init_seeded};
 use msfm_train::{RegressionInputs, Summary, VelocityNet};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -22,6 +24,9 @@ use rand_distr::{Distribution, StandardNormal};
 const TRAIN_BATCH: usize = 256;
 const PLAN_BATCHES: [usize; 2] = [1, 50];
 const PLAN_STEPS: usize = 20;
+
+/// How long each thread's FMA peak is timed.
+const PEAK_SECONDS: f64 = 0.3;
 
 fn gaussian(rng: &mut ChaCha8Rng, count: usize) -> Vec<f32> {
     (0..count).map(|_| StandardNormal.sample(rng)).collect()
@@ -149,13 +154,14 @@ fn train_gflops(config: &TemporalUnetConfig, step_ms: f64) -> f64 {
     6.0 * TRAIN_BATCH as f64 * config.multiply_adds() as f64 / (step_ms * 1e-3) / 1e9
 }
 
-fn figures_json(config: &TemporalUnetConfig, f: &Figures) -> serde_json::Value {
+fn figures_json(config: &TemporalUnetConfig, f: &Figures, peak_gflops: f64) -> serde_json::Value {
     let step = f.train_step_ms.median;
     let mut figures = serde_json::json!({
         "train_step_ms": step,
         "train_step_fastest_ms": f.train_step_ms.fastest,
         "train_gflops": train_gflops(config, step),
         "train_gflops_fastest": train_gflops(config, f.train_step_ms.fastest),
+        "train_gflops_over_fma_peak": train_gflops(config, step) / peak_gflops,
         "peak_resident_bytes_after_training": f.peak_resident_bytes,
         "plan_ms": per_batch(f.plan_ms.iter().map(|t| t.median)),
         "plan_fastest_ms": per_batch(f.plan_ms.iter().map(|t| t.fastest)),
@@ -175,6 +181,10 @@ fn figures_json(config: &TemporalUnetConfig, f: &Figures) -> serde_json::Value {
 
 /// Runs the benchmark on `only` (a named device) or on flex and ndarray; returns the report.
 pub(super) fn run(reps: usize, only: Option<(String, Device)>) -> Result<serde_json::Value> {
+    let cpu = CpuReport::detect();
+    // Every thread of the pool at once, as a training step runs them.
+    let per_thread: Vec<f64> = rayon::broadcast(|_| fma_peak_gflops(PEAK_SECONDS));
+    let peak: f64 = per_thread.iter().sum();
     let mut presets = serde_json::Map::new();
     for (name, config) in
         [("pusht", TemporalUnetConfig::pusht()), ("square", TemporalUnetConfig::square())]
@@ -188,7 +198,7 @@ pub(super) fn run(reps: usize, only: Option<(String, Device)>) -> Result<serde_j
         match &only {
             Some((device_name, device)) => {
                 entry[device_name.as_str()] =
-                    figures_json(&config, &measure(&config, device, reps)?);
+                    figures_json(&config, &measure(&config, device, reps)?, peak);
             }
             None => {
                 let flex = measure(&config, &Device::flex(), reps)?;
@@ -197,8 +207,8 @@ pub(super) fn run(reps: usize, only: Option<(String, Device)>) -> Result<serde_j
                 let plan_ratios = per_batch(
                     flex.plan_ms.iter().zip(&ndarray.plan_ms).map(|(f, nd)| nd.median / f.median),
                 );
-                entry["flex"] = figures_json(&config, &flex);
-                entry["ndarray"] = figures_json(&config, &ndarray);
+                entry["flex"] = figures_json(&config, &flex, peak);
+                entry["ndarray"] = figures_json(&config, &ndarray, peak);
                 entry["ndarray_over_flex_time"] = serde_json::json!({"train_step": ndarray.train_step_ms.median / flex.train_step_ms.median, "plan": plan_ratios});
             }
         }
@@ -210,6 +220,13 @@ pub(super) fn run(reps: usize, only: Option<(String, Device)>) -> Result<serde_j
         "repetitions": reps,
         "statistic": "median milliseconds after one warm-up run (and the fastest repetition, `_fastest`)",
         "threads": rayon::current_num_threads(),
+        "cpu": cpu,
+        "fma_peak": {
+            "what": "f32 fused multiply-adds in registers at the widest extension pulp dispatches to, every pool thread at once",
+            "gflops": peak,
+            "per_thread_gflops": per_thread,
+            "flop_per_cycle_per_thread": cpu.mhz.map(|mhz| per_thread.iter().sum::<f64>() / per_thread.len() as f64 * 1e3 / mhz),
+        },
         "presets": presets,
     });
     Ok(report)

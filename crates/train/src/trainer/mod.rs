@@ -470,6 +470,7 @@ impl Trainer {
             "seconds": seconds,
             "steps_per_second": steps as f64 / seconds,
             "threads": rayon::current_num_threads(),
+            "cpu": msfm_nn::CpuReport::detect(),
             "peak_resident_bytes": memory::resident().map(|r| r.peak),
             "resident_bytes_at_validation": resident_at_validation,
         });
