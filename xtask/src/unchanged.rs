@@ -44,14 +44,26 @@ fn runs() -> Vec<(String, String, &'static [&'static str])> {
     runs
 }
 
-fn with(binary: &str, args: &[String]) -> Result<(), String> {
-    let mut all = vec!["--threads".to_string(), "1".to_string()];
-    all.extend(args.iter().cloned());
-    run(binary, &all.iter().map(String::as_str).collect::<Vec<_>>())
+/// `binary --threads 1 <args>`: one thread, whose results do not depend on the pool.
+fn with(binary: &str, args: &[&str]) -> Result<(), String> {
+    let mut all = vec!["--threads", "1"];
+    all.extend_from_slice(args);
+    run(binary, &all)
 }
 
-fn strings(args: &[&str]) -> Vec<String> {
-    args.iter().map(|a| a.to_string()).collect()
+/// A fresh run of `config` with `overrides` in `dir`, with `extra` flags.
+fn train_new(
+    binary: &str,
+    config: &str,
+    overrides: &[&str],
+    dir: &Path,
+    extra: &[&str],
+) -> Result<(), String> {
+    let (dir, sets) = (dir.display().to_string(), sets(overrides));
+    let mut args = vec!["train", "--config", config, "--run-dir", &dir];
+    args.extend(sets.iter().map(String::as_str));
+    args.extend_from_slice(extra);
+    with(binary, &args)
 }
 
 /// Makes every run of [`runs`] with `binary` under `out`, then resamples and evaluates closed
@@ -59,10 +71,7 @@ fn strings(args: &[&str]) -> Vec<String> {
 fn make(binary: &str, out: &Path) -> Result<(), String> {
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
     for (name, config, overrides) in runs() {
-        let dir = out.join(&name).display().to_string();
-        let mut args = strings(&["train", "--config", &config, "--run-dir", &dir]);
-        args.extend(sets(overrides));
-        with(binary, &args)?;
+        train_new(binary, &config, overrides, &out.join(&name), &[])?;
     }
     for method in ["msfm", "fm"] {
         resample_and_evaluate(binary, &out.join(format!("pusht_{method}")))?;
@@ -76,7 +85,7 @@ fn make(binary: &str, out: &Path) -> Result<(), String> {
 /// The run's last checkpoint as safetensors, under `export/last`.
 fn export_last(binary: &str, run_dir: &Path) -> Result<(), String> {
     let dir = run_dir.display().to_string();
-    with(binary, &strings(&["export", "--run", &dir, "--checkpoint", "last"]))
+    with(binary, &["export", "--run", &dir, "--checkpoint", "last"])
 }
 
 /// A Push-T run's last checkpoint sampled on the validation split, and its best driven through
@@ -84,9 +93,9 @@ fn export_last(binary: &str, run_dir: &Path) -> Result<(), String> {
 fn resample_and_evaluate(binary: &str, run_dir: &Path) -> Result<(), String> {
     let dir = run_dir.display().to_string();
     let sample = ["sample", "--run", &dir, "--checkpoint", "last", "--n", "32", "--split", "val"];
-    with(binary, &strings(&sample))?;
+    with(binary, &sample)?;
     let eval = ["eval", "pusht", "--run", &dir, "--seeds", "0..3", "--max-steps", "60"];
-    with(binary, &strings(&eval))
+    with(binary, &eval)
 }
 
 /// Every file under `root`, as paths relative to it.
@@ -257,22 +266,18 @@ fn old_files_load(baseline: &str, root: &Path) -> Result<usize, String> {
     let (_, config, overrides) =
         runs().into_iter().find(|(name, ..)| name == "pusht_msfm").ok_or("no Push-T run")?;
     let paused = root.join("resumed/pusht_msfm");
-    let dir = paused.display().to_string();
-    let mut args = strings(&["train", "--config", &config, "--run-dir", &dir]);
-    args.extend(sets(overrides));
-    args.extend(strings(&["--until-step", PAUSE_AT]));
-    with(baseline, &args)?;
-    with(MSFM, &strings(&["train", "--resume", &dir]))?;
+    train_new(baseline, &config, overrides, &paused, &["--until-step", PAUSE_AT])?;
+    with(MSFM, &["train", "--resume", &paused.display().to_string()])?;
     resample_and_evaluate(MSFM, &paused)?;
     export_last(MSFM, &paused)?;
     let uninterrupted = root.join("baseline/pusht_msfm");
     let compared = compare(&uninterrupted, &paused, false)?;
     let bundle = root.join("resumed/bundle").display().to_string();
     let full = uninterrupted.display().to_string();
-    with(baseline, &strings(&["export", "--run", &full, "--format", "bundle", "--out", &bundle]))?;
+    with(baseline, &["export", "--run", &full, "--format", "bundle", "--out", &bundle])?;
     // `bench serve` fails when any request fails.
     let serve = ["bench", "serve", "--bundle", &bundle, "--clients", "4", "--requests", "40"];
-    with(MSFM, &strings(&serve))?;
+    with(MSFM, &serve)?;
     Ok(compared)
 }
 

@@ -24,14 +24,12 @@ impl SimdLevel {
     /// What `pulp::Arch::new().dispatch` runs here: the activations and the proxy search's
     /// bound loops.
     pub fn pulp() -> Self {
+        // The very value `dispatch` matches on, so the report cannot drift from what runs.
         #[cfg(target_arch = "x86_64")]
-        {
-            if pulp::x86::V4::try_new().is_some() {
-                return Self::X86V4;
-            }
-            if pulp::x86::V3::try_new().is_some() {
-                return Self::X86V3;
-            }
+        match pulp::Arch::new() {
+            pulp::Arch::V4(_) => return Self::X86V4,
+            pulp::Arch::V3(_) => return Self::X86V3,
+            _ => {}
         }
         Self::Baseline
     }
