@@ -8,9 +8,11 @@ the dict `env.step` returns, named as robomimic names them (`object-state` is `o
 every plan is conditioned on the observation one env step earlier as well. Episodes run in
 lockstep: every replanning step sends all running episodes' observations in one `/act`, so the
 server plans them in one batch; the first `execute` goals of each plan are executed, then the
-episode replans. Each plan's noise is seeded by msfm's per-plan rule from the episode's reset
-seed, so FM and MSFM episodes are paired. Success is the env's own check; an episode stops at
-its first success or after `--max-steps`.
+episode replans. Each episode has its own env; the envs are built and stepped in `--workers`
+processes side by side (one per CPU by default), and since the batches are those of one process
+stepping every episode, the results do not depend on the number of workers. Each plan's noise is
+seeded by msfm's per-plan rule from the episode's reset seed, so FM and MSFM episodes are paired.
+Success is the env's own check; an episode stops at its first success or after `--max-steps`.
 
 Coverage and reward in the records are the task's progress: robosuite's shaped NutAssembly
 reward (reach ≤ 0.1, grasp 0.35, lift ≤ 0.5, hover ≤ 0.7), 1 on success.
@@ -27,6 +29,7 @@ goals' frames are the controller's.
 
 import argparse
 import json
+import multiprocessing
 import os
 import sys
 import time
@@ -70,6 +73,10 @@ def make_env(env_args):
     controller = dict(kwargs["controller_configs"])
     controller["control_delta"] = False
     kwargs["controller_configs"] = controller
+    # A soft reset starts where robosuite's default hard one does, bit for bit (the placement
+    # sampler and the controller are reset either way), without compiling the MuJoCo model from
+    # its XML again: one compile per env instead of two.
+    kwargs["hard_reset"] = False
     env = robosuite.make(env_args["env_name"], **kwargs)
     # robosuite leaves joint positions and eef velocities inactive; robomimic's env wrapper
     # (EnvRobosuite, v0.3) activates them, so the data's 11 keys are all observed.
@@ -95,9 +102,11 @@ def observation(raw, keys):
 
 
 class Episode:
-    def __init__(self, env_args, seed):
+    """One episode on its own newly built `env`."""
+
+    def __init__(self, env, seed):
         self.seed = seed
-        self.env = make_env(env_args)
+        self.env = env
         # The dataset's reset rule (square_scripted_low_dim.meta.json): seed numpy's global
         # generator, which robosuite's placement sampler draws from, right before reset.
         np.random.seed(seed)
@@ -144,7 +153,7 @@ def replay(args):
         first = {key: np.asarray(demo["obs"][key][0]) for key in demo["obs"]}
         rewards = np.asarray(demo["rewards"])
     demo_success = int(np.argmax(rewards > 0)) + 1 if rewards.max() > 0 else None
-    episode = Episode(goals["env_args"], seed)
+    episode = Episode(make_env(goals["env_args"]), seed)
     reset_error = max(float(np.abs(np.asarray(episode.raw[OBS_NAMES.get(k, k)]) - v).max()) for k, v in first.items())
     start = time.monotonic()
     for command in goals["commands"]:
@@ -173,6 +182,8 @@ def main():
     parser.add_argument("--replay", help="execute these demo commands (msfm inspect --demo) instead of a policy")
     parser.add_argument("--token", default=os.environ.get("MSFM_TOKEN"), help="bearer token (default $MSFM_TOKEN)")
     parser.add_argument("--force", action="store_true", help="replace an earlier result with the same parameters")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                        help="processes stepping the episodes side by side (default: one per CPU)")
     args = parser.parse_args()
     if args.replay:
         return replay(args)
@@ -180,6 +191,8 @@ def main():
         raise SystemExit("--run: needed to write the results (or give --replay)")
     if args.max_steps < 1:
         raise SystemExit(f"--max-steps {args.max_steps}: need at least one step")
+    if args.workers < 1:
+        raise SystemExit(f"--workers {args.workers}: need at least one")
     seeds = parse_range(args.seeds)
     name = result_name(f"robosuite-square-{args.checkpoint}", seeds, PROTOCOL_SEEDS, args.max_steps, PROTOCOL_STEPS)
     refuse_overwrite(args.run, name, args.force)
@@ -190,44 +203,144 @@ def main():
     if actions["width"] != 7 or not info["previous_observation"]:
         raise SystemExit(f"{args.url} serves a {info['task']} policy, not a Square one: {info['observation']}")
     env_args = read_env_args(args.hdf5)
-    started = time.monotonic()
-    episodes = [Episode(env_args, seed) for seed in seeds]
-    setup = time.monotonic() - started
-    plans, planning, step = 0, 0.0, 0
+    workers = min(args.workers, len(seeds))
     start = time.monotonic()
-    for step in range(args.max_steps):
-        replan = [e for e in episodes if not e.done and not e.pending]
-        for at in range(0, len(replan), info["max_batch"]):
-            batch = replan[at:at + info["max_batch"]]
-            reply = server.call("POST", "/act", {
-                "observations": [observation(e.raw, info["observation"]) for e in batch],
-                "previous_observations": [observation(e.previous, info["observation"]) for e in batch],
-                "seeds": [plan_seed(e.seed, step) for e in batch],
-            })
-            planning += reply["planning_ms"] / 1e3
-            plans += len(batch)
-            for e, plan in zip(batch, reply["plans"]):
-                e.pending = list(plan["actions"][: actions["execute"]])
-                e.record["off_proxy_per_plan"].append(plan["off_manifold"])
-        active = [e for e in episodes if not e.done]
-        if not active:
-            break
-        for e in active:
-            e.act(e.pending.pop(0))
-        if (step + 1) % 50 == 0:
-            solved = sum(e.done for e in episodes)
-            print(f"step {step + 1}: {solved}/{len(episodes)} solved, {planning:.0f} s planning", file=sys.stderr)
+    pool = Workers(env_args, seeds, workers)
+    try:
+        stats = evaluate(server, info, pool, seeds, args.max_steps, start)
+        records = pool.records()
+    finally:
+        pool.close()
     seconds = time.monotonic() - start
 
-    totals = write_results(args.run, name, [e.record for e in episodes], {
+    totals = write_results(args.run, name, records, {
         "run": args.run, "method": info["method"], "checkpoint": args.checkpoint, "env": env_args["env_name"],
         "robosuite": robosuite.__version__, "controller": "OSC_POSE absolute (control_delta = false)",
         "seeds": [seeds.start, seeds.stop], "max_steps": args.max_steps, "execute": actions["execute"],
         "sampler": {"steps": info["solver"]["steps"], "method": info["solver"]["rule"], "grid": info["solver"]["grid"]},
-        "plans": plans, "seconds": seconds, "setup_seconds": setup, "planning_seconds": planning,
+        "plans": stats["plans"], "seconds": seconds, "setup_seconds": pool.setup_seconds,
+        "planning_seconds": stats["planning"], "workers": workers,
     })
     print(json.dumps(totals, indent=1))
     return 0
+
+
+def evaluate(server, info, pool, seeds, max_steps, start):
+    """The lockstep: at every env step, all running episodes without pending goals are planned
+    together (in seed order, `max_batch` at a time), then every running episode executes one goal.
+    The workers step their episodes side by side; the batches are those of one process stepping
+    all of them, so the plans, and the results, do not depend on the number of workers."""
+    order = {seed: at for at, seed in enumerate(seeds)}
+    execute = info["actions"]["execute"]
+    plans, planning = 0, 0.0
+    needs = pool.gather("needs", info["observation"])
+    for step in range(max_steps):
+        replan = sorted((row for rows in needs for row in rows), key=lambda row: order[row["seed"]])
+        planned = {}
+        for at in range(0, len(replan), info["max_batch"]):
+            batch = replan[at:at + info["max_batch"]]
+            reply = server.call("POST", "/act", {
+                "observations": [row["observation"] for row in batch],
+                "previous_observations": [row["previous"] for row in batch],
+                "seeds": [plan_seed(row["seed"], step) for row in batch],
+            })
+            planning += reply["planning_ms"] / 1e3
+            plans += len(batch)
+            for row, plan in zip(batch, reply["plans"]):
+                planned[row["seed"]] = (plan["actions"][:execute], plan["off_manifold"])
+        replies = pool.gather("act", planned)
+        if not any(r["running"] for r in replies):
+            break
+        needs = [r["needs"] for r in replies]
+        if (step + 1) % 50 == 0:
+            solved = sum(r["solved"] for r in replies)
+            print(f"step {step + 1}: {solved}/{len(seeds)} solved, {planning:.0f} s planning, "
+                  f"{time.monotonic() - start:.0f} s", file=sys.stderr)
+    return {"plans": plans, "planning": planning}
+
+
+class Workers:
+    """The episodes, dealt round-robin to `count` processes, each building its envs (side by side
+    with the others) and stepping them on command."""
+
+    def __init__(self, env_args, seeds, count):
+        context = multiprocessing.get_context("spawn")
+        self.seeds = seeds
+        self.connections, self.processes = [], []
+        for at in range(count):
+            mine, theirs = context.Pipe()
+            process = context.Process(target=worker, args=(theirs, env_args, list(seeds[at::count])), daemon=True)
+            process.start()
+            theirs.close()
+            self.connections.append(mine)
+            self.processes.append(process)
+        self.setup_seconds = max(self.receive(c) for c in self.connections)
+
+    def receive(self, connection):
+        try:
+            kind, value = connection.recv()
+        except EOFError:
+            codes = [p.exitcode for p in self.processes]
+            raise SystemExit(f"a robosuite worker died (exit codes {codes})")
+        if kind == "error":
+            raise SystemExit(value)
+        return value
+
+    def gather(self, command, planned=None):
+        for c in self.connections:
+            c.send((command, planned))
+        return [self.receive(c) for c in self.connections]
+
+    def records(self):
+        by_seed = {r["seed"]: r for rs in self.gather("records") for r in rs}
+        return [by_seed[seed] for seed in self.seeds]
+
+    def close(self):
+        for c in self.connections:
+            c.close()
+        for p in self.processes:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.terminate()
+
+
+def worker(connection, env_args, seeds):
+    """One process of [`Workers`]: builds an env per seed, then answers `needs` (the observations
+    of its running episodes without pending goals), `act` (takes their plans, executes one goal in
+    every running episode, answers as `needs` does) and `records`."""
+    try:
+        started = time.monotonic()
+        episodes = [Episode(make_env(env_args), seed) for seed in seeds]
+        connection.send(("ready", time.monotonic() - started))
+        keys = None
+        while True:
+            try:
+                command, planned = connection.recv()
+            except EOFError:
+                return
+            if command == "records":
+                connection.send(("records", [e.record for e in episodes]))
+                continue
+            if command == "act":
+                for e in episodes:
+                    if e.seed in planned:
+                        goals, off_manifold = planned[e.seed]
+                        e.pending = list(goals)
+                        e.record["off_proxy_per_plan"].append(off_manifold)
+                running = [e for e in episodes if not e.done]
+                for e in running:
+                    e.act(e.pending.pop(0))
+            else:
+                keys = planned
+                running = [e for e in episodes if not e.done]
+            needs = [{"seed": e.seed, "observation": observation(e.raw, keys),
+                      "previous": observation(e.previous, keys)} for e in episodes if not e.done and not e.pending]
+            connection.send(("needs", needs if command == "needs" else
+                             {"running": bool(running), "needs": needs, "solved": sum(e.done for e in episodes)}))
+    except SystemExit as e:
+        connection.send(("error", str(e)))
+    except Exception as e:  # reported by the parent, which exits non-zero
+        connection.send(("error", f"robosuite worker: {type(e).__name__}: {e}"))
 
 
 if __name__ == "__main__":
