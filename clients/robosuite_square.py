@@ -20,7 +20,8 @@ reward (reach ≤ 0.1, grasp 0.35, lift ≤ 0.5, hover ≤ 0.7), 1 on success.
 Writes `<run>/eval/robosuite-square-<checkpoint>.jsonl` (one line per episode) and `.json` (the
 totals with the Wilson 95 % interval), in `msfm eval`'s schema, so `msfm report` draws them; a
 part of the protocol adds `-seeds<a>-<b>` / `-steps<n>`, and an earlier result is replaced only
-with `--force`.
+with `--force`. The totals time the evaluation: `seconds` all of it (the envs' setup included),
+`setup_seconds` the slowest worker's env builds, `planning_seconds` the server's batches.
 
 `--replay FILE` instead executes a demonstration's reconstructed absolute goals
 (`msfm inspect --demo NAME`) from the demo's reset seed, with no server: the proof that the

@@ -10,8 +10,9 @@ use msfm_train::Deployed;
 use crate::commands::serve::runtime;
 
 /// Serves the bundle in `dir` on a free loopback port and loads it with `body` (or a probe):
-/// one client alone (the baseline), then `clients` concurrent ones, `requests` each run; prints
-/// JSON.
+/// one client alone (the baseline), then `clients` concurrent ones twice, `requests` each run;
+/// prints JSON, with the process's resident memory after each stage: a server that keeps
+/// something per request grows from the first concurrent round to the second.
 pub(super) fn run(
     dir: &Path,
     clients: usize,
@@ -36,8 +37,13 @@ pub(super) fn run(
         let serving = tokio::spawn(server.run(async {
             let _ = stopped.await;
         }));
+        let loaded = resident();
         let alone = load(addr, 1, requests, body.clone(), None).await;
+        let after_alone = resident();
         let together = load(addr, clients, requests, body.clone(), None).await;
+        let after_first = resident();
+        let again = load(addr, clients, requests, body.clone(), None).await;
+        let after_second = resident();
         let _ = stop.send(());
         let _ = serving.await;
         let report = serde_json::json!({
@@ -45,9 +51,22 @@ pub(super) fn run(
             "body": String::from_utf8_lossy(&body),
             "one_client": alone,
             "concurrent": together,
+            "concurrent_again": again,
             "throughput_ratio": together.requests_per_second / alone.requests_per_second,
-            "failed_requests": alone.errors + together.errors,
+            "failed_requests": alone.errors + together.errors + again.errors,
+            "resident_bytes": {
+                "loaded": loaded,
+                "after_one_client": after_alone,
+                "after_concurrent": after_first,
+                "after_concurrent_again": after_second,
+                "peak": msfm_train::memory::resident().map(|r| r.peak),
+            },
         });
         Ok(report)
     })
+}
+
+/// The process's resident bytes now (`None` where the kernel does not say).
+fn resident() -> Option<u64> {
+    msfm_train::memory::resident().map(|r| r.now)
 }
