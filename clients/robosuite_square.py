@@ -287,9 +287,10 @@ class Workers:
             raise SystemExit(value)
         return value
 
-    def gather(self, command, planned=None):
+    def gather(self, command, payload=None):
+        """Sends `command` with `payload` to every worker and returns their answers in order."""
         for c in self.connections:
-            c.send((command, planned))
+            c.send((command, payload))
         return [self.receive(c) for c in self.connections]
 
     def records(self):
@@ -306,38 +307,41 @@ class Workers:
 
 
 def worker(connection, env_args, seeds):
-    """One process of [`Workers`]: builds an env per seed, then answers `needs` (the observations
-    of its running episodes without pending goals), `act` (takes their plans, executes one goal in
-    every running episode, answers as `needs` does) and `records`."""
+    """One process of [`Workers`]: builds an env per seed, then answers `needs` (with the
+    observation keys: the observations of its running episodes without pending goals), `act`
+    (with plans by seed: takes them, executes one goal in every running episode, and answers
+    whether any was running, the next needs and the episodes solved) and `records`."""
     try:
         started = time.monotonic()
         episodes = [Episode(make_env(env_args), seed) for seed in seeds]
         connection.send(("ready", time.monotonic() - started))
         keys = None
+
+        def needs():
+            return [{"seed": e.seed, "observation": observation(e.raw, keys),
+                     "previous": observation(e.previous, keys)} for e in episodes if not e.done and not e.pending]
+
         while True:
             try:
-                command, planned = connection.recv()
+                command, payload = connection.recv()
             except EOFError:
                 return
             if command == "records":
                 connection.send(("records", [e.record for e in episodes]))
-                continue
-            if command == "act":
+            elif command == "needs":
+                keys = payload
+                connection.send(("needs", needs()))
+            else:
                 for e in episodes:
-                    if e.seed in planned:
-                        goals, off_manifold = planned[e.seed]
+                    if e.seed in payload:
+                        goals, off_manifold = payload[e.seed]
                         e.pending = list(goals)
                         e.record["off_proxy_per_plan"].append(off_manifold)
                 running = [e for e in episodes if not e.done]
                 for e in running:
                     e.act(e.pending.pop(0))
-            else:
-                keys = planned
-                running = [e for e in episodes if not e.done]
-            needs = [{"seed": e.seed, "observation": observation(e.raw, keys),
-                      "previous": observation(e.previous, keys)} for e in episodes if not e.done and not e.pending]
-            connection.send(("needs", needs if command == "needs" else
-                             {"running": bool(running), "needs": needs, "solved": sum(e.done for e in episodes)}))
+                connection.send(("acted", {"running": bool(running), "needs": needs(),
+                                           "solved": sum(e.done for e in episodes)}))
     except SystemExit as e:
         connection.send(("error", str(e)))
     except Exception as e:  # reported by the parent, which exits non-zero
