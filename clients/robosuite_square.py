@@ -103,11 +103,9 @@ def observation(raw, keys):
 
 
 class Episode:
-    """One episode on its own newly built `env`."""
-
-    def __init__(self, env, seed):
+    def __init__(self, env_args, seed):
         self.seed = seed
-        self.env = env
+        self.env = make_env(env_args)
         # The dataset's reset rule (square_scripted_low_dim.meta.json): seed numpy's global
         # generator, which robosuite's placement sampler draws from, right before reset.
         np.random.seed(seed)
@@ -154,7 +152,7 @@ def replay(args):
         first = {key: np.asarray(demo["obs"][key][0]) for key in demo["obs"]}
         rewards = np.asarray(demo["rewards"])
     demo_success = int(np.argmax(rewards > 0)) + 1 if rewards.max() > 0 else None
-    episode = Episode(make_env(goals["env_args"]), seed)
+    episode = Episode(goals["env_args"], seed)
     reset_error = max(float(np.abs(np.asarray(episode.raw[OBS_NAMES.get(k, k)]) - v).max()) for k, v in first.items())
     start = time.monotonic()
     for command in goals["commands"]:
@@ -206,7 +204,7 @@ def main():
     env_args = read_env_args(args.hdf5)
     workers = min(args.workers, len(seeds))
     start = time.monotonic()
-    pool = Workers(env_args, seeds, workers)
+    pool = Workers(env_args, info["observation"], seeds, workers)
     try:
         stats = evaluate(server, info, pool, seeds, args.max_steps, start)
         records = pool.records()
@@ -234,7 +232,7 @@ def evaluate(server, info, pool, seeds, max_steps, start):
     order = {seed: at for at, seed in enumerate(seeds)}
     execute = info["actions"]["execute"]
     plans, planning = 0, 0.0
-    needs = pool.gather("needs", info["observation"])
+    needs = pool.first_needs
     for step in range(max_steps):
         replan = sorted((row for rows in needs for row in rows), key=lambda row: order[row["seed"]])
         planned = {}
@@ -264,18 +262,20 @@ class Workers:
     """The episodes, dealt round-robin to `count` processes, each building its envs (side by side
     with the others) and stepping them on command."""
 
-    def __init__(self, env_args, seeds, count):
+    def __init__(self, env_args, keys, seeds, count):
         context = multiprocessing.get_context("spawn")
         self.seeds = seeds
         self.connections, self.processes = [], []
         for at in range(count):
             mine, theirs = context.Pipe()
-            process = context.Process(target=worker, args=(theirs, env_args, list(seeds[at::count])), daemon=True)
+            process = context.Process(target=worker, args=(theirs, env_args, keys, list(seeds[at::count])), daemon=True)
             process.start()
             theirs.close()
             self.connections.append(mine)
             self.processes.append(process)
-        self.setup_seconds = max(self.receive(c) for c in self.connections)
+        ready = [self.receive(c) for c in self.connections]
+        self.setup_seconds = max(r["setup"] for r in ready)
+        self.first_needs = [r["needs"] for r in ready]
 
     def receive(self, connection):
         try:
@@ -306,21 +306,20 @@ class Workers:
                 p.terminate()
 
 
-def worker(connection, env_args, seeds):
-    """One process of [`Workers`]: builds an env per seed, then answers `needs` (with the
-    observation keys: the observations of its running episodes without pending goals), `act`
-    (with plans by seed: takes them, executes one goal in every running episode, and answers
-    whether any was running, the next needs and the episodes solved) and `records`."""
+def worker(connection, env_args, keys, seeds):
+    """One process of [`Workers`]: builds an env per seed and answers with the setup time and its
+    needs (the observations, under `keys`, of its running episodes without pending goals); then
+    answers `act` (with plans by seed: takes them, executes one goal in every running episode,
+    and answers whether any was running, the next needs and the episodes solved) and `records`."""
     try:
         started = time.monotonic()
-        episodes = [Episode(make_env(env_args), seed) for seed in seeds]
-        connection.send(("ready", time.monotonic() - started))
-        keys = None
+        episodes = [Episode(env_args, seed) for seed in seeds]
 
         def needs():
             return [{"seed": e.seed, "observation": observation(e.raw, keys),
                      "previous": observation(e.previous, keys)} for e in episodes if not e.done and not e.pending]
 
+        connection.send(("ready", {"setup": time.monotonic() - started, "needs": needs()}))
         while True:
             try:
                 command, payload = connection.recv()
@@ -328,20 +327,17 @@ def worker(connection, env_args, seeds):
                 return
             if command == "records":
                 connection.send(("records", [e.record for e in episodes]))
-            elif command == "needs":
-                keys = payload
-                connection.send(("needs", needs()))
-            else:
-                for e in episodes:
-                    if e.seed in payload:
-                        goals, off_manifold = payload[e.seed]
-                        e.pending = list(goals)
-                        e.record["off_proxy_per_plan"].append(off_manifold)
-                running = [e for e in episodes if not e.done]
-                for e in running:
-                    e.act(e.pending.pop(0))
-                connection.send(("acted", {"running": bool(running), "needs": needs(),
-                                           "solved": sum(e.done for e in episodes)}))
+                continue
+            for e in episodes:
+                if e.seed in payload:
+                    goals, off_manifold = payload[e.seed]
+                    e.pending = list(goals)
+                    e.record["off_proxy_per_plan"].append(off_manifold)
+            running = [e for e in episodes if not e.done]
+            for e in running:
+                e.act(e.pending.pop(0))
+            connection.send(("acted", {"running": bool(running), "needs": needs(),
+                                       "solved": sum(e.done for e in episodes)}))
     except SystemExit as e:
         connection.send(("error", str(e)))
     except Exception as e:  # reported by the parent, which exits non-zero
