@@ -326,6 +326,14 @@ pub(crate) struct BenchArgs {
     /// with ratios); serve: the backend.
     #[arg(long, value_enum)]
     pub(crate) device: Option<DeviceKind>,
+    /// U-Net: rows per training step (the paper's batch by default; a smaller one checks the
+    /// report quickly, its rates are not comparable with the paper's batch).
+    #[arg(long, value_parser = at_least_one, default_value_t = 256)]
+    pub(crate) batch: usize,
+    /// U-Net: rows of the larger plan (the smaller is one row); 50 by default, a closed-loop
+    /// evaluation's batch.
+    #[arg(long, value_parser = at_least_one, default_value_t = 50)]
+    pub(crate) plan_batch: usize,
     /// Training steps per measurement (methods: per round).
     #[arg(long, value_parser = at_least_one, default_value_t = 200)]
     pub(crate) steps: usize,

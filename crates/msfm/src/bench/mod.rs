@@ -31,7 +31,10 @@ pub(crate) fn run(args: BenchArgs) -> Result<()> {
         || kind.map(|k| device(Some(k)).map(|d| (format!("{k:?}").to_lowercase(), d))).transpose();
     let report = match args.target {
         BenchTarget::Ellipse => ellipse::run(&args.config, args.steps, args.samples, only()?)?,
-        BenchTarget::Unet => unet::run(args.reps, only()?)?,
+        BenchTarget::Unet => {
+            let batches = unet::Batches { train: args.batch, plan: args.plan_batch };
+            unet::run(args.reps, batches, only()?)?
+        }
         BenchTarget::Sim => sim::run(args.reps)?,
         BenchTarget::Serve => {
             let dir = match (&args.bundle, &args.run) {

@@ -1,6 +1,6 @@
 //! `msfm bench unet`: the paper's two U-Net presets on flex and ndarray — one training step
-//! (forward, backward, AdamW) at batch 256 and one action plan (20 RK4 steps, 80 network
-//! evaluations, through the sampler the policies use) at batch 1 and 50. Medians of repeated
+//! (forward, backward, AdamW) at batch 256 (or `--batch`) and one action plan (20 RK4 steps, 80 network
+//! evaluations, through the sampler the policies use) at batch 1 and 50 (or `--plan-batch`). Medians of repeated
 //! runs after a warm-up; ndarray is reported as a ratio to flex measured in the same process,
 //! and on a CPU device the host training and sampling passes as ratios to Burn's passes on the
 //! same batches and plans. Training steps also report their FLOP rate
@@ -21,12 +21,26 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
-const TRAIN_BATCH: usize = 256;
-const PLAN_BATCHES: [usize; 2] = [1, 50];
 const PLAN_STEPS: usize = 20;
 
 /// How long each thread's FMA peak is timed.
 const PEAK_SECONDS: f64 = 0.3;
+
+/// Rows of the measured training steps and plans.
+#[derive(Clone, Copy)]
+pub(super) struct Batches {
+    /// Rows per training step.
+    pub(super) train: usize,
+    /// Rows of the larger plan (the smaller is one row).
+    pub(super) plan: usize,
+}
+
+impl Batches {
+    /// The plan batches measured: one row, and `plan` rows.
+    fn plans(self) -> Vec<usize> {
+        if self.plan == 1 { vec![1] } else { vec![1, self.plan] }
+    }
+}
 
 fn gaussian(rng: &mut ChaCha8Rng, count: usize) -> Vec<f32> {
     (0..count).map(|_| StandardNormal.sample(rng)).collect()
@@ -72,7 +86,13 @@ struct Figures {
     burn_plan_ms: Option<Vec<f64>>,
 }
 
-fn measure(config: &TemporalUnetConfig, device: &Device, reps: usize) -> Result<Figures> {
+fn measure(
+    config: &TemporalUnetConfig,
+    device: &Device,
+    reps: usize,
+    batches: Batches,
+) -> Result<Figures> {
+    let batch = batches.train;
     let n = config.input_channels * config.horizon;
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let on_cpu = msfm_train::is_cpu(device);
@@ -84,12 +104,12 @@ fn measure(config: &TemporalUnetConfig, device: &Device, reps: usize) -> Result<
     let mut optim = AdamWConfig::new().with_epsilon(1e-8).with_weight_decay(1e-5).init();
     let mut step = |through_burn: bool| -> Result<()> {
         let wide = |values: Vec<f32>| values.into_iter().map(f64::from).collect::<Vec<f64>>();
-        let xt = wide(gaussian(&mut rng, TRAIN_BATCH * n));
-        let u = gaussian(&mut rng, TRAIN_BATCH * n);
-        let t = wide(gaussian(&mut rng, TRAIN_BATCH).iter().map(|z| z.abs().min(1.0)).collect());
-        let conditions = wide(gaussian(&mut rng, TRAIN_BATCH * config.cond_dim));
+        let xt = wide(gaussian(&mut rng, batch * n));
+        let u = gaussian(&mut rng, batch * n);
+        let t = wide(gaussian(&mut rng, batch).iter().map(|z| z.abs().min(1.0)).collect());
+        let conditions = wide(gaussian(&mut rng, batch * config.cond_dim));
         let inputs = RegressionInputs { xt: &xt, t: &t, conditions: &conditions };
-        let loss = |w: Tensor<2>| (w - tensor(u, [TRAIN_BATCH, n], &ad)).powi_scalar(2).mean();
+        let loss = |w: Tensor<2>| (w - tensor(u, [batch, n], &ad)).powi_scalar(2).mean();
         let net = model.take().expect("the weights are back after every step");
         let (_, grads) = if through_burn {
             net.burn_loss_and_gradients(&inputs, &ad, loss)
@@ -111,7 +131,7 @@ fn measure(config: &TemporalUnetConfig, device: &Device, reps: usize) -> Result<
     let host = net.host_copy(device);
     let solver = Solver::new(StepRule::Rk4, PLAN_STEPS, TimeGrid::Flow { end: 1.0 })?;
     let (mut plan_ms, mut burn_plan_ms) = (Vec::new(), Vec::new());
-    for batch in PLAN_BATCHES {
+    for batch in batches.plans() {
         let cond_values = gaussian(&mut rng, batch * config.cond_dim);
         let x0: Vec<f64> = gaussian(&mut rng, batch * n).into_iter().map(f64::from).collect();
         // With the host copy the host pass, without it Burn's.
@@ -140,8 +160,9 @@ fn measure(config: &TemporalUnetConfig, device: &Device, reps: usize) -> Result<
 }
 
 /// `{"batch_1": …, "batch_50": …}`.
-fn per_batch(values: impl Iterator<Item = f64>) -> serde_json::Value {
-    PLAN_BATCHES
+fn per_batch(batches: Batches, values: impl Iterator<Item = f64>) -> serde_json::Value {
+    batches
+        .plans()
         .iter()
         .zip(values)
         .map(|(b, v)| (format!("batch_{b}"), serde_json::Value::from(v)))
@@ -149,38 +170,50 @@ fn per_batch(values: impl Iterator<Item = f64>) -> serde_json::Value {
         .into()
 }
 
-/// FLOP per second of a training step: forward and backward, `6 · rows · multiply_adds`.
-fn train_gflops(config: &TemporalUnetConfig, step_ms: f64) -> f64 {
-    6.0 * TRAIN_BATCH as f64 * config.multiply_adds() as f64 / (step_ms * 1e-3) / 1e9
+/// FLOP per second of a training step of `batch` rows: forward and backward,
+/// `6 · rows · multiply_adds`.
+fn train_gflops(config: &TemporalUnetConfig, batch: usize, step_ms: f64) -> f64 {
+    6.0 * batch as f64 * config.multiply_adds() as f64 / (step_ms * 1e-3) / 1e9
 }
 
-fn figures_json(config: &TemporalUnetConfig, f: &Figures, peak_gflops: f64) -> serde_json::Value {
+fn figures_json(
+    config: &TemporalUnetConfig,
+    batches: Batches,
+    f: &Figures,
+    peak_gflops: f64,
+) -> serde_json::Value {
     let step = f.train_step_ms.median;
+    let gflops = |ms| train_gflops(config, batches.train, ms);
     let mut figures = serde_json::json!({
         "train_step_ms": step,
         "train_step_fastest_ms": f.train_step_ms.fastest,
-        "train_gflops": train_gflops(config, step),
-        "train_gflops_fastest": train_gflops(config, f.train_step_ms.fastest),
-        "train_gflops_over_fma_peak": train_gflops(config, step) / peak_gflops,
+        "train_gflops": gflops(step),
+        "train_gflops_fastest": gflops(f.train_step_ms.fastest),
+        "train_gflops_over_fma_peak": gflops(step) / peak_gflops,
         "peak_resident_bytes_after_training": f.peak_resident_bytes,
-        "plan_ms": per_batch(f.plan_ms.iter().map(|t| t.median)),
-        "plan_fastest_ms": per_batch(f.plan_ms.iter().map(|t| t.fastest)),
+        "plan_ms": per_batch(batches, f.plan_ms.iter().map(|t| t.median)),
+        "plan_fastest_ms": per_batch(batches, f.plan_ms.iter().map(|t| t.fastest)),
     });
     if let Some(burn) = f.burn_train_step_ms {
         figures["burn_train_step_ms"] = burn.into();
-        figures["burn_train_gflops"] = train_gflops(config, burn).into();
+        figures["burn_train_gflops"] = gflops(burn).into();
         figures["train_step_over_burn_train_step_time"] = (step / burn).into();
     }
     if let Some(burn) = &f.burn_plan_ms {
-        figures["burn_plan_ms"] = per_batch(burn.iter().copied());
+        figures["burn_plan_ms"] = per_batch(batches, burn.iter().copied());
         figures["plan_over_burn_plan_time"] =
-            per_batch(f.plan_ms.iter().zip(burn).map(|(ours, burn)| ours.median / burn));
+            per_batch(batches, f.plan_ms.iter().zip(burn).map(|(ours, burn)| ours.median / burn));
     }
     figures
 }
 
-/// Runs the benchmark on `only` (a named device) or on flex and ndarray; returns the report.
-pub(super) fn run(reps: usize, only: Option<(String, Device)>) -> Result<serde_json::Value> {
+/// Runs the benchmark at `batches` on `only` (a named device) or on flex and ndarray; returns
+/// the report.
+pub(super) fn run(
+    reps: usize,
+    batches: Batches,
+    only: Option<(String, Device)>,
+) -> Result<serde_json::Value> {
     let cpu = CpuReport::detect();
     // Every thread of the pool at once, as a training step runs them.
     let per_thread: Vec<f64> = rayon::broadcast(|_| fma_peak_gflops(PEAK_SECONDS));
@@ -198,24 +231,26 @@ pub(super) fn run(reps: usize, only: Option<(String, Device)>) -> Result<serde_j
         match &only {
             Some((device_name, device)) => {
                 entry[device_name.as_str()] =
-                    figures_json(&config, &measure(&config, device, reps)?, peak);
+                    figures_json(&config, batches, &measure(&config, device, reps, batches)?, peak);
             }
             None => {
-                let flex = measure(&config, &Device::flex(), reps)?;
+                let flex = measure(&config, &Device::flex(), reps, batches)?;
                 #[allow(deprecated)]
-                let ndarray = measure(&config, &Device::ndarray(), reps)?;
+                let ndarray = measure(&config, &Device::ndarray(), reps, batches)?;
                 let plan_ratios = per_batch(
+                    batches,
                     flex.plan_ms.iter().zip(&ndarray.plan_ms).map(|(f, nd)| nd.median / f.median),
                 );
-                entry["flex"] = figures_json(&config, &flex, peak);
-                entry["ndarray"] = figures_json(&config, &ndarray, peak);
+                entry["flex"] = figures_json(&config, batches, &flex, peak);
+                entry["ndarray"] = figures_json(&config, batches, &ndarray, peak);
                 entry["ndarray_over_flex_time"] = serde_json::json!({"train_step": ndarray.train_step_ms.median / flex.train_step_ms.median, "plan": plan_ratios});
             }
         }
         presets.insert(name.into(), entry);
     }
     let report = serde_json::json!({
-        "train_batch": TRAIN_BATCH,
+        "train_batch": batches.train,
+        "plan_batches": batches.plans(),
         "plan": {"solver": "rk4", "steps": PLAN_STEPS, "network_evaluations": PLAN_STEPS * 4},
         "repetitions": reps,
         "statistic": "median milliseconds after one warm-up run (and the fastest repetition, `_fastest`)",

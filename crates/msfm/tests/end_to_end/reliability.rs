@@ -2,13 +2,11 @@
 //! writer, a start that never reached its first checkpoint, damaged data, closed and full
 //! output streams. Ellipse runs of a few seconds each.
 
-mod common;
-
 use std::io::Read;
 use std::path::Path;
 use std::process::{Command, Output, Stdio};
 
-use common::{config, msfm, stderr};
+use crate::common::{config, msfm, stderr};
 
 fn train(run: &Path, method: &str, extra: &[&str]) -> Output {
     let run_s = run.display().to_string();
@@ -293,7 +291,7 @@ fn killed_at_random_moments_and_resumed_a_run_ends_as_if_never_stopped() {
     assert!(kills >= 3, "only {kills} kills");
     let log = |r: &Path| std::fs::read_to_string(r.join("metrics.jsonl")).unwrap();
     assert_eq!(log(&run), log(&reference), "after {kills} kills");
-    let mut metrics = [&run, &reference].map(|r| common::json(&r.join("metrics.json")));
+    let mut metrics = [&run, &reference].map(|r| crate::common::json(&r.join("metrics.json")));
     for m in &mut metrics {
         m.as_object_mut().unwrap().remove("sampling_seconds");
     }

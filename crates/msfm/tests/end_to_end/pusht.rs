@@ -1,11 +1,9 @@
 //! Push-T on the real replay (read from the data root beside the checkout): short FM and MSFM
 //! runs through the binary, and `msfm inspect`.
 
-mod common;
-
 use std::path::Path;
 
-use common::{json, msfm, stderr, workspace};
+use crate::common::{json, msfm, stderr, workspace};
 use serde_json::Value;
 
 /// Three epochs (76 steps each), validated every epoch, 256 test plans.
@@ -18,11 +16,11 @@ const SHORT: [&str; 5] = [
 ];
 
 fn records(run: &Path, split: &str, key: &str) -> Vec<f64> {
-    common::records(run, split).iter().map(|r| r[key].as_f64().unwrap()).collect()
+    crate::common::records(run, split).iter().map(|r| r[key].as_f64().unwrap()).collect()
 }
 
 fn short_run(run: &Path, method: &str) -> Value {
-    common::train(run, &format!("pusht_{method}.toml"), &SHORT)
+    crate::common::train(run, &format!("pusht_{method}.toml"), &SHORT)
 }
 
 #[test]
@@ -147,9 +145,9 @@ fn short_fm_and_msfm_runs_learn_and_msfm_plans_stay_on_their_proxies() {
     assert!(stderr(&out).contains("--seeds"), "{}", stderr(&out));
 
     // MSFM's cost over FM, planned with this run's network (its atlas is the bench's too).
-    let report = common::bench_methods(
+    let report = crate::common::bench_methods(
         dir.path(),
-        &["--config", &common::config("pusht_msfm.toml"), "--run", &run_s],
+        &["--config", &crate::common::config("pusht_msfm.toml"), "--run", &run_s],
         2,
         12,
     );

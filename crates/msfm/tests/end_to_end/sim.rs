@@ -1,9 +1,7 @@
 //! `msfm sim replay` on the real Push-T demonstrations: the fidelity figures the simulator
 //! must reach against the reference (gym-pusht 0.1.8 on pymunk 6.11.1).
 
-mod common;
-
-use common::{msfm, stderr};
+use crate::common::{msfm, stderr};
 use serde_json::Value;
 
 #[test]

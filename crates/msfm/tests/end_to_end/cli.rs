@@ -1,11 +1,9 @@
 //! Runs the real `msfm` binary and checks what it leaves on disk.
 
-mod common;
-
 use std::path::Path;
 use std::process::Output;
 
-use common::{config, json, msfm, stderr};
+use crate::common::{config, json, msfm, stderr};
 use serde_json::Value;
 
 /// A short run: the tiny overrides keep it to a couple of seconds.
@@ -172,8 +170,12 @@ fn bad_input_exits_2_and_names_the_key() {
 #[test]
 fn bench_methods_times_both_methods_round_by_round() {
     let dir = tempfile::tempdir().unwrap();
-    let report =
-        common::bench_methods(dir.path(), &["--config", &config("ellipse_msfm.toml")], 3, 20);
+    let report = crate::common::bench_methods(
+        dir.path(),
+        &["--config", &config("ellipse_msfm.toml")],
+        3,
+        20,
+    );
     assert_eq!(report["training"]["updates_per_round"], 2);
     assert_eq!(report["planning"]["field_evaluations_per_plan"], 80);
     // Without --run the plans come from the bench's own MSFM run, gone with its scratch space.
@@ -275,15 +277,28 @@ fn export_writes_pytorch_named_safetensors_for_model_and_ema() {
 #[test]
 fn bench_unet_reports_each_figure_as_median_and_fastest() {
     let device = std::env::var("MSFM_DEVICE").unwrap_or_else(|_| "flex".into());
-    let out = msfm(&["bench", "unet", "--device", &device, "--reps", "2"]);
+    // Small batches: this checks the report, not the speed.
+    let out = msfm(&[
+        "bench",
+        "unet",
+        "--device",
+        &device,
+        "--reps",
+        "2",
+        "--batch",
+        "8",
+        "--plan-batch",
+        "4",
+    ]);
     assert!(out.status.success(), "{}", stderr(&out));
     let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!((&report["train_batch"], &report["plan_batches"]), (&8.into(), &vec![1, 4].into()));
     for preset in ["pusht", "square"] {
         let figures = &report["presets"][preset][device.as_str()];
         let pairs = [
             (&figures["train_step_ms"], &figures["train_step_fastest_ms"]),
             (&figures["plan_ms"]["batch_1"], &figures["plan_fastest_ms"]["batch_1"]),
-            (&figures["plan_ms"]["batch_50"], &figures["plan_fastest_ms"]["batch_50"]),
+            (&figures["plan_ms"]["batch_4"], &figures["plan_fastest_ms"]["batch_4"]),
         ];
         for (median, fastest) in pairs.map(|(m, f)| (m.as_f64().unwrap(), f.as_f64().unwrap())) {
             assert!(

@@ -2,22 +2,20 @@
 //! FM and MSFM runs through the binary with integrated-score selection, the pre-projection
 //! rotation deviation of their plans, decoding, and `msfm inspect`.
 
-mod common;
-
 use std::path::Path;
 use std::process::Command;
 
-use common::{json, msfm, records, stderr, workspace};
+use crate::common::{json, msfm, records, stderr, workspace};
 use serde_json::Value;
 
 fn config(method: &str) -> String {
-    common::config(&format!("square_{method}.toml"))
+    crate::common::config(&format!("square_{method}.toml"))
 }
 
 use msfm_testkit::{SQUARE_FIXTURE as SIM_FIXTURE, SQUARE_SHORT as SHORT};
 
 fn short_run(run: &Path, method: &str) -> Value {
-    common::train(run, &format!("square_{method}.toml"), &SHORT)
+    crate::common::train(run, &format!("square_{method}.toml"), &SHORT)
 }
 
 #[test]
@@ -75,7 +73,7 @@ fn msfm_plans_stay_on_so3_while_fm_plans_do_not() {
     // goals out, on SO(3) to the solver's precision.
     let run_s = msfm_run.display().to_string();
     let (mut server, addr, _log) =
-        common::serve(&workspace(), &["--run", &run_s, "--addr", "127.0.0.1:0"]);
+        crate::common::serve(&workspace(), &["--run", &run_s, "--addr", "127.0.0.1:0"]);
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     let info = runtime.block_on(msfm_serve::send(addr, "GET", "/info", &[], b"")).unwrap().json();
     assert_eq!(info["observation"].as_array().unwrap().len(), 11);
@@ -110,7 +108,7 @@ fn msfm_plans_stay_on_so3_while_fm_plans_do_not() {
     assert!(reply["off_manifold"].as_f64().unwrap() < 1e-3, "{reply}");
 
     // One short robosuite episode through the server: two plans of four absolute goals.
-    let client = Command::new(common::client_python("robosuite"))
+    let client = Command::new(crate::common::client_python("robosuite"))
         .arg(workspace().join("clients/robosuite_square.py"))
         .args([
             "--url",
@@ -325,7 +323,7 @@ fn a_demonstrations_absolute_goals_succeed_in_robosuite_as_the_demo_did() {
     let dir = tempfile::tempdir().unwrap();
     let goals = dir.path().join("demo_118.json");
     std::fs::write(&goals, &out.stdout).unwrap();
-    let client = Command::new(common::client_python("robosuite"))
+    let client = Command::new(crate::common::client_python("robosuite"))
         .arg(workspace().join("clients/robosuite_square.py"))
         .args(["--replay", &goals.display().to_string()])
         .output()
@@ -353,7 +351,7 @@ fn a_demonstrations_absolute_goals_succeed_in_robosuite_as_the_demo_did() {
 
 #[test]
 fn a_study_draws_its_curve_in_robosuite_from_the_kept_stages() {
-    common::client_python("robosuite");
+    crate::common::client_python("robosuite");
     let dir = tempfile::tempdir().unwrap();
     let (cfg, study_dir, clients) = (
         config("msfm"),
@@ -417,7 +415,7 @@ fn a_study_draws_its_curve_in_robosuite_from_the_kept_stages() {
     assert_eq!(std::fs::read(run.join("metrics.jsonl")).unwrap(), log);
 
     // robosuite evaluates Square policies only.
-    let push = common::config("pusht_msfm.toml");
+    let push = crate::common::config("pusht_msfm.toml");
     let out = msfm(&[
         "study",
         "--config",

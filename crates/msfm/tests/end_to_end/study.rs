@@ -2,11 +2,9 @@
 //! the table checked against the files each run left, a rerun that trains nothing, and the
 //! refusals.
 
-mod common;
-
 use std::path::Path;
 
-use common::{config, json, msfm, stderr};
+use crate::common::{config, json, msfm, stderr};
 use serde_json::Value;
 
 /// Two short seeds: 30 updates, 16 test plans, two disturbed episodes of 8 steps per checkpoint.

@@ -3,13 +3,11 @@
 //! time, in batches, from concurrent clients), refuses bad requests by field, and the Python
 //! gym-pusht client drives it through the protocol.
 
-mod common;
-
 use std::io::BufRead;
 use std::path::Path;
 use std::process::{Command, Output};
 
-use common::{json, msfm, serve, stderr, workspace};
+use crate::common::{json, msfm, serve, stderr, workspace};
 use msfm_eval::plan_seed;
 use msfm_serve::{Reply, send};
 use serde_json::{Value, json};
@@ -36,7 +34,7 @@ fn episodes(path: &Path) -> Vec<Value> {
 fn a_served_bundle_plans_what_the_native_evaluation_planned() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    common::train(&run, "pusht_msfm.toml", &msfm_testkit::PUSHT_TINY);
+    crate::common::train(&run, "pusht_msfm.toml", &msfm_testkit::PUSHT_TINY);
     let run_s = run.display().to_string();
     let eval_args = ["eval", "pusht", "--run", &run_s, "--seeds", "0..3", "--max-steps", "12"];
     let out = msfm(&eval_args);
@@ -229,7 +227,7 @@ fn a_served_bundle_plans_what_the_native_evaluation_planned() {
     assert!(largest > 1, "24 concurrent requests were planned one at a time");
 
     // The Python gym-pusht client runs the same protocol through the server.
-    let python = common::client_python("pusht");
+    let python = crate::common::client_python("pusht");
     let url = format!("http://{addr}");
     let client = Command::new(&python)
         .arg(workspace().join("clients/pusht_gym.py"))

@@ -1,8 +1,6 @@
 //! What every binary test shares: running `msfm` from the workspace root and reading what it
 //! leaves on disk.
 
-#![allow(dead_code)] // each test binary uses its own subset
-
 use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
 use std::ops::{Deref, DerefMut};

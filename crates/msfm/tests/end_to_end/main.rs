@@ -1,0 +1,12 @@
+//! The binary's end-to-end tests, one test target: each module runs the real `msfm` (and the
+//! Python clients where a world needs them) and checks what it leaves on disk. One target links
+//! once and lets the harness run tests from every module side by side.
+
+mod cli;
+mod common;
+mod pusht;
+mod reliability;
+mod serve;
+mod sim;
+mod square;
+mod study;
