@@ -30,8 +30,16 @@ pub(crate) enum Stored {
     Transposed,
 }
 
+/// The deepest sum one `gemm` call of [`add_product`] makes. gemm cuts a deeper product into
+/// blocks whose sizes depend on its other dimensions: blocks of 512 and the rest where
+/// `m, n ≤ 64`, balanced blocks of at most 512 (on common caches) above, so a row's bits would
+/// depend on how many rows share the product. Cut here, balanced and at most this deep, every
+/// `m` sums the same blocks: the ones gemm chooses for large products on such caches, so the
+/// training pass's forward products keep their bits.
+const DEPTH_BLOCK: usize = 512;
+
 /// `dst += op(lhs) · op(rhs)` for row-major `dst [m, n]`, `op(lhs) [m, k]` and `op(rhs) [k, n]`,
-/// each operand stored as it is read or as its transpose.
+/// each operand stored as it is read or as its transpose, summed over `k` in gemm's own blocks.
 pub(crate) fn add_product_of(
     dst: &mut [f32],
     lhs: (&[f32], Stored),
@@ -40,10 +48,31 @@ pub(crate) fn add_product_of(
     k: usize,
     n: usize,
 ) {
+    add_product_in_blocks(dst, lhs, rhs, (m, k, n), k);
+}
+
+/// `dst += lhs · rhs` for row-major `dst [m, n]`, `lhs [m, k]`, `rhs [k, n]`, summed over `k` in
+/// balanced blocks of at most [`DEPTH_BLOCK`]: a row's result is the same bits for any `m` of
+/// two or more rows (one row takes gemm's matrix-vector path), so a plan's rows do not depend on
+/// the rows beside them.
+pub(crate) fn add_product(dst: &mut [f32], lhs: &[f32], rhs: &[f32], m: usize, k: usize, n: usize) {
+    let depth = k.div_ceil(k.div_ceil(DEPTH_BLOCK).max(1));
+    add_product_in_blocks(dst, (lhs, Stored::AsIs), (rhs, Stored::AsIs), (m, k, n), depth);
+}
+
+/// `dst += op(lhs) · op(rhs)` as one gemm call per `depth` columns of `op(lhs)` (and rows of
+/// `op(rhs)`).
+fn add_product_in_blocks(
+    dst: &mut [f32],
+    lhs: (&[f32], Stored),
+    rhs: (&[f32], Stored),
+    (m, k, n): (usize, usize, usize),
+    depth: usize,
+) {
     let ((lhs, lhs_stored), (rhs, rhs_stored)) = (lhs, rhs);
     assert!(
         dst.len() == m * n && lhs.len() == m * k && rhs.len() == k * n,
-        "add_product_of: shapes do not match the buffers"
+        "add_product: shapes do not match the buffers"
     );
     if m == 0 || n == 0 || k == 0 {
         return;
@@ -57,37 +86,36 @@ pub(crate) fn add_product_of(
         Stored::AsIs => (1, n as isize),
         Stored::Transposed => (k as isize, 1),
     };
-    // SAFETY: the three buffers hold exactly `m·n`, `m·k` and `k·n` floats (checked above), the
-    // strides address dense row-major matrices (or their transposes) inside them, and `dst`
-    // is borrowed mutably, so it aliases neither operand.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            true,
-            lhs.as_ptr(),
-            lhs_cs,
-            lhs_rs,
-            rhs.as_ptr(),
-            rhs_cs,
-            rhs_rs,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        );
+    for first in (0..k).step_by(depth) {
+        let block = depth.min(k - first);
+        // SAFETY: the three buffers hold exactly `m·n`, `m·k` and `k·n` floats (checked above),
+        // the strides address dense row-major matrices (or their transposes) inside them, the
+        // block's columns of `op(lhs)` and rows of `op(rhs)` start `first` steps in and end
+        // within them, and `dst` is borrowed mutably, so it aliases neither operand.
+        unsafe {
+            gemm::gemm(
+                m,
+                n,
+                block,
+                dst.as_mut_ptr(),
+                1,
+                n as isize,
+                true,
+                lhs.as_ptr().offset(first as isize * lhs_cs),
+                lhs_cs,
+                lhs_rs,
+                rhs.as_ptr().offset(first as isize * rhs_rs),
+                rhs_cs,
+                rhs_rs,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            );
+        }
     }
-}
-
-/// `dst += lhs · rhs` for row-major `dst [m, n]`, `lhs [m, k]`, `rhs [k, n]`.
-pub(crate) fn add_product(dst: &mut [f32], lhs: &[f32], rhs: &[f32], m: usize, k: usize, n: usize) {
-    add_product_of(dst, (lhs, Stored::AsIs), (rhs, Stored::AsIs), m, k, n);
 }
 
 pub(crate) fn host<const D: usize>(tensor: Tensor<D>) -> Vec<f32> {
@@ -661,6 +689,40 @@ mod tests {
     #[test]
     fn the_square_host_pass_matches_burn() {
         assert_matches_burn(TemporalUnetConfig::square());
+    }
+
+    /// A row's output is the same bits alone as beside other rows, however many share the
+    /// batch (a served plan must not depend on what other clients sent at the same time).
+    fn assert_rows_are_batch_invariant(config: TemporalUnetConfig) {
+        let device = msfm_testkit::device();
+        let unet = init_seeded(&device, 5, |d| config.init(d)).unwrap();
+        let rows = 7;
+        let n = config.horizon * config.input_channels;
+        let x = values(rows * n, 8);
+        let cond = values(rows * config.cond_dim, 9);
+        let encoded = host(unet.encode_condition(Tensor::<2>::from_data(
+            TensorData::new(cond, [rows, config.cond_dim]),
+            &device,
+        )));
+        let engine = HostUnet::new(&unet);
+        let plan = engine.plan(Some(&encoded));
+        let out_width = config.horizon * config.output_channels;
+        let t = 0.61f32;
+        let batch = plan.forward(&x, t, 0);
+        for row in 0..rows {
+            let alone = plan.forward(&x[row * n..][..n], t, row);
+            assert_eq!(alone, batch[row * out_width..][..out_width], "row {row}");
+        }
+    }
+
+    #[test]
+    fn pusht_rows_are_batch_invariant() {
+        assert_rows_are_batch_invariant(TemporalUnetConfig::pusht());
+    }
+
+    #[test]
+    fn square_rows_are_batch_invariant() {
+        assert_rows_are_batch_invariant(TemporalUnetConfig::square());
     }
 
     #[test]

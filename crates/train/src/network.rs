@@ -511,4 +511,28 @@ mod tests {
             }
         }
     }
+
+    #[test]
+    fn a_row_plans_the_same_bits_alone_as_in_a_batch() {
+        // Square: its narrow levels are where gemm's blocking used to depend on the row count.
+        let device = msfm_testkit::device();
+        let config = TemporalUnetConfig::square();
+        let net = VelocityNet::Unet(init_seeded(&device, 8, |d| config.init(d)).unwrap());
+        let (rows, n, c) = (7, config.input_channels * config.horizon, config.cond_dim);
+        let x: Vec<f64> = (0..rows * n).map(|i| ((i * 41 % 103) as f64 / 51.0) - 1.0).collect();
+        let cond: Vec<f64> = (0..rows * c).map(|i| ((i * 17 % 31) as f64 / 15.0) - 1.0).collect();
+        let copy = net.host_copy(&device);
+        let evaluate = |x: &[f64], cond: &[f64]| {
+            let rows = cond.len() / c;
+            let planner = net
+                .planner(n, Some(matrix(cond, rows, c, &device)), &device, copy.as_ref())
+                .unwrap();
+            PlanRows { planner: &planner, start: 0 }.evaluate(x, 0.45).unwrap()
+        };
+        let batch = evaluate(&x, &cond);
+        for row in 0..rows {
+            let alone = evaluate(&x[row * n..][..n], &cond[row * c..][..c]);
+            assert_eq!(alone, batch[row * n..][..n], "row {row}");
+        }
+    }
 }
