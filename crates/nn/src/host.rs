@@ -651,7 +651,9 @@ mod tests {
     use super::*;
     use crate::{TemporalUnetConfig, init_seeded, values};
 
-    /// The host pass against Burn's for `rows` rows evaluated as two plan slices.
+    /// The host pass against Burn's for `rows` rows evaluated as two plan slices; and each row
+    /// alone the same bits as in the whole batch (a served plan must not depend on what other
+    /// clients sent at the same time).
     fn assert_matches_burn(config: TemporalUnetConfig) {
         let device = msfm_testkit::device();
         let unet = init_seeded(&device, 7, |d| config.init(d)).unwrap();
@@ -679,6 +681,11 @@ mod tests {
         for (a, b) in ours.iter().zip(&reference) {
             assert!((a - b).abs() <= 1e-5 * scale.max(1.0), "{a} against {b} (scale {scale})");
         }
+        let batch = plan.forward(&x, t, 0);
+        for row in 0..rows {
+            let alone = plan.forward(&x[row * n..][..n], t, row);
+            assert_eq!(alone, batch[row * out_width..][..out_width], "row {row} alone");
+        }
     }
 
     #[test]
@@ -689,40 +696,6 @@ mod tests {
     #[test]
     fn the_square_host_pass_matches_burn() {
         assert_matches_burn(TemporalUnetConfig::square());
-    }
-
-    /// A row's output is the same bits alone as beside other rows, however many share the
-    /// batch (a served plan must not depend on what other clients sent at the same time).
-    fn assert_rows_are_batch_invariant(config: TemporalUnetConfig) {
-        let device = msfm_testkit::device();
-        let unet = init_seeded(&device, 5, |d| config.init(d)).unwrap();
-        let rows = 7;
-        let n = config.horizon * config.input_channels;
-        let x = values(rows * n, 8);
-        let cond = values(rows * config.cond_dim, 9);
-        let encoded = host(unet.encode_condition(Tensor::<2>::from_data(
-            TensorData::new(cond, [rows, config.cond_dim]),
-            &device,
-        )));
-        let engine = HostUnet::new(&unet);
-        let plan = engine.plan(Some(&encoded));
-        let out_width = config.horizon * config.output_channels;
-        let t = 0.61f32;
-        let batch = plan.forward(&x, t, 0);
-        for row in 0..rows {
-            let alone = plan.forward(&x[row * n..][..n], t, row);
-            assert_eq!(alone, batch[row * out_width..][..out_width], "row {row}");
-        }
-    }
-
-    #[test]
-    fn pusht_rows_are_batch_invariant() {
-        assert_rows_are_batch_invariant(TemporalUnetConfig::pusht());
-    }
-
-    #[test]
-    fn square_rows_are_batch_invariant() {
-        assert_rows_are_batch_invariant(TemporalUnetConfig::square());
     }
 
     #[test]

@@ -1,4 +1,4 @@
-//! What every binary test shares: running `msfm` from the workspace root and reading what it
+//! What the end-to-end tests share: running `msfm` from the workspace root and reading what it
 //! leaves on disk.
 
 use std::io::{BufRead, BufReader};
