@@ -140,6 +140,12 @@ fn test(backends: &[String]) -> Result<(), String> {
         ));
     }
     run("bash", &["clients/setup.sh"])?;
+    // The end-to-end tests wait on the processes they start (the binary, the Python clients)
+    // for about a third of their time: one test more than the CPU has cores fills those waits
+    // (the ndarray pass of the end-to-end target on two cores: 113 s with two, 93 s with three).
+    let test_threads = std::env::var("RUST_TEST_THREADS").unwrap_or_else(|_| {
+        (std::thread::available_parallelism().map_or(1, usize::from) + 1).to_string()
+    });
     for backend in backends {
         let mut args = vec!["test", "--release", "--workspace"];
         if backend == "ndarray" {
@@ -149,6 +155,7 @@ fn test(backends: &[String]) -> Result<(), String> {
         let status = Command::new("cargo")
             .args(&args)
             .env("MSFM_DEVICE", backend)
+            .env("RUST_TEST_THREADS", &test_threads)
             .status()
             .map_err(|e| format!("cargo: {e}"))?;
         if !status.success() {
