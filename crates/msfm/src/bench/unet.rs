@@ -1,11 +1,11 @@
 //! `msfm bench unet`: the paper's two U-Net presets on flex and ndarray — one training step
-//! (forward, backward, AdamW) at batch 256 (or `--batch`) and one action plan (20 RK4 steps, 80 network
-//! evaluations, through the sampler the policies use) at batch 1 and 50 (or `--plan-batch`). Medians of repeated
-//! runs after a warm-up; ndarray is reported as a ratio to flex measured in the same process,
-//! and on a CPU device the host training and sampling passes as ratios to Burn's passes on the
-//! same batches and plans. Training steps also report their FLOP rate
-//! (`TemporalUnetConfig::multiply_adds`) and its share of the CPU's f32 FMA peak, measured in the
-//! same process on every pool thread; the report names the CPU and each kernel family's vector
+//! (forward, backward, AdamW) at batch 256 (or `--batch`) and one action plan (20 RK4 steps, 80
+//! network evaluations, through the sampler the policies use) at batch 1 and 50 (or
+//! `--plan-batch`). Medians of repeated runs after a warm-up; ndarray is reported as a ratio to
+//! flex measured in the same process, and on a CPU device the host training and sampling passes as
+//! ratios to Burn's passes on the same batches and plans. Training steps also report their FLOP
+//! rate (`TemporalUnetConfig::multiply_adds`) and its share of the CPU's f32 FMA peak, measured in
+//! the same process on every pool thread; the report names the CPU and each kernel family's vector
 //! extension.
 
 use std::time::Instant;
@@ -92,7 +92,7 @@ fn measure(
     reps: usize,
     batches: Batches,
 ) -> Result<Figures> {
-    let batch = batches.train;
+    let rows = batches.train;
     let n = config.input_channels * config.horizon;
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let on_cpu = msfm_train::is_cpu(device);
@@ -104,12 +104,12 @@ fn measure(
     let mut optim = AdamWConfig::new().with_epsilon(1e-8).with_weight_decay(1e-5).init();
     let mut step = |through_burn: bool| -> Result<()> {
         let wide = |values: Vec<f32>| values.into_iter().map(f64::from).collect::<Vec<f64>>();
-        let xt = wide(gaussian(&mut rng, batch * n));
-        let u = gaussian(&mut rng, batch * n);
-        let t = wide(gaussian(&mut rng, batch).iter().map(|z| z.abs().min(1.0)).collect());
-        let conditions = wide(gaussian(&mut rng, batch * config.cond_dim));
+        let xt = wide(gaussian(&mut rng, rows * n));
+        let u = gaussian(&mut rng, rows * n);
+        let t = wide(gaussian(&mut rng, rows).iter().map(|z| z.abs().min(1.0)).collect());
+        let conditions = wide(gaussian(&mut rng, rows * config.cond_dim));
         let inputs = RegressionInputs { xt: &xt, t: &t, conditions: &conditions };
-        let loss = |w: Tensor<2>| (w - tensor(u, [batch, n], &ad)).powi_scalar(2).mean();
+        let loss = |w: Tensor<2>| (w - tensor(u, [rows, n], &ad)).powi_scalar(2).mean();
         let net = model.take().expect("the weights are back after every step");
         let (_, grads) = if through_burn {
             net.burn_loss_and_gradients(&inputs, &ad, loss)
