@@ -2,7 +2,9 @@
 # Makes one venv per simulator client, clients/.venv/<name>, from the pinned
 # clients/requirements/<name>.txt (gym-pusht and robosuite need different numpy majors, so they
 # cannot share one). Every file is a complete pip freeze, installed with --no-deps so that
-# nothing is resolved. Idempotent: a venv whose requirements stamp matches is kept.
+# nothing is resolved, and with --no-compile: Python byte-compiles a module when it is first
+# imported, and only the imported ones (the install took 35 CPU-seconds compiling all, 19
+# without). Idempotent: a venv whose requirements stamp matches is kept.
 # `setup.sh pusht` or `setup.sh robosuite` makes only that one. `setup.sh pytorch` makes the PyTorch
 # reference of `msfm bench unet` (clients/pytorch_unet_bench.py, about 3 GB), which a plain
 # `setup.sh` leaves out.
@@ -32,7 +34,7 @@ for name in "${names[@]}"; do
   fi
   rm -rf "$venv"
   python3 -m venv "$venv"
-  "$venv/bin/pip" install --quiet --disable-pip-version-check --no-deps -r "$requirements"
+  "$venv/bin/pip" install --quiet --disable-pip-version-check --no-deps --no-compile -r "$requirements"
   echo "$want" > "$stamp"
   echo "clients: made $venv"
 done

@@ -125,6 +125,15 @@ const BACKEND_FREE: [&str; 8] = [
     "xtask",
 ];
 
+/// End-to-end tests whose subject is the run directory under processes that die or race
+/// (atomic saves, SIGKILL and resume), not the numbers. The ndarray pass skips them: their
+/// backend-dependent half, an exact resume, is `cli::resume_continues_exactly_where_it_stopped`,
+/// which it runs. Together they are a third of the end-to-end target's summed test time.
+const BACKEND_FREE_TESTS: [&str; 2] = [
+    "reliability::killed_at_random_moments_and_resumed_a_run_ends_as_if_never_stopped",
+    "reliability::readers_always_find_a_whole_checkpoint_while_training_saves",
+];
+
 /// The test command: the serve and Square tests drive the Python clients, so their pinned venvs
 /// are made first (kept when up to date); then the workspace tests on each backend asked for
 /// (`flex`, `ndarray`; both when none is named).
@@ -147,9 +156,12 @@ fn test(backends: &[String]) -> Result<(), String> {
         (std::thread::available_parallelism().map_or(1, usize::from) + 1).to_string()
     });
     for backend in backends {
-        let mut args = vec!["test", "--release", "--workspace"];
+        // The `ci` profile (Cargo.toml): the dependencies as in release, the workspace at opt-level 1.
+        let mut args = vec!["test", "--profile", "ci", "--workspace"];
         if backend == "ndarray" {
             args.extend(BACKEND_FREE.iter().flat_map(|name| ["--exclude", name]));
+            args.push("--");
+            args.extend(BACKEND_FREE_TESTS.iter().flat_map(|name| ["--skip", name]));
         }
         eprintln!("+ MSFM_DEVICE={backend}");
         let status = Command::new("cargo")
