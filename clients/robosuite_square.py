@@ -9,8 +9,9 @@ every plan is conditioned on the observation one env step earlier as well. Episo
 lockstep: every replanning step sends all running episodes' observations in one `/act`, so the
 server plans them in one batch; the first `execute` goals of each plan are executed, then the
 episode replans. Each episode has its own env; the envs are built and stepped in `--workers`
-processes side by side (one per CPU by default), and since the batches are those of one process
-stepping every episode, the results do not depend on the number of workers. Each plan's noise is
+processes side by side (one per CPU by default; one worker steps in the client's process), and
+since the batches are those of one process stepping every episode, the results do not depend on
+the number of workers. Each plan's noise is
 seeded by msfm's per-plan rule from the episode's reset seed, so FM and MSFM episodes are paired.
 Success is the env's own check; an episode stops at its first success or after `--max-steps`.
 
@@ -258,22 +259,59 @@ def evaluate(server, info, pool, seeds, max_steps, start):
     return {"plans": plans, "planning": planning}
 
 
+class Stepper:
+    """One worker's episodes: builds an env per seed, then answers `act` (with plans by seed:
+    takes them, executes one goal in every running episode, and answers whether any was running,
+    the next needs and the episodes solved) and `records`. Its needs are the observations, under
+    `keys`, of its running episodes without pending goals."""
+
+    def __init__(self, env_args, keys, seeds):
+        started = time.monotonic()
+        self.keys = keys
+        self.episodes = [Episode(env_args, seed) for seed in seeds]
+        self.ready = {"setup": time.monotonic() - started, "needs": self.needs()}
+
+    def needs(self):
+        return [{"seed": e.seed, "observation": observation(e.raw, self.keys),
+                 "previous": observation(e.previous, self.keys)}
+                for e in self.episodes if not e.done and not e.pending]
+
+    def answer(self, command, payload):
+        if command == "records":
+            return [e.record for e in self.episodes]
+        for e in self.episodes:
+            if e.seed in payload:
+                goals, off_manifold = payload[e.seed]
+                e.pending = list(goals)
+                e.record["off_proxy_per_plan"].append(off_manifold)
+        running = [e for e in self.episodes if not e.done]
+        for e in running:
+            e.act(e.pending.pop(0))
+        return {"running": bool(running), "needs": self.needs(), "solved": sum(e.done for e in self.episodes)}
+
+
 class Workers:
-    """The episodes, dealt round-robin to `count` processes, each building its envs (side by side
-    with the others) and stepping them on command."""
+    """The episodes, dealt round-robin to `count` steppers. With more than one, each is a process
+    that builds its envs side by side with the others and steps them on command; one steps in
+    this process, since a worker process would import robosuite a second time (1.7 s)."""
 
     def __init__(self, env_args, keys, seeds, count):
-        context = multiprocessing.get_context("spawn")
         self.seeds = seeds
-        self.connections, self.processes = [], []
-        for at in range(count):
-            mine, theirs = context.Pipe()
-            process = context.Process(target=worker, args=(theirs, env_args, keys, list(seeds[at::count])), daemon=True)
-            process.start()
-            theirs.close()
-            self.connections.append(mine)
-            self.processes.append(process)
-        ready = [self.receive(c) for c in self.connections]
+        self.connections, self.processes, self.local = [], [], None
+        if count == 1:
+            self.local = Stepper(env_args, keys, list(seeds))
+            ready = [self.local.ready]
+        else:
+            context = multiprocessing.get_context("spawn")
+            for at in range(count):
+                mine, theirs = context.Pipe()
+                process = context.Process(target=worker, args=(theirs, env_args, keys, list(seeds[at::count])),
+                                          daemon=True)
+                process.start()
+                theirs.close()
+                self.connections.append(mine)
+                self.processes.append(process)
+            ready = [self.receive(c) for c in self.connections]
         self.setup_seconds = max(r["setup"] for r in ready)
         self.first_needs = [r["needs"] for r in ready]
 
@@ -288,7 +326,9 @@ class Workers:
         return value
 
     def gather(self, command, payload=None):
-        """Sends `command` with `payload` to every worker and returns their answers in order."""
+        """Sends `command` with `payload` to every stepper and returns their answers in order."""
+        if self.local is not None:
+            return [self.local.answer(command, payload)]
         for c in self.connections:
             c.send((command, payload))
         return [self.receive(c) for c in self.connections]
@@ -307,37 +347,16 @@ class Workers:
 
 
 def worker(connection, env_args, keys, seeds):
-    """One process of [`Workers`]: builds an env per seed and answers with the setup time and its
-    needs (the observations, under `keys`, of its running episodes without pending goals); then
-    answers `act` (with plans by seed: takes them, executes one goal in every running episode,
-    and answers whether any was running, the next needs and the episodes solved) and `records`."""
+    """One process of [`Workers`]: a [`Stepper`] answering the parent's commands over `connection`."""
     try:
-        started = time.monotonic()
-        episodes = [Episode(env_args, seed) for seed in seeds]
-
-        def needs():
-            return [{"seed": e.seed, "observation": observation(e.raw, keys),
-                     "previous": observation(e.previous, keys)} for e in episodes if not e.done and not e.pending]
-
-        connection.send(("ready", {"setup": time.monotonic() - started, "needs": needs()}))
+        stepper = Stepper(env_args, keys, seeds)
+        connection.send(("ready", stepper.ready))
         while True:
             try:
                 command, payload = connection.recv()
             except EOFError:
                 return
-            if command == "records":
-                connection.send(("records", [e.record for e in episodes]))
-                continue
-            for e in episodes:
-                if e.seed in payload:
-                    goals, off_manifold = payload[e.seed]
-                    e.pending = list(goals)
-                    e.record["off_proxy_per_plan"].append(off_manifold)
-            running = [e for e in episodes if not e.done]
-            for e in running:
-                e.act(e.pending.pop(0))
-            connection.send(("acted", {"running": bool(running), "needs": needs(),
-                                       "solved": sum(e.done for e in episodes)}))
+            connection.send((command, stepper.answer(command, payload)))
     except SystemExit as e:
         connection.send(("error", str(e)))
     except Exception as e:  # reported by the parent, which exits non-zero

@@ -107,47 +107,35 @@ fn msfm_plans_stay_on_so3_while_fm_plans_do_not() {
     assert!(reply["actions"].as_array().unwrap().iter().all(|a| a.as_array().unwrap().len() == 7));
     assert!(reply["off_manifold"].as_f64().unwrap() < 1e-3, "{reply}");
 
-    // One short robosuite episode through the server: two plans of four absolute goals.
-    let client = Command::new(crate::common::client_python("robosuite"))
-        .arg(workspace().join("clients/robosuite_square.py"))
-        .args([
-            "--url",
-            &format!("http://{addr}"),
-            "--run",
-            &run_s,
-            "--seeds",
-            "1000",
-            "--max-steps",
-            "8",
-        ])
-        .args([
-            "--hdf5",
-            &msfm_testkit::shared_data()
-                .join("robomimic/square_ph_sim_fixture.hdf5")
-                .display()
-                .to_string(),
-        ])
-        .output()
-        .unwrap();
+    // Two short robosuite episodes through the server, two plans of four absolute goals each:
+    // stepped by two worker processes, then again in the client's own process, action for action.
+    let fixture = msfm_testkit::shared_data().join("robomimic/square_ph_sim_fixture.hdf5");
+    let name = "eval/robosuite-square-best-seeds1000-1002-steps8";
+    let mut episodes = Vec::new();
+    for workers in ["2", "1"] {
+        let client = Command::new(crate::common::client_python("robosuite"))
+            .arg(workspace().join("clients/robosuite_square.py"))
+            .args(["--url", &format!("http://{addr}"), "--run", &run_s, "--seeds", "1000..1002"])
+            .args(["--max-steps", "8", "--workers", workers, "--force"])
+            .args(["--hdf5", &fixture.display().to_string()])
+            .output()
+            .unwrap();
+        assert!(client.status.success(), "--workers {workers}: {}", stderr(&client));
+        episodes.push(std::fs::read_to_string(msfm_run.join(format!("{name}.jsonl"))).unwrap());
+    }
     server.kill().unwrap();
     server.wait().unwrap();
-    assert!(client.status.success(), "{}", stderr(&client));
-    let totals = json(&msfm_run.join("eval/robosuite-square-best-seeds1000-1001-steps8.json"));
+    assert_eq!(episodes[0], episodes[1], "the episodes do not depend on the number of workers");
+    let totals = json(&msfm_run.join(format!("{name}.json")));
     assert_eq!(
         (totals["episodes"].as_u64(), totals["plans"].as_u64(), totals["execute"].as_u64()),
-        (Some(1), Some(2), Some(4))
+        (Some(2), Some(4), Some(4))
     );
     assert_eq!(
         (totals["method"].as_str(), totals["robosuite"].as_str()),
         (Some("msfm"), Some("1.4.1"))
     );
-    let episode: Value = serde_json::from_str(
-        &std::fs::read_to_string(
-            msfm_run.join("eval/robosuite-square-best-seeds1000-1001-steps8.jsonl"),
-        )
-        .unwrap(),
-    )
-    .unwrap();
+    let episode: Value = serde_json::from_str(episodes[0].lines().next().unwrap()).unwrap();
     assert_eq!((episode["seed"].as_u64(), episode["steps"].as_u64()), (Some(1000), Some(8)));
     assert_eq!(
         episode["init_state"].as_array().unwrap().len(),
@@ -172,7 +160,7 @@ fn msfm_plans_stay_on_so3_while_fm_plans_do_not() {
     assert!(out.status.success(), "{}", stderr(&out));
     assert!(
         msfm_run
-            .join("figures/eval_robosuite-square-best-seeds1000-1001-steps8_success.png")
+            .join("figures/eval_robosuite-square-best-seeds1000-1002-steps8_success.png")
             .exists()
     );
 
