@@ -272,6 +272,13 @@ fn study(request: &StudyRequest, device: &Device, observer: &mut dyn TrainObserv
         let config = ExperimentConfig::load(&request.config, &overrides)?;
         let staged = if runs.is_empty() { curve } else { None };
         train_seed(&config, &run_dir, runs.first(), staged, device, request.max_memory, observer)?;
+        // Evaluated as soon as it has trained, so that a study stopped in a later seed keeps
+        // this one's evaluations; `closed_loop_across` reads them back.
+        if let Some(spec) = &request.closed_loop {
+            for &which in &spec.checkpoints {
+                evaluated(&run_dir, &run_dir, which, spec, None, device)?;
+            }
+        }
         runs.push(run_dir);
     }
     let samples = SAMPLE_FIGURES

@@ -57,6 +57,13 @@ fn a_study_tabulates_its_seeds_and_resumes_without_retraining() {
         "printed and written reports differ"
     );
     assert_eq!(report["seeds"], serde_json::json!([3, 5]));
+    // Each seed is evaluated before the next one trains, so a stopped study keeps it.
+    let log = stderr(&out);
+    let at = |line: &str| log.find(line).unwrap_or_else(|| panic!("no {line:?} in {log}"));
+    assert!(
+        at("seed3: closed loop, best_score checkpoint") < at("seed5: training (seed 5)"),
+        "{log}"
+    );
     let runs = ["seed3", "seed5"].map(|s| dir.path().join(s));
     for (run, seed) in runs.iter().zip([3, 5]) {
         let saved = std::fs::read_to_string(run.join("config.toml")).unwrap();
