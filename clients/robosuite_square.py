@@ -11,8 +11,8 @@ server plans them in one batch; the first `execute` goals of each plan are execu
 episode replans. Each episode has its own env; the envs are built and stepped in `--workers`
 processes side by side (one per CPU by default; one worker steps in the client's process), and
 since the batches are those of one process stepping every episode, the results do not depend on
-the number of workers. Each plan's noise is
-seeded by msfm's per-plan rule from the episode's reset seed, so FM and MSFM episodes are paired.
+the number of workers. Each plan's noise is seeded by msfm's per-plan rule from the episode's
+reset seed, so FM and MSFM episodes are paired.
 Success is the env's own check; an episode stops at its first success or after `--max-steps`.
 
 Coverage and reward in the records are the task's progress: robosuite's shaped NutAssembly
@@ -290,17 +290,35 @@ class Stepper:
         return {"running": bool(running), "needs": self.needs(), "solved": sum(e.done for e in self.episodes)}
 
 
+class InProcess:
+    """A [`Stepper`] in this process behind a worker's end of the pipe: what `send` asks, `recv`
+    answers. One worker steps here, since a worker process would import robosuite a second time
+    (1.7 s)."""
+
+    def __init__(self, stepper):
+        self.stepper = stepper
+        self.reply = ("ready", stepper.ready)
+
+    def send(self, message):
+        command, payload = message
+        self.reply = (command, self.stepper.answer(command, payload))
+
+    def recv(self):
+        return self.reply
+
+    def close(self):
+        pass
+
+
 class Workers:
-    """The episodes, dealt round-robin to `count` steppers. With more than one, each is a process
-    that builds its envs side by side with the others and steps them on command; one steps in
-    this process, since a worker process would import robosuite a second time (1.7 s)."""
+    """The episodes, dealt round-robin to `count` steppers: with more than one, processes that
+    build their envs side by side and step them on command; with one, [`InProcess`]."""
 
     def __init__(self, env_args, keys, seeds, count):
         self.seeds = seeds
-        self.connections, self.processes, self.local = [], [], None
+        self.connections, self.processes = [], []
         if count == 1:
-            self.local = Stepper(env_args, keys, list(seeds))
-            ready = [self.local.ready]
+            self.connections.append(InProcess(Stepper(env_args, keys, list(seeds))))
         else:
             context = multiprocessing.get_context("spawn")
             for at in range(count):
@@ -311,7 +329,7 @@ class Workers:
                 theirs.close()
                 self.connections.append(mine)
                 self.processes.append(process)
-            ready = [self.receive(c) for c in self.connections]
+        ready = [self.receive(c) for c in self.connections]
         self.setup_seconds = max(r["setup"] for r in ready)
         self.first_needs = [r["needs"] for r in ready]
 
@@ -327,8 +345,6 @@ class Workers:
 
     def gather(self, command, payload=None):
         """Sends `command` with `payload` to every stepper and returns their answers in order."""
-        if self.local is not None:
-            return [self.local.answer(command, payload)]
         for c in self.connections:
             c.send((command, payload))
         return [self.receive(c) for c in self.connections]

@@ -128,7 +128,7 @@ const BACKEND_FREE: [&str; 8] = [
 /// End-to-end tests whose subject is the run directory under processes that die or race
 /// (atomic saves, SIGKILL and resume), not the numbers. The ndarray pass skips them: their
 /// backend-dependent half, an exact resume, is `cli::resume_continues_exactly_where_it_stopped`,
-/// which it runs. Together they are a third of the end-to-end target's summed test time.
+/// which it runs. Together they are a quarter of the end-to-end target's summed test time.
 const BACKEND_FREE_TESTS: [&str; 2] = [
     "reliability::killed_at_random_moments_and_resumed_a_run_ends_as_if_never_stopped",
     "reliability::readers_always_find_a_whole_checkpoint_while_training_saves",
@@ -156,7 +156,7 @@ fn test(backends: &[String]) -> Result<(), String> {
         (std::thread::available_parallelism().map_or(1, usize::from) + 1).to_string()
     });
     for backend in backends {
-        // The `ci` profile (Cargo.toml): the dependencies as in release, the workspace at opt-level 1.
+        // The `ci` profile (Cargo.toml): dependencies as in release, the workspace at opt-level 1.
         let mut args = vec!["test", "--profile", "ci", "--workspace"];
         if backend == "ndarray" {
             args.extend(BACKEND_FREE.iter().flat_map(|name| ["--exclude", name]));
