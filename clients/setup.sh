@@ -5,9 +5,10 @@
 # nothing is resolved, and with --no-compile: Python byte-compiles a module when it is first
 # imported, and only the imported ones (the install took 35 CPU-seconds compiling all, 19
 # without). Idempotent: a venv whose requirements stamp matches is kept.
-# `setup.sh pusht` or `setup.sh robosuite` makes only that one. `setup.sh pytorch` makes the PyTorch
-# reference of `msfm bench unet` (clients/pytorch_unet_bench.py, about 3 GB), which a plain
-# `setup.sh` leaves out.
+# `setup.sh pusht` or `setup.sh robosuite` makes only that one. A plain `setup.sh` leaves out the
+# two of about 3 GB each: `setup.sh pytorch` makes the PyTorch reference of `msfm bench unet`
+# (clients/pytorch_unet_bench.py), `setup.sh lerobot` the LeRobot dataset writer of
+# clients/pusht_to_lerobot.py.
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 venvs="${MSFM_CLIENT_VENVS:-$here/.venv}"
@@ -16,7 +17,7 @@ if [[ ${#names[@]} -eq 0 ]]; then
   names=()
   for file in "$here"/requirements/*.txt; do
     name="$(basename "$file" .txt)"
-    [[ "$name" == pytorch ]] || names+=("$name")
+    [[ "$name" == pytorch || "$name" == lerobot ]] || names+=("$name")
   done
 fi
 for name in "${names[@]}"; do

@@ -2,16 +2,19 @@
 
 mod ellipse;
 mod error;
+pub mod lerobot;
 mod normalize;
 pub mod npy;
 pub mod pusht;
+mod replay;
 pub mod robomimic;
 mod targets;
 
 pub use ellipse::EllipseConfig;
 pub use error::DataError;
 pub use normalize::{MinMax, Normalization};
-pub use pusht::{EpisodeSplit, Horizons, PushtReplay};
+pub use pusht::EpisodeSplit;
+pub use replay::{Condition, Horizons, Replay, Source};
 pub use targets::TargetSet;
 
 /// The data root when none is given: `$MSFM_DATA` if set; else `../shared/data` beside the

@@ -1,6 +1,6 @@
 //! The Push-T replay dataset (`pusht_cchi_v7_replay.zarr`, zarr v2 with Blosc chunks): states,
-//! absolute pusher-target actions and episode ends, the episode split, and the complete
-//! 8-step action horizons with their conditions.
+//! absolute pusher-target actions and episode ends, the episode split, and the policy's
+//! condition of a state.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -13,7 +13,7 @@ use zarrs::array::Array;
 use zarrs::filesystem::FilesystemStore;
 
 use crate::error::DataError;
-use crate::targets::TargetSet;
+use crate::replay::{Replay, Source};
 
 /// Width of a recorded state: agent x, agent y, block x, block y, block angle.
 pub const STATE_DIM: usize = 5;
@@ -21,17 +21,6 @@ pub const STATE_DIM: usize = 5;
 pub const ACTION_DIM: usize = 2;
 /// Width of the policy condition `(p_a, p_b, cos θ_b, sin θ_b)`.
 pub const COND_DIM: usize = 6;
-
-/// The replay arrays, in memory (the low-dimensional arrays are about 0.6 MB).
-#[derive(Clone, Debug, PartialEq)]
-pub struct PushtReplay {
-    /// `steps × 5` states.
-    pub states: Vec<f32>,
-    /// `steps × 2` actions.
-    pub actions: Vec<f32>,
-    /// Exclusive end step of each episode, increasing, the last equal to the step count.
-    pub episode_ends: Vec<usize>,
-}
 
 fn format_error(path: &Path, what: impl Into<String>) -> DataError {
     DataError::Format { path: path.to_path_buf(), message: what.into() }
@@ -111,135 +100,63 @@ where
     Ok(values)
 }
 
-impl PushtReplay {
-    /// Reads `data/state`, `data/action` and `meta/episode_ends` from the zarr directory at
-    /// `path` and validates their shapes, dtypes and the episode ends.
-    pub fn open(path: &Path) -> Result<Self, DataError> {
-        if !path.is_dir() {
-            return Err(DataError::Io {
-                path: path.to_path_buf(),
-                message: "no such directory (download pusht.zip and unpack it under the data root, see data/README.md; point at another data root with data.root or $MSFM_DATA)".into(),
-            });
-        }
-        let state_shape = check_header(path, "data/state", "<f4", &[STATE_DIM as u64])?;
-        let action_shape = check_header(path, "data/action", "<f4", &[ACTION_DIM as u64])?;
-        let ends_shape = check_header(path, "meta/episode_ends", "<i8", &[])?;
-        if state_shape[0] != action_shape[0] {
-            return Err(format_error(
-                &path.join("data/action"),
-                format!(
-                    "data/action has {} rows but data/state has {}",
-                    action_shape[0], state_shape[0]
-                ),
-            ));
-        }
-        let store = Arc::new(
-            FilesystemStore::new(path)
-                .map_err(|e| DataError::Io { path: path.to_path_buf(), message: e.to_string() })?,
-        );
-        let states: Vec<f32> = read_array(&store, path, "data/state")?;
-        let actions: Vec<f32> = read_array(&store, path, "data/action")?;
-        let ends: Vec<i64> = read_array(&store, path, "meta/episode_ends")?;
-        let steps = state_shape[0] as usize;
-        debug_assert_eq!(ends.len() as u64, ends_shape[0]);
-        let ends_path = path.join("meta/episode_ends");
-        let mut previous = 0i64;
-        for (e, &end) in ends.iter().enumerate() {
-            if end <= previous || end as usize > steps {
-                return Err(format_error(
-                    &ends_path,
-                    format!(
-                        "episode_ends[{e}] = {end}: ends must increase strictly and stay within the {steps} steps"
-                    ),
-                ));
-            }
-            previous = end;
-        }
-        if previous as usize != steps {
-            return Err(format_error(
-                &ends_path,
-                format!("the last episode ends at {previous}, but there are {steps} steps"),
-            ));
-        }
-        if let Some(i) = states.iter().chain(&actions).position(|v| !v.is_finite()) {
-            return Err(format_error(
-                path,
-                format!("non-finite value at flat index {i} of data/state or data/action"),
-            ));
-        }
-        Ok(Self { states, actions, episode_ends: ends.into_iter().map(|e| e as usize).collect() })
+/// The replay of the zarr directory at `path`: `data/state`, `data/action` and
+/// `meta/episode_ends`, their shapes, dtypes and episode ends validated.
+pub fn open(path: &Path) -> Result<Replay, DataError> {
+    if !path.is_dir() {
+        return Err(DataError::Io {
+            path: path.to_path_buf(),
+            message: "no such directory (download pusht.zip and unpack it under the data root, see data/README.md; point at another data root with data.root or $MSFM_DATA)".into(),
+        });
     }
-
-    /// The dataset's `data/keypoint` array of the zarr directory at `path` (`steps × 9 × 2`,
-    /// world pixels): the 9 block keypoints recorded with each state.
-    pub fn read_keypoints(path: &Path) -> Result<Vec<f32>, DataError> {
-        check_header(path, "data/keypoint", "<f4", &[9, 2])?;
-        let store = Arc::new(
-            FilesystemStore::new(path)
-                .map_err(|e| DataError::Io { path: path.to_path_buf(), message: e.to_string() })?,
-        );
-        read_array(&store, path, "data/keypoint")
+    let state_shape = check_header(path, "data/state", "<f4", &[STATE_DIM as u64])?;
+    let action_shape = check_header(path, "data/action", "<f4", &[ACTION_DIM as u64])?;
+    let ends_shape = check_header(path, "meta/episode_ends", "<i8", &[])?;
+    if state_shape[0] != action_shape[0] {
+        return Err(format_error(
+            &path.join("data/action"),
+            format!(
+                "data/action has {} rows but data/state has {}",
+                action_shape[0], state_shape[0]
+            ),
+        ));
     }
-
-    /// Number of episodes.
-    pub fn episodes(&self) -> usize {
-        self.episode_ends.len()
-    }
-
-    /// Steps `[start, end)` of episode `e`.
-    pub fn episode_range(&self, e: usize) -> std::ops::Range<usize> {
-        let start = if e == 0 { 0 } else { self.episode_ends[e - 1] };
-        start..self.episode_ends[e]
-    }
-
-    /// `(p_a,x, p_a,y, p_b,x, p_b,y, cos θ_b, sin θ_b)` of step `t`.
-    pub fn condition(&self, t: usize) -> [f64; COND_DIM] {
-        let s = &self.states[t * STATE_DIM..(t + 1) * STATE_DIM];
-        condition_of(std::array::from_fn(|k| f64::from(s[k])))
-    }
-
-    /// The complete horizons of `episodes`: for every step `t` with `horizon` actions left in its
-    /// episode, the condition of `state[t]` and the target `action[t..t + horizon]` (flattened
-    /// step by step). Incomplete horizons at episode ends are dropped. Raw (unnormalised) values.
-    pub fn horizons(&self, episodes: &[usize], horizon: usize) -> Horizons {
-        let mut set = TargetSet {
-            dim: horizon * ACTION_DIM,
-            targets: Vec::new(),
-            conditions: Vec::new(),
-            cond_dim: COND_DIM,
-            mask: Vec::new(),
-        };
-        let mut steps = Vec::new();
-        let mut dropped = 0;
-        for &e in episodes {
-            let range = self.episode_range(e);
-            for t in range.clone() {
-                if t + horizon > range.end {
-                    dropped += 1;
-                    continue;
-                }
-                set.conditions.extend(self.condition(t));
-                set.targets.extend(
-                    self.actions[t * ACTION_DIM..(t + horizon) * ACTION_DIM]
-                        .iter()
-                        .map(|&v| f64::from(v)),
-                );
-                steps.push(t);
-            }
-        }
-        Horizons { set, steps, dropped }
-    }
+    let store = Arc::new(
+        FilesystemStore::new(path)
+            .map_err(|e| DataError::Io { path: path.to_path_buf(), message: e.to_string() })?,
+    );
+    let states: Vec<f32> = read_array(&store, path, "data/state")?;
+    let actions: Vec<f32> = read_array(&store, path, "data/action")?;
+    let ends: Vec<i64> = read_array(&store, path, "meta/episode_ends")?;
+    debug_assert_eq!(ends.len() as u64, ends_shape[0]);
+    let ends_path = path.join("meta/episode_ends");
+    let ends = ends
+        .iter()
+        .enumerate()
+        .map(|(e, &end)| {
+            usize::try_from(end).map_err(|_| {
+                format_error(&ends_path, format!("episode_ends[{e}] = {end} is negative"))
+            })
+        })
+        .collect::<Result<Vec<usize>, DataError>>()?;
+    Replay::new(
+        states,
+        actions,
+        ends,
+        (STATE_DIM, ACTION_DIM),
+        Source { path, states: "data/state", actions: "data/action" },
+    )
 }
 
-/// Complete horizons of some episodes.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Horizons {
-    /// Targets (`horizon × 2`) and conditions (6).
-    pub set: TargetSet,
-    /// The step each sample starts at.
-    pub steps: Vec<usize>,
-    /// Steps whose horizon would cross the episode end.
-    pub dropped: usize,
+/// The dataset's `data/keypoint` array of the zarr directory at `path` (`steps × 9 × 2`,
+/// world pixels): the 9 block keypoints recorded with each state.
+pub fn read_keypoints(path: &Path) -> Result<Vec<f32>, DataError> {
+    check_header(path, "data/keypoint", "<f4", &[9, 2])?;
+    let store = Arc::new(
+        FilesystemStore::new(path)
+            .map_err(|e| DataError::Io { path: path.to_path_buf(), message: e.to_string() })?,
+    );
+    read_array(&store, path, "data/keypoint")
 }
 
 /// Episode indices of the train / validation / test splits.

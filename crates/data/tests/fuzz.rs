@@ -5,8 +5,8 @@
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::{Path, PathBuf};
 
+use msfm_data::DataError;
 use msfm_data::robomimic::{RobomimicFile, square_obs_keys};
-use msfm_data::{DataError, PushtReplay};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -104,7 +104,7 @@ fn damaged_zarr_chunks_and_headers_fail_with_the_file_named_and_never_panic() {
             std::fs::copy(store.join(group), copy.join(group)).unwrap();
         }
     }
-    PushtReplay::open(&copy).expect("the undamaged copy loads");
+    msfm_data::pusht::open(&copy).expect("the undamaged copy loads");
     let targets = [
         "data/state/.zarray",
         "data/state/0.0",
@@ -117,7 +117,9 @@ fn damaged_zarr_chunks_and_headers_fail_with_the_file_named_and_never_panic() {
         let original = std::fs::read(&path).unwrap();
         damaged_copies(&original, 40, 11 + k as u64, |what, bytes| {
             std::fs::write(&path, bytes).unwrap();
-            survives(&format!("{target} {what}"), &copy, || PushtReplay::open(&copy).map(|_| ()));
+            survives(&format!("{target} {what}"), &copy, || {
+                msfm_data::pusht::open(&copy).map(|_| ())
+            });
         });
         std::fs::write(&path, original).unwrap();
     }

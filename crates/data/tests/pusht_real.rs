@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 
 use msfm_data::pusht::{ACTION_DIM, COND_DIM, replay_path};
-use msfm_data::{EpisodeSplit, PushtReplay};
+use msfm_data::{Condition, EpisodeSplit};
 
 fn data_root() -> PathBuf {
     msfm_testkit::shared_data()
@@ -12,7 +12,7 @@ fn data_root() -> PathBuf {
 #[test]
 fn the_split_gives_the_papers_horizon_counts() {
     let root = data_root();
-    let replay = PushtReplay::open(&replay_path(&root)).unwrap();
+    let replay = msfm_data::pusht::open(&replay_path(&root)).unwrap();
     assert_eq!(replay.episodes(), 206);
     assert_eq!(replay.states.len(), 25_650 * 5);
     assert_eq!(replay.states[..5], [222.0, 97.0, 222.99382, 381.59903, 3.0079994]);
@@ -21,11 +21,11 @@ fn the_split_gives_the_papers_horizon_counts() {
         .unwrap();
     let counts: Vec<usize> = [&split.train, &split.val, &split.test]
         .iter()
-        .map(|episodes| replay.horizons(episodes, 8).set.len())
+        .map(|episodes| replay.horizons(episodes, 8, Condition::Pusht).set.len())
         .collect();
     assert_eq!(counts, [19_232, 2_469, 2_507]);
     let all: Vec<usize> = (0..206).collect();
-    let horizons = replay.horizons(&all, 8);
+    let horizons = replay.horizons(&all, 8, Condition::Pusht);
     assert_eq!(horizons.dropped, 1_442);
     // A horizon is the next eight actions of its own episode, and its condition the state then.
     let i = 1000;
@@ -75,20 +75,20 @@ fn low_dim_copy(dir: &Path) -> PathBuf {
 fn damaged_arrays_are_reported_by_array_and_chunk() {
     let dir = tempfile::tempdir().unwrap();
     let copy = low_dim_copy(dir.path());
-    PushtReplay::open(&copy).unwrap();
+    msfm_data::pusht::open(&copy).unwrap();
 
     std::fs::write(copy.join("data/action/3.0"), b"not blosc").unwrap();
-    let err = PushtReplay::open(&copy).unwrap_err().to_string();
+    let err = msfm_data::pusht::open(&copy).unwrap_err().to_string();
     assert!(err.contains("data/action") && err.contains("chunk 3"), "{err}");
 
     std::fs::remove_file(copy.join("data/action/3.0")).unwrap();
-    let err = PushtReplay::open(&copy).unwrap_err().to_string();
+    let err = msfm_data::pusht::open(&copy).unwrap_err().to_string();
     assert!(err.contains("chunk 3 is missing"), "{err}");
 
     std::fs::remove_dir_all(copy.join("data/state")).unwrap();
-    let err = PushtReplay::open(&copy).unwrap_err().to_string();
+    let err = msfm_data::pusht::open(&copy).unwrap_err().to_string();
     assert!(err.contains("data/state") && err.contains("missing"), "{err}");
 
-    let err = PushtReplay::open(&dir.path().join("absent.zarr")).unwrap_err().to_string();
+    let err = msfm_data::pusht::open(&dir.path().join("absent.zarr")).unwrap_err().to_string();
     assert!(err.contains("absent.zarr") && err.contains("pusht.zip"), "{err}");
 }

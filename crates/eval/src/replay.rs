@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use msfm_data::PushtReplay;
+use msfm_data::Replay;
 use msfm_sim::{EpisodeReplay, State, read_trajectories, replay, teacher_forced_errors};
 use serde::Serialize;
 
@@ -62,7 +62,7 @@ pub struct Demonstration {
 }
 
 /// The demonstrations `episodes` of the replay.
-pub fn demonstrations(data: &PushtReplay, episodes: std::ops::Range<usize>) -> Vec<Demonstration> {
+pub fn demonstrations(data: &Replay, episodes: std::ops::Range<usize>) -> Vec<Demonstration> {
     episodes
         .map(|episode| {
             let steps = data.episode_range(episode);
@@ -191,7 +191,7 @@ pub fn fidelity(
     episodes: std::ops::Range<usize>,
     verbose: bool,
 ) -> Result<ReplayReport, EvalError> {
-    let data = PushtReplay::open(&msfm_data::pusht::replay_path(root))?;
+    let data = msfm_data::pusht::open(&msfm_data::pusht::replay_path(root))?;
     if episodes.is_empty() || episodes.end > data.episodes() {
         return Err(EvalError::invalid(
             "--episodes",

@@ -1,14 +1,13 @@
 //! The 9 keypoints computed from each recorded state against the dataset's own keypoint array.
 
-use msfm_data::PushtReplay;
 use msfm_sim::PushT;
 
 #[test]
 fn keypoints_agree_with_the_dataset() {
     let root = msfm_testkit::shared_data();
     let zarr = msfm_data::pusht::replay_path(&root);
-    let data = PushtReplay::open(&zarr).unwrap();
-    let recorded = PushtReplay::read_keypoints(&zarr).unwrap();
+    let data = msfm_data::pusht::open(&zarr).unwrap();
+    let recorded = msfm_data::pusht::read_keypoints(&zarr).unwrap();
     let steps = data.states.len() / 5;
     assert_eq!(recorded.len(), steps * 18);
     let mut errors: Vec<f64> = (0..steps)

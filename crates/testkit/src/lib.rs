@@ -32,6 +32,12 @@ pub fn config(name: &str) -> PathBuf {
     workspace().join("configs").join(name)
 }
 
+/// `crates/testkit/fixtures/<name>`: small datasets written by the real libraries, kept in the
+/// repository (each fixture's writer is named in its test).
+pub fn fixture(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures").join(name)
+}
+
 /// The shared, read-only data root beside the checkout (`../shared/data`).
 pub fn shared_data() -> PathBuf {
     workspace().join("../shared/data")

@@ -3,7 +3,6 @@
 use std::time::Instant;
 
 use anyhow::Result;
-use msfm_data::PushtReplay;
 use msfm_eval::replay::demonstrations;
 use msfm_sim::replay;
 use serde_json::json;
@@ -12,7 +11,7 @@ use serde_json::json;
 /// reports actions (and substeps) per second, the median over repetitions.
 pub(super) fn run(reps: usize) -> Result<serde_json::Value> {
     let root = msfm_data::default_root();
-    let data = PushtReplay::open(&msfm_data::pusht::replay_path(&root))?;
+    let data = msfm_data::pusht::open(&msfm_data::pusht::replay_path(&root))?;
     let episodes = demonstrations(&data, 0..data.episodes());
     let actions: usize = episodes.iter().map(|d| d.actions.len()).sum();
     let mut rates: Vec<f64> = (0..reps.max(1))

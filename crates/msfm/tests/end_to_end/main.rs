@@ -4,6 +4,7 @@
 
 mod cli;
 mod common;
+mod lerobot;
 mod pusht;
 mod reliability;
 mod serve;

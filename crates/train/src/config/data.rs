@@ -54,6 +54,75 @@ fn default_split_file() -> PathBuf {
     "pusht/split_episodes.json".into()
 }
 
+/// How the state and action columns of a LeRobot dataset are read.
+#[derive(Clone, Copy, Debug, Default, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum Layout {
+    /// The state conditions the policy as recorded, and plans decode to actions as they are.
+    #[default]
+    State,
+    /// Push-T's: a `[agent x, agent y, block x, block y, θ_b]` state conditions as
+    /// `(p_a, p_b, cos θ_b, sin θ_b)`, and plans decode to pusher targets clipped to the
+    /// 512-pixel workspace, exactly as `kind = "pusht"` reads the zarr replay.
+    Pusht,
+}
+
+/// `[data] kind = "lerobot"`: a local LeRobot dataset (format v3.0), one float32 state column
+/// and one float32 action column.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LerobotSection {
+    /// Where datasets live (default `../shared/data` when it exists, else `data/`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub root: Option<PathBuf>,
+    /// The dataset directory (holding `meta/info.json`), relative to the data root unless
+    /// absolute.
+    pub path: PathBuf,
+    /// The state column.
+    #[serde(default = "default_state_column")]
+    pub state: String,
+    /// The action column.
+    #[serde(default = "default_action_column")]
+    pub action: String,
+    /// How the columns are read.
+    #[serde(default)]
+    pub layout: Layout,
+    /// Values of the state column (its `meta/info.json` shape); `layout = "pusht"` implies 5.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state_width: Option<usize>,
+    /// Values of the action column; `layout = "pusht"` implies 2.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_width: Option<usize>,
+    /// Actions per horizon.
+    #[serde(default = "default_actions")]
+    pub horizon: usize,
+    /// How episodes are split.
+    #[serde(default = "default_lerobot_split")]
+    pub split: SplitKind,
+    /// `split = "file"`: the split file, relative to the data root unless absolute.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub split_file: Option<PathBuf>,
+    /// Random split: validation episodes.
+    #[serde(default)]
+    pub val_episodes: usize,
+    /// Random split: test episodes.
+    #[serde(default)]
+    pub test_episodes: usize,
+    /// Random split: its seed.
+    #[serde(default)]
+    pub split_seed: u64,
+}
+
+fn default_state_column() -> String {
+    msfm_data::lerobot::DEFAULT_STATE.into()
+}
+fn default_action_column() -> String {
+    msfm_data::lerobot::DEFAULT_ACTION.into()
+}
+fn default_lerobot_split() -> SplitKind {
+    SplitKind::Random
+}
+
 /// `[data] kind = "square"`.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]

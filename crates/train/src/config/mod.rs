@@ -22,7 +22,9 @@ mod data;
 mod model;
 mod rules;
 
-pub use data::{CANONICAL_ROTATION_WEIGHT, PushtSection, SplitKind, SquareSection};
+pub use data::{
+    CANONICAL_ROTATION_WEIGHT, Layout, LerobotSection, PushtSection, SplitKind, SquareSection,
+};
 pub use model::{MlpSection, ModelSection, UnetPreset, UnetSection};
 pub(crate) use rules::{DRAWS_LIMIT, at_most, invalid, nonneg, nonzero, positive};
 pub use rules::{SHAPE_LIMIT, STEPS_LIMIT};
@@ -61,6 +63,8 @@ pub enum DataSection {
     /// The Push-T replay demonstrations (Appendix G): 8-step pusher-target horizons
     /// conditioned on the pusher and block state.
     Pusht(PushtSection),
+    /// A local LeRobot dataset: horizons of its action column conditioned on its state column.
+    Lerobot(LerobotSection),
     /// robomimic Square (PH, low-dim; Appendix H): 64-token absolute-goal horizons on
     /// `(R³ × SO(3) × R)^64`, conditioned on two successive 59-dim observations.
     Square(SquareSection),
@@ -72,6 +76,7 @@ impl DataSection {
         match self {
             Self::Ellipse(_) => "ellipse",
             Self::Pusht(_) => "pusht",
+            Self::Lerobot(_) => "lerobot",
             Self::Square(_) => "square",
         }
     }
@@ -81,6 +86,7 @@ impl DataSection {
         match self {
             Self::Ellipse(_) => self.clone(),
             Self::Pusht(p) => Self::Pusht(PushtSection { root, ..p.clone() }),
+            Self::Lerobot(l) => Self::Lerobot(LerobotSection { root, ..l.clone() }),
             Self::Square(q) => Self::Square(SquareSection { root, ..q.clone() }),
         }
     }

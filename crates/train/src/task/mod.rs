@@ -1,5 +1,5 @@
 //! The seam between the trainer and what it learns: one [`Task`] per dataset (the ellipse,
-//! Push-T, Square). A task owns what its config section means (validation, the files it reads,
+//! Push-T from its zarr or any LeRobot dataset, Square). A task owns what its config section means (validation, the files it reads,
 //! its deployment), loading and splits, its geometry, its condition and decoder, its metrics,
 //! what `msfm inspect` shows, and planning for raw observations. The trainer and
 //! [`crate::Policy`] only call this trait.
@@ -9,7 +9,9 @@
 //! world to act in is one `msfm_eval::Environment`.
 
 pub mod ellipse;
+pub mod lerobot;
 pub mod pusht;
+mod replay;
 pub mod square;
 
 use std::path::{Path, PathBuf};
@@ -35,6 +37,7 @@ impl DataSection {
         match self {
             Self::Ellipse(e) => e,
             Self::Pusht(p) => p,
+            Self::Lerobot(l) => l,
             Self::Square(s) => s,
         }
     }
