@@ -10,19 +10,6 @@ fn fixture() -> PathBuf {
     msfm_testkit::fixture("pusht_lerobot_6ep")
 }
 
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap() {
-        let entry = entry.unwrap();
-        let target = to.join(entry.file_name());
-        if entry.file_type().unwrap().is_dir() {
-            copy_dir(&entry.path(), &target);
-        } else {
-            std::fs::copy(entry.path(), target).unwrap();
-        }
-    }
-}
-
 #[test]
 fn a_converted_dataset_reads_back_as_the_zarr_episodes_it_was_written_from() {
     let ours = lerobot::open(&fixture(), lerobot::DEFAULT_STATE, lerobot::DEFAULT_ACTION).unwrap();
@@ -62,7 +49,7 @@ fn missing_or_misshapen_columns_and_broken_tables_are_errors_naming_file_and_col
 
     let dir = tempfile::tempdir().unwrap();
     let copy = dir.path().join("ds");
-    copy_dir(&fixture(), &copy);
+    msfm_testkit::copy_dir(&fixture(), &copy);
     let info = copy.join("meta/info.json");
     let text = std::fs::read_to_string(&info).unwrap();
     std::fs::write(

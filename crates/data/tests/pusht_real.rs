@@ -39,19 +39,6 @@ fn the_split_gives_the_papers_horizon_counts() {
     assert_eq!(horizons.set.condition(i)[2], f64::from(replay.states[5 * t + 2]));
 }
 
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap() {
-        let entry = entry.unwrap();
-        let target = to.join(entry.file_name());
-        if entry.file_type().unwrap().is_dir() {
-            copy_dir(&entry.path(), &target);
-        } else {
-            std::fs::copy(entry.path(), target).unwrap();
-        }
-    }
-}
-
 /// A copy of the low-dimensional arrays (no images), for damaging.
 fn low_dim_copy(dir: &Path) -> PathBuf {
     let source = replay_path(&data_root());
@@ -61,7 +48,7 @@ fn low_dim_copy(dir: &Path) -> PathBuf {
         let _ = std::fs::copy(source.join(name), copy.join(name));
     }
     for array in ["data/state", "data/action", "meta/episode_ends"] {
-        copy_dir(&source.join(array), &copy.join(array));
+        msfm_testkit::copy_dir(&source.join(array), &copy.join(array));
     }
     for group in ["data", "meta"] {
         for name in [".zgroup", ".zattrs"] {

@@ -2,6 +2,7 @@
 
 use std::sync::{Mutex, PoisonError};
 
+use burn::backend::DispatchDevice;
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Device, Tensor};
 
@@ -14,13 +15,17 @@ impl ModuleVisitor for Materialize {
     }
 }
 
-/// Seeds `device`, builds a module with `build` and draws every parameter at once.
+/// Seeds the host, builds a module with `build` and draws every parameter at once, on `device`.
 ///
 /// Burn parameters are lazy: without the last step each one takes its value from the device
 /// RNG at first use, so anything drawn in between (another module, a random tensor) would
 /// change the weights. The device RNG is process-wide, so the three steps hold one process-wide
 /// lock: two threads initialising at once (tests side by side, two trainers) would otherwise
 /// interleave their draws and get other weights than either alone.
+///
+/// The parameters are drawn on a CPU backend (flex and ndarray draw the same numbers from a
+/// seed) and moved to a GPU device afterwards: a GPU's RNG draws other numbers from the same
+/// seed, and a run on it would start from other weights than the same run on the CPU.
 pub fn init_seeded<M: Module, E>(
     device: &Device,
     seed: u64,
@@ -29,8 +34,18 @@ pub fn init_seeded<M: Module, E>(
     static SEEDED: Mutex<()> = Mutex::new(());
     // A panic while holding it leaves nothing half-done that a later call would read.
     let _alone = SEEDED.lock().unwrap_or_else(PoisonError::into_inner);
-    device.seed(seed);
-    let module = build(device)?;
+    let host = drawing_device(device);
+    host.seed(seed);
+    let module = build(&host)?;
     module.visit(&mut Materialize);
-    Ok(module)
+    Ok(if host == *device { module } else { module.fork(device) })
+}
+
+/// `device` itself when it is a CPU backend, else flex with the same autodiff.
+fn drawing_device(device: &Device) -> Device {
+    match device.as_dispatch().clone().inner() {
+        DispatchDevice::Flex(_) | DispatchDevice::NdArray(_) => device.clone(),
+        _ if device.is_autodiff() => Device::flex().autodiff(),
+        _ => Device::flex(),
+    }
 }

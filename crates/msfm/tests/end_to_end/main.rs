@@ -4,6 +4,8 @@
 
 mod cli;
 mod common;
+#[cfg(feature = "wgpu")]
+mod gpu;
 mod lerobot;
 mod pusht;
 mod reliability;

@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use msfm_data::{Normalization, lerobot, pusht};
 
 use super::replay::{ReplayDeployment, ReplaySource, ReplayTask, SplitKeys, under_root};
-use super::{Deployment, ObservationKey, Task, TaskSection, saved_normalization};
+use super::{Deployment, ObservationKey, Task, TaskSection};
 use crate::config::{ExperimentConfig, Layout, LerobotSection, SplitKind, invalid, nonzero};
 use crate::error::TrainError;
 
@@ -158,18 +158,14 @@ impl TaskSection for LerobotSection {
         _config: &ExperimentConfig,
         normalization: Option<&Normalization>,
     ) -> Result<Box<dyn Deployment>, TrainError> {
-        let normalization = saved_normalization(
-            normalization,
-            "a LeRobot policy decodes with the normalisation it was trained under",
-        )?;
         let (state, action) = self.widths();
-        Ok(Box::new(ReplayDeployment {
-            normalization: normalization.clone(),
-            layout: self.layout,
-            horizon: self.horizon,
-            state: ObservationKey { key: self.state_key().into(), width: state },
-            action_width: action,
-        }))
+        ReplayDeployment::saved(
+            normalization,
+            self.layout,
+            self.horizon,
+            ObservationKey { key: self.state_key().into(), width: state },
+            action,
+        )
     }
 }
 

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use msfm_data::{Normalization, pusht};
 
 use super::replay::{ReplayDeployment, ReplaySource, ReplayTask, SplitKeys, under_root};
-use super::{Deployment, ObservationKey, Task, TaskSection, saved_normalization};
+use super::{Deployment, ObservationKey, Task, TaskSection};
 use crate::config::{ExperimentConfig, Layout, PushtSection, SplitKind, nonzero};
 use crate::error::TrainError;
 
@@ -88,16 +88,12 @@ impl TaskSection for PushtSection {
         _config: &ExperimentConfig,
         normalization: Option<&Normalization>,
     ) -> Result<Box<dyn Deployment>, TrainError> {
-        let normalization = saved_normalization(
+        ReplayDeployment::saved(
             normalization,
-            "a Push-T policy decodes with the normalisation it was trained under",
-        )?;
-        Ok(Box::new(ReplayDeployment {
-            normalization: normalization.clone(),
-            layout: Layout::Pusht,
-            horizon: self.horizon,
-            state: ObservationKey { key: STATE_KEY.into(), width: pusht::STATE_DIM },
-            action_width: pusht::ACTION_DIM,
-        }))
+            Layout::Pusht,
+            self.horizon,
+            ObservationKey { key: STATE_KEY.into(), width: pusht::STATE_DIM },
+            pusht::ACTION_DIM,
+        )
     }
 }

@@ -11,7 +11,7 @@ use msfm_data::{
 
 use super::{
     ActionFormat, Deployment, ObservationKey, PlanView, SplitRows, Task, TaskMetrics,
-    mean_squared_error,
+    mean_squared_error, saved_normalization,
 };
 use crate::config::{Layout, Split, SplitKind, nonzero};
 use crate::error::TrainError;
@@ -89,6 +89,27 @@ pub(super) struct ReplayDeployment {
 }
 
 impl ReplayDeployment {
+    /// The deployment of a policy trained under `normalization` (which a checkpoint carries).
+    pub(super) fn saved(
+        normalization: Option<&Normalization>,
+        layout: Layout,
+        horizon: usize,
+        state: ObservationKey,
+        action_width: usize,
+    ) -> Result<Box<dyn Deployment>, TrainError> {
+        let normalization = saved_normalization(
+            normalization,
+            "a policy trained on demonstrations decodes with the normalisation it was trained under",
+        )?;
+        Ok(Box::new(Self {
+            normalization: normalization.clone(),
+            layout,
+            horizon,
+            state,
+            action_width,
+        }))
+    }
+
     /// Normalised plans in raw units (Push-T: clipped to the workspace), one per plan.
     fn raw(&self, plans: &[f64]) -> Vec<Vec<f64>> {
         let mut raw = plans.to_vec();
