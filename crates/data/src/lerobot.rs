@@ -139,10 +139,7 @@ fn read_column<T: DataType>(
     file: &Path,
     name: &str,
     width: Option<usize>,
-) -> Result<Vec<T::T>, DataError>
-where
-    T::T: Clone,
-{
+) -> Result<Vec<T::T>, DataError> {
     let schema = reader.metadata().file_metadata().schema_descr_ptr();
     let leaves: Vec<usize> = (0..schema.num_columns())
         .filter(|&i| schema.column(i).path().parts().first().is_some_and(|p| p == name))
@@ -221,8 +218,8 @@ where
 /// The replay of the LeRobot dataset `dir`: the float32 vector columns `state` and `action`,
 /// episodes from `episode_index` (consecutive from 0, each episode's `frame_index` counting up
 /// from 0), checked against the episode lengths of `meta/episodes` and the totals of
-/// `meta/info.json`.
-pub fn open(dir: &Path, state: &str, action: &str) -> Result<Replay, DataError> {
+/// `meta/info.json`, with that info.
+pub fn open(dir: &Path, state: &str, action: &str) -> Result<(Info, Replay), DataError> {
     let info = read_info(dir)?;
     let info_path = dir.join("meta/info.json");
     let widths =
@@ -273,13 +270,14 @@ pub fn open(dir: &Path, state: &str, action: &str) -> Result<Replay, DataError> 
             ),
         ));
     }
-    Replay::new(
+    let replay = Replay::new(
         states,
         actions,
         episode_ends,
         widths,
         Source { path: dir, states: state, actions: action },
-    )
+    )?;
+    Ok((info, replay))
 }
 
 /// Checks that `meta/episodes` lists the episodes found in `data/` with their lengths.

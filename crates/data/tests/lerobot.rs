@@ -12,7 +12,8 @@ fn fixture() -> PathBuf {
 
 #[test]
 fn a_converted_dataset_reads_back_as_the_zarr_episodes_it_was_written_from() {
-    let ours = lerobot::open(&fixture(), lerobot::DEFAULT_STATE, lerobot::DEFAULT_ACTION).unwrap();
+    let (info, ours) =
+        lerobot::open(&fixture(), lerobot::DEFAULT_STATE, lerobot::DEFAULT_ACTION).unwrap();
     let zarr = pusht::open(&pusht::replay_path(&msfm_testkit::shared_data())).unwrap();
     assert_eq!(ours.episodes(), 6);
     assert_eq!(ours.episode_ends, zarr.episode_ends[..6]);
@@ -25,7 +26,6 @@ fn a_converted_dataset_reads_back_as_the_zarr_episodes_it_was_written_from() {
         ours.horizons(&episodes, 8, Condition::Pusht),
         zarr.horizons(&episodes, 8, Condition::Pusht)
     );
-    let info = lerobot::read_info(&fixture()).unwrap();
     assert_eq!(
         (info.codebase_version.as_str(), info.fps, info.total_frames),
         ("v3.0", 10.0, steps)

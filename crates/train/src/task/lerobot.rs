@@ -39,6 +39,15 @@ impl LerobotSection {
             Layout::State => (self.state_width.unwrap_or(0), self.action_width.unwrap_or(0)),
         }
     }
+
+    /// The observation key a client sends the state under: gym-pusht's `state` for the Push-T
+    /// layout (so its client drives either), else the dataset's column name.
+    fn state_key(&self) -> &str {
+        match self.layout {
+            Layout::Pusht => "state",
+            Layout::State => &self.state,
+        }
+    }
 }
 
 impl TaskSection for LerobotSection {
@@ -116,7 +125,7 @@ impl TaskSection for LerobotSection {
 
     fn load(&self, config: &ExperimentConfig) -> Result<Box<dyn Task>, TrainError> {
         let dataset = self.dataset();
-        let replay = lerobot::open(&dataset, &self.state, &self.action)?;
+        let (info, replay) = lerobot::open(&dataset, &self.state, &self.action)?;
         let (state, action) = self.widths();
         for (key, declared, column, found) in [
             ("data.state_width", state, &self.state, replay.state_width),
@@ -130,7 +139,6 @@ impl TaskSection for LerobotSection {
                 ));
             }
         }
-        let info = lerobot::read_info(&dataset)?;
         let about = serde_json::json!({
             "format": format!("LeRobot {}", info.codebase_version),
             "robot_type": info.robot_type,
@@ -166,16 +174,5 @@ impl TaskSection for LerobotSection {
             ObservationKey { key: self.state_key().into(), width: state },
             action,
         )
-    }
-}
-
-impl LerobotSection {
-    /// The observation key a client sends the state under: gym-pusht's `state` for the Push-T
-    /// layout (so its client drives either), else the dataset's column name.
-    fn state_key(&self) -> &str {
-        match self.layout {
-            Layout::Pusht => "state",
-            Layout::State => &self.state,
-        }
     }
 }
